@@ -1,0 +1,269 @@
+"""Reading and writing the file formats optical-flow practitioners exchange.
+
+Flow arrays are float32 (H, W, 2) in pixels, channel 0 = x (right), channel 1 = y (down); validity masks
+are bool (H, W); images are uint8 (H, W, 3) RGB. Formats:
+
+* Middlebury ``.flo`` (FlyingChairs, Sintel): magic 202021.25, int32 width, int32 height, float32 u, v
+  interleaved row-major; components above 1e9 in magnitude mean "unknown".
+* KITTI 16-bit PNG: R = u, G = v, B = valid, value = (raw - 2**15) / 64. Read with pypng, which keeps all
+  16 bits (Pillow and several other image libraries silently reduce 16-bit RGB to 8 bits).
+* PFM (FlyingThings3D): ``PF``/``Pf`` header, rows stored bottom-up, endianness from the sign of the scale.
+
+Every malformed input raises :class:`FlowFormatError` naming the file and what is wrong.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import warnings
+from pathlib import Path
+
+import numpy as np
+import png
+from PIL import Image, UnidentifiedImageError
+
+__all__ = [
+    "FlowFormatError",
+    "read_flow",
+    "write_flow",
+    "read_image",
+    "write_image",
+    "read_sintel_mask",
+]
+
+FLO_MAGIC = np.float32(202021.25)
+FLO_UNKNOWN = 1e9
+KITTI_SCALE = 64.0
+KITTI_OFFSET = 2**15
+KITTI_MAX = (2**16 - 1 - KITTI_OFFSET) / KITTI_SCALE  # 511.98 px
+KITTI_MIN = -KITTI_OFFSET / KITTI_SCALE  # -512 px
+MAX_SIDE = 1 << 15  # no optical-flow benchmark comes near 32768 px; larger means a corrupt header
+
+
+class FlowFormatError(ValueError):
+    """A flow, image or mask file is missing, truncated or not in the expected format."""
+
+
+def _check_exists(path: Path) -> None:
+    if not path.exists():
+        raise FlowFormatError(f"{path}: no such file")
+    if not path.is_file():
+        raise FlowFormatError(f"{path}: not a regular file")
+    if path.stat().st_size == 0:
+        raise FlowFormatError(f"{path}: file is empty")
+
+
+def _check_dims(path: Path, width: int, height: int) -> None:
+    if not (0 < width <= MAX_SIDE and 0 < height <= MAX_SIDE):
+        raise FlowFormatError(f"{path}: absurd dimensions {width}x{height} in header (corrupt file?)")
+
+
+# ----------------------------------------------------------------------------------------------- .flo
+def _read_flo(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    data = path.read_bytes()
+    if len(data) < 12:
+        raise FlowFormatError(f"{path}: truncated .flo header ({len(data)} bytes, expected at least 12)")
+    magic = np.frombuffer(data, "<f4", 1, 0)[0]
+    if magic != FLO_MAGIC:
+        raise FlowFormatError(f"{path}: wrong magic number {magic!r} for .flo (expected 202021.25)")
+    width, height = (int(v) for v in np.frombuffer(data, "<i4", 2, 4))
+    _check_dims(path, width, height)
+    expected = 12 + width * height * 8
+    if len(data) != expected:
+        raise FlowFormatError(
+            f"{path}: .flo of {width}x{height} needs {expected} bytes, file has {len(data)} (truncated?)"
+        )
+    flow = np.frombuffer(data, "<f4", width * height * 2, 12).reshape(height, width, 2).astype(np.float32)
+    valid = np.isfinite(flow).all(-1) & (np.abs(flow) <= FLO_UNKNOWN).all(-1)
+    flow = np.where(valid[..., None], flow, 0.0).astype(np.float32)
+    return flow, valid
+
+
+def _write_flo(path: Path, flow: np.ndarray, valid: np.ndarray | None) -> None:
+    out = flow.astype("<f4", copy=True)
+    if valid is not None:
+        out[~valid] = 1e10  # Middlebury's UNKNOWN_FLOW value
+    height, width = flow.shape[:2]
+    with open(path, "wb") as f:
+        f.write(np.array([FLO_MAGIC], "<f4").tobytes())
+        f.write(np.array([width, height], "<i4").tobytes())
+        f.write(out.tobytes())
+
+
+# ----------------------------------------------------------------------------------------- KITTI PNG
+def _read_kitti_png(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        width, height, rows, info = png.Reader(filename=str(path)).read()
+        _check_dims(path, width, height)
+        if info.get("bitdepth") != 16 or info.get("planes") != 3 or info.get("palette"):
+            raise FlowFormatError(
+                f"{path}: KITTI flow PNG must be 16-bit RGB, found bit depth {info.get('bitdepth')} with "
+                f"{info.get('planes')} channel(s)"
+            )
+        raw = np.vstack([np.asarray(r, dtype=np.uint16) for r in rows]).reshape(height, width, 3)
+    except FlowFormatError:
+        raise
+    except Exception as e:  # pypng raises its own FormatError / ChunkError / EOFError for broken files
+        raise FlowFormatError(f"{path}: unreadable PNG ({type(e).__name__}: {e})") from e
+    flow = (raw[..., :2].astype(np.float32) - KITTI_OFFSET) / KITTI_SCALE
+    valid = raw[..., 2] > 0
+    flow[~valid] = 0.0
+    return flow, valid
+
+
+def _write_kitti_png(path: Path, flow: np.ndarray, valid: np.ndarray | None) -> None:
+    height, width = flow.shape[:2]
+    if valid is None:
+        valid = np.ones((height, width), bool)
+    clipped = valid & ((flow < KITTI_MIN) | (flow > KITTI_MAX)).any(-1)
+    if clipped.any():
+        warnings.warn(
+            f"{path}: {int(clipped.sum())} valid pixel(s) exceed the KITTI PNG range "
+            f"[{KITTI_MIN}, {KITTI_MAX:.2f}] px and were clipped",
+            stacklevel=3,
+        )
+    raw = np.empty((height, width, 3), np.uint16)
+    scaled = np.clip(np.round(flow.astype(np.float64) * KITTI_SCALE + KITTI_OFFSET), 0, 2**16 - 1)
+    raw[..., :2] = np.where(valid[..., None], scaled, 0)
+    raw[..., 2] = valid.astype(np.uint16)
+    with open(path, "wb") as f:
+        png.Writer(width, height, bitdepth=16, greyscale=False).write(f, raw.reshape(height, width * 3))
+
+
+# ----------------------------------------------------------------------------------------------- PFM
+def _read_pfm(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    with open(path, "rb") as f:
+        header = f.readline().rstrip()
+        if header not in (b"PF", b"Pf"):
+            raise FlowFormatError(f"{path}: not a PFM file (header {header[:16]!r}, expected b'PF' or b'Pf')")
+        channels = 3 if header == b"PF" else 1
+        dims = f.readline()
+        match = re.match(rb"^\s*(\d+)\s+(\d+)\s*$", dims)
+        if not match:
+            raise FlowFormatError(f"{path}: malformed PFM dimension line {dims[:32]!r}")
+        width, height = int(match.group(1)), int(match.group(2))
+        _check_dims(path, width, height)
+        try:
+            scale = float(f.readline().strip())
+        except ValueError as e:
+            raise FlowFormatError(f"{path}: malformed PFM scale line") from e
+        if scale == 0:
+            raise FlowFormatError(f"{path}: PFM scale is 0 (its sign gives the byte order)")
+        endian = "<" if scale < 0 else ">"
+        count = width * height * channels
+        data = f.read()
+    if len(data) != count * 4:
+        raise FlowFormatError(
+            f"{path}: PFM of {width}x{height}x{channels} needs {count * 4} data bytes, found {len(data)}"
+        )
+    if channels < 2:
+        raise FlowFormatError(f"{path}: single-channel PFM cannot hold a flow (needs at least 2 channels)")
+    arr = np.frombuffer(data, endian + "f4").reshape(height, width, channels)[::-1]
+    flow = np.ascontiguousarray(arr[..., :2], dtype=np.float32)
+    valid = np.isfinite(flow).all(-1)
+    flow[~valid] = 0.0
+    return flow, valid
+
+
+def _write_pfm(path: Path, flow: np.ndarray, valid: np.ndarray | None) -> None:
+    height, width = flow.shape[:2]
+    out = np.zeros((height, width, 3), "<f4")
+    out[..., :2] = flow
+    if valid is not None:
+        out[~valid, :2] = np.nan
+    with open(path, "wb") as f:
+        f.write(b"PF\n%d %d\n-1.0\n" % (width, height))
+        f.write(np.ascontiguousarray(out[::-1]).tobytes())
+
+
+_READERS = {".flo": _read_flo, ".png": _read_kitti_png, ".pfm": _read_pfm}
+_WRITERS = {".flo": _write_flo, ".png": _write_kitti_png, ".pfm": _write_pfm}
+
+
+def read_flow(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """Read an optical-flow file, choosing the format by extension.
+
+    Args:
+        path: a ``.flo`` (Middlebury), ``.png`` (KITTI 16-bit) or ``.pfm`` (FlyingThings3D) file.
+
+    Returns:
+        ``(flow, valid)``: flow float32 (H, W, 2) in pixels (channel 0 = x right, 1 = y down), zero where
+        invalid; valid bool (H, W).
+
+    Raises:
+        FlowFormatError: missing, empty, truncated or malformed file, or an unknown extension.
+    """
+    path = Path(path)
+    reader = _READERS.get(path.suffix.lower())
+    if reader is None:
+        raise FlowFormatError(f"{path}: unknown flow extension {path.suffix!r} (expected .flo, .png or .pfm)")
+    _check_exists(path)
+    return reader(path)
+
+
+def write_flow(path: str | os.PathLike, flow: np.ndarray, valid: np.ndarray | None = None) -> None:
+    """Write a flow field, choosing the format by extension (``.flo``, KITTI ``.png``, ``.pfm``).
+
+    Args:
+        path: output file; its extension picks the format.
+        flow: (H, W, 2) array in pixels, channel 0 = x, 1 = y.
+        valid: optional bool (H, W); invalid pixels are stored as "unknown" (1e10 in .flo, B = 0 in
+            KITTI PNG, NaN in PFM).
+
+    ``.flo`` and ``.pfm`` round-trip exactly (float32); KITTI PNG quantises to 1/64 px and clips to
+    [-512, 511.98] px, warning with the number of clipped pixels.
+    """
+    path = Path(path)
+    writer = _WRITERS.get(path.suffix.lower())
+    if writer is None:
+        raise FlowFormatError(f"{path}: unknown flow extension {path.suffix!r} (expected .flo, .png or .pfm)")
+    flow = np.asarray(flow)
+    if flow.ndim != 3 or flow.shape[2] != 2:
+        raise ValueError(f"write_flow({path}): flow must have shape (H, W, 2), got {flow.shape}")
+    if valid is not None:
+        valid = np.asarray(valid, bool)
+        if valid.shape != flow.shape[:2]:
+            raise ValueError(f"write_flow({path}): valid must have shape {flow.shape[:2]}, got {valid.shape}")
+    writer(path, flow.astype(np.float32), valid)
+
+
+def _open_image(path: Path) -> Image.Image:
+    _check_exists(path)
+    try:
+        img = Image.open(path)
+        img.load()
+    except (UnidentifiedImageError, OSError, SyntaxError) as e:
+        raise FlowFormatError(f"{path}: not a readable image ({e})") from e
+    return img
+
+
+def read_image(path: str | os.PathLike) -> np.ndarray:
+    """Read a PNG, JPEG or PPM image as uint8 (H, W, 3) RGB; grey images are expanded to 3 channels.
+
+    16-bit images are reduced to 8 bits by keeping the high byte; alpha is dropped.
+    """
+    path = Path(path)
+    img = _open_image(path)
+    if img.mode in ("I;16", "I;16B", "I;16L", "I"):
+        arr = np.asarray(img).astype(np.uint32)
+        arr = (arr >> 8).clip(0, 255).astype(np.uint8)
+        return np.repeat(arr[..., None], 3, axis=2)
+    return np.asarray(img.convert("RGB"), dtype=np.uint8).copy()
+
+
+def write_image(path: str | os.PathLike, image: np.ndarray) -> None:
+    """Write a uint8 (H, W, 3) RGB or (H, W) grey image; the format follows the extension."""
+    image = np.asarray(image)
+    if image.dtype != np.uint8 or image.ndim not in (2, 3):
+        raise ValueError(f"write_image({path}): expected uint8 (H, W[, 3]), got {image.dtype} {image.shape}")
+    Image.fromarray(image).save(path)
+
+
+def read_sintel_mask(path: str | os.PathLike) -> np.ndarray:
+    """Read a Sintel ``occlusions/`` or ``invalid/`` PNG as bool (H, W), True where the pixel is marked
+    (255 = occluded, resp. invalid, in the official files)."""
+    path = Path(path)
+    img = _open_image(path)
+    arr = np.asarray(img.convert("L"))
+    return arr > 127

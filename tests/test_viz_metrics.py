@@ -1,0 +1,98 @@
+import math
+
+import flow_vis
+import numpy as np
+import pytest
+import torch
+
+from nccflow.metrics import MetricAggregator, flow_metrics
+from nccflow.viz import epe_to_rgb, flow_to_rgb, make_panel, write_panel
+
+
+def test_reference_colours():
+    flow = np.array([[[1, 0], [0, 1], [-1, 0], [0, -1]]], np.float32)
+    rgb = flow_to_rgb(flow, max_radius=1.0)
+    # Hand-computed from the wheel: right -> angle -pi -> RY 0 (255, 0, 0); down -> between RY 13 and 14;
+    # left -> CB 2.
+    assert rgb[0, 0].tolist() == [255, 0, 0]
+    assert rgb[0, 1].tolist()[0] == 255 and 225 <= rgb[0, 1, 1] <= 232 and rgb[0, 1, 2] == 0
+    assert rgb[0, 2].tolist() == [0, 209, 255]
+    assert rgb[0, 3, 2] == 255 and rgb[0, 3, 1] == 0  # up is blue-violet
+
+
+def test_zero_flow_white_invalid_black():
+    rgb = flow_to_rgb(np.zeros((2, 2, 2)), valid=np.array([[1, 0], [1, 1]], bool), max_radius=1)
+    assert rgb[0, 0].tolist() == [255, 255, 255] and rgb[0, 1].tolist() == [0, 0, 0]
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_agrees_with_flow_vis_reference(seed):
+    flow = np.random.default_rng(seed).normal(size=(40, 50, 2)) * 5
+    ours = flow_to_rgb(flow).astype(int)
+    ref = flow_vis.flow_to_color(flow).astype(int)
+    assert np.abs(ours - ref).max() <= 1
+
+
+def test_saturation_beyond_max_radius_is_dimmed():
+    rgb = flow_to_rgb(np.array([[[2.0, 0.0]]]), max_radius=1.0)
+    assert rgb[0, 0].tolist() == [191, 0, 0]  # 0.75 * (255, 0, 0)
+
+
+def test_epe_map_and_panel(tmp_path):
+    gt = np.zeros((3, 4, 2))
+    pred = gt.copy()
+    pred[0, 0] = (10, 0)
+    err = epe_to_rgb(pred, gt)
+    assert err[0, 0].tolist() == [255, 255, 255] and err[1, 1].tolist() == [0, 0, 0]
+    img = np.zeros((3, 4, 3), np.uint8)
+    assert make_panel(img, pred, gt).shape == (3, 16, 3)
+    assert make_panel(img, torch.zeros(2, 3, 4)).shape == (3, 8, 3)
+    write_panel(tmp_path / "p.png", img, pred, gt)
+    assert (tmp_path / "p.png").stat().st_size > 0
+
+
+def test_metrics_hand_computed():
+    gt = np.zeros((2, 2, 2))
+    gt[..., 0] = 100.0
+    pred = gt.copy()
+    pred[0, 0, 0] += 0.5  # epe 0.5
+    pred[0, 1, 1] += 2.0  # epe 2
+    pred[1, 0, 0] += 4.0  # epe 4 < 5 % of 100 -> not an outlier
+    pred[1, 1, 1] += 6.0  # epe 6 > 3 and > 5 -> outlier
+    m = flow_metrics(pred, gt)
+    assert m["epe"] == pytest.approx(3.125)
+    assert m["flall"] == pytest.approx(25.0)
+    assert m["px1"] == 0.25 and m["px3"] == 0.5 and m["px5"] == 0.75
+    assert m["s40+"] == pytest.approx(3.125) and math.isnan(m["s0-10"])
+
+
+def test_metrics_masks_and_torch():
+    gt = np.zeros((1, 2, 2, 2))
+    pred = np.zeros((1, 2, 2, 2))
+    pred[0, 0, 0, 0] = 4.0  # epe 4, |gt| = 0 -> outlier
+    valid = np.array([[[True, True], [True, False]]])
+    noc = np.array([[[False, True], [True, True]]])
+    m = flow_metrics(pred, gt, valid, noc)
+    assert m["epe"] == pytest.approx(4 / 3) and m["flall"] == pytest.approx(100 / 3)
+    assert m["epe_noc"] == 0.0 and m["epe_occ"] == pytest.approx(4.0)
+    t = flow_metrics(torch.from_numpy(pred).permute(0, 3, 1, 2), torch.from_numpy(gt).permute(0, 3, 1, 2),
+                     torch.from_numpy(valid), torch.from_numpy(noc))
+    assert t == pytest.approx(m, nan_ok=True)
+
+
+def test_per_image_versus_pooled():
+    agg = MetricAggregator()
+    gt = np.zeros((1, 4, 2))
+    agg.update(np.full((1, 4, 2), [1.0, 0.0]), gt)  # 4 px of epe 1
+    agg.update(np.full((1, 1, 2), [3.0, 0.0]), np.zeros((1, 1, 2)))  # 1 px of epe 3
+    assert agg.compute("image")["epe"] == pytest.approx(2.0)
+    assert agg.compute("pixel")["epe"] == pytest.approx(7 / 5)
+    with pytest.raises(ValueError, match="aggregation"):
+        agg.compute("mean")
+
+
+def test_shape_errors():
+    with pytest.raises(ValueError, match="same shape"):
+        flow_metrics(np.zeros((2, 2, 2)), np.zeros((3, 2, 2)))
+    with pytest.raises(ValueError, match="pred"):
+        flow_metrics(np.zeros((2, 2, 3)), np.zeros((2, 2, 3)))
