@@ -5,13 +5,16 @@ Geometry" (IEEE T-ITS) in PyTorch: a UFlow-style PWC-Net, the census / smoothnes
 objective, and the paper's non-intersection and non-blocking losses.
 """
 
+__version__ = "0.1.0"
+
 from .io import FlowFormatError, read_flow, read_image, read_sintel_mask, write_flow, write_image
 from .metrics import MetricAggregator, flow_metrics
 from .viz import flow_to_rgb, make_panel, write_panel
-
-__version__ = "0.1.0"
+from .estimator import Estimator, load_estimator  # noqa: E402  (after __version__)
 
 __all__ = [
+    "Estimator",
+    "load_estimator",
     "FlowFormatError",
     "MetricAggregator",
     "flow_metrics",

@@ -1,0 +1,127 @@
+"""Inference API: run any flow network on images of any size and get numpy flow back."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .losses.occlusion import brox_visibility
+from .warping import resize_flow
+
+__all__ = ["Estimator", "load_estimator", "SHIPPED_MODELS"]
+
+_WEIGHTS = Path(__file__).parent / "weights"
+SHIPPED_MODELS = {"synthetic-cpu": _WEIGHTS / "synthetic-cpu.pt"}
+
+
+def _to_tensor(image, name: str) -> Tensor:
+    """uint8 / float (H, W), (H, W, 1) or (H, W, 3) array -> float (1, 3, H, W) in [0, 1]."""
+    arr = np.asarray(image)
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[..., 0]
+    if arr.ndim == 2:
+        arr = np.repeat(arr[..., None], 3, axis=2)
+    if arr.ndim != 3 or arr.shape[2] != 3:
+        raise ValueError(f"{name} must be an (H, W, 3) RGB or (H, W) grey image, got shape {arr.shape}")
+    if arr.dtype == np.uint8:
+        arr = arr.astype(np.float32) / 255.0
+    elif np.issubdtype(arr.dtype, np.floating):
+        arr = arr.astype(np.float32)
+        if arr.size and (arr.min() < -1e-3 or arr.max() > 1 + 1e-3):
+            raise ValueError(f"{name}: float images must lie in [0, 1], got [{arr.min():.3g}, {arr.max():.3g}]")
+    else:
+        raise ValueError(f"{name} must be uint8 or float in [0, 1], got {arr.dtype}")
+    return torch.from_numpy(np.ascontiguousarray(arr)).permute(2, 0, 1).unsqueeze(0)
+
+
+class Estimator:
+    """Wraps a flow network (trained or not) for inference on arbitrary image sizes.
+
+    Images are padded (replicate) to the network's multiple, or, with ``mode="resize"``, resized to the
+    nearest multiple (flow values scaled back). ``max_side`` optionally downsizes large inputs first.
+
+    Args:
+        model: a network following the nccflow model contract (see :mod:`nccflow.models`).
+        device: torch device; CUDA when available by default.
+        mode: ``"pad"`` or ``"resize"``.
+    """
+
+    def __init__(self, model: nn.Module, device=None, mode: str = "pad", max_side: int | None = None) -> None:
+        if mode not in ("pad", "resize"):
+            raise ValueError(f"mode must be 'pad' or 'resize', got {mode!r}")
+        self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        self.model = model.to(self.device).eval()
+        self.mode, self.max_side = mode, max_side
+        self.multiple = int(getattr(model, "multiple", 32))
+
+    @torch.no_grad()
+    def predict_batch(self, image1: Tensor, image2: Tensor, occlusion: bool = False):
+        """Flow of (B, 3, H, W) float pairs in [0, 1]: (B, 2, H, W) tensor, plus (B, 1, H, W) visibility
+        (forward-backward check, 1 = visible) when ``occlusion``."""
+        if image1.shape != image2.shape or image1.ndim != 4 or image1.shape[1] != 3:
+            raise ValueError(f"image pairs must both be (B, 3, H, W) of the same size, got "
+                             f"{tuple(image1.shape)} and {tuple(image2.shape)}")
+        h, w = image1.shape[-2:]
+        x1, x2 = image1.to(self.device, torch.float32), image2.to(self.device, torch.float32)
+        th, tw = h, w
+        if self.max_side and max(h, w) > self.max_side:
+            s = self.max_side / max(h, w)
+            th, tw = max(1, round(h * s)), max(1, round(w * s))
+        m = self.multiple
+        if self.mode == "resize" or (th, tw) != (h, w):
+            th, tw = (max(m, round(th / m) * m), max(m, round(tw / m) * m)) if self.mode == "resize" else (th, tw)
+            x1 = F.interpolate(x1, size=(th, tw), mode="bilinear", align_corners=False)
+            x2 = F.interpolate(x2, size=(th, tw), mode="bilinear", align_corners=False)
+        ph, pw = -th % m, -tw % m
+        if ph or pw:
+            x1 = F.pad(x1, (0, pw, 0, ph), mode="replicate")
+            x2 = F.pad(x2, (0, pw, 0, ph), mode="replicate")
+        if occlusion:
+            b = x1.shape[0]
+            flows = self.model(torch.cat([x1, x2]), torch.cat([x2, x1]))[0]
+        else:
+            flows = self.model(x1, x2)[0]
+        full = resize_flow(flows, x1.shape[-2:])[..., :th, :tw]
+        flow = resize_flow(full, (h, w))
+        if not occlusion:
+            return flow[: image1.shape[0]]
+        fw, bw = flow[:b], flow[b:]
+        return fw, brox_visibility(fw, bw)
+
+    def predict(self, image1, image2, occlusion: bool = False):
+        """Flow from ``image1`` to ``image2``.
+
+        Args:
+            image1, image2: uint8 or float [0, 1] arrays, (H, W, 3) RGB or (H, W) grey, same size.
+            occlusion: also return the forward-backward visibility mask.
+
+        Returns:
+            float32 (H, W, 2) numpy flow in pixels (x right, y down); with ``occlusion``, also a bool
+            (H, W) mask, True where the pixel is visible in the second frame.
+        """
+        t1, t2 = _to_tensor(image1, "image1"), _to_tensor(image2, "image2")
+        if t1.shape != t2.shape:
+            raise ValueError(f"image1 and image2 must have the same size, got {tuple(t1.shape[-2:])} and "
+                             f"{tuple(t2.shape[-2:])}")
+        out = self.predict_batch(t1, t2, occlusion)
+        if occlusion:
+            flow, visible = out
+            return flow[0].permute(1, 2, 0).cpu().numpy(), visible[0, 0].cpu().numpy() > 0.5
+        return out[0].permute(1, 2, 0).cpu().numpy()
+
+
+def load_estimator(checkpoint: str | os.PathLike, device=None, **options) -> Estimator:
+    """Load an :class:`Estimator` from an nccflow checkpoint file, or a shipped model by name
+    (``"synthetic-cpu"``). Raises :class:`nccflow.checkpoint.CheckpointError` for anything else."""
+    from .checkpoint import CheckpointError, load_checkpoint, model_from_checkpoint
+
+    path = SHIPPED_MODELS.get(str(checkpoint), Path(checkpoint))
+    if str(checkpoint) in SHIPPED_MODELS and not path.is_file():
+        raise CheckpointError(f"shipped model {checkpoint!r} is not installed ({path} missing)")
+    data = load_checkpoint(path)
+    return Estimator(model_from_checkpoint(data, path), device=device, **options)

@@ -1,0 +1,281 @@
+"""The NccFlow geometric losses on non-occluded pixels (Section IV-B and IV-C of the paper).
+
+* :func:`non_intersection_loss` -- neighbouring flow segments must not cross (3x3 units, eqs. (4)-(7)).
+* :func:`non_blocking_loss` -- no pixel may flow into the quadrilateral of its four middle neighbours
+  (4x4 units, eqs. (8)-(11)).
+
+Both are sparse in practice: a pair of segments crosses, or a pixel lands inside a neighbouring quadrilateral,
+only where the flow folds. So each loss first finds, without autograd, the few candidate units with cheap
+full-image tensor expressions, then evaluates the penalty with autograd on the gathered candidates only.
+The result is exact (the same formula on the same values) while time and memory stay close to those of a
+handful of element-wise operations over the image. The indicator functions carry no gradient; the gradient
+flows through lambda and mu (non-intersection) and through the distances d_i (non-blocking).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["non_intersection_loss", "non_blocking_loss", "PENALTIES"]
+
+PENALTIES = ("paper", "released")
+DET_EPS = 1e-6
+DIST_EPS = 1e-6
+# Half of the 8-neighbourhood as (dx, dy): each unordered pair of neighbours is visited once, since swapping
+# the two pixels swaps lambda and mu and flips the sign of det, which leaves every penalty unchanged.
+_HALF_NEIGHBOURS = ((1, 0), (0, 1), (1, 1), (-1, 1))
+# Peripheral pixels of a 4x4 unit as (dx, dy) from its top-left corner: all but the middle 2x2.
+_PERIPHERAL = tuple((a, b) for b in range(4) for a in range(4) if not (a in (1, 2) and b in (1, 2)))
+
+
+def _robust(x: Tensor) -> Tensor:
+    """rho(x) = (|x| + 0.01)^0.4, the robust penalty of eq. (1) (DDFlow's)."""
+    return (x.abs() + 0.01) ** 0.4
+
+
+def _check_inputs(flow: Tensor, image: Tensor | None, mask: Tensor | None, fn: str) -> Tensor:
+    if not isinstance(flow, Tensor) or flow.ndim != 4 or flow.shape[1] != 2:
+        shape = tuple(flow.shape) if isinstance(flow, Tensor) else type(flow).__name__
+        raise ValueError(f"{fn}: flow must be a (B, 2, H, W) tensor, got {shape}")
+    if flow.dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"{fn}: flow must be float32 or float64, got {flow.dtype}")
+    b, _, h, w = flow.shape
+    if image is not None:
+        if not isinstance(image, Tensor) or tuple(image.shape) != (b, 3, h, w):
+            shape = tuple(image.shape) if isinstance(image, Tensor) else type(image).__name__
+            raise ValueError(f"{fn}: image must be a ({b}, 3, {h}, {w}) tensor to match flow, got {shape}")
+        if not image.is_floating_point():
+            raise ValueError(f"{fn}: image must be a float tensor with values in [0, 1], got {image.dtype}")
+    if mask is None:
+        return flow.new_ones(b, 1, h, w)
+    if not isinstance(mask, Tensor) or tuple(mask.shape) != (b, 1, h, w):
+        shape = tuple(mask.shape) if isinstance(mask, Tensor) else type(mask).__name__
+        raise ValueError(f"{fn}: mask must be a ({b}, 1, {h}, {w}) tensor to match flow, got {shape}")
+    if not mask.is_floating_point():
+        raise ValueError(f"{fn}: mask must be a float tensor with values in [0, 1], got {mask.dtype}")
+    return mask.to(flow.dtype)
+
+
+def _crossing(um: Tensor, vm: Tensor, ui: Tensor, vi: Tensor, dx: int, dy: int):
+    """Crossing coefficients of segments m -> m + f_m and i -> i + f_i, with i = m + (dx, dy), eq. (5).
+
+    Returns (lambda, mu, intersects); where |det| <= 1e-6 the coefficients are computed with det = 1 so
+    that they stay finite, and ``intersects`` is False.
+    """
+    det = ui * vm - um * vi
+    ok = det.abs() > DET_EPS
+    safe = torch.where(ok, det, torch.ones_like(det))
+    lam = (dy * ui - dx * vi) / safe
+    mu = (dy * um - dx * vm) / safe
+    hit = ok & (lam > 0) & (lam < 1) & (mu > 0) & (mu < 1)
+    return lam, mu, hit
+
+
+def _gather(t: Tensor, bi: Tensor, pix: Tensor) -> list[Tensor]:
+    """Values of each channel of ``t`` (B, C, H, W) at pixels ``pix`` (K, N) (flat y * W + x) of images
+    ``bi`` (N,): a list of C tensors (K, N). One flat ``index_select`` per channel, whose backward is a
+    cheap ``index_add`` (multi-dimensional advanced indexing is several times slower on the CPU)."""
+    _, c, h, w = t.shape
+    flat = t.reshape(-1)
+    base = (bi * (c * h * w)).unsqueeze(0) + pix
+    return [flat.index_select(0, (base + ch * h * w).reshape(-1)).view(pix.shape) for ch in range(c)]
+
+
+def _pair_slices(h: int, w: int, dx: int, dy: int):
+    """Slices (rows, cols) of the pixels p and q = p + (dx, dy) over all pairs inside an h x w image."""
+    y0, y1, x0, x1 = max(0, -dy), h - max(0, dy), max(0, -dx), w - max(0, dx)
+    return (y0, y1, x0, x1), (slice(y0, y1), slice(x0, x1)), (slice(y0 + dy, y1 + dy), slice(x0 + dx, x1 + dx))
+
+
+def non_intersection_loss(flow: Tensor, image: Tensor, mask: Tensor | None = None, *,
+                          penalty: str = "paper") -> Tensor:
+    """Optical-flow non-intersection loss, eqs. (4)-(7) of the NccFlow paper.
+
+    For every centre pixel m of a 3x3 unit (1 <= y <= H-2, 1 <= x <= W-2) and each neighbour i = m + d,
+    d = (dx, dy) in {-1, 0, 1}^2 without (0, 0), the segments m -> m + f_m and i -> i + f_i cross where
+
+        det    = -u_m v_i + u_i v_m,
+        lambda = (-dx v_i + dy u_i) / det      (position of the crossing along f_m),
+        mu     = (dy u_m - dx v_m) / det       (position along f_i),
+
+    the pair intersecting iff |det| > 1e-6 and 0 < lambda < 1 and 0 < mu < 1. Colour weight (eq. (4)):
+    w_i = exp(-(1/3) sum_RGB |I_i - I_m|). With rho(x) = (|x| + 0.01)^0.4:
+
+    * ``penalty="paper"`` (eq. (6)-(7)): term = w_i rho(exp(-(lambda - mu)^2)) m_m m_i;
+      L_k = (1/8) sum of the terms of intersecting pairs; per image sum_k L_k / ((H-2)(W-2)).
+    * ``penalty="released"`` (the authors' TensorFlow code): term = w_i m_i [rho(exp(-(lambda - 1/2)^2)) +
+      rho(exp(-(mu - 1/2)^2))]; each of the 8 directions is summed over the image and divided by the sum of
+      m_i * intersects over the image (a direction with no crossing contributes 0), then the directions are
+      averaged.
+
+    Args:
+        flow: (B, 2, H, W) flow in pixels, channel 0 = x (right), 1 = y (down); float32 or float64.
+        image: (B, 3, H, W) RGB first frame in [0, 1].
+        mask: (B, 1, H, W) non-occlusion weights in [0, 1] (1 = visible); all ones when None.
+        penalty: ``"paper"`` or ``"released"``.
+
+    Returns:
+        Scalar tensor, the mean over the batch of the per-image losses. Images smaller than 3x3 give a zero
+        connected to the graph. Zero and uniform flows give exactly 0 (every det is 0).
+    """
+    mask = _check_inputs(flow, image, mask, "non_intersection_loss")
+    if penalty not in PENALTIES:
+        raise ValueError(f"non_intersection_loss: penalty must be one of {PENALTIES}, got {penalty!r}")
+    b, _, h, w = flow.shape
+    zero = flow.sum() * 0.0
+    if h < 3 or w < 3:
+        return zero
+    interior = torch.zeros(h, w, dtype=flow.dtype, device=flow.device)
+    interior[1:-1, 1:-1] = 1.0
+    released = penalty == "released"
+    total = zero
+    per_image = []  # released: (numerators, denominators) per direction, each (B,)
+    for dx, dy in _HALF_NEIGHBOURS:
+        (y0, _, x0, _), sp, sq = _pair_slices(h, w, dx, dy)
+        with torch.no_grad():
+            f = flow.detach()
+            _, _, hit = _crossing(f[:, 0, sp[0], sp[1]], f[:, 1, sp[0], sp[1]],
+                                  f[:, 0, sq[0], sq[1]], f[:, 1, sq[0], sq[1]], dx, dy)
+            idx = hit.nonzero()
+        bi, yp, xp = idx[:, 0], idx[:, 1] + y0, idx[:, 2] + x0
+        pix_p = yp * w + xp
+        pix_q = pix_p + (dy * w + dx)
+        pix = torch.stack([pix_p, pix_q])  # (2, N) pixel indices of p and q within an image plane
+        u, v = _gather(flow, bi, pix)  # with autograd
+        lam, mu, _ = _crossing(u[0], v[0], u[1], v[1], dx, dy)
+        wi = torch.exp(-sum((c[1] - c[0]).abs() for c in _gather(image, bi, pix)) / 3.0).to(flow.dtype)
+        (mp, mq), = _gather(mask, bi, pix)
+        ip, iq = interior.reshape(-1)[pix_p], interior.reshape(-1)[pix_q]
+        if not released:
+            pen = _robust(torch.exp(-((lam - mu) ** 2)))
+            total = total + (wi * mp * mq * (ip + iq) * pen).sum()
+            continue
+        pen = _robust(torch.exp(-((lam - 0.5) ** 2))) + _robust(torch.exp(-((mu - 0.5) ** 2)))
+        # Direction d has centre p and neighbour q; direction -d has centre q and neighbour p.
+        for centre, neighbour_mask in ((ip, mq), (iq, mp)):
+            sel = centre * neighbour_mask
+            num = zero.new_zeros(b).index_add(0, bi, wi * sel * pen)
+            den = zero.new_zeros(b).index_add(0, bi, sel)
+            per_image.append(torch.where(den > 0, num / den.clamp_min(1e-30), torch.zeros_like(num)))
+    if released:
+        return zero + torch.stack(per_image).sum(0).mean() / 8.0
+    return total / (8.0 * (h - 2) * (w - 2) * b)
+
+
+def _cross(ax: Tensor, ay: Tensor, bx: Tensor, by: Tensor) -> Tensor:
+    return ax * by - ay * bx
+
+
+def _segment_distance(px, py, sx, sy, ex, ey) -> Tensor:
+    """Euclidean distance from points P to segments S-E, clamped below at 1e-6 (safe gradient)."""
+    dx, dy = ex - sx, ey - sy
+    len2 = dx * dx + dy * dy
+    nonzero = len2 > 0
+    t = ((px - sx) * dx + (py - sy) * dy) / torch.where(nonzero, len2, torch.ones_like(len2))
+    t = torch.where(nonzero, t.clamp(0.0, 1.0), torch.zeros_like(t))
+    qx, qy = px - sx - t * dx, py - sy - t * dy
+    return (qx * qx + qy * qy).clamp_min(DIST_EPS**2).sqrt()
+
+
+def _blocked(P, A, B, C, D) -> Tensor:
+    """Eq. (9)-(10): P in (A'B'C' or A'C'D') and in (A'B'D' or B'C'D'); boundaries count as inside.
+
+    Each argument is a pair (x, y) of tensors of the same shape; the six distinct cross products of the four
+    triangle tests are computed once.
+    """
+    (px, py), (ax, ay), (bx, by), (cx, cy), (dx, dy) = P, A, B, C, D
+    c_ab = _cross(ax - bx, ay - by, px - bx, py - by)  # (A - B) x (P - B)
+    c_bc = _cross(bx - cx, by - cy, px - cx, py - cy)  # (B - C) x (P - C)
+    c_cd = _cross(cx - dx, cy - dy, px - dx, py - dy)  # (C - D) x (P - D)
+    c_da = _cross(dx - ax, dy - ay, px - ax, py - ay)  # (D - A) x (P - A)
+    c_ac = _cross(cx - ax, cy - ay, px - ax, py - ay)  # (C - A) x (P - A)
+    c_bd = _cross(dx - bx, dy - by, px - bx, py - by)  # (D - B) x (P - B)
+
+    def inside(s1, s2, s3):
+        return ((s1 >= 0) & (s2 >= 0) & (s3 >= 0)) | ((s1 <= 0) & (s2 <= 0) & (s3 <= 0))
+
+    in_abc = inside(c_ab, c_ac, c_bc)
+    in_acd = inside(-c_ac, c_da, c_cd)
+    in_abd = inside(c_ab, c_da, -c_bd)
+    in_bcd = inside(c_bc, c_bd, c_cd)
+    return (in_abc | in_acd) & (in_abd | in_bcd)
+
+
+def non_blocking_loss(flow: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Optical-flow non-blocking loss, eqs. (8)-(11) of the NccFlow paper.
+
+    For every 4x4 unit with top-left (x0, y0), the middle pixels A = (x0+1, y0+1), B = (x0+2, y0+1),
+    C = (x0+2, y0+2), D = (x0+1, y0+2) move to A', B', C', D' (p' = p + f_p), and each of the 12 peripheral
+    pixels P_i to P_i'. P_i is blocked iff P_i' lies in (A'B'C' or A'C'D') and in (A'B'D' or B'C'D')
+    (eq. (10)), a point being in triangle (T1, T2, T3) iff (T1 - T2) x (P - T2), (T3 - T1) x (P - T1),
+    (T2 - T3) x (P - T3) are all >= 0 or all <= 0 (eq. (9)). With d_i the smallest distance from P_i' to the
+    segments A'B', B'C', C'D', D'A':
+
+        term_i = exp(-1 / max(d_i, 1e-6)) m_{P_i} m_A m_B m_C m_D   for blocked P_i, else 0,
+        E_k = (1/12) sum_i term_i   (eq. (11)),   per image sum_k E_k / ((H-3)(W-3)).
+
+    This is the paper's definition; the authors' released TensorFlow code of this loss has a typo and an
+    axis mix-up in its inside-test, which are not reproduced.
+
+    Args:
+        flow: (B, 2, H, W) flow in pixels, channel 0 = x (right), 1 = y (down); float32 or float64.
+        mask: (B, 1, H, W) non-occlusion weights in [0, 1]; all ones when None.
+
+    Returns:
+        Scalar tensor, the mean over the batch of the per-image losses (a graph-connected zero for images
+        smaller than 4x4).
+    """
+    mask = _check_inputs(flow, None, mask, "non_blocking_loss")
+    b, _, h, w = flow.shape
+    zero = flow.sum() * 0.0
+    if h < 4 or w < 4:
+        return zero
+    # Candidate (unit, P_i) pairs: P_i' inside the bounding box of A'B'C'D' (a superset of the blocked ones).
+    with torch.no_grad():
+        f = flow.detach()
+        ys = torch.arange(h, dtype=f.dtype, device=f.device).view(1, h, 1)
+        xs = torch.arange(w, dtype=f.dtype, device=f.device).view(1, 1, w)
+        px, py = f[:, 0] + xs, f[:, 1] + ys
+        hq, wq = h - 3, w - 3
+
+        def window(t, a, c):
+            return t[:, c:c + hq, a:a + wq]
+
+        cx = torch.stack([window(px, a, c) for a, c in ((1, 1), (2, 1), (2, 2), (1, 2))])
+        cy = torch.stack([window(py, a, c) for a, c in ((1, 1), (2, 1), (2, 2), (1, 2))])
+        xmin, xmax = cx.amin(0), cx.amax(0)
+        ymin, ymax = cy.amin(0), cy.amax(0)
+        del cx, cy
+        cand = torch.stack([
+            (window(px, a, c) >= xmin) & (window(px, a, c) <= xmax)
+            & (window(py, a, c) >= ymin) & (window(py, a, c) <= ymax)
+            for a, c in _PERIPHERAL
+        ])
+        k, bi, y0, x0 = cand.nonzero().unbind(1)
+        offsets = torch.tensor(_PERIPHERAL, device=f.device)[k]
+        corner = y0 * w + x0
+        # Pixel indices of P_i, A, B, C, D for every candidate: (5, N).
+        pix = torch.stack([corner + offsets[:, 1] * w + offsets[:, 0], corner + (w + 1), corner + (w + 2),
+                           corner + (2 * w + 2), corner + (2 * w + 1)])
+        # Exact test of eq. (10) on the candidates, from the moved positions (no autograd).
+        bases = (bi * (h * w)).unsqueeze(0) + pix
+        px_flat, py_flat = px.reshape(-1), py.reshape(-1)
+        cx = px_flat.index_select(0, bases.reshape(-1)).view(pix.shape)
+        cy = py_flat.index_select(0, bases.reshape(-1)).view(pix.shape)
+        keep = _blocked(*zip(cx, cy)).nonzero().squeeze(1)
+        bi, pix = bi.index_select(0, keep), pix.index_select(1, keep)
+        grid_x, grid_y = (pix % w).to(f.dtype), torch.div(pix, w, rounding_mode="floor").to(f.dtype)
+
+    u, v = _gather(flow, bi, pix)  # with autograd, on the blocked pixels only: the distances carry gradient
+    xs, ys = u + grid_x, v + grid_y
+    (masks,) = _gather(mask, bi, pix)
+    (ppx, ax, bx, qx, dx), (ppy, ay, by, qy, dy) = xs, ys
+    dist = torch.stack([
+        _segment_distance(ppx, ppy, ax, ay, bx, by),
+        _segment_distance(ppx, ppy, bx, by, qx, qy),
+        _segment_distance(ppx, ppy, qx, qy, dx, dy),
+        _segment_distance(ppx, ppy, dx, dy, ax, ay),
+    ]).amin(0)
+    term = torch.exp(-1.0 / dist) * masks.prod(0)
+    return zero + term.sum() / (12.0 * hq * wq * b)

@@ -1,0 +1,59 @@
+"""Warping and resizing of images and flow fields (differentiable, pure PyTorch).
+
+Flow is (B, 2, H, W) in pixels, channel 0 = x, 1 = y. Backward warping samples the second frame at
+p + f(p) with bilinear interpolation, as in Section IV-A of the paper.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+__all__ = ["pixel_grid", "backward_warp", "in_frame_mask", "resize_flow"]
+
+
+def pixel_grid(b: int, h: int, w: int, like: Tensor) -> Tensor:
+    """(B, 2, H, W) pixel coordinates (x, y) of every pixel, dtype and device of ``like``."""
+    ys = torch.arange(h, dtype=like.dtype, device=like.device)
+    xs = torch.arange(w, dtype=like.dtype, device=like.device)
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    return torch.stack([gx, gy]).unsqueeze(0).expand(b, -1, -1, -1)
+
+
+def backward_warp(image: Tensor, flow: Tensor) -> Tensor:
+    """Sample ``image`` at p + flow(p) with bilinear interpolation (zeros outside the frame).
+
+    Args:
+        image: (B, C, H, W) tensor (an image, features or a flow field).
+        flow: (B, 2, H, W) flow in pixels.
+
+    Returns:
+        (B, C, H, W) warped tensor; differentiable in both arguments.
+    """
+    b, _, h, w = flow.shape
+    coords = pixel_grid(b, h, w, flow) + flow
+    # align_corners=True maps -1 and 1 to the centres of the first and last pixels.
+    gx = 2.0 * coords[:, 0] / max(w - 1, 1) - 1.0
+    gy = 2.0 * coords[:, 1] / max(h - 1, 1) - 1.0
+    grid = torch.stack([gx, gy], dim=-1)
+    return F.grid_sample(image, grid.to(image.dtype), mode="bilinear", padding_mode="zeros", align_corners=True)
+
+
+def in_frame_mask(flow: Tensor) -> Tensor:
+    """(B, 1, H, W) float mask, 1 where p + flow(p) lands inside the frame (no gradient)."""
+    b, _, h, w = flow.shape
+    with torch.no_grad():
+        coords = pixel_grid(b, h, w, flow) + flow
+        ok = (coords[:, 0] >= 0) & (coords[:, 0] <= w - 1) & (coords[:, 1] >= 0) & (coords[:, 1] <= h - 1)
+    return ok.unsqueeze(1).to(flow.dtype)
+
+
+def resize_flow(flow: Tensor, size: tuple[int, int]) -> Tensor:
+    """Bilinearly resize a (B, 2, H, W) flow to ``size`` = (H', W'), scaling u by W'/W and v by H'/H."""
+    h, w = flow.shape[-2:]
+    if (h, w) == tuple(size):
+        return flow
+    out = F.interpolate(flow, size=size, mode="bilinear", align_corners=False)
+    scale = torch.tensor([size[1] / w, size[0] / h], dtype=flow.dtype, device=flow.device).view(1, 2, 1, 1)
+    return out * scale

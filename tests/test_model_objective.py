@@ -1,0 +1,232 @@
+import numpy as np
+import pytest
+import torch
+from skimage import data
+from skimage.transform import resize
+
+import nccflow
+from nccflow.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from nccflow.losses import (
+    LossConfig,
+    UnsupervisedObjective,
+    brox_visibility,
+    census_loss,
+    range_map,
+    smoothness_loss,
+    wang_visibility,
+)
+from nccflow.models import build_model, cost_volume, cost_volume_naive, register_model
+from nccflow.warping import backward_warp, in_frame_mask, resize_flow
+
+TINY = dict(channels=8, decoder_widths=(16, 16, 8, 8, 8), refine_widths=(16, 16, 8, 8, 8, 8))
+
+
+def _texture(h, w, seed=0):
+    img = resize(data.astronaut(), (h + 40, w + 40), anti_aliasing=True).astype(np.float32)
+    return img
+
+
+def _translated_pair(h, w, dx, dy):
+    img = _texture(h, w)
+    a = img[20:20 + h, 20:20 + w]
+    b = img[20 - dy:20 - dy + h, 20 - dx:20 - dx + w]  # b(p + d) = a(p): the flow from a to b is +d
+    t = [torch.from_numpy(np.ascontiguousarray(x)).permute(2, 0, 1)[None] for x in (a, b)]
+    return t[0], t[1]
+
+
+def test_backward_warp_by_known_flow():
+    img = torch.arange(20.0).view(1, 1, 4, 5)
+    flow = torch.zeros(1, 2, 4, 5)
+    flow[:, 0] = 1.0  # sample one pixel to the right
+    out = backward_warp(img, flow)
+    assert torch.allclose(out[..., :4], img[..., 1:])
+    assert (out[..., 4] == 0).all()  # outside the frame
+    assert in_frame_mask(flow)[0, 0, :, 4].sum() == 0 and in_frame_mask(flow)[0, 0, :, :4].all()
+    half = torch.full((1, 2, 4, 5), 0.5)
+    assert backward_warp(img, half)[0, 0, 0, 0] == pytest.approx((0 + 1 + 5 + 6) / 4)
+
+
+def test_resize_flow_scales_values():
+    flow = torch.ones(1, 2, 8, 8)
+    out = resize_flow(flow, (16, 32))
+    assert out.shape == (1, 2, 16, 32)
+    assert torch.allclose(out[:, 0], torch.full((1, 16, 32), 4.0)) and torch.allclose(out[:, 1], torch.full((1, 16, 32), 2.0))
+
+
+def test_range_map_occluding_square():
+    # Backward flow of frame 2: a 4x4 square now at x 8..11 came from x 4..7 (it moved right by 4); the rest is
+    # static. Nothing of frame 2 maps onto frame 1's x 8..11 of those rows: that background is hidden behind
+    # the square in frame 2, so it is occluded.
+    h, w = 16, 16
+    bw = torch.zeros(1, 2, h, w)
+    bw[0, 0, 6:10, 8:12] = -4.0
+    count = range_map(bw)
+    assert count.shape == (1, 1, h, w)
+    assert count.sum().item() == pytest.approx(h * w)
+    vis = wang_visibility(bw)
+    assert (vis[0, 0, 6:10, 8:12] == 0).all()  # background hidden by the square: occluded
+    assert (vis[0, 0, 6:10, 4:8] == 1).all() and vis[0, 0, :6].eq(1).all()
+    assert count[0, 0, 6:10, 4:8].eq(2).all()  # the square's source and the background both land there
+
+
+def test_brox_consistent_and_inconsistent():
+    fw = torch.zeros(1, 2, 8, 8)
+    fw[:, 0] = 2.0
+    bw = -fw
+    assert brox_visibility(fw, bw)[0, 0, :, :6].eq(1).all()
+    assert brox_visibility(fw, torch.zeros_like(fw)).eq(0).all()  # |f + 0|^2 = 4 > 0.01 * 4 + 0.5
+
+
+def test_census_identical_images_is_minimal():
+    a, b = _translated_pair(32, 32, 2, 1)
+    mask = torch.ones(1, 1, 32, 32)
+    same = census_loss(a, a, mask).item()
+    assert same == pytest.approx(0.01**0.4, rel=1e-4)  # rho(0)
+    assert census_loss(a, b, mask).item() > same + 0.5
+
+
+def test_smoothness_of_constant_flow_is_zero():
+    img = torch.rand(1, 3, 16, 16)
+    flow = torch.full((1, 2, 16, 16), 3.0)
+    assert smoothness_loss(flow, img).item() == 0.0
+    ramp = torch.arange(16.0).view(1, 1, 1, 16).expand(1, 2, 16, 16)
+    assert smoothness_loss(ramp, img, order=1).item() > 0
+    assert smoothness_loss(ramp, img, order=2).item() == 0.0
+
+
+def test_cost_volume_matches_naive():
+    f1, f2 = torch.randn(2, 8, 6, 7), torch.randn(2, 8, 6, 7)
+    assert torch.allclose(cost_volume(f1, f2), cost_volume_naive(f1, f2), atol=1e-6)
+    shifted = torch.zeros_like(f2)
+    shifted[..., :, 1:] = f1[..., :, :-1]  # f2(p + (1, 0)) = f1(p)
+    cv = cost_volume(f1, shifted)
+    channel = (4 + 0) * 9 + (4 + 1)  # dy = 0, dx = +1
+    assert torch.allclose(cv[:, channel, :, :-1], (f1 * f1).mean(1)[..., :-1], atol=1e-6)
+
+
+@pytest.mark.parametrize("size", [(64, 64), (64, 96), (96, 128)])
+def test_model_shapes(size):
+    model = build_model("pwc", **TINY).eval()
+    h, w = size
+    flows = model(torch.rand(2, 3, h, w), torch.rand(2, 3, h, w))
+    assert [f.shape for f in flows] == [(2, 2, h // s, w // s) for s in (4, 8, 16, 32)]
+    assert torch.count_nonzero(flows[0]) == 0  # zero-initialised flow heads: an untrained net predicts 0
+    with pytest.raises(ValueError, match="divisible by 32"):
+        model(torch.rand(1, 3, 50, 64), torch.rand(1, 3, 50, 64))
+
+
+@pytest.mark.parametrize("size", [(37, 53), (64, 64), (100, 71)])
+def test_estimator_any_size(size):
+    est = nccflow.Estimator(build_model("pwc", **TINY), device="cpu")
+    a = (np.random.default_rng(0).random((*size, 3)) * 255).astype(np.uint8)
+    flow = est.predict(a, a)
+    assert flow.shape == (*size, 2) and flow.dtype == np.float32
+    flow, visible = est.predict(a[..., 0], a[..., 0], occlusion=True)  # grey images
+    assert visible.shape == size and visible.dtype == bool
+    with pytest.raises(ValueError, match="same size"):
+        est.predict(a, a[:-1])
+    resized = nccflow.Estimator(build_model("pwc", **TINY), device="cpu", mode="resize")
+    assert resized.predict(a, a).shape == (*size, 2)
+
+
+def test_registry_is_pluggable():
+    with pytest.raises(ValueError, match="unknown model"):
+        build_model("nope")
+    with pytest.raises(ValueError, match="already registered"):
+        register_model("pwc")(object)
+
+
+def _objective_terms(cfg, steps=0):
+    torch.manual_seed(0)
+    model = build_model("pwc", **TINY)
+    a, b = _translated_pair(128, 128, 2, 1)
+    return UnsupervisedObjective(cfg)(model, a, b, steps)
+
+
+def test_zero_weight_skips_term(monkeypatch):
+    import nccflow.losses.objective as obj
+
+    called = []
+    monkeypatch.setattr(obj, "non_blocking_loss", lambda *a, **k: called.append(1) or torch.zeros(()))
+    total, terms = _objective_terms(LossConfig(non_blocking=0.0, selfsup=0.0))
+    assert "non_blocking" not in terms and not called
+    total, terms = _objective_terms(LossConfig(non_blocking=0.01, selfsup=0.0))
+    assert "non_blocking" in terms and called
+
+
+def test_objective_terms_and_selfsup_schedule():
+    cfg = LossConfig(selfsup=0.6, selfsup_start_step=10, selfsup_ramp_steps=10, selfsup_crop=16)
+    assert cfg.selfsup_weight(9) == 0.0 and cfg.selfsup_weight(14) == pytest.approx(0.3)
+    assert cfg.selfsup_weight(100) == 0.6
+    total, terms = _objective_terms(cfg, steps=0)
+    assert {"census", "smooth", "non_intersection", "non_blocking", "visible_fraction"} <= set(terms)
+    assert "selfsup" not in terms
+    total, terms = _objective_terms(cfg, steps=50)
+    assert "selfsup" in terms and torch.isfinite(total)
+    expected = terms["census"] + 4 * terms["smooth"] + 0.01 * (terms["non_intersection"] + terms["non_blocking"])
+    assert total.item() == pytest.approx((expected + 0.6 * terms["selfsup"]).item(), rel=1e-5)
+    assert 0 <= terms["visible_fraction"] <= 1
+
+
+def test_occlusion_after_steps():
+    cfg = LossConfig(occlusion="brox", occlusion_after_steps=5, selfsup=0)
+    _, early = _objective_terms(cfg, steps=0)
+    assert early["visible_fraction"] == 1.0  # no masking yet: only in-frame validity, everything is in frame
+
+
+def test_bad_config():
+    with pytest.raises(ValueError, match="occlusion"):
+        LossConfig(occlusion="magic")
+    with pytest.raises(ValueError, match=">= 0"):
+        LossConfig(census=-1)
+
+
+def test_overfit_one_translated_pair():
+    """A real optimisation: 60 Adam steps of census + smoothness on one pair translated by (3, 2) px."""
+    torch.manual_seed(0)
+    h = w = 64
+    a, b = _translated_pair(h, w, 3, 2)
+    model = build_model("pwc", level_dropout=0.0, **TINY)
+    objective = UnsupervisedObjective(LossConfig(selfsup=0, non_intersection=0, non_blocking=0, occlusion="none",
+                                                 smooth=0.5))
+    opt = torch.optim.Adam(model.parameters(), 1e-4)
+
+    def epe():
+        with torch.no_grad():
+            model.eval()
+            f = resize_flow(model(a, b)[0], (h, w))
+            model.train()
+        err = ((f[0, 0] - 3) ** 2 + (f[0, 1] - 2) ** 2).sqrt()
+        return err[8:-8, 8:-8].mean().item()
+
+    before = epe()
+    for step in range(60):
+        loss, _ = objective(model, a, b, step)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after = epe()
+    assert before == pytest.approx(13**0.5, rel=1e-3)  # zero flow at start
+    assert after < 0.5
+
+
+def test_checkpoint_round_trip_and_errors(tmp_path):
+    model = build_model("pwc", **TINY)
+    path = save_checkpoint(tmp_path / "m.pt", "pwc", TINY, model.state_dict(), step=3)
+    est = nccflow.load_estimator(path, device="cpu")
+    x = np.zeros((32, 32, 3), np.uint8)
+    assert est.predict(x, x).shape == (32, 32, 2)
+    assert load_checkpoint(path)["step"] == 3
+    torch.save({"weights": 1}, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="not an nccflow checkpoint"):
+        nccflow.load_estimator(tmp_path / "other.pt")
+    (tmp_path / "junk.pt").write_bytes(b"garbage")
+    with pytest.raises(CheckpointError, match="junk.pt"):
+        nccflow.load_estimator(tmp_path / "junk.pt")
+    with pytest.raises(CheckpointError, match="no such"):
+        nccflow.load_estimator(tmp_path / "missing.pt")
+    data = load_checkpoint(path)
+    data["format_version"] = 99
+    torch.save(data, tmp_path / "future.pt")
+    with pytest.raises(CheckpointError, match="version 99"):
+        load_checkpoint(tmp_path / "future.pt")
