@@ -230,3 +230,20 @@ def test_checkpoint_round_trip_and_errors(tmp_path):
     torch.save(data, tmp_path / "future.pt")
     with pytest.raises(CheckpointError, match="version 99"):
         load_checkpoint(tmp_path / "future.pt")
+
+
+def test_fused_census_equals_composed_definition():
+    from nccflow.losses.photometric import census_transform, robust_l1, soft_hamming, zero_border
+
+    g = torch.Generator().manual_seed(0)
+    a = torch.rand(2, 3, 12, 14, generator=g, dtype=torch.float64)
+    b = torch.rand(2, 3, 12, 14, generator=g, dtype=torch.float64, requires_grad=True)
+    mask = (torch.rand(2, 1, 12, 14, generator=g, dtype=torch.float64) > 0.3).double()
+    m = zero_border(mask, 3)
+    composed = (robust_l1(soft_hamming(census_transform(a), census_transform(b))) * m).sum() / (m.sum() + 1e-6)
+    fused = census_loss(a, b, mask)
+    assert fused.item() == pytest.approx(composed.item(), rel=1e-10)
+    (ga,) = torch.autograd.grad(composed, b)
+    (gb,) = torch.autograd.grad(fused, b)
+    assert torch.allclose(ga, gb, rtol=1e-8, atol=1e-12)
+    assert torch.autograd.gradcheck(lambda x: census_loss(a, x, mask), (b,))

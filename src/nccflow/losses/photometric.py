@@ -40,8 +40,7 @@ def census_transform(image: Tensor, patch: int = 7) -> Tensor:
         (B, patch*patch, H, W) tensor of d / sqrt(0.81 + d^2), d the grey-level (x255) difference between
         each patch pixel and the centre (zero padding at the border, which :func:`zero_border` masks).
     """
-    w = torch.tensor(_GREY, dtype=image.dtype, device=image.device).view(1, 3, 1, 1)
-    grey = (image * w).sum(1, keepdim=True) * 255.0
+    grey = _grey255(image)
     neighbours = F.conv2d(grey, _patch_kernel(patch, grey), padding=patch // 2)
     diff = neighbours - grey
     return diff * torch.rsqrt(0.81 + diff * diff)
@@ -62,19 +61,71 @@ def zero_border(mask: Tensor, width: int) -> Tensor:
     return out
 
 
+def _grey255(image: Tensor) -> Tensor:
+    w = torch.tensor(_GREY, dtype=image.dtype, device=image.device).view(1, 3, 1, 1)
+    return (image * w).sum(1, keepdim=True) * 255.0
+
+
+class _CensusLoss(torch.autograd.Function):
+    """sum(rho(soft Hamming(census(g1), census(g2))) * weight), fused over the patch offsets.
+
+    The forward loops over the patch offsets accumulating the Hamming distance, so no (B, patch^2, H, W)
+    tensor is ever stored; the backward recomputes each offset's descriptors and scatters the gradient of
+    ``g2`` in place. Several times faster and lighter than autograd through :func:`census_transform`.
+    """
+
+    @staticmethod
+    def forward(ctx, g1: Tensor, g2: Tensor, weight: Tensor, patch: int) -> Tensor:
+        r = patch // 2
+        h, w = g1.shape[-2:]
+        p1, p2 = F.pad(g1, (r, r, r, r)), F.pad(g2, (r, r, r, r))
+        ham = torch.zeros_like(g1)
+        for dy in range(patch):
+            for dx in range(patch):
+                d1 = p1[..., dy:dy + h, dx:dx + w] - g1
+                d2 = p2[..., dy:dy + h, dx:dx + w] - g2
+                e = (d1 * torch.rsqrt(0.81 + d1 * d1) - d2 * torch.rsqrt(0.81 + d2 * d2)) ** 2
+                ham += e / (0.1 + e)
+        ctx.save_for_backward(g1, g2, weight, ham)
+        ctx.patch = patch
+        return (robust_l1(ham) * weight).sum()
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        g1, g2, weight, ham = ctx.saved_tensors
+        patch = ctx.patch
+        r = patch // 2
+        h, w = g1.shape[-2:]
+        p1, p2 = F.pad(g1, (r, r, r, r)), F.pad(g2, (r, r, r, r))
+        upstream = grad * weight * 0.4 * (ham + 0.01) ** -0.6
+        grad_p2 = torch.zeros_like(p2)
+        grad_centre = torch.zeros_like(g2)
+        for dy in range(patch):
+            for dx in range(patch):
+                d1 = p1[..., dy:dy + h, dx:dx + w] - g1
+                d2 = p2[..., dy:dy + h, dx:dx + w] - g2
+                s2 = 0.81 + d2 * d2
+                diff = d2 * torch.rsqrt(s2) - d1 * torch.rsqrt(0.81 + d1 * d1)
+                e = diff * diff
+                dd2 = upstream * 0.2 * diff / (0.1 + e) ** 2 * 0.81 * torch.rsqrt(s2) / s2
+                grad_p2[..., dy:dy + h, dx:dx + w] += dd2
+                grad_centre -= dd2
+        return None, grad_p2[..., r:r + h, r:r + w] + grad_centre, None, None
+
+
 def census_loss(image: Tensor, warped: Tensor, mask: Tensor, patch: int = 7) -> Tensor:
     """Census loss of eq. (1): mean of rho(soft Hamming(census(I1), census(warp(I2)))) over the mask.
 
     Args:
-        image: (B, 3, H, W) first frame in [0, 1].
-        warped: (B, 3, H, W) second frame warped back onto the first by the flow.
+        image: (B, 3, H, W) first frame in [0, 1] (treated as a constant).
+        warped: (B, 3, H, W) second frame warped back onto the first by the flow (differentiable).
         mask: (B, 1, H, W) weights (non-occlusion x in-frame validity); its ``patch // 2`` border is zeroed.
 
     Returns:
         Scalar: sum(rho(hamming) * mask) / (sum(mask) + 1e-6), the mask being treated as a constant.
+        Equal to composing :func:`census_transform`, :func:`soft_hamming` and :func:`robust_l1`, computed
+        by a fused autograd function.
     """
     mask = zero_border(mask.detach(), patch // 2)
-    with torch.no_grad():
-        t1 = census_transform(image, patch)
-    dist = soft_hamming(t1, census_transform(warped, patch))
-    return (robust_l1(dist) * mask).sum() / (mask.sum() + 1e-6)
+    weight = mask / (mask.sum() + 1e-6)
+    return _CensusLoss.apply(_grey255(image.detach()), _grey255(warped), weight, patch)

@@ -1,0 +1,162 @@
+"""Data augmentation for unsupervised flow training, after UFlow.
+
+* Photometric (:class:`PhotometricAugmentation`): random colour-channel permutation, hue rotation,
+  brightness, contrast, saturation and Gaussian noise, the same for both frames of a pair. The network sees
+  the augmented images; the losses see the originals.
+* Geometric (:func:`random_geometric`): horizontal / vertical flips, random scaling and a random crop,
+  applied to both frames and, when present, to the ground-truth flow, validity and occlusion consistently
+  (flip negates the flow component, scaling scales the flow values).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+__all__ = ["PhotometricConfig", "PhotometricAugmentation", "GeometricConfig", "random_geometric"]
+
+
+@dataclass
+class PhotometricConfig:
+    """Ranges of the photometric augmentation (probability 0 or a zero range switches a part off)."""
+
+    prob_channel_swap: float = 0.5
+    max_hue_delta: float = 0.5  # fraction of a full turn of the hue circle, +-
+    brightness_delta: float = 0.1  # additive, +-
+    contrast_range: tuple[float, float] = (0.8, 1.2)
+    saturation_range: tuple[float, float] = (0.8, 1.2)
+    max_noise_std: float = 0.02
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+_YIQ = torch.tensor([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]])
+_RGB = torch.linalg.inv(_YIQ)
+
+
+class PhotometricAugmentation:
+    """Callable ``(image1, image2, generator=None) -> (aug1, aug2)`` on (B, 3, H, W) RGB in [0, 1].
+
+    The parameters are drawn per batch element and shared by the two frames.
+    """
+
+    def __init__(self, config: PhotometricConfig | None = None) -> None:
+        self.config = config or PhotometricConfig()
+
+    def __call__(self, image1: Tensor, image2: Tensor, generator: torch.Generator | None = None):
+        cfg = self.config
+        b = image1.shape[0]
+        dev, dt = image1.device, image1.dtype
+
+        def uniform(lo, hi, *shape):
+            return lo + (hi - lo) * torch.rand(b, *shape, generator=generator).to(dev, dt)
+
+        x = torch.stack([image1, image2], 1)  # (B, 2, 3, H, W)
+        if cfg.prob_channel_swap > 0:
+            perms = torch.stack([torch.randperm(3, generator=generator) for _ in range(b)]).to(dev)
+            swap = torch.rand(b, generator=generator).to(dev) < cfg.prob_channel_swap
+            perms = torch.where(swap[:, None], perms, torch.arange(3, device=dev).expand(b, 3))
+            x = torch.gather(x, 2, perms.view(b, 1, 3, 1, 1).expand_as(x))
+        if cfg.max_hue_delta > 0:
+            theta = uniform(-cfg.max_hue_delta, cfg.max_hue_delta) * 2 * math.pi
+            cos, sin = torch.cos(theta), torch.sin(theta)
+            rot = torch.zeros(b, 3, 3, device=dev, dtype=dt)
+            rot[:, 0, 0] = 1
+            rot[:, 1, 1], rot[:, 1, 2], rot[:, 2, 1], rot[:, 2, 2] = cos, -sin, sin, cos
+            mat = _RGB.to(dev, dt) @ rot @ _YIQ.to(dev, dt)  # rotate the chroma plane in YIQ space
+            x = torch.einsum("bij,btjhw->btihw", mat, x)
+        if cfg.saturation_range != (1.0, 1.0):
+            s = uniform(*cfg.saturation_range).view(b, 1, 1, 1, 1)
+            grey = x.mean(2, keepdim=True)
+            x = grey + s * (x - grey)
+        if cfg.brightness_delta > 0:
+            x = x + uniform(-cfg.brightness_delta, cfg.brightness_delta).view(b, 1, 1, 1, 1)
+        if cfg.contrast_range != (1.0, 1.0):
+            c = uniform(*cfg.contrast_range).view(b, 1, 1, 1, 1)
+            mean = x.mean((2, 3, 4), keepdim=True)
+            x = mean + c * (x - mean)
+        if cfg.max_noise_std > 0:
+            std = uniform(0, cfg.max_noise_std).view(b, 1, 1, 1, 1)
+            x = x + std * torch.randn(x.shape, generator=generator).to(dev, dt)
+        x = x.clamp(0.0, 1.0)
+        return x[:, 0], x[:, 1]
+
+
+@dataclass
+class GeometricConfig:
+    """Geometric augmentation of a training sample."""
+
+    crop_size: tuple[int, int] | None = None  # (H, W) of the random crop; None keeps the full frame
+    prob_flip_lr: float = 0.5
+    prob_flip_ud: float = 0.0
+    scale_range: tuple[float, float] = (1.0, 1.0)  # log-uniform random scale factor
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def random_geometric(sample: dict, config: GeometricConfig, rng: np.random.Generator) -> dict:
+    """Apply flips, scaling and cropping to a dataset sample.
+
+    Args:
+        sample: dict with ``images`` (2, 3, H, W) float tensor and optionally ``flow`` (2, H, W), ``valid``
+            and ``occ`` (H, W) tensors (as yielded by :mod:`nccflow.data`).
+        config: the augmentation ranges.
+        rng: numpy generator (per worker) for reproducibility.
+
+    Returns:
+        A new dict with the transformed entries (others copied as they are).
+    """
+    out = dict(sample)
+    images = sample["images"]
+    flow, valid, occ = sample.get("flow"), sample.get("valid"), sample.get("occ")
+    if rng.random() < config.prob_flip_lr:
+        images = images.flip(-1)
+        if flow is not None:
+            flow = flow.flip(-1) * torch.tensor([-1.0, 1.0]).view(2, 1, 1)
+        valid = valid.flip(-1) if valid is not None else None
+        occ = occ.flip(-1) if occ is not None else None
+    if rng.random() < config.prob_flip_ud:
+        images = images.flip(-2)
+        if flow is not None:
+            flow = flow.flip(-2) * torch.tensor([1.0, -1.0]).view(2, 1, 1)
+        valid = valid.flip(-2) if valid is not None else None
+        occ = occ.flip(-2) if occ is not None else None
+    lo, hi = config.scale_range
+    h, w = images.shape[-2:]
+    if (lo, hi) != (1.0, 1.0):
+        s = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+        if config.crop_size is not None:  # never scale below the crop
+            s = max(s, config.crop_size[0] / h, config.crop_size[1] / w)
+        nh, nw = max(1, round(h * s)), max(1, round(w * s))
+        images = F.interpolate(images, size=(nh, nw), mode="bilinear", align_corners=False)
+        if flow is not None:
+            # Nearest keeps sparse ground truth (KITTI) exact at the pixels that remain valid.
+            flow = F.interpolate(flow[None], size=(nh, nw), mode="nearest")[0]
+            flow = flow * torch.tensor([nw / w, nh / h]).view(2, 1, 1)
+        if valid is not None:
+            valid = F.interpolate(valid[None, None].float(), size=(nh, nw), mode="nearest")[0, 0] > 0.5
+        if occ is not None:
+            occ = F.interpolate(occ[None, None].float(), size=(nh, nw), mode="nearest")[0, 0] > 0.5
+        h, w = nh, nw
+    if config.crop_size is not None:
+        ch, cw = config.crop_size
+        if ch > h or cw > w:
+            raise ValueError(f"crop {ch}x{cw} is larger than the {h}x{w} sample "
+                             f"({sample.get('meta', {}).get('name', 'unnamed')})")
+        y0, x0 = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
+        images = images[..., y0:y0 + ch, x0:x0 + cw]
+        flow = flow[..., y0:y0 + ch, x0:x0 + cw] if flow is not None else None
+        valid = valid[y0:y0 + ch, x0:x0 + cw] if valid is not None else None
+        occ = occ[y0:y0 + ch, x0:x0 + cw] if occ is not None else None
+    out["images"] = images.contiguous()
+    for key, value in (("flow", flow), ("valid", valid), ("occ", occ)):
+        if value is not None:
+            out[key] = value.contiguous()
+    return out

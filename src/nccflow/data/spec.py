@@ -1,0 +1,71 @@
+"""Dataset spec strings: ``NAME:ROOT[:SPLIT]``, several joined with ``+`` into one training mix.
+
+NAME is one of ``chairs``, ``sintel-clean``, ``sintel-final``, ``sintel`` (both passes), ``kitti2015``,
+``kitti2012``, ``kitti-multiview``, ``things``, ``frames``, ``video``, ``synthetic``. Examples:
+``chairs:/data/FlyingChairs_release:train``, ``sintel-clean:/data/Sintel:training``,
+``kitti2015:/data/KITTI2015:training``, ``frames:./my_frames``, ``video:clip.mp4``, and for the built-in
+data ``synthetic:LENGTH[:SEED]`` (``synthetic:200:7``; ``synthetic`` alone gives 1000 pairs of seed 0).
+"""
+
+from __future__ import annotations
+
+from torch.utils.data import ConcatDataset, Dataset
+
+from .benchmarks import FlyingChairs, FlyingThings3D, KITTI2012, KITTI2015, KITTIMultiview, Sintel
+from .footage import FrameFolder, Video
+from .synthetic import SyntheticFlow
+
+__all__ = ["from_spec", "SPEC_NAMES"]
+
+SPEC_NAMES = ("chairs", "sintel-clean", "sintel-final", "sintel", "kitti2015", "kitti2012", "kitti-multiview",
+              "things", "frames", "video", "synthetic")
+
+
+def _one(spec: str, **synthetic_options) -> Dataset:
+    name, _, rest = spec.partition(":")
+    name = name.strip().lower()
+    if name not in SPEC_NAMES:
+        raise ValueError(f"dataset spec {spec!r}: unknown name {name!r}; expected one of {', '.join(SPEC_NAMES)}")
+    if name == "synthetic":
+        parts = [p for p in rest.split(":") if p] if rest else []
+        try:
+            length = int(parts[0]) if parts else 1000
+            seed = int(parts[1]) if len(parts) > 1 else 0
+        except ValueError as e:
+            raise ValueError(f"dataset spec {spec!r}: expected synthetic[:LENGTH[:SEED]] with integers") from e
+        return SyntheticFlow(length=length, seed=seed, **synthetic_options)
+    if not rest:
+        raise ValueError(f"dataset spec {spec!r}: expected {name}:ROOT[:SPLIT]")
+    # The split is the last field only when it is a known word, so Windows-like roots with ':' still parse.
+    root, _, split = rest.rpartition(":")
+    known = {"train", "val", "validation", "all", "training", "test", "testing", "TRAIN", "TEST"}
+    if not root or split not in known and not split.isdigit():
+        root, split = rest, ""
+    if name == "chairs":
+        return FlyingChairs(root, split or "train")
+    if name.startswith("sintel"):
+        passes = {"sintel-clean": "clean", "sintel-final": "final", "sintel": "both"}[name]
+        return Sintel(root, split or "training", passes)
+    if name == "kitti2015":
+        return KITTI2015(root, split or "training")
+    if name == "kitti2012":
+        return KITTI2012(root, split or "training")
+    if name == "kitti-multiview":
+        return KITTIMultiview(root, split or "training")
+    if name == "things":
+        return FlyingThings3D(root, split or "TRAIN")
+    if name == "frames":
+        return FrameFolder(root, int(split) if split.isdigit() else 1)
+    return Video(root, int(split) if split.isdigit() else 1)
+
+
+def from_spec(spec: str, **synthetic_options) -> Dataset:
+    """Build a dataset from a spec string (see the module docstring); ``+`` concatenates several.
+
+    ``synthetic_options`` (e.g. ``size=(96, 128)``) are passed to :class:`SyntheticFlow` parts.
+    """
+    parts = [p for p in spec.split("+") if p.strip()]
+    if not parts:
+        raise ValueError("empty dataset spec")
+    datasets = [_one(p.strip(), **synthetic_options) for p in parts]
+    return datasets[0] if len(datasets) == 1 else ConcatDataset(datasets)
