@@ -11,8 +11,8 @@ from __future__ import annotations
 import argparse
 
 import torch
-
 from _timing import measure_in_subprocess, peak_rss_growth, time_call
+
 from nccflow.losses import LossConfig, UnsupervisedObjective
 from nccflow.models import build_model, cost_volume, cost_volume_naive
 

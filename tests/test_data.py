@@ -2,8 +2,19 @@ import numpy as np
 import pytest
 import torch
 
-from nccflow.data import (FlyingChairs, FrameFolder, KITTI2012, KITTI2015, KITTIMultiview, Sintel, SyntheticFlow,
-                          Video, DatasetLayoutError, export_chairs_layout, from_spec)
+from nccflow.data import (
+    KITTI2012,
+    KITTI2015,
+    DatasetLayoutError,
+    FlyingChairs,
+    FrameFolder,
+    KITTIMultiview,
+    Sintel,
+    SyntheticFlow,
+    Video,
+    export_chairs_layout,
+    from_spec,
+)
 from nccflow.data.synthetic import SyntheticConfig, render_pair
 from nccflow.io import write_flow, write_image
 from nccflow.warping import backward_warp

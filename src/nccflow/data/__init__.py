@@ -2,7 +2,7 @@
 synthetic dataset with exact ground truth; :func:`from_spec` builds any of them from a string."""
 
 from .base import DatasetLayoutError, natural_key
-from .benchmarks import FlyingChairs, FlyingThings3D, KITTI2012, KITTI2015, KITTIMultiview, Sintel
+from .benchmarks import KITTI2012, KITTI2015, FlyingChairs, FlyingThings3D, KITTIMultiview, Sintel
 from .export import export_chairs_layout
 from .footage import FrameFolder, Video
 from .spec import SPEC_NAMES, from_spec

@@ -197,5 +197,6 @@ class FlyingThings3D(PairDataset):
                         / f"OpticalFlowIntoFuture_{a.stem}_L.pfm")
                 if not flow.is_file():
                     raise DatasetLayoutError(f"{flow}: missing flow for {a}")
-                self.items.append({"img1": a, "img2": b, "flow": flow, "name": f"{seq.parent.name}/{seq.name}/{a.stem}"})
+                name = f"{seq.parent.name}/{seq.name}/{a.stem}"
+                self.items.append({"img1": a, "img2": b, "flow": flow, "name": name})
         self._check_nonempty(frames_root, "A|B|C/NNNN/left/NNNN.png")

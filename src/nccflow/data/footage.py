@@ -79,5 +79,6 @@ class Video(Dataset):
             raise IndexError(f"Video index {index} out of range [0, {len(self)})")
         pair = np.stack([self.frames[index], self.frames[index + self.stride]])
         images = torch.from_numpy(pair).permute(0, 3, 1, 2).float() / 255.0
-        return {"images": images, "meta": {"dataset": "video", "name": f"{self.path.stem}_{index:06d}",
-                                           "img1": f"{self.path}#{index}", "img2": f"{self.path}#{index + self.stride}"}}
+        meta = {"dataset": "video", "name": f"{self.path.stem}_{index:06d}", "img1": f"{self.path}#{index}",
+                "img2": f"{self.path}#{index + self.stride}"}
+        return {"images": images, "meta": meta}

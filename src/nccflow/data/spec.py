@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from torch.utils.data import ConcatDataset, Dataset
 
-from .benchmarks import FlyingChairs, FlyingThings3D, KITTI2012, KITTI2015, KITTIMultiview, Sintel
+from .benchmarks import KITTI2012, KITTI2015, FlyingChairs, FlyingThings3D, KITTIMultiview, Sintel
 from .footage import FrameFolder, Video
 from .synthetic import SyntheticFlow
 

@@ -122,10 +122,13 @@ def census_loss(image: Tensor, warped: Tensor, mask: Tensor, patch: int = 7) -> 
         mask: (B, 1, H, W) weights (non-occlusion x in-frame validity); its ``patch // 2`` border is zeroed.
 
     Returns:
-        Scalar: sum(rho(hamming) * mask) / (sum(mask) + 1e-6), the mask being treated as a constant.
+        Scalar: the batch mean of sum(rho(hamming) * mask) / (sum(mask) + 1e-6) per image, the mask being
+        treated as a constant.
         Equal to composing :func:`census_transform`, :func:`soft_hamming` and :func:`robust_l1`, computed
         by a fused autograd function.
     """
     mask = zero_border(mask.detach(), patch // 2)
-    weight = mask / (mask.sum() + 1e-6)
+    # Normalised per image, then averaged over the batch: a batch split across processes (DDP) then gives
+    # the same loss and gradient as the whole batch in one process.
+    weight = mask / (mask.sum((1, 2, 3), keepdim=True) + 1e-6) / mask.shape[0]
     return _CensusLoss.apply(_grey255(image.detach()), _grey255(warped), weight, patch)

@@ -1,0 +1,78 @@
+"""``nccflow demo``: the whole method end to end on a fresh machine, with no dataset and no download.
+
+Generates the built-in synthetic data, trains a small PWC-Net for a few minutes on the CPU with the full
+unsupervised objective (census, smoothness, both geometric losses; no ground truth is used), evaluates it
+on held-out synthetic pairs against their ground truth and against zero flow, and writes a markdown report
+and result panels (image | estimated flow | ground truth | error).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+from .config import load_config
+from .data import SyntheticFlow
+from .estimator import Estimator
+from .evaluate import evaluate, format_table, zero_flow_estimator
+from .train import train
+from .viz import write_panel
+
+__all__ = ["run_demo"]
+
+log = logging.getLogger("nccflow.demo")
+
+
+def run_demo(out_dir: str | Path = "nccflow-demo", steps: int = 1600, test_pairs: int = 64, seed: int = 0,
+             progress: bool = True) -> Path:
+    """Train and evaluate the demo model; returns the path of the report (``out_dir/report.md``)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    config = load_config("synthetic", overrides=[
+        f"out_dir={out_dir / 'run'}", f"optim.steps={steps}", f"seed={seed}", "val_every=0",
+        f"checkpoint_every={max(steps // 4, 1)}", "tensorboard=false",
+    ])
+    t0 = time.perf_counter()
+    result = train(config, progress=progress)
+    train_time = time.perf_counter() - t0
+    size = tuple(config.data.synthetic["size"])
+    test = SyntheticFlow(test_pairs, seed=10_000 + seed, size=size)
+    from .checkpoint import load_checkpoint, model_from_checkpoint
+
+    model = model_from_checkpoint(load_checkpoint(result.last_checkpoint), result.last_checkpoint)
+    estimator = Estimator(model, device="cpu")
+    results = {
+        "nccflow (trained)": evaluate(estimator, test, progress=False),
+        "zero flow": evaluate(zero_flow_estimator(), test, progress=False),
+    }
+    panels = out_dir / "panels"
+    panels.mkdir(exist_ok=True)
+    for i in range(4):
+        sample = test[i]
+        flow = estimator.predict_batch(sample["images"][0:1], sample["images"][1:2])[0]
+        write_panel(panels / f"pair_{i:02d}.png", sample["images"][0].permute(1, 2, 0).numpy(),
+                    flow.permute(1, 2, 0).numpy(), sample["flow"].permute(1, 2, 0).numpy())
+    trained, zero = results["nccflow (trained)"]["image"]["epe"], results["zero flow"]["image"]["epe"]
+    verdict = ("below" if trained < zero else "NOT below")
+    report = out_dir / "report.md"
+    report.write_text(f"""# nccflow demo report
+
+Trained a small PWC-Net ({config.model.options}) without ground truth for {result.step} steps
+(batch {config.optim.batch_size}, {size[0]}x{size[1]}, Adam lr {config.optim.lr}) on the built-in synthetic
+data ({config.data.train}), with census, smoothness and the NccFlow non-intersection and non-blocking losses,
+in {train_time / 60:.1f} minutes on this machine.
+
+Evaluated on {test_pairs} held-out synthetic pairs (seed {10_000 + seed}, never seen in training) against their
+exact ground truth:
+
+{format_table(results)}
+
+The trained model's end-point error ({trained:.3f} px, per-image mean) is {verdict} that of zero flow
+({zero:.3f} px): {100 * (1 - trained / zero):.1f} % lower.
+
+Panels (image | estimated flow | ground truth | error, 0-10 px black to white) are in `panels/`; the
+checkpoint is `{result.last_checkpoint}`. This is a CPU-scale demonstration on synthetic data, not a
+benchmark result.
+""")
+    return report

@@ -1,0 +1,139 @@
+"""Evaluation on benchmarks with ground truth, result tables, and test-server submission writers.
+
+:func:`evaluate` runs an :class:`~nccflow.Estimator` over a dataset and aggregates the metrics of
+:mod:`nccflow.metrics` both per image (KITTI's convention, and the paper's KITTI numbers) and pixel-pooled
+(Sintel's server); every table says which is which. ``_noc`` / ``_occ`` figures appear where the dataset has
+occlusion masks, Sintel speed bands always.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from .io import write_flow
+from .metrics import MetricAggregator
+
+__all__ = ["evaluate", "format_table", "write_results", "write_sintel_submission", "write_kitti_submission",
+           "zero_flow_estimator"]
+
+TABLE_KEYS = ("epe", "epe_noc", "epe_occ", "flall", "px1", "px3", "px5", "s0-10", "s10-40", "s40+")
+
+
+class _ZeroFlow:
+    """Stand-in estimator predicting zero flow: the floor every method must beat."""
+
+    def predict_batch(self, image1, image2, occlusion=False):
+        import torch
+
+        return torch.zeros(image1.shape[0], 2, *image1.shape[-2:])
+
+
+def zero_flow_estimator():
+    """An estimator-like object that always predicts zero flow (a baseline for reports)."""
+    return _ZeroFlow()
+
+
+def evaluate(estimator, dataset, max_samples: int | None = None, write_flow_dir: str | Path | None = None,
+             progress: bool = True, flow_format: str = ".flo") -> dict:
+    """Metrics of ``estimator`` on ``dataset`` (samples must have ``flow``).
+
+    Args:
+        estimator: an :class:`~nccflow.Estimator` (or anything with ``predict_batch``).
+        dataset: a reader of :mod:`nccflow.data` yielding ground truth.
+        max_samples: evaluate only the first N pairs.
+        write_flow_dir: also save every prediction there (``<name>.flo`` or ``.png`` by ``flow_format``).
+
+    Returns:
+        ``{"image": {...}, "pixel": {...}, "count": n, "per_sample": [...]}``.
+    """
+    count = len(dataset) if max_samples is None else min(max_samples, len(dataset))
+    agg = MetricAggregator()
+    per_sample = []
+    out_dir = Path(write_flow_dir) if write_flow_dir else None
+    for i in tqdm(range(count), desc="eval", disable=not progress):
+        sample = dataset[i]
+        if "flow" not in sample:
+            raise ValueError(f"evaluate: sample {i} of {type(dataset).__name__} has no ground-truth flow")
+        images = sample["images"]
+        flow = estimator.predict_batch(images[0:1], images[1:2])
+        flow = flow.detach().cpu()
+        noc = None if "occ" not in sample else ~sample["occ"][None]
+        metrics = agg.update(flow, sample["flow"][None], sample["valid"][None], noc)[0]
+        name = sample.get("meta", {}).get("name", str(i))
+        per_sample.append({"name": name, **metrics})
+        if out_dir is not None:
+            target = out_dir / f"{name}{flow_format}"
+            target.parent.mkdir(parents=True, exist_ok=True)
+            write_flow(target, flow[0].permute(1, 2, 0).numpy())
+    return {"image": agg.compute("image"), "pixel": agg.compute("pixel"), "count": count, "per_sample": per_sample}
+
+
+def format_table(results: dict[str, dict]) -> str:
+    """Markdown table, one row per (dataset, aggregation), columns :data:`TABLE_KEYS` (px fractions in %)."""
+    header = "| dataset | aggregation | pairs | " + " | ".join(TABLE_KEYS) + " |"
+    lines = [header, "|" + "---|" * (len(TABLE_KEYS) + 3)]
+    for name, res in results.items():
+        for agg, label in (("image", "per-image mean"), ("pixel", "pixel-pooled")):
+            cells = []
+            for key in TABLE_KEYS:
+                v = res[agg].get(key, math.nan)
+                if key.startswith("px"):
+                    v = 100 * v
+                cells.append("-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}")
+            lines.append(f"| {name} | {label} | {res['count']} | " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append("EPE in px; flall = % of pixels with EPE > 3 px and > 5 % of |gt|; px1/px3/px5 = % of pixels with "
+                 "EPE below 1/3/5 px; s0-10 etc. = EPE over pixels of that ground-truth speed.")
+    return "\n".join(lines)
+
+
+def write_results(results: dict[str, dict], json_path: str | Path, csv_path: str | Path) -> None:
+    """Write results as JSON (everything, per-sample included) and CSV (one row per dataset x aggregation)."""
+    Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+    Path(json_path).write_text(json.dumps(results, indent=2, default=float))
+    with open(csv_path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["dataset", "aggregation", "pairs", *TABLE_KEYS])
+        for name, res in results.items():
+            for agg in ("image", "pixel"):
+                writer.writerow([name, agg, res["count"], *(res[agg].get(k, math.nan) for k in TABLE_KEYS)])
+
+
+def write_sintel_submission(estimator, root: str | Path, out_dir: str | Path, progress: bool = True) -> Path:
+    """Predict every test pair of Sintel (clean and final) into the server's layout:
+    ``out_dir/<pass>/<scene>/frame_NNNN.flo``."""
+    from .data import Sintel
+
+    out_dir = Path(out_dir)
+    for pass_name in ("clean", "final"):
+        ds = Sintel(root, "test", pass_name)
+        for i in tqdm(range(len(ds)), desc=f"sintel {pass_name}", disable=not progress):
+            sample = ds[i]
+            flow = estimator.predict_batch(sample["images"][0:1], sample["images"][1:2])[0]
+            target = out_dir / f"{sample['meta']['name']}.flo"
+            target.parent.mkdir(parents=True, exist_ok=True)
+            write_flow(target, flow.permute(1, 2, 0).cpu().numpy())
+    return out_dir
+
+
+def write_kitti_submission(estimator, root: str | Path, out_dir: str | Path, year: int = 2015,
+                           progress: bool = True) -> Path:
+    """Predict every KITTI test pair into ``out_dir/flow/NNNNNN_10.png`` (16-bit KITTI format), the layout
+    the KITTI server expects zipped."""
+    from .data import KITTI2012, KITTI2015
+
+    ds = (KITTI2015 if year == 2015 else KITTI2012)(root, "testing")
+    target_dir = Path(out_dir) / "flow"
+    target_dir.mkdir(parents=True, exist_ok=True)
+    for i in tqdm(range(len(ds)), desc=f"kitti {year}", disable=not progress):
+        sample = ds[i]
+        flow = estimator.predict_batch(sample["images"][0:1], sample["images"][1:2])[0]
+        write_flow(target_dir / f"{sample['meta']['name']}_10.png", flow.permute(1, 2, 0).cpu().numpy(),
+                   np.ones(flow.shape[-2:], bool))
+    return Path(out_dir)

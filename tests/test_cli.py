@@ -1,0 +1,255 @@
+"""End-to-end tests of the nccflow command line on tiny synthetic data."""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from nccflow.checkpoint import load_checkpoint, save_checkpoint
+from nccflow.cli import main
+from nccflow.config import ConfigError, load_config
+from nccflow.io import read_flow, write_image
+from nccflow.models import build_model
+
+TINY = ["--set", "data.synthetic.size=[64,64]", "--set", "data.train=synthetic:16:0", "--set", "data.val=synthetic:2:9",
+        "--set", "data.workers=0", "--set", "log_every=1", "--set", "tensorboard=false", "--set", "model.options.level_dropout=0.0",
+        "--no-progress"]
+
+
+def _metrics(path):
+    return [json.loads(line) for line in (path / "metrics.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    assert main(["train", "--steps", "4", "--out", str(out), "--set", "val_every=2", "--set", "checkpoint_every=2", *TINY]) == 0
+    return out
+
+
+def test_train_writes_checkpoints_metrics_and_config(trained):
+    ckpts = sorted((trained / "checkpoints").glob("step_*.pt"))
+    assert [c.name for c in ckpts] == ["step_00000002.pt", "step_00000004.pt"]
+    assert (trained / "checkpoints" / "best.pt").is_file()
+    data = load_checkpoint(ckpts[-1])
+    assert data["step"] == 4 and data["config"]["optim"]["steps"] == 4 and "optimizer" in data and "rng" in data
+    records = _metrics(trained)
+    assert any("val_epe" in r for r in records) and any("census" in r for r in records)
+
+
+def test_resume_continues_the_same_loss_curve(tmp_path):
+    full, split = tmp_path / "full", tmp_path / "split"
+    args = ["--steps", "6", "--set", "val_every=0", "--set", "checkpoint_every=100", *TINY]
+    assert main(["train", "--out", str(full), *args]) == 0
+    from nccflow.config import apply_overrides, load_config
+    from nccflow.train import train
+
+    cfg = load_config("synthetic", overrides=["optim.steps=6", f"out_dir={split}", "val_every=0", "checkpoint_every=100",
+                                              "data.synthetic.size=[64,64]", "data.train=synthetic:16:0",
+                                              "data.val=synthetic:2:9", "data.workers=0", "log_every=1",
+                                              "tensorboard=false", "model.options.level_dropout=0.0"])
+    first = train(cfg, progress=False, max_steps_this_run=3)
+    assert first.step == 3
+    assert main(["train", "--out", str(split), "--resume", *args]) == 0
+    a = [r["total"] for r in _metrics(full)]
+    b = [r["total"] for r in _metrics(split)]
+    assert len(a) == len(b) == 6
+    np.testing.assert_allclose(a, b, rtol=1e-5)
+    wa = load_checkpoint(sorted((full / "checkpoints").glob("step_*.pt"))[-1])["state_dict"]
+    wb = load_checkpoint(sorted((split / "checkpoints").glob("step_*.pt"))[-1])["state_dict"]
+    assert all(torch.allclose(wa[k], wb[k], atol=1e-6) for k in wa)
+    del apply_overrides
+
+
+def test_eval_prints_table_and_writes_json_csv(trained, tmp_path, samples):
+    ckpt = trained / "checkpoints" / "best.pt"
+    out = tmp_path / "eval"
+    assert main(["eval", "--checkpoint", str(ckpt), "--dataset", "synthetic:3:5", "--dataset",
+                 f"sintel-clean:{samples}/Sintel:training", "--out", str(out), "--write-flow", str(tmp_path / "flows"),
+                 "--no-progress"]) == 0
+    results = json.loads((out / "results.json").read_text())
+    sintel = results[f"sintel-clean:{samples}/Sintel:training"]
+    assert sintel["count"] == 1 and sintel["image"]["epe_occ"] > 0 and "s40+" in sintel["pixel"]
+    assert (out / "results.csv").read_text().count("\n") == 5
+    assert list((tmp_path / "flows").rglob("*.flo"))
+
+
+def test_infer_pair_folder_video_and_no_overwrite(trained, tmp_path, capsys):
+    ckpt = str(trained / "checkpoints" / "best.pt")
+    rng = np.random.default_rng(0)
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for t in range(3):
+        write_image(frames / f"f_{t}.png", (rng.random((40, 50, 3)) * 255).astype(np.uint8))
+    out = tmp_path / "pair"
+    assert main(["infer", str(frames / "f_0.png"), str(frames / "f_1.png"), "--checkpoint", ckpt, "--out", str(out),
+                 "--format", "flo", "kitti", "color", "--occlusion", "--no-progress"]) == 0
+    flow, _ = read_flow(out / "f_0.flo")
+    assert flow.shape == (40, 50, 2)
+    assert {p.name for p in out.iterdir()} == {"f_0.flo", "f_0_kitti.png", "f_0_flow.png", "f_0_visible.png"}
+    before = (out / "f_0.flo").read_bytes()
+    assert main(["infer", str(frames / "f_0.png"), str(frames / "f_1.png"), "--checkpoint", ckpt, "--out", str(out),
+                 "--format", "flo", "--no-progress"]) == 2
+    assert "overwrite" in capsys.readouterr().err and (out / "f_0.flo").read_bytes() == before
+    assert main(["infer", str(frames), "--checkpoint", ckpt, "--out", str(tmp_path / "folder"), "--no-progress"]) == 0
+    assert len(list((tmp_path / "folder").glob("*.flo"))) == 2
+    av = pytest.importorskip("av")
+    video = tmp_path / "clip.mp4"
+    with av.open(str(video), "w") as container:
+        stream = container.add_stream("mpeg4", rate=5)
+        stream.width, stream.height, stream.pix_fmt = 64, 48, "yuv420p"
+        for t in range(3):
+            img = np.zeros((48, 64, 3), np.uint8)
+            img[:, 8 + 5 * t:24 + 5 * t] = 200
+            for packet in stream.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    assert main(["infer", str(video), "--checkpoint", ckpt, "--out", str(tmp_path / "video"), "--no-progress"]) == 0
+    assert len(list((tmp_path / "video").glob("*.flo"))) == 2
+
+
+def test_infer_bad_inputs(trained, tmp_path, capsys):
+    ckpt = str(trained / "checkpoints" / "best.pt")
+    (tmp_path / "bad.png").write_bytes(b"nope")
+    write_image(tmp_path / "a.png", np.zeros((10, 10, 3), np.uint8))
+    write_image(tmp_path / "b.png", np.zeros((12, 10, 3), np.uint8))
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "junk.pt").write_bytes(b"junk")
+    cases = [
+        ([str(tmp_path / "bad.png"), str(tmp_path / "a.png"), "--checkpoint", ckpt], "bad.png"),
+        ([str(tmp_path / "a.png"), str(tmp_path / "b.png"), "--checkpoint", ckpt], "differ in size"),
+        ([str(tmp_path / "empty"), "--checkpoint", ckpt], "empty"),
+        ([str(tmp_path / "a.png"), str(tmp_path / "a.png"), "--checkpoint", str(tmp_path / "junk.pt")], "junk.pt"),
+        ([str(tmp_path / "missing.png"), str(tmp_path / "a.png"), "--checkpoint", ckpt], "missing.png"),
+    ]
+    for args, message in cases:
+        assert main(["infer", *args, "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+        assert message in capsys.readouterr().err
+
+
+def test_export_onnx_and_torchscript(trained, tmp_path, capsys):
+    pytest.importorskip("onnx")
+    ckpt = str(trained / "checkpoints" / "best.pt")
+    assert main(["export", "--checkpoint", ckpt, "--out", str(tmp_path / "model"), "--size", "64", "96"]) == 0
+    text = capsys.readouterr().out
+    assert (tmp_path / "model.onnx").is_file() and (tmp_path / "model.ts").is_file()
+    diffs = [float(line.split("random pair: ")[1].split()[0]) for line in text.splitlines() if "random pair" in line
+             and "not installed" not in line]
+    assert diffs and max(diffs) < 1e-3
+
+
+def test_config_errors_and_presets(tmp_path):
+    with pytest.raises(ConfigError, match="unknown configuration key 'optim.lrr'"):
+        load_config("synthetic", overrides=["optim.lrr=1"])
+    with pytest.raises(ConfigError, match="unknown preset"):
+        load_config("imagenet")
+    with pytest.raises(ConfigError, match="expected float"):
+        load_config("synthetic", overrides=["optim.lr=fast"])
+    kitti = load_config("kitti")
+    assert kitti.loss.occlusion == "brox" and kitti.loss.smooth_order == 2 and kitti.loss.smooth == 2.0
+    chairs = load_config("chairs")
+    assert chairs.optim.schedule == "constant" and chairs.augment.geometric.crop_size == (384, 512)
+    sintel = load_config("sintel")
+    assert sintel.optim.schedule == "exponential" and sintel.data.train.startswith("sintel:")
+    (tmp_path / "c.yaml").write_text("preset: kitti\noptim:\n  lr: 0.0002\nloss:\n  penalty: released\n")
+    cfg = load_config(None, tmp_path / "c.yaml", ["optim.steps=7"])
+    assert cfg.optim.lr == 2e-4 and cfg.loss.penalty == "released" and cfg.optim.steps == 7 and cfg.loss.occlusion == "brox"
+
+
+def test_non_finite_loss_stops_and_keeps_checkpoints(trained, tmp_path, monkeypatch, capsys):
+    import shutil
+
+    import nccflow.losses.objective as objective
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    before = {p.name: p.read_bytes() for p in (run / "checkpoints").glob("*.pt")}
+    monkeypatch.setattr(objective, "smoothness_loss", lambda *a, **k: torch.tensor(float("nan")))
+    code = main(["train", "--steps", "8", "--out", str(run), "--resume", "--set", "val_every=0", *TINY])
+    err = capsys.readouterr().err
+    assert code == 2 and "non-finite loss at step 4: smooth" in err and "step_00000004.pt" in err
+    after = {p.name: p.read_bytes() for p in (run / "checkpoints").glob("*.pt")}
+    assert after == before
+
+
+def test_checkpoint_is_data_only(tmp_path):
+    # A pickle that would run code must be refused by weights_only loading.
+    class Evil:
+        def __reduce__(self):
+            return (os.system, ("echo pwned",))
+
+    torch.save({"format": "nccflow-checkpoint", "payload": Evil()}, tmp_path / "evil.pt")
+    from nccflow.checkpoint import CheckpointError
+
+    with pytest.raises(CheckpointError, match="evil.pt"):
+        load_checkpoint(tmp_path / "evil.pt")
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_ddp_two_processes_equal_single_process(tmp_path):
+    """torchrun, gloo, 2 CPU processes x batch 1 == one process with both samples, after one step."""
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
+           "--master_port", str(_free_port()), "-m", "nccflow", "train", "--steps", "1", "--batch-size", "1",
+           "--out", str(out), "--set", "val_every=0", "--set", "augment.photometric=false", *TINY]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "effective batch 2" in proc.stderr
+    ckpts = list((out / "checkpoints").glob("step_*.pt"))
+    assert len(ckpts) == 1  # only rank 0 writes
+    ddp_weights = load_checkpoint(ckpts[0])["state_dict"]
+
+    # The same step in one process: rank 0's initial weights, the batches of ranks 0 and 1 together.
+    from nccflow.config import load_config
+    from nccflow.data import from_spec
+    from nccflow.losses import UnsupervisedObjective
+    from nccflow.train import _Augmented, _StepBatches
+
+    cfg = load_config("synthetic", overrides=["data.synthetic.size=[64,64]", "data.train=synthetic:16:0",
+                                              "model.options.level_dropout=0.0", "augment.photometric=false",
+                                              "optim.steps=1", "optim.batch_size=1"])
+    cfg.loss.selfsup_start_step = 1
+    torch.manual_seed(cfg.seed)
+    model = build_model(cfg.model.name, **cfg.model.options)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas))
+    ds = _Augmented(from_spec(cfg.data.train, size=(64, 64)), cfg)
+    items = [next(iter(_StepBatches(len(ds), 1, cfg.seed, 0, 1, rank)))[0] for rank in (0, 1)]
+    images = torch.stack([ds[item]["images"] for item in items])
+    loss, _ = UnsupervisedObjective(cfg.loss)(model, images[:, 0], images[:, 1], 0)
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+    for k, v in model.state_dict().items():
+        assert torch.allclose(v, ddp_weights[k], atol=1e-6), k
+
+
+def test_version_and_help(capsys):
+    with pytest.raises(SystemExit):
+        main(["--version"])
+    assert "nccflow" in capsys.readouterr().out
+
+
+def test_save_checkpoint_is_atomic(tmp_path, monkeypatch):
+    model = build_model("pwc", channels=8, decoder_widths=(8, 8, 8, 8, 8), refine_widths=(8,) * 6)
+    path = save_checkpoint(tmp_path / "c.pt", "pwc", {}, model.state_dict())
+    good = path.read_bytes()
+
+    def boom(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", boom)
+    with pytest.raises(OSError):
+        save_checkpoint(tmp_path / "c.pt", "pwc", {}, model.state_dict())
+    assert path.read_bytes() == good and not list(tmp_path.glob(".c.pt.*"))
