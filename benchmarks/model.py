@@ -72,8 +72,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.memory_case:
         run = CASES[args.memory_case]()
-        run()  # warm-up, so that the measurement is the steady-state peak of one call
-        print(peak_rss_growth(run))
+        print(peak_rss_growth(run))  # the first call: allocator growth included, the honest peak
         return
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, CPU")
     print(f"{'case':<32} {'time s':>8} {'peak MiB':>9}")

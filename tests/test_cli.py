@@ -253,3 +253,24 @@ def test_save_checkpoint_is_atomic(tmp_path, monkeypatch):
     with pytest.raises(OSError):
         save_checkpoint(tmp_path / "c.pt", "pwc", {}, model.state_dict())
     assert path.read_bytes() == good and not list(tmp_path.glob(".c.pt.*"))
+
+
+def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(tmp_path, monkeypatch):
+    import nccflow.train as training
+
+    calls = {"n": 0}
+    real = training.UnsupervisedObjective.__call__
+
+    def interrupt_at_third_step(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(training.UnsupervisedObjective, "__call__", interrupt_at_third_step)
+    out = tmp_path / "run"
+    code = main(["train", "--steps", "10", "--out", str(out), "--set", "val_every=0", "--set", "checkpoint_every=0",
+                 *TINY])
+    assert code == 130
+    data = load_checkpoint(out / "checkpoints" / "step_00000002.pt")
+    assert data["step"] == 2 and "optimizer" in data

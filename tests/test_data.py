@@ -205,3 +205,18 @@ def test_export_chairs_layout_round_trip(tmp_path):
     assert (back[1]["images"] - ds[1]["images"]).abs().max() <= 1 / 255 + 1e-6
     with pytest.raises(FileExistsError, match="overwrite"):
         export_chairs_layout(ds, tmp_path / "out", progress=False)
+
+
+def test_flyingthings3d_layout(tmp_path):
+    from nccflow.data import FlyingThings3D
+
+    seq = tmp_path / "frames_cleanpass" / "TRAIN" / "A" / "0000" / "left"
+    flows = tmp_path / "optical_flow" / "TRAIN" / "A" / "0000" / "into_future" / "left"
+    seq.mkdir(parents=True)
+    flows.mkdir(parents=True)
+    for t in (6, 7, 8):
+        write_image(seq / f"{t:04d}.png", _img())
+        write_flow(flows / f"OpticalFlowIntoFuture_{t:04d}_L.pfm", _flow())
+    ds = FlyingThings3D(tmp_path)
+    assert len(ds) == 2 and ds[1]["flow"].shape == (2, 8, 12)
+    assert ds.items[0]["name"] == "A/0000/0006"

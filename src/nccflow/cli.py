@@ -194,7 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="train on built-in synthetic data and report (a few minutes on a CPU)")
     p.add_argument("--out", default="nccflow-demo")
-    p.add_argument("--steps", type=int, default=1600)
+    p.add_argument("--steps", type=int, default=1200)
     p.add_argument("--test-pairs", type=int, default=64)
     common(p, checkpoint=False)
     p.set_defaults(func=cmd_demo)

@@ -82,7 +82,8 @@ class OptimConfig:
 @dataclass
 class TrainConfig:
     """Everything a training run needs. ``selfsup_start_fraction`` sets the step at which self-supervision
-    starts (``loss.selfsup_start_step``) as a fraction of ``optim.steps`` (the paper: half of training)."""
+    starts (``loss.selfsup_start_step``) as a fraction of ``optim.steps`` (the paper: half of training);
+    ``init_from`` names a checkpoint whose network weights start a new run (the optimiser starts fresh)."""
 
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
@@ -90,6 +91,7 @@ class TrainConfig:
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     selfsup_start_fraction: float = 0.5
+    init_from: str = ""  # checkpoint whose weights start the run (e.g. FlyingChairs pre-training)
     out_dir: str = "runs/nccflow"
     seed: int = 0
     device: str = "auto"

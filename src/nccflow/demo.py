@@ -24,7 +24,7 @@ __all__ = ["run_demo"]
 log = logging.getLogger("nccflow.demo")
 
 
-def run_demo(out_dir: str | Path = "nccflow-demo", steps: int = 1600, test_pairs: int = 64, seed: int = 0,
+def run_demo(out_dir: str | Path = "nccflow-demo", steps: int = 1200, test_pairs: int = 64, seed: int = 0,
              progress: bool = True) -> Path:
     """Train and evaluate the demo model; returns the path of the report (``out_dir/report.md``)."""
     out_dir = Path(out_dir)

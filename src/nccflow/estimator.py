@@ -58,6 +58,7 @@ class Estimator:
         self.model = model.to(self.device).eval()
         self.mode, self.max_side = mode, max_side
         self.multiple = int(getattr(model, "multiple", 32))
+        self.recommended: dict = {}
 
     @torch.no_grad()
     def predict_batch(self, image1: Tensor, image2: Tensor, occlusion: bool = False):
@@ -124,4 +125,10 @@ def load_estimator(checkpoint: str | os.PathLike, device=None, **options) -> Est
     if str(checkpoint) in SHIPPED_MODELS and not path.is_file():
         raise CheckpointError(f"shipped model {checkpoint!r} is not installed ({path} missing)")
     data = load_checkpoint(path)
-    return Estimator(model_from_checkpoint(data, path), device=device, **options)
+    # A checkpoint may recommend inference options (e.g. the shipped model's max_side); the caller's win.
+    recommended = dict(data.get("estimator", {}))
+    kwargs = {k: v for k, v in recommended.items() if k in ("mode", "max_side")}
+    kwargs.update(options)
+    est = Estimator(model_from_checkpoint(data, path), device=device, **kwargs)
+    est.recommended = recommended
+    return est

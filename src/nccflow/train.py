@@ -188,6 +188,16 @@ def train(config: TrainConfig, resume: bool | str | os.PathLike = False, progres
     model = build_model(config.model.name, **config.model.options).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=config.optim.lr, betas=tuple(config.optim.betas))
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_factor(config))
+    if state is None and config.init_from:
+        init = load_checkpoint(config.init_from)
+        if init["model"]["name"] != config.model.name:
+            raise TrainingError(f"init_from {config.init_from}: holds a {init['model']['name']!r} network, the run "
+                                f"trains {config.model.name!r}")
+        try:
+            model.load_state_dict(init["state_dict"])
+        except RuntimeError as e:
+            raise TrainingError(f"init_from {config.init_from}: weights do not fit the configured network ({e})") from e
+        log.info("initialised the network from %s", config.init_from)
     if state is not None:
         model.load_state_dict(state["state_dict"])
         opt.load_state_dict(state["optimizer"])
@@ -265,6 +275,16 @@ def train(config: TrainConfig, resume: bool | str | os.PathLike = False, progres
         model.train()
         epe = result["image"]["epe"]
         record = {"step": current_step, "val_epe": epe, "val_flall": result["image"]["flall"]}
+        if writer is not None:  # a panel of the first validation pair: image | flow | ground truth | error
+            from .viz import make_panel
+
+            sample = val_set[0]
+            with torch.no_grad():
+                flow = Estimator(model, device=device).predict_batch(sample["images"][0:1], sample["images"][1:2])[0]
+            model.train()
+            panel = make_panel(sample["images"][0].permute(1, 2, 0).numpy(), flow.permute(1, 2, 0).cpu().numpy(),
+                               sample["flow"].permute(1, 2, 0).numpy(), sample["valid"].numpy())
+            writer.add_image("val/panel", panel, current_step, dataformats="HWC")
         if epe < best_epe:
             best_epe = epe
             save_checkpoint(best_path, config.model.name, config.model.options, model.state_dict(),
