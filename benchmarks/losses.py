@@ -76,12 +76,20 @@ def straightforward_non_blocking(flow, mask):
     return total / (12 * hq * wq * b)
 
 
-def make_inputs(b, h, w, seed=0):
+def make_inputs(b, h, w, seed=0, stress=False):
+    """Inputs at (h, w). The objective applies the geometric losses to the network's 1/4-resolution flow
+    upsampled bilinearly x4, so the default flow is built that way: a smooth random motion field (8 px standard
+    deviation on a 1/32 grid, gradients around 0.35) plus 0.5 px noise on the 1/4 grid, upsampled to (h, w).
+    It folds in places, as an estimated flow does. ``stress`` adds independent 0.5 px noise to every
+    full-resolution pixel, which folds the flow almost everywhere (a worst case the objective never produces)."""
     g = torch.Generator().manual_seed(seed)
-    # A smooth flow with a few folds, like a network's output early in training.
-    base = torch.randn(b, 2, h // 16, w // 16, generator=g) * 4
-    flow = torch.nn.functional.interpolate(base, size=(h, w), mode="bilinear", align_corners=False)
-    flow = flow + torch.randn(b, 2, h, w, generator=g) * 0.5
+    up = torch.nn.functional.interpolate
+    base = torch.randn(b, 2, max(h // 32, 2), max(w // 32, 2), generator=g) * 8
+    quarter = up(base, size=(h // 4, w // 4), mode="bilinear", align_corners=False)
+    quarter = quarter + torch.randn(b, 2, h // 4, w // 4, generator=g) * 0.5
+    flow = up(quarter, size=(h, w), mode="bilinear", align_corners=False)
+    if stress:
+        flow = flow + torch.randn(b, 2, h, w, generator=g) * 0.5
     image = torch.rand(b, 3, h, w, generator=g)
     image2 = torch.rand(b, 3, h, w, generator=g)
     mask = (torch.rand(b, 1, h, w, generator=g) > 0.1).float()
@@ -101,23 +109,25 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=1024)
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 4])
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--stress", action="store_true", help="per-pixel noise on top (a folded worst case)")
     parser.add_argument("--memory-case", help=argparse.SUPPRESS)  # internal: one case in a fresh process
     args = parser.parse_args()
     if args.memory_case:
-        flow, image, image2, mask = make_inputs(args.batches[0], args.height, args.width)
+        flow, image, image2, mask = make_inputs(args.batches[0], args.height, args.width, stress=args.stress)
         fn = cases(flow, image, image2, mask)[args.memory_case]
         print(peak_rss_growth(forward_backward(fn, flow)))
         return
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, size {args.height}x{args.width}")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, size {args.height}x{args.width}, "
+          f"{'stress input (per-pixel noise)' if args.stress else 'objective-like input (flow upsampled from 1/4)'}")
     print(f"{'batch':>5} {'loss':<34} {'fwd+bwd s':>10} {'peak MiB':>9}")
     for b in args.batches:
-        flow, image, image2, mask = make_inputs(b, args.height, args.width)
+        flow, image, image2, mask = make_inputs(b, args.height, args.width, stress=args.stress)
         results = {}
         for name, fn in cases(flow, image, image2, mask).items():
             run = forward_backward(fn, flow)
             t = time_call(run, repeats=args.repeats)
             m = measure_in_subprocess(__file__, "--memory-case", name, "--batches", str(b), "--height",
-                                      str(args.height), "--width", str(args.width))
+                                      str(args.height), "--width", str(args.width), *(["--stress"] if args.stress else []))
             results[name] = (t, m)
             print(f"{b:>5} {name:<34} {t:>10.4f} {m:>9.1f}", flush=True)
         ours, naive, census = (results["both geometric (nccflow)"], results["both geometric (straightforward)"],

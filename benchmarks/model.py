@@ -27,10 +27,10 @@ def inference(h, w):
     return run
 
 
-def training_step(h, w):
+def training_step(h, w, selfsup=True):
     torch.manual_seed(0)
     model = build_model("pwc").train()
-    objective = UnsupervisedObjective(LossConfig(selfsup=0.6, selfsup_start_step=0))
+    objective = UnsupervisedObjective(LossConfig(selfsup=0.6 if selfsup else 0.0, selfsup_start_step=0))
     opt = torch.optim.Adam(model.parameters(), 1e-4)
     x1, x2 = torch.rand(1, 3, h, w), torch.rand(1, 3, h, w)
 
@@ -58,6 +58,7 @@ def cost_volume_case(fn, h, w, train):
 CASES = {
     "inference 448x1024": lambda: inference(448, 1024),
     "training step 384x512": lambda: training_step(384, 512),
+    "  same, self-supervision off": lambda: training_step(384, 512, selfsup=False),
     "cost volume fwd 112x256": lambda: cost_volume_case(cost_volume, 112, 256, False),
     "naive 81-shift fwd 112x256": lambda: cost_volume_case(cost_volume_naive, 112, 256, False),
     "cost volume fwd+bwd 96x128": lambda: cost_volume_case(cost_volume, 96, 128, True),

@@ -107,6 +107,17 @@ def _lr_factor(config: TrainConfig):
     return factor
 
 
+def _frames_only(dataset) -> None:
+    """Unsupervised training reads only the frames: spare synthetic parts the cost of their ground truth."""
+    from torch.utils.data import ConcatDataset
+
+    from .data import SyntheticFlow
+
+    for part in dataset.datasets if isinstance(dataset, ConcatDataset) else [dataset]:
+        if isinstance(part, SyntheticFlow):
+            part.ground_truth = "none"
+
+
 def find_latest_checkpoint(out_dir: str | os.PathLike) -> Path | None:
     """The checkpoint of the highest step in ``out_dir/checkpoints`` (None if there is none)."""
     folder = Path(out_dir) / "checkpoints"
@@ -223,6 +234,7 @@ def train(config: TrainConfig, resume: bool | str | os.PathLike = False, progres
     if "size" in synthetic:
         synthetic["size"] = tuple(synthetic["size"])
     train_set = from_spec(config.data.train, **synthetic)
+    _frames_only(train_set)
     val_set = from_spec(config.data.val, **synthetic) if config.data.val else None
     stop = config.optim.steps
     if max_steps_this_run is not None:

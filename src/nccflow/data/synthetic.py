@@ -172,8 +172,11 @@ def _affine(rng: np.random.Generator, centre: np.ndarray, max_translation: float
     return m
 
 
-def render_pair(seed: int, config: SyntheticConfig | None = None) -> dict:
+def render_pair(seed: int, config: SyntheticConfig | None = None, ground_truth: str = "both") -> dict:
     """Render one synthetic pair, deterministically from ``seed``.
+
+    ``ground_truth`` is ``"both"`` (forward and backward flow and occlusion), ``"forward"`` or ``"none"``
+    (the frames only, which is all unsupervised training consumes); the frames do not depend on it.
 
     Returns:
         dict of tensors: ``images`` (2, 3, H, W) in [0, 1]; ``flow`` and ``flow_bw`` (2, H, W) exact forward
@@ -295,33 +298,35 @@ def render_pair(seed: int, config: SyntheticConfig | None = None) -> dict:
         hidden = top_layer(target, other_frame) != label
         return flow, (out_of_frame | hidden).view(h, w)
 
-    flow_fw, occ_fw = flow_and_occlusion(label1, fwd, 2)
-    # A frame-2 pixel of layer l came from inverse_l(q); it is visible in frame 1 iff l is on top there.
-    flow_bw, occ_bw = flow_and_occlusion(label2, inv, 1)
-    return {
-        "images": torch.stack([frame1, frame2]).float(),
-        "flow": flow_fw,
-        "flow_bw": flow_bw,
-        "occ": occ_fw,
-        "occ_bw": occ_bw,
-        "valid": torch.ones(h, w, dtype=torch.bool),
-    }
+    sample = {"images": torch.stack([frame1, frame2]).float()}
+    if ground_truth in ("forward", "both"):
+        sample["flow"], sample["occ"] = flow_and_occlusion(label1, fwd, 2)
+        sample["valid"] = torch.ones(h, w, dtype=torch.bool)
+    if ground_truth == "both":
+        # A frame-2 pixel of layer l came from inverse_l(q); it is visible in frame 1 iff l is on top there.
+        sample["flow_bw"], sample["occ_bw"] = flow_and_occlusion(label2, inv, 1)
+    elif ground_truth not in ("forward", "none"):
+        raise ValueError(f"ground_truth must be 'both', 'forward' or 'none', got {ground_truth!r}")
+    return sample
 
 
 class SyntheticFlow(Dataset):
     """The built-in synthetic dataset: ``length`` pairs, pair ``i`` rendered from seed ``(seed, i)``.
 
     Yields the standard sample dict of :mod:`nccflow.data` (``images``, ``flow``, ``valid``, ``occ``,
-    ``meta``) plus ``flow_bw`` and ``occ_bw``. Two instances with different seeds share no pair, so a
-    held-out test split is ``SyntheticFlow(..., seed=other)``.
+    ``meta``) plus ``flow_bw`` and ``occ_bw``; ``ground_truth="none"`` yields the frames only (faster, for
+    unsupervised training), ``"forward"`` omits the backward flow. Two instances with different seeds share
+    no pair, so a held-out test split is ``SyntheticFlow(..., seed=other)``.
     """
 
-    def __init__(self, length: int = 1000, seed: int = 0, config: SyntheticConfig | None = None, **overrides) -> None:
+    def __init__(self, length: int = 1000, seed: int = 0, config: SyntheticConfig | None = None,
+                 ground_truth: str = "both", **overrides) -> None:
         if length <= 0:
             raise ValueError(f"SyntheticFlow length must be positive, got {length}")
         base = config or SyntheticConfig()
         self.config = SyntheticConfig(**{**base.to_dict(), **overrides}) if overrides else base
         self.length, self.seed = int(length), int(seed)
+        self.ground_truth = ground_truth
 
     def __len__(self) -> int:
         return self.length
@@ -330,7 +335,7 @@ class SyntheticFlow(Dataset):
         if not 0 <= index < self.length:
             raise IndexError(f"SyntheticFlow index {index} out of range [0, {self.length})")
         seed = int(np.random.SeedSequence([self.seed, index]).generate_state(1)[0])
-        sample = render_pair(seed, self.config)
+        sample = render_pair(seed, self.config, self.ground_truth)
         sample["meta"] = {"dataset": "synthetic", "name": f"synthetic-{self.seed}-{index:06d}", "index": index}
         return sample
 

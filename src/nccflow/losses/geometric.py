@@ -82,6 +82,23 @@ def _gather(t: Tensor, bi: Tensor, pix: Tensor) -> list[Tensor]:
     return [flat.index_select(0, (base + ch * h * w).reshape(-1)).view(pix.shape) for ch in range(c)]
 
 
+def _crossing_candidates(um: Tensor, vm: Tensor, ui: Tensor, vi: Tensor, dx: int, dy: int) -> Tensor:
+    """Division-free superset of :func:`_crossing`'s indicator over whole images: 0 < n / det < 1 implies
+    n * det > 0 and |n| <= |det| for both numerators (the exact test then runs on the few candidates)."""
+    det = ui * vm - um * vi
+    # The numerators dy * u - dx * v for the four half-neighbourhood offsets, without multiplications.
+    if (dx, dy) == (1, 0):
+        nl, nm = -vi, -vm
+    elif (dx, dy) == (0, 1):
+        nl, nm = ui, um
+    elif (dx, dy) == (1, 1):
+        nl, nm = ui - vi, um - vm
+    else:  # (-1, 1)
+        nl, nm = ui + vi, um + vm
+    adet = det.abs()
+    return (adet > DET_EPS) & (nl * det > 0) & (nl.abs() <= adet) & (nm * det > 0) & (nm.abs() <= adet)
+
+
 def _pair_slices(h: int, w: int, dx: int, dy: int):
     """Slices (rows, cols) of the pixels p and q = p + (dx, dy) over all pairs inside an h x w image."""
     y0, y1, x0, x1 = max(0, -dy), h - max(0, dy), max(0, -dx), w - max(0, dx)
@@ -135,15 +152,18 @@ def non_intersection_loss(flow: Tensor, image: Tensor, mask: Tensor | None = Non
         (y0, _, x0, _), sp, sq = _pair_slices(h, w, dx, dy)
         with torch.no_grad():
             f = flow.detach()
-            _, _, hit = _crossing(f[:, 0, sp[0], sp[1]], f[:, 1, sp[0], sp[1]],
-                                  f[:, 0, sq[0], sq[1]], f[:, 1, sq[0], sq[1]], dx, dy)
-            idx = hit.nonzero()
+            idx = _crossing_candidates(f[:, 0, sp[0], sp[1]], f[:, 1, sp[0], sp[1]],
+                                       f[:, 0, sq[0], sq[1]], f[:, 1, sq[0], sq[1]], dx, dy).nonzero()
         bi, yp, xp = idx[:, 0], idx[:, 1] + y0, idx[:, 2] + x0
         pix_p = yp * w + xp
         pix_q = pix_p + (dy * w + dx)
         pix = torch.stack([pix_p, pix_q])  # (2, N) pixel indices of p and q within an image plane
         u, v = _gather(flow, bi, pix)  # with autograd
-        lam, mu, _ = _crossing(u[0], v[0], u[1], v[1], dx, dy)
+        lam, mu, hit = _crossing(u[0], v[0], u[1], v[1], dx, dy)
+        if not bool(hit.all()):  # the candidates are a superset: keep the exact crossings only
+            keep = hit.nonzero().squeeze(1)
+            bi, pix_p, pix_q, pix = bi[keep], pix_p[keep], pix_q[keep], pix[:, keep]
+            lam, mu = lam[keep], mu[keep]
         wi = torch.exp(-sum((c[1] - c[0]).abs() for c in _gather(image, bi, pix)) / 3.0).to(flow.dtype)
         (mp, mq), = _gather(mask, bi, pix)
         ip, iq = interior.reshape(-1)[pix_p], interior.reshape(-1)[pix_q]
