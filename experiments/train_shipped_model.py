@@ -1,6 +1,6 @@
-"""The recipe of the shipped ``synthetic-cpu`` model, in one command (about 40 minutes on a 2-core CPU):
+"""The recipe of the shipped ``synthetic-cpu`` model, in one command (about 45 minutes on a 2-core CPU):
 
-    python experiments/train_shipped_model.py [--steps 8000] [--out runs/synthetic-cpu]
+    python experiments/train_shipped_model.py [--steps 5000] [--out runs/synthetic-cpu]
 
 Trains the ``synthetic`` preset (small PWC-Net, 96x128 built-in synthetic data, census + smoothness + both
 NccFlow losses, self-supervision in the second half, no ground truth) and writes the weights, without optimiser
@@ -23,15 +23,16 @@ TARGET = Path(__file__).resolve().parents[1] / "src" / "nccflow" / "weights" / "
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=8000)
+    parser.add_argument("--steps", type=int, default=5000)
     parser.add_argument("--out", default="runs/synthetic-cpu")
     parser.add_argument("--max-side", type=int, default=256)
     parser.add_argument("--target", default=str(TARGET))
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = load_config("synthetic", overrides=[f"optim.steps={args.steps}", f"out_dir={args.out}", "val_every=1000",
                                               "checkpoint_every=1000", "tensorboard=false"])
-    result = train(cfg, progress=False)
+    result = train(cfg, resume=args.resume, progress=False)
     data = load_checkpoint(result.last_checkpoint)
     size = list(cfg.data.synthetic["size"])
     save_checkpoint(args.target, data["model"]["name"], data["model"]["options"], data["state_dict"],

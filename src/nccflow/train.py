@@ -248,6 +248,12 @@ def train(config: TrainConfig, resume: bool | str | os.PathLike = False, progres
     photometric = PhotometricAugmentation(config.augment.photometric_options) if config.augment.photometric else None
 
     metrics_file = out / "metrics.jsonl"
+    if is_main and state is not None and metrics_file.exists():
+        # Records past the resumed step belong to the interrupted run's lost tail: drop them so the file holds
+        # one record per step, as an uninterrupted run would.
+        kept = [line for line in metrics_file.read_text().splitlines()
+                if line.strip() and json.loads(line).get("step", 0) <= start_step]
+        metrics_file.write_text("".join(k + "\n" for k in kept))
     writer = None
     if is_main and config.tensorboard:
         try:
