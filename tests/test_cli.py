@@ -16,6 +16,8 @@ from nccflow.config import ConfigError, load_config
 from nccflow.io import read_flow, write_image
 from nccflow.models import build_model
 
+from .helpers import write_moving_bar_video
+
 TINY = ["--set", "data.synthetic.size=[64,64]", "--set", "data.train=synthetic:16:0", "--set", "data.val=synthetic:2:9",
         "--set", "data.workers=0", "--set", "log_every=1", "--set", "tensorboard=false", "--set", "model.options.level_dropout=0.0",
         "--no-progress"]
@@ -98,18 +100,9 @@ def test_infer_pair_folder_video_and_no_overwrite(trained, tmp_path, capsys):
     assert "overwrite" in capsys.readouterr().err and (out / "f_0.flo").read_bytes() == before
     assert main(["infer", str(frames), "--checkpoint", ckpt, "--out", str(tmp_path / "folder"), "--no-progress"]) == 0
     assert len(list((tmp_path / "folder").glob("*.flo"))) == 2
-    av = pytest.importorskip("av")
+    pytest.importorskip("av")
     video = tmp_path / "clip.mp4"
-    with av.open(str(video), "w") as container:
-        stream = container.add_stream("mpeg4", rate=5)
-        stream.width, stream.height, stream.pix_fmt = 64, 48, "yuv420p"
-        for t in range(3):
-            img = np.zeros((48, 64, 3), np.uint8)
-            img[:, 8 + 5 * t:24 + 5 * t] = 200
-            for packet in stream.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
-                container.mux(packet)
-        for packet in stream.encode():
-            container.mux(packet)
+    write_moving_bar_video(video, frames=3, step=5)
     assert main(["infer", str(video), "--checkpoint", ckpt, "--out", str(tmp_path / "video"), "--no-progress"]) == 0
     assert len(list((tmp_path / "video").glob("*.flo"))) == 2
 

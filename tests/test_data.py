@@ -19,6 +19,8 @@ from nccflow.data.synthetic import SyntheticConfig, render_pair
 from nccflow.io import write_flow, write_image
 from nccflow.warping import backward_warp
 
+from .helpers import write_moving_bar_video
+
 RNG = np.random.default_rng(0)
 
 
@@ -146,18 +148,9 @@ def test_frame_folder_natural_order_and_stride(tmp_path):
 
 
 def test_video(tmp_path):
-    av = pytest.importorskip("av")
+    pytest.importorskip("av")
     path = tmp_path / "clip.mp4"
-    with av.open(str(path), "w") as out:
-        stream = out.add_stream("mpeg4", rate=10)
-        stream.width, stream.height, stream.pix_fmt = 64, 48, "yuv420p"
-        for t in range(5):
-            frame = np.zeros((48, 64, 3), np.uint8)
-            frame[:, 10 + 4 * t:20 + 4 * t] = 255
-            for packet in stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")):
-                out.mux(packet)
-        for packet in stream.encode():
-            out.mux(packet)
+    write_moving_bar_video(path, frames=5)
     video = from_spec(f"video:{path}")
     assert len(video) == 4 and video[0]["images"].shape == (2, 3, 48, 64)
     assert len(Video(path, stride=2)) == 3
