@@ -248,3 +248,17 @@ def test_fused_census_equals_composed_definition():
     (gb,) = torch.autograd.grad(fused, b)
     assert torch.allclose(ga, gb, rtol=1e-8, atol=1e-12)
     assert torch.autograd.gradcheck(lambda x: census_loss(a, x, mask), (b,))
+
+
+def test_shipped_model_loads_and_beats_zero_flow():
+    from nccflow.data import SyntheticFlow
+    from nccflow.evaluate import evaluate, zero_flow_estimator
+
+    est = nccflow.load_estimator("synthetic-cpu", device="cpu")
+    assert est.max_side == 256 and est.recommended["train_size"] == [96, 128]
+    test = SyntheticFlow(8, seed=2000, size=(96, 128))
+    ours = evaluate(est, test, progress=False)["image"]["epe"]
+    zero = evaluate(zero_flow_estimator(), test, progress=False)["image"]["epe"]
+    assert ours < 0.75 * zero
+    a = np.zeros((300, 400, 3), np.uint8)
+    assert est.predict(a, a).shape == (300, 400, 2)  # downsized to max_side inside, flow at the input size

@@ -66,6 +66,10 @@ def cost_volume(f1: Tensor, f2: Tensor, max_displacement: int = 4) -> Tensor:
                          f"{tuple(f2.shape)}")
     if torch.jit.is_tracing() or torch.onnx.is_in_onnx_export():
         return cost_volume_naive(f1, f2, max_displacement)  # exporters cannot see into a custom Function
+    if not (torch.is_grad_enabled() and (f1.requires_grad or f2.requires_grad)):
+        # Inference: the shifted-slice loop is as fast, and no graph is built either way.
+        with torch.no_grad():
+            return cost_volume_naive(f1, f2, max_displacement)
     return _CostVolume.apply(f1, f2, int(max_displacement))
 
 
