@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -41,8 +42,9 @@ def cmd_train(args) -> int:
     config = load_config(args.preset, args.config, overrides)
     result = train(config, resume=args.resume if args.resume in (False, True) else Path(args.resume),
                    progress=not args.no_progress)
-    print(f"{'interrupted' if result.interrupted else 'finished'} at step {result.step}; "
-          f"last checkpoint: {result.last_checkpoint}; best: {result.best_checkpoint} (EPE {result.best_epe:.3f})")
+    if int(os.environ.get("RANK", "0")) == 0:  # under torchrun only rank 0 reports
+        print(f"{'interrupted' if result.interrupted else 'finished'} at step {result.step}; "
+              f"last checkpoint: {result.last_checkpoint}; best: {result.best_checkpoint} (EPE {result.best_epe:.3f})")
     return 130 if result.interrupted else 0
 
 
