@@ -267,3 +267,25 @@ def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(tmp_path, monkeypatch):
     assert code == 130
     data = load_checkpoint(out / "checkpoints" / "step_00000002.pt")
     assert data["step"] == 2 and "optimizer" in data
+
+
+def test_submission_writers_follow_server_layouts(trained, tmp_path):
+    rng = np.random.default_rng(1)
+    for p in ("clean", "final"):
+        d = tmp_path / "Sintel" / "test" / p / "ambush_1"
+        d.mkdir(parents=True)
+        for t in (1, 2, 3):
+            write_image(d / f"frame_{t:04d}.png", (rng.random((32, 48, 3)) * 255).astype(np.uint8))
+    k = tmp_path / "KITTI" / "testing" / "image_2"
+    k.mkdir(parents=True)
+    for t in (10, 11):
+        write_image(k / f"000007_{t}.png", (rng.random((32, 48, 3)) * 255).astype(np.uint8))
+    ckpt = str(trained / "checkpoints" / "best.pt")
+    assert main(["submit", "sintel", "--root", str(tmp_path / "Sintel"), "--out", str(tmp_path / "sub"),
+                 "--checkpoint", ckpt, "--no-progress"]) == 0
+    names = sorted(str(p.relative_to(tmp_path / "sub")) for p in (tmp_path / "sub").rglob("*.flo"))
+    assert names == [f"{p}/ambush_1/frame_{t:04d}.flo" for p in ("clean", "final") for t in (1, 2)]
+    assert main(["submit", "kitti2015", "--root", str(tmp_path / "KITTI"), "--out", str(tmp_path / "ksub"),
+                 "--checkpoint", ckpt, "--no-progress"]) == 0
+    flow, valid = read_flow(tmp_path / "ksub" / "flow" / "000007_10.png")
+    assert flow.shape == (32, 48, 2) and valid.all()
