@@ -27,7 +27,7 @@ def inference(h, w):
     return run
 
 
-def training_step(h, w, selfsup=True):
+def training_step(h, w, selfsup=True, amp=False):
     torch.manual_seed(0)
     model = build_model("pwc").train()
     objective = UnsupervisedObjective(LossConfig(selfsup=0.6 if selfsup else 0.0, selfsup_start_step=0))
@@ -35,7 +35,8 @@ def training_step(h, w, selfsup=True):
     x1, x2 = torch.rand(1, 3, h, w), torch.rand(1, 3, h, w)
 
     def run():
-        loss, _ = objective(model, x1, x2, step=1000)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp):
+            loss, _ = objective(model, x1, x2, step=1000)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -59,6 +60,7 @@ CASES = {
     "inference 448x1024": lambda: inference(448, 1024),
     "training step 384x512": lambda: training_step(384, 512),
     "  same, self-supervision off": lambda: training_step(384, 512, selfsup=False),
+    "  same, bf16 autocast (amp)": lambda: training_step(384, 512, amp=True),
     "cost volume fwd 112x256": lambda: cost_volume_case(cost_volume, 112, 256, False),
     "naive 81-shift fwd 112x256": lambda: cost_volume_case(cost_volume_naive, 112, 256, False),
     "cost volume fwd+bwd 96x128": lambda: cost_volume_case(cost_volume, 96, 128, True),

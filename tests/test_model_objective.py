@@ -181,8 +181,10 @@ def test_bad_config():
         LossConfig(census=-1)
 
 
-def test_overfit_one_translated_pair():
-    """A real optimisation: 60 Adam steps of census + smoothness on one pair translated by (3, 2) px."""
+@pytest.mark.parametrize("amp", [False, True])
+def test_overfit_one_translated_pair(amp):
+    """A real optimisation: 60 Adam steps of census + smoothness on one pair translated by (3, 2) px, in float32
+    and under bfloat16 autocast (the CPU mixed precision of ``train.amp``)."""
     torch.manual_seed(0)
     h = w = 64
     a, b = _translated_pair(h, w, 3, 2)
@@ -201,7 +203,8 @@ def test_overfit_one_translated_pair():
 
     before = epe()
     for step in range(60):
-        loss, _ = objective(model, a, b, step)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp):
+            loss, _ = objective(model, a, b, step)
         opt.zero_grad()
         loss.backward()
         opt.step()

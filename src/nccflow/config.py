@@ -95,7 +95,7 @@ class TrainConfig:
     out_dir: str = "runs/nccflow"
     seed: int = 0
     device: str = "auto"
-    amp: bool = False
+    amp: bool = False  # mixed precision: float16 autocast on CUDA, bfloat16 on CPUs (AMX)
     log_every: int = 10
     val_every: int = 500
     checkpoint_every: int = 500

@@ -320,7 +320,9 @@ def train(config: TrainConfig, resume: bool | str | os.PathLike = False, progres
             if photometric is not None:
                 gen = torch.Generator().manual_seed(config.seed * 1_000_003 + step * 7919 + rank)
                 n1, n2 = photometric(im1, im2, gen)
-            with torch.autocast(device.type, enabled=config.amp and device.type == "cuda"):
+            # Mixed precision: float16 on CUDA, bfloat16 on CPUs (fast where the CPU has AMX / AVX512-BF16).
+            amp_dtype = torch.float16 if device.type == "cuda" else torch.bfloat16
+            with torch.autocast(device.type, dtype=amp_dtype, enabled=config.amp):
                 total, terms = objective(net, im1, im2, step, n1, n2)
             bad = [k for k, v in terms.items() if not torch.isfinite(v).all()]
             if bad or not torch.isfinite(total):

@@ -109,7 +109,7 @@ class UnsupervisedObjective:
         n2 = image2 if net_image2 is None else net_image2
         fw_levels, bw_levels = _flows_both_ways(model, n1, n2)
         h, w = image1.shape[-2:]
-        fw, bw = fw_levels[0], bw_levels[0]  # finest level (1/4)
+        fw, bw = fw_levels[0].float(), bw_levels[0].float()  # finest level (1/4); losses in float32
         fw_full, bw_full = resize_flow(fw, (h, w)), resize_flow(bw, (h, w))
         terms: dict[str, Tensor] = {}
         total = fw.new_zeros(())

@@ -97,7 +97,8 @@ class RefinementNetwork(nn.Module):
         self.body = nn.Sequential(*layers, head)
 
     def forward(self, context: Tensor, flow: Tensor) -> Tensor:
-        return flow + self.body(torch.cat([context, flow], 1))
+        # The flow itself stays float32 under mixed precision: only the residual is computed at low precision.
+        return flow + self.body(torch.cat([context, flow.to(context.dtype)], 1)).float()
 
 
 class PWCFlow(nn.Module):
@@ -164,6 +165,7 @@ class PWCFlow(nn.Module):
             cost = F.leaky_relu(cost_volume(n1, n2, self.max_displacement), 0.1)
             inputs = [cost, f1] if flow is None else [context_up, flow_up, cost, f1]
             delta, context = self.decoders[str(level)](torch.cat(inputs, 1))
+            delta = delta.float()  # accumulate the flow in float32 under mixed precision (bf16 has 8 mantissa bits)
             flow = delta if flow is None else flow_up + delta
             flows.append(flow)
         if self.refinement is not None:
