@@ -48,7 +48,7 @@ def test_resume_continues_the_same_loss_curve(tmp_path):
     full, split = tmp_path / "full", tmp_path / "split"
     args = ["--steps", "6", "--set", "val_every=0", "--set", "checkpoint_every=100", *TINY]
     assert main(["train", "--out", str(full), *args]) == 0
-    from nccflow.config import apply_overrides, load_config
+    from nccflow.config import load_config
     from nccflow.train import train
 
     cfg = load_config("synthetic", overrides=["optim.steps=6", f"out_dir={split}", "val_every=0", "checkpoint_every=100",
@@ -65,7 +65,6 @@ def test_resume_continues_the_same_loss_curve(tmp_path):
     wa = load_checkpoint(sorted((full / "checkpoints").glob("step_*.pt"))[-1])["state_dict"]
     wb = load_checkpoint(sorted((split / "checkpoints").glob("step_*.pt"))[-1])["state_dict"]
     assert all(torch.allclose(wa[k], wb[k], atol=1e-6) for k in wa)
-    del apply_overrides
 
 
 def test_eval_prints_table_and_writes_json_csv(trained, tmp_path, samples):

@@ -133,8 +133,8 @@ def _star_polygon(rng: np.random.Generator, radius: float, blob: bool) -> np.nda
             r += rng.uniform(0, 0.25) * np.cos(harmonic * theta + rng.uniform(0, 2 * np.pi))
     else:
         k = int(rng.integers(3, 9))
-        theta = np.sort(rng.uniform(-np.pi, np.pi, k))
-        # Keep gaps below pi so that the origin stays inside.
+        rng.uniform(-np.pi, np.pi, k)  # an unused draw, kept so that seeds reproduce the documented datasets
+        # Jittered even angles keep every gap below pi, so the origin stays inside the polygon.
         theta = np.linspace(-np.pi, np.pi, k, endpoint=False) + rng.uniform(-0.4, 0.4, k) * (np.pi / k)
         r = rng.uniform(0.55, 1.0, k)
     r = radius * np.clip(r, 0.3, None)
@@ -338,8 +338,3 @@ class SyntheticFlow(Dataset):
         sample = render_pair(seed, self.config, self.ground_truth)
         sample["meta"] = {"dataset": "synthetic", "name": f"synthetic-{self.seed}-{index:06d}", "index": index}
         return sample
-
-    @staticmethod
-    def max_displacement(config: SyntheticConfig) -> float:
-        """Upper bound of the object translation in pixels (rotation and scaling add to it near the edges)."""
-        return config.max_motion * config.size[1] * math.sqrt(1.0)
