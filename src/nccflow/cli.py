@@ -164,7 +164,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device")
     p.add_argument("--seed", type=int)
     p.add_argument("--resume", nargs="?", const=True, default=False,
-                   help="resume from the latest checkpoint of the run folder, or from the given file")
+                   help="resume from the latest checkpoint of the run folder, or from the given file; the run "
+                        "continues with the configuration stored in the checkpoint (only --steps may change)")
     common(p, checkpoint=False)
     p.set_defaults(func=cmd_train)
 

@@ -60,7 +60,8 @@ def run_demo(out_dir: str | Path = "nccflow-demo", steps: int = 1200, test_pairs
 
 Trained a small PWC-Net ({config.model.options}) without ground truth for {result.step} steps
 (batch {config.optim.batch_size}, {size[0]}x{size[1]}, Adam lr {config.optim.lr}) on the built-in synthetic
-data ({config.data.train}), with census, smoothness and the NccFlow non-intersection and non-blocking losses,
+data ({config.data.train}), with census, smoothness and the NccFlow non-intersection and non-blocking losses
+(self-supervision in the second half),
 in {train_time / 60:.1f} minutes on this machine.
 
 Evaluated on {test_pairs} held-out synthetic pairs (seed {10_000 + seed}, never seen in training) against their

@@ -185,6 +185,12 @@ def train(config: TrainConfig, resume: bool | str | os.PathLike = False, progres
             raise CheckpointError(f"{path}: a model-only checkpoint cannot be resumed (no optimiser state)")
         saved = config_from_dict(state["config"])
         saved.out_dir = config.out_dir
+        requested, stored = config.to_dict(), saved.to_dict()
+        ignored = [k for k in requested if k not in ("out_dir", "optim") and requested[k] != stored[k]]
+        ignored += [f"optim.{k}" for k, v in requested["optim"].items() if k != "steps" and v != stored["optim"][k]]
+        if ignored and is_main:
+            log.warning("resume: continuing with the configuration stored in %s; requested changes to %s are "
+                        "ignored (only optim.steps may change on resume)", path, ", ".join(ignored))
         if saved.optim.steps != config.optim.steps and is_main:
             log.info("resume: training length changed from %d to %d steps", saved.optim.steps, config.optim.steps)
         saved.optim.steps = config.optim.steps
