@@ -73,44 +73,83 @@ def run_one(variant: str, seed: int, args) -> dict:
     for name, spec in real_sample_specs().items():
         metrics[name] = evaluate(est, from_spec(spec), progress=False)["image"]
     curve = [(r["step"], r["val_epe"]) for r in result.history if "val_epe" in r]
-    return {"variant": variant, "seed": seed, "minutes": minutes, "metrics": metrics, "curve": curve}
+    return {"variant": variant, "seed": seed, "steps": args.steps, "minutes": minutes, "metrics": metrics,
+            "curve": curve}
 
 
-def summarise(records: list[dict], out_dir: Path, args) -> str:
+def zero_flow_metrics(size: tuple[int, int], test_pairs: int) -> dict[str, dict]:
+    """EPE/Fl of zero flow on every evaluation set of the ablation (the floor any trained run must beat)."""
+    from nccflow.data import SyntheticFlow, from_spec
+    from nccflow.evaluate import evaluate, zero_flow_estimator
+
+    zero = zero_flow_estimator()
+    sets = {"synthetic validation": SyntheticFlow(32, seed=1000, size=size),
+            "synthetic test": SyntheticFlow(test_pairs, seed=2000, size=size)}
+    sets.update({name: from_spec(spec) for name, spec in real_sample_specs().items()})
+    return {name: evaluate(zero, ds, progress=False)["image"] for name, ds in sets.items()}
+
+
+def _std(x: np.ndarray) -> float:
+    return float(x.std(ddof=1)) if len(x) > 1 else 0.0
+
+
+def summarise(records: list[dict], zero: dict[str, dict]) -> str:
+    """Markdown: the table (mean ± std over seeds), the unpaired verdicts and the paired (same-seed) differences.
+
+    A difference "exceeds the seed spread" when it is larger than twice the larger of the two seed standard
+    deviations and the seed ranges do not overlap. The paired view uses that every variant of one seed starts from
+    the same initial weights and sees the same batches: the per-seed difference to the baseline removes the
+    seed-to-seed variation the variants share; it is called consistent when all seeds agree in sign and the mean
+    is more than twice the standard deviation of the differences.
+    """
     variants = [v for v in VARIANTS if any(r["variant"] == v for r in records)]
     datasets = list(records[0]["metrics"])
-    lines = ["| variant | " + " | ".join(f"{d} EPE | {d} Fl %" for d in datasets) + " |",
-             "|---|" + "---|---|" * len(datasets)]
-    stats: dict = {}
+    lines = ["| variant | seeds | " + " | ".join(f"{d} EPE | {d} Fl %" for d in datasets) + " |",
+             "|---|---|" + "---|---|" * len(datasets)]
+    lines.append("| zero flow | - | " + " | ".join(
+        f"{zero[d]['epe']:.3f} | {zero[d]['flall']:.1f}" if d in zero else "- | -" for d in datasets) + " |")
+    epe: dict = {}
     for v in variants:
-        runs = [r for r in records if r["variant"] == v]
+        runs = sorted((r for r in records if r["variant"] == v), key=lambda r: r["seed"])
         cells = []
         for d in datasets:
-            epe = np.array([r["metrics"][d]["epe"] for r in runs])
+            e = np.array([r["metrics"][d]["epe"] for r in runs])
             fl = np.array([r["metrics"][d]["flall"] for r in runs])
-            stats[(v, d)] = (epe.mean(), epe.std(ddof=1) if len(epe) > 1 else 0.0, epe)
-            cells += [f"{epe.mean():.3f} ± {stats[(v, d)][1]:.3f}", f"{fl.mean():.1f} ± {fl.std(ddof=1) if len(fl) > 1 else 0:.1f}"]
-        lines.append(f"| {v} | " + " | ".join(cells) + " |")
-    verdicts = []
-    for d in datasets:
-        if ("baseline", d) not in stats:
+            epe[(v, d)] = {r["seed"]: r["metrics"][d]["epe"] for r in runs}
+            cells += [f"{e.mean():.3f} ± {_std(e):.3f}", f"{fl.mean():.1f} ± {_std(fl):.1f}"]
+        lines.append(f"| {v} | {len(runs)} | " + " | ".join(cells) + " |")
+    verdicts, paired = [], []
+    paired_lines = ["| variant - baseline | " + " | ".join(f"{d} ΔEPE" for d in datasets) + " |",
+                    "|---|" + "---|" * len(datasets)]
+    for v in variants:
+        if v == "baseline" or ("baseline", datasets[0]) not in epe:
             continue
-        b_mean, b_std, b_all = stats[("baseline", d)]
-        for v in variants:
-            if v == "baseline":
-                continue
-            m, s, all_v = stats[(v, d)]
-            diff = m - b_mean
-            spread = max(b_std, s)
-            separated = (all_v.max() < b_all.min()) or (all_v.min() > b_all.max())
+        cells = []
+        for d in datasets:
+            b = np.array(list(epe[("baseline", d)].values()))
+            x = np.array(list(epe[(v, d)].values()))
+            diff = x.mean() - b.mean()
+            spread = max(_std(b), _std(x))
+            separated = bool(x.max() < b.min() or x.min() > b.max())
             word = "exceeds" if abs(diff) > 2 * spread and separated else "does not exceed"
-            verdicts.append(f"- {d}: {v} {'lowers' if diff < 0 else 'raises'} the mean EPE by {abs(diff):.3f} px vs the "
-                            f"baseline, which {word} the seed spread (std {spread:.3f}; ranges "
+            verdicts.append(f"- {d}: {v} {'lowers' if diff < 0 else 'raises'} the mean EPE by {abs(diff):.3f} px vs "
+                            f"the baseline, which {word} the seed spread (std {spread:.3f}; ranges "
                             f"{'do not overlap' if separated else 'overlap'}).")
-    return "\n".join(lines) + "\n\n" + "\n".join(verdicts)
+            seeds = sorted(set(epe[(v, d)]) & set(epe[("baseline", d)]))
+            dd = np.array([epe[(v, d)][s] - epe[("baseline", d)][s] for s in seeds])
+            consistent = len(dd) > 1 and (np.all(dd < 0) or np.all(dd > 0)) and abs(dd.mean()) > 2 * _std(dd)
+            cells.append(f"{dd.mean():+.3f} ± {_std(dd):.3f}{' (consistent)' if consistent else ''}")
+            if consistent:
+                paired.append(f"{v} on {d}")
+        paired_lines.append(f"| {v} | " + " | ".join(cells) + " |")
+    text = "\n".join(lines) + "\n\nUnpaired (mean over seeds against mean over seeds):\n\n" + "\n".join(verdicts)
+    text += ("\n\nPaired (same seed: same initial weights and batches), EPE difference to the baseline, mean ± std "
+             "over seeds (negative: the variant is better):\n\n" + "\n".join(paired_lines))
+    text += "\n\nConsistent paired differences: " + (", ".join(paired) if paired else "none") + ".\n"
+    return text
 
 
-def plot(records: list[dict], out_png: Path) -> None:
+def plot(records: list[dict], zero: dict[str, dict], out_png: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -118,27 +157,54 @@ def plot(records: list[dict], out_png: Path) -> None:
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.5))
     colours = dict(zip(VARIANTS, ("tab:gray", "tab:blue", "tab:green", "tab:red", "tab:purple")))
-    for r in records:
-        if r["curve"]:
-            steps, epe = zip(*r["curve"])
-            ax1.plot(steps, epe, color=colours[r["variant"]], alpha=0.7,
-                     label=r["variant"] if r["seed"] == min(x["seed"] for x in records) else None)
+    z = zero["synthetic validation"]["epe"]  # the flow heads start at zero, so every curve starts at zero flow
+    for v in VARIANTS:
+        runs = [r for r in records if r["variant"] == v and r["curve"]]
+        for r in runs:
+            steps, epe = zip(*([(0, z)] + [tuple(p) for p in r["curve"]]))
+            ax1.plot(steps, epe, color=colours[v], alpha=0.3, linewidth=0.8)
+        if runs and all(len(r["curve"]) == len(runs[0]["curve"]) for r in runs):
+            steps = [0] + [p[0] for p in runs[0]["curve"]]
+            mean = [z] + list(np.mean([[p[1] for p in r["curve"]] for r in runs], axis=0))
+            ax1.plot(steps, mean, color=colours[v], linewidth=2, label=f"{v} (mean of {len(runs)})")
+    ax1.axhline(zero["synthetic validation"]["epe"], color="black", linestyle="--", linewidth=1, label="zero flow")
     ax1.set_xlabel("training step")
     ax1.set_ylabel("EPE on held-out synthetic validation (px)")
-    ax1.set_title("learning curves (one line per seed)")
+    ax1.set_title("learning curves (thin: one seed; thick: mean)")
     ax1.legend()
     variants = [v for v in VARIANTS if any(r["variant"] == v for r in records)]
     means = [np.mean([r["metrics"]["synthetic test"]["epe"] for r in records if r["variant"] == v]) for v in variants]
-    stds = [np.std([r["metrics"]["synthetic test"]["epe"] for r in records if r["variant"] == v]) for v in variants]
+    stds = [_std(np.array([r["metrics"]["synthetic test"]["epe"] for r in records if r["variant"] == v]))
+            for v in variants]
     ax2.bar(variants, means, yerr=stds, color=[colours[v] for v in variants], capsize=4)
     for i, v in enumerate(variants):
         pts = [r["metrics"]["synthetic test"]["epe"] for r in records if r["variant"] == v]
         ax2.scatter([i] * len(pts), pts, color="black", s=10, zorder=3)
+    ax2.axhline(zero["synthetic test"]["epe"], color="black", linestyle="--", linewidth=1, label="zero flow")
+    ax2.legend(loc="lower right")
     ax2.set_ylabel("EPE on the synthetic test split (px)")
     ax2.set_title("final EPE, mean ± std over seeds (dots: seeds)")
     fig.tight_layout()
     out_png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out_png, dpi=110)
+
+
+def load_records(path: Path, steps: int) -> list[dict]:
+    """The finished runs in ``path`` (JSON lines) trained for ``steps`` steps; runs of other budgets stay in the
+    file but are left out, so that one file can hold several budgets and a rerun resumes only its own."""
+    if not path.exists():
+        return []
+    records = []
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            r = json.loads(line)
+        except json.JSONDecodeError as exc:
+            raise SystemExit(f"{path}:{number}: not a JSON record ({exc}); remove the line to resume") from None
+        if r.get("steps") == steps:
+            records.append(r)
+    return records
 
 
 def main() -> None:
@@ -160,13 +226,8 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     records_file = out / "records.jsonl"
-    done = set()
-    records = []
-    if records_file.exists():  # resumable: finished runs are not repeated
-        for line in records_file.read_text().splitlines():
-            r = json.loads(line)
-            records.append(r)
-            done.add((r["variant"], r["seed"]))
+    records = load_records(records_file, args.steps)
+    done = {(r["variant"], r["seed"]) for r in records}
     for seed in args.seeds:
         for variant in args.variants:
             if (variant, seed) in done:
@@ -178,8 +239,11 @@ def main() -> None:
             with open(records_file, "a") as f:
                 f.write(json.dumps(r, default=float) + "\n")
     records = [r for r in records if r["variant"] in args.variants and r["seed"] in args.seeds]
-    table = summarise(records, out, args)
-    plot(records, Path(args.docs) / "ablation.png")
+    from nccflow.config import load_config
+
+    zero = zero_flow_metrics(tuple(load_config("synthetic").data.synthetic["size"]), args.test_pairs)
+    table = summarise(records, zero)
+    plot(records, zero, Path(args.docs) / "ablation.png")
     minutes = sum(r["minutes"] for r in records)
     (out / "summary.md").write_text(table + f"\n\nTotal training time {minutes:.0f} min on {os.cpu_count()} CPU cores.\n")
     print(table)
