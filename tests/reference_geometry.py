@@ -96,3 +96,41 @@ def non_blocking(flow, mask):
                             total += math.exp(-1 / max(d, 1e-6)) * mask[b, 0, yy, xx] * mq / 12
         out.append(total / ((h - 3) * (w - 3)))
     return float(np.mean(out))
+
+
+def count_violations(flow, mask, threshold=0.5):
+    """Per-image counts by plain loops: unordered crossing neighbour pairs with at least one 3x3-unit centre, and
+    blocked (4x4 unit, peripheral pixel) pairs; only where every pixel involved has mask > threshold."""
+    b_, _, h, w = flow.shape
+    crossings, blocked = [], []
+    for b in range(b_):
+        def vis(x, y):
+            return mask[b, 0, y, x] > threshold
+
+        def moved(x, y):
+            return (x + flow[b, 0, y, x], y + flow[b, 1, y, x])
+
+        pairs = set()
+        for y in range(1, h - 1):
+            for x in range(1, w - 1):
+                for dx, dy in NEIGHBOURS:
+                    q = (x + dx, y + dy)
+                    sol = crossing((x, y), flow[b, :, y, x], q, flow[b, :, q[1], q[0]])
+                    if sol is not None and 0 < sol[0] < 1 and 0 < sol[1] < 1 and vis(x, y) and vis(*q):
+                        pairs.add(frozenset([(x, y), q]))
+        crossings.append(len(pairs))
+        count = 0
+        for y0 in range(h - 3):
+            for x0 in range(w - 3):
+                middle = [(x0 + 1, y0 + 1), (x0 + 2, y0 + 1), (x0 + 2, y0 + 2), (x0 + 1, y0 + 2)]
+                A, B, C, D = (moved(*p) for p in middle)
+                for yy in range(y0, y0 + 4):
+                    for xx in range(x0, x0 + 4):
+                        if (xx, yy) in middle or not all(vis(*p) for p in middle + [(xx, yy)]):
+                            continue
+                        P = moved(xx, yy)
+                        if (in_triangle(P, A, B, C) or in_triangle(P, A, C, D)) and (
+                                in_triangle(P, A, B, D) or in_triangle(P, B, C, D)):
+                            count += 1
+        blocked.append(count)
+    return crossings, blocked

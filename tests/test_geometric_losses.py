@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from nccflow.losses import non_blocking_loss, non_intersection_loss
+from nccflow.losses import geometry_violations, non_blocking_loss, non_intersection_loss
 
 from . import reference_geometry as ref
 
@@ -216,3 +216,29 @@ def test_reference_sanity_numpy():
     assert ref.in_triangle((0.2, 0.2), (0, 0), (1, 0), (0, 1)) and not ref.in_triangle((1, 1), (0, 0), (1, 0), (0, 1))
     assert ref.point_segment_distance((0, 1), (-1, 0), (1, 0)) == pytest.approx(1.0)
     assert np.isclose(ref.rho(0.99), 1.0 ** 0.4)
+
+
+@pytest.mark.parametrize("scale", [0.7, 2.0, 6.0])
+def test_violation_counts_match_reference(scale):
+    flow, _, mask = _random(int(scale * 10) + 5, 2, 9, 11, scale, True)
+    crossings, blocked = ref.count_violations(flow.numpy(), mask.numpy())
+    got = geometry_violations(flow, mask)
+    assert sum(crossings) > 0 and sum(blocked) > 0
+    assert got["crossings"].tolist() == crossings
+    assert got["blocked"].tolist() == blocked
+    everything = geometry_violations(flow)  # no mask: every pixel visible, so at least as many
+    assert (everything["crossings"] >= got["crossings"]).all() and (everything["blocked"] >= got["blocked"]).all()
+
+
+def test_violation_counts_of_hand_cases():
+    crossing = torch.zeros(1, 2, 3, 3, dtype=torch.float64)  # the pair of test_hand_built_crossing
+    crossing[0, :, 1, 1] = torch.tensor([2.0, 0.0])
+    crossing[0, :, 2, 1] = torch.tensor([1.0, -2.0])
+    assert {k: v.tolist() for k, v in geometry_violations(crossing).items()} == {"crossings": [1], "blocked": [0]}
+    block = torch.zeros(1, 2, 4, 4)  # the unit of test_hand_built_blocking
+    block[0, :, 0, 0] = torch.tensor([1.5, 1.375])
+    assert geometry_violations(block)["blocked"].tolist() == [1]
+    hidden = torch.ones(1, 1, 4, 4)
+    hidden[0, 0, 0, 0] = 0.2  # the blocked pixel is occluded: not counted
+    assert geometry_violations(block, hidden)["blocked"].tolist() == [0]
+    assert geometry_violations(torch.zeros(3, 2, 2, 2))["crossings"].tolist() == [0, 0, 0]

@@ -1,7 +1,7 @@
 """Loss functions of the NccFlow objective: the paper's geometric losses (its contribution) and the UFlow
 terms it builds on (census, smoothness, occlusion, self-supervision), composed in :mod:`.objective`."""
 
-from .geometric import non_blocking_loss, non_intersection_loss
+from .geometric import geometry_violations, non_blocking_loss, non_intersection_loss
 from .objective import TERMS, LossConfig, UnsupervisedObjective
 from .occlusion import brox_visibility, range_map, visibility, wang_visibility
 from .photometric import census_loss, census_transform
@@ -15,6 +15,7 @@ __all__ = [
     "brox_visibility",
     "census_loss",
     "census_transform",
+    "geometry_violations",
     "non_blocking_loss",
     "non_intersection_loss",
     "range_map",

@@ -3,6 +3,7 @@
 * :func:`non_intersection_loss` -- neighbouring flow segments must not cross (3x3 units, eqs. (4)-(7)).
 * :func:`non_blocking_loss` -- no pixel may flow into the quadrilateral of its four middle neighbours
   (4x4 units, eqs. (8)-(11)).
+* :func:`geometry_violations` -- how many crossings and blocked pixels a flow has (a diagnostic, no gradient).
 
 Both are sparse in practice: a pair of segments crosses, or a pixel lands inside a neighbouring quadrilateral,
 only where the flow folds. So each loss first finds, without autograd, the few candidate units with cheap
@@ -17,7 +18,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["non_intersection_loss", "non_blocking_loss", "PENALTIES"]
+__all__ = ["non_intersection_loss", "non_blocking_loss", "geometry_violations", "PENALTIES"]
 
 PENALTIES = ("paper", "released")
 DET_EPS = 1e-6
@@ -105,6 +106,21 @@ def _pair_slices(h: int, w: int, dx: int, dy: int):
     return (y0, y1, x0, x1), (slice(y0, y1), slice(x0, x1)), (slice(y0 + dy, y1 + dy), slice(x0 + dx, x1 + dx))
 
 
+@torch.no_grad()
+def _pair_candidates(flow: Tensor, dx: int, dy: int):
+    """Candidate crossing pairs (p, q = p + (dx, dy)) of :func:`_crossing_candidates` over the batch, as image
+    indices ``bi`` (N,), flat pixel indices ``pix_p``, ``pix_q`` (N,) and their stack ``pix`` (2, N)."""
+    _, _, h, w = flow.shape
+    (y0, _, x0, _), sp, sq = _pair_slices(h, w, dx, dy)
+    f = flow.detach()
+    idx = _crossing_candidates(f[:, 0, sp[0], sp[1]], f[:, 1, sp[0], sp[1]],
+                               f[:, 0, sq[0], sq[1]], f[:, 1, sq[0], sq[1]], dx, dy).nonzero()
+    bi, yp, xp = idx[:, 0], idx[:, 1] + y0, idx[:, 2] + x0
+    pix_p = yp * w + xp
+    pix_q = pix_p + (dy * w + dx)
+    return bi, pix_p, pix_q, torch.stack([pix_p, pix_q])
+
+
 def non_intersection_loss(flow: Tensor, image: Tensor, mask: Tensor | None = None, *,
                           penalty: str = "paper") -> Tensor:
     """Optical-flow non-intersection loss, eqs. (4)-(7) of the NccFlow paper.
@@ -149,15 +165,7 @@ def non_intersection_loss(flow: Tensor, image: Tensor, mask: Tensor | None = Non
     total = zero
     per_image = []  # released: (numerators, denominators) per direction, each (B,)
     for dx, dy in _HALF_NEIGHBOURS:
-        (y0, _, x0, _), sp, sq = _pair_slices(h, w, dx, dy)
-        with torch.no_grad():
-            f = flow.detach()
-            idx = _crossing_candidates(f[:, 0, sp[0], sp[1]], f[:, 1, sp[0], sp[1]],
-                                       f[:, 0, sq[0], sq[1]], f[:, 1, sq[0], sq[1]], dx, dy).nonzero()
-        bi, yp, xp = idx[:, 0], idx[:, 1] + y0, idx[:, 2] + x0
-        pix_p = yp * w + xp
-        pix_q = pix_p + (dy * w + dx)
-        pix = torch.stack([pix_p, pix_q])  # (2, N) pixel indices of p and q within an image plane
+        bi, pix_p, pix_q, pix = _pair_candidates(flow, dx, dy)
         u, v = _gather(flow, bi, pix)  # with autograd
         lam, mu, hit = _crossing(u[0], v[0], u[1], v[1], dx, dy)
         if not bool(hit.all()):  # the candidates are a superset: keep the exact crossings only
@@ -222,6 +230,46 @@ def _blocked(P, A, B, C, D) -> Tensor:
     return (in_abc | in_acd) & (in_abd | in_bcd)
 
 
+@torch.no_grad()
+def _blocked_pairs(flow: Tensor):
+    """The blocked (unit, P_i) pairs of eq. (10) over the batch, found without autograd: image indices ``bi``
+    (N,) and flat pixel indices ``pix`` (5, N) of P_i, A, B, C, D. Candidates are the P_i' inside the bounding box
+    of A'B'C'D' (a superset of the blocked ones); the exact test then runs on the candidates only."""
+    _, _, h, w = flow.shape
+    f = flow.detach()
+    ys = torch.arange(h, dtype=f.dtype, device=f.device).view(1, h, 1)
+    xs = torch.arange(w, dtype=f.dtype, device=f.device).view(1, 1, w)
+    px, py = f[:, 0] + xs, f[:, 1] + ys
+    hq, wq = h - 3, w - 3
+
+    def window(t, a, c):
+        return t[:, c:c + hq, a:a + wq]
+
+    cx = torch.stack([window(px, a, c) for a, c in ((1, 1), (2, 1), (2, 2), (1, 2))])
+    cy = torch.stack([window(py, a, c) for a, c in ((1, 1), (2, 1), (2, 2), (1, 2))])
+    xmin, xmax = cx.amin(0), cx.amax(0)
+    ymin, ymax = cy.amin(0), cy.amax(0)
+    del cx, cy
+    cand = torch.stack([
+        (window(px, a, c) >= xmin) & (window(px, a, c) <= xmax)
+        & (window(py, a, c) >= ymin) & (window(py, a, c) <= ymax)
+        for a, c in _PERIPHERAL
+    ])
+    k, bi, y0, x0 = cand.nonzero().unbind(1)
+    offsets = torch.tensor(_PERIPHERAL, device=f.device)[k]
+    corner = y0 * w + x0
+    # Pixel indices of P_i, A, B, C, D for every candidate: (5, N).
+    pix = torch.stack([corner + offsets[:, 1] * w + offsets[:, 0], corner + (w + 1), corner + (w + 2),
+                       corner + (2 * w + 2), corner + (2 * w + 1)])
+    # Exact test of eq. (10) on the candidates, from the moved positions (no autograd).
+    bases = (bi * (h * w)).unsqueeze(0) + pix
+    px_flat, py_flat = px.reshape(-1), py.reshape(-1)
+    cx = px_flat.index_select(0, bases.reshape(-1)).view(pix.shape)
+    cy = py_flat.index_select(0, bases.reshape(-1)).view(pix.shape)
+    keep = _blocked(*zip(cx, cy)).nonzero().squeeze(1)
+    return bi.index_select(0, keep), pix.index_select(1, keep)
+
+
 def non_blocking_loss(flow: Tensor, mask: Tensor | None = None) -> Tensor:
     """Optical-flow non-blocking loss, eqs. (8)-(11) of the NccFlow paper.
 
@@ -251,42 +299,9 @@ def non_blocking_loss(flow: Tensor, mask: Tensor | None = None) -> Tensor:
     zero = flow.sum() * 0.0
     if h < 4 or w < 4:
         return zero
-    # Candidate (unit, P_i) pairs: P_i' inside the bounding box of A'B'C'D' (a superset of the blocked ones).
-    with torch.no_grad():
-        f = flow.detach()
-        ys = torch.arange(h, dtype=f.dtype, device=f.device).view(1, h, 1)
-        xs = torch.arange(w, dtype=f.dtype, device=f.device).view(1, 1, w)
-        px, py = f[:, 0] + xs, f[:, 1] + ys
-        hq, wq = h - 3, w - 3
-
-        def window(t, a, c):
-            return t[:, c:c + hq, a:a + wq]
-
-        cx = torch.stack([window(px, a, c) for a, c in ((1, 1), (2, 1), (2, 2), (1, 2))])
-        cy = torch.stack([window(py, a, c) for a, c in ((1, 1), (2, 1), (2, 2), (1, 2))])
-        xmin, xmax = cx.amin(0), cx.amax(0)
-        ymin, ymax = cy.amin(0), cy.amax(0)
-        del cx, cy
-        cand = torch.stack([
-            (window(px, a, c) >= xmin) & (window(px, a, c) <= xmax)
-            & (window(py, a, c) >= ymin) & (window(py, a, c) <= ymax)
-            for a, c in _PERIPHERAL
-        ])
-        k, bi, y0, x0 = cand.nonzero().unbind(1)
-        offsets = torch.tensor(_PERIPHERAL, device=f.device)[k]
-        corner = y0 * w + x0
-        # Pixel indices of P_i, A, B, C, D for every candidate: (5, N).
-        pix = torch.stack([corner + offsets[:, 1] * w + offsets[:, 0], corner + (w + 1), corner + (w + 2),
-                           corner + (2 * w + 2), corner + (2 * w + 1)])
-        # Exact test of eq. (10) on the candidates, from the moved positions (no autograd).
-        bases = (bi * (h * w)).unsqueeze(0) + pix
-        px_flat, py_flat = px.reshape(-1), py.reshape(-1)
-        cx = px_flat.index_select(0, bases.reshape(-1)).view(pix.shape)
-        cy = py_flat.index_select(0, bases.reshape(-1)).view(pix.shape)
-        keep = _blocked(*zip(cx, cy)).nonzero().squeeze(1)
-        bi, pix = bi.index_select(0, keep), pix.index_select(1, keep)
-        grid_x, grid_y = (pix % w).to(f.dtype), torch.div(pix, w, rounding_mode="floor").to(f.dtype)
-
+    hq, wq = h - 3, w - 3
+    bi, pix = _blocked_pairs(flow)
+    grid_x, grid_y = (pix % w).to(flow.dtype), torch.div(pix, w, rounding_mode="floor").to(flow.dtype)
     u, v = _gather(flow, bi, pix)  # with autograd, on the blocked pixels only: the distances carry gradient
     xs, ys = u + grid_x, v + grid_y
     (masks,) = _gather(mask, bi, pix)
@@ -299,3 +314,45 @@ def non_blocking_loss(flow: Tensor, mask: Tensor | None = None) -> Tensor:
     ]).amin(0)
     term = torch.exp(-1.0 / dist) * masks.prod(0)
     return zero + term.sum() / (12.0 * hq * wq * b)
+
+
+@torch.no_grad()
+def geometry_violations(flow: Tensor, mask: Tensor | None = None, threshold: float = 0.5) -> dict[str, Tensor]:
+    """Per-image counts of what the two geometric losses penalise: a diagnostic without gradient.
+
+    * ``crossings``: unordered pairs of 8-neighbours (p, q), at least one of them the centre of a 3x3 unit,
+      whose segments p -> p + f_p and q -> q + f_q intersect (eq. (5): |det| > 1e-6, 0 < lambda, mu < 1) -- the
+      pairs that carry a term of :func:`non_intersection_loss`.
+    * ``blocked``: (4x4 unit, peripheral pixel P_i) pairs with P_i' inside A'B'C'D' (eq. (10)) -- the terms of
+      :func:`non_blocking_loss`.
+
+    Only configurations whose pixels are all visible (``mask > threshold``) are counted.
+
+    Args:
+        flow: (B, 2, H, W) flow in pixels, channel 0 = x (right), 1 = y (down).
+        mask: (B, 1, H, W) non-occlusion weights in [0, 1] (1 = visible); all visible when None.
+        threshold: a pixel counts as visible where its mask exceeds this.
+
+    Returns:
+        ``{"crossings": (B,) int64, "blocked": (B,) int64}``.
+    """
+    mask = _check_inputs(flow, None, mask, "geometry_violations")
+    b, _, h, w = flow.shape
+    flow = flow.detach()
+    crossings = torch.zeros(b, dtype=torch.int64, device=flow.device)
+    blocked = torch.zeros(b, dtype=torch.int64, device=flow.device)
+    if h >= 3 and w >= 3:
+        interior = torch.zeros(h, w, dtype=torch.bool, device=flow.device)
+        interior[1:-1, 1:-1] = True
+        for dx, dy in _HALF_NEIGHBOURS:
+            bi, pix_p, pix_q, pix = _pair_candidates(flow, dx, dy)
+            u, v = _gather(flow, bi, pix)
+            _, _, hit = _crossing(u[0], v[0], u[1], v[1], dx, dy)
+            (m,) = _gather(mask, bi, pix)
+            ok = hit & (m > threshold).all(0) & (interior.reshape(-1)[pix_p] | interior.reshape(-1)[pix_q])
+            crossings += torch.bincount(bi[ok], minlength=b)
+    if h >= 4 and w >= 4:
+        bi, pix = _blocked_pairs(flow)
+        (m,) = _gather(mask, bi, pix)
+        blocked += torch.bincount(bi[(m > threshold).all(0)], minlength=b)
+    return {"crossings": crossings, "blocked": blocked}
