@@ -189,6 +189,53 @@ def plot(records: list[dict], zero: dict[str, dict], out_png: Path) -> None:
     fig.savefig(out_png, dpi=110)
 
 
+def geometry_table(records: list[dict], out: Path, size: tuple[int, int], test_pairs: int) -> str:
+    """Markdown: how many crossing pairs and blocked pixels (:func:`nccflow.losses.geometry_violations`) the final
+    forward flows of each variant have per test image, on the pixels the ground truth marks visible, next to the
+    ground-truth flow itself. Per-run counts are cached in ``out/geometry.json``."""
+    import torch
+
+    from nccflow.checkpoint import load_checkpoint, model_from_checkpoint
+    from nccflow.data import SyntheticFlow
+    from nccflow.estimator import Estimator
+    from nccflow.losses import geometry_violations
+
+    cache_file = out / "geometry.json"
+    cache = json.loads(cache_file.read_text()) if cache_file.exists() else {}
+    test = SyntheticFlow(test_pairs, seed=2000, size=size)
+    samples = [test[i] for i in range(len(test))]
+
+    def counts(flows: list) -> dict[str, float]:
+        per = [geometry_violations(f, (~s["occ"]).float()[None, None]) for f, s in zip(flows, samples)]
+        return {k: float(np.mean([p[k].item() for p in per])) for k in ("crossings", "blocked")}
+
+    if "ground truth" not in cache:
+        cache["ground truth"] = counts([s["flow"][None] for s in samples])
+    for r in records:
+        key = f"{r['variant']}/seed{r['seed']}/{r['steps']}"
+        ckpt = out / "runs" / r["variant"] / f"seed{r['seed']}" / "checkpoints" / f"step_{r['steps']:08d}.pt"
+        if key in cache or not ckpt.exists():
+            continue
+        est = Estimator(model_from_checkpoint(load_checkpoint(ckpt), ckpt), device="cpu")
+        with torch.no_grad():
+            cache[key] = counts([est.predict_batch(s["images"][0:1], s["images"][1:2]) for s in samples])
+    cache_file.write_text(json.dumps(cache, indent=1))
+    gt = cache["ground truth"]
+    lines = ["| flow | crossing pairs per image | blocked pixels per image |", "|---|---|---|",
+             f"| ground truth | {gt['crossings']:.1f} | {gt['blocked']:.1f} |"]
+    for v in VARIANTS:
+        keys = [f"{r['variant']}/seed{r['seed']}/{r['steps']}" for r in records if r["variant"] == v]
+        keys = [k for k in keys if k in cache]
+        if not keys:
+            continue
+        cells = []
+        for name in ("crossings", "blocked"):
+            x = np.array([cache[k][name] for k in keys])
+            cells.append(f"{x.mean():.1f} ± {_std(x):.1f}")
+        lines.append(f"| {v} ({len(keys)} seeds) | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def load_records(path: Path, steps: int) -> list[dict]:
     """The finished runs in ``path`` (JSON lines) trained for ``steps`` steps; runs of other budgets stay in the
     file but are left out, so that one file can hold several budgets and a rerun resumes only its own."""
@@ -241,8 +288,11 @@ def main() -> None:
     records = [r for r in records if r["variant"] in args.variants and r["seed"] in args.seeds]
     from nccflow.config import load_config
 
-    zero = zero_flow_metrics(tuple(load_config("synthetic").data.synthetic["size"]), args.test_pairs)
+    size = tuple(load_config("synthetic").data.synthetic["size"])
+    zero = zero_flow_metrics(size, args.test_pairs)
     table = summarise(records, zero)
+    table += ("\nGeometry of the final forward flows on the synthetic test split (pixels visible in the ground truth; "
+              "mean ± std over seeds):\n\n" + geometry_table(records, out, size, args.test_pairs) + "\n")
     plot(records, zero, Path(args.docs) / "ablation.png")
     minutes = sum(r["minutes"] for r in records)
     (out / "summary.md").write_text(table + f"\n\nTotal training time {minutes:.0f} min on {os.cpu_count()} CPU cores.\n")
