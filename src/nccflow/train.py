@@ -351,9 +351,10 @@ def train(config: TrainConfig, resume: bool | str | os.PathLike = False, progres
                             "later loss.occlusion_after_steps or occlusion 'wang'", step, 100 * vis)
             if is_main and (step % config.log_every == 0 or step == stop):
                 now = time.perf_counter()
+                # Six significant digits, not six decimals: a tiny geometric term must not be logged as 0.
                 record = {"step": step, "lr": sched.get_last_lr()[0],
                           "steps_per_s": config.log_every / max(now - t_last, 1e-9),
-                          **{k: round(v.item(), 6) for k, v in terms.items()}}
+                          **{k: float(f"{v.item():.6g}") for k, v in terms.items()}}
                 t_last = now
                 history.append(record)
                 with open(metrics_file, "a") as f:
