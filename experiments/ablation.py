@@ -7,9 +7,11 @@ Trains, with the same budget, data and seeds:
   4. nccflow    -- + both (the paper)
   5. released   -- both, with the released-code non-intersection penalty
 on the built-in synthetic data, evaluates every run on a held-out synthetic test split (another seed) and on the
-real samples in ../shared/data/samples, and writes docs/results.md and docs/ablation.png.
+real samples in ../shared/data/samples, counts the crossings and blocked pixels of each final model, and writes
+runs/ablation/summary.md (the tables of docs/results.md) and docs/ablation.png.
 
-    python experiments/ablation.py --steps 1500 --seeds 0 1 2            # the run reported in docs/results.md
+    python experiments/ablation.py --steps 1500 --seeds 0 1 2 --workers 1 --threads 1 --val-every 150
+                                                # the run in docs/results.md (about 3 CPU hours)
     python experiments/ablation.py --steps 50 --seeds 0 --variants baseline nccflow --out /tmp/abl   # a smoke run
 
 The budget is fixed before looking at results; the script reports whatever it measures.
@@ -166,7 +168,8 @@ def plot(records: list[dict], zero: dict[str, dict], out_png: Path) -> None:
         if runs and all(len(r["curve"]) == len(runs[0]["curve"]) for r in runs):
             steps = [0] + [p[0] for p in runs[0]["curve"]]
             mean = [z] + list(np.mean([[p[1] for p in r["curve"]] for r in runs], axis=0))
-            ax1.plot(steps, mean, color=colours[v], linewidth=2, label=f"{v} (mean of {len(runs)})")
+            style = {"+nb": "--", "released": ":"}.get(v, "-")  # +nb and the baseline nearly coincide
+            ax1.plot(steps, mean, color=colours[v], linewidth=2, linestyle=style, label=f"{v} (mean of {len(runs)})")
     ax1.axhline(zero["synthetic validation"]["epe"], color="black", linestyle="--", linewidth=1, label="zero flow")
     ax1.set_xlabel("training step")
     ax1.set_ylabel("EPE on held-out synthetic validation (px)")
