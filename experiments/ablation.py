@@ -34,6 +34,8 @@ VARIANTS = {
     "nccflow": {"loss.non_intersection": 0.01, "loss.non_blocking": 0.01},
     "released": {"loss.non_intersection": 0.01, "loss.non_blocking": 0.01, "loss.penalty": "released"},
 }
+# The evaluation splits: validation during training, test after it; training uses seed 0 (the preset).
+VAL_PAIRS, VAL_SEED, TEST_SEED = 32, 1000, 2000
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLES = ROOT.parent / "shared" / "data" / "samples"
 
@@ -60,7 +62,7 @@ def run_one(variant: str, seed: int, args) -> dict:
     out = Path(args.out) / "runs" / variant / f"seed{seed}"
     overrides = [f"{k}={v}" for k, v in VARIANTS[variant].items()] + [
         f"optim.steps={args.steps}", f"seed={seed}", f"out_dir={out}", f"val_every={args.val_every}",
-        "data.val=synthetic:32:1000", "data.val_max_samples=32", "checkpoint_every=0", "tensorboard=false",
+        f"data.val=synthetic:{VAL_PAIRS}:{VAL_SEED}", f"data.val_max_samples={VAL_PAIRS}", "checkpoint_every=0", "tensorboard=false",
         f"data.workers={args.workers}",
     ]
     cfg = load_config("synthetic", overrides=overrides)
@@ -70,7 +72,7 @@ def run_one(variant: str, seed: int, args) -> dict:
     model = model_from_checkpoint(load_checkpoint(result.last_checkpoint), result.last_checkpoint)
     est = Estimator(model, device="cpu")
     size = tuple(cfg.data.synthetic["size"])
-    test = SyntheticFlow(args.test_pairs, seed=2000, size=size)
+    test = SyntheticFlow(args.test_pairs, seed=TEST_SEED, size=size)
     metrics = {"synthetic test": evaluate(est, test, progress=False)["image"]}
     for name, spec in real_sample_specs().items():
         metrics[name] = evaluate(est, from_spec(spec), progress=False)["image"]
@@ -85,8 +87,8 @@ def zero_flow_metrics(size: tuple[int, int], test_pairs: int) -> dict[str, dict]
     from nccflow.evaluate import evaluate, zero_flow_estimator
 
     zero = zero_flow_estimator()
-    sets = {"synthetic validation": SyntheticFlow(32, seed=1000, size=size),
-            "synthetic test": SyntheticFlow(test_pairs, seed=2000, size=size)}
+    sets = {"synthetic validation": SyntheticFlow(VAL_PAIRS, seed=VAL_SEED, size=size),
+            "synthetic test": SyntheticFlow(test_pairs, seed=TEST_SEED, size=size)}
     sets.update({name: from_spec(spec) for name, spec in real_sample_specs().items()})
     return {name: evaluate(zero, ds, progress=False)["image"] for name, ds in sets.items()}
 
@@ -196,16 +198,17 @@ def geometry_table(records: list[dict], out: Path, size: tuple[int, int], test_p
     """Markdown: how many crossing pairs and blocked pixels (:func:`nccflow.losses.geometry_violations`) the final
     forward flows of each variant have per test image, on the pixels the ground truth marks visible, next to the
     ground-truth flow itself. Per-run counts are cached in ``out/geometry.json``."""
-    import torch
-
     from nccflow.checkpoint import load_checkpoint, model_from_checkpoint
     from nccflow.data import SyntheticFlow
     from nccflow.estimator import Estimator
     from nccflow.losses import geometry_violations
 
     cache_file = out / "geometry.json"
+    split = {"pairs": test_pairs, "seed": TEST_SEED, "size": list(size)}
     cache = json.loads(cache_file.read_text()) if cache_file.exists() else {}
-    test = SyntheticFlow(test_pairs, seed=2000, size=size)
+    if cache.get("split") != split:  # counts of another test split are not reused
+        cache = {"split": split}
+    test = SyntheticFlow(test_pairs, seed=TEST_SEED, size=size)
     samples = [test[i] for i in range(len(test))]
 
     def counts(flows: list) -> dict[str, float]:
@@ -220,8 +223,7 @@ def geometry_table(records: list[dict], out: Path, size: tuple[int, int], test_p
         if key in cache or not ckpt.exists():
             continue
         est = Estimator(model_from_checkpoint(load_checkpoint(ckpt), ckpt), device="cpu")
-        with torch.no_grad():
-            cache[key] = counts([est.predict_batch(s["images"][0:1], s["images"][1:2]) for s in samples])
+        cache[key] = counts([est.predict_batch(s["images"][0:1], s["images"][1:2]) for s in samples])
     cache_file.write_text(json.dumps(cache, indent=1))
     gt = cache["ground truth"]
     lines = ["| flow | crossing pairs per image | blocked pixels per image |", "|---|---|---|",

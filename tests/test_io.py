@@ -191,3 +191,5 @@ def test_no_warning_in_range(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         write_flow(tmp_path / "k.png", np.full((2, 2, 2), 511.0, np.float32))
+    flow, valid = read_flow(tmp_path / "k.png")
+    assert np.allclose(flow, 511.0, atol=1 / 64) and valid.all()  # the largest in-range value survives

@@ -151,7 +151,8 @@ def _kitti() -> TrainConfig:
 
 
 def _synthetic() -> TrainConfig:
-    """The built-in data at a size where a CPU run is useful (about 0.1 s per step on 2 cores)."""
+    """The built-in data at a size where a CPU run is useful. Measured on a 2-core CPU with one thread per run and
+    two runs side by side: 0.37 s per step before self-supervision starts (half of training), 0.67 s after."""
     cfg = TrainConfig()
     cfg.model = ModelConfig("pwc", dict(SMALL_PWC))
     cfg.data = DataConfig(train="synthetic:4000:0", val="synthetic:64:1000", synthetic={"size": [96, 128]},
