@@ -110,7 +110,9 @@ def test_model_shapes(size):
     h, w = size
     flows = model(torch.rand(2, 3, h, w), torch.rand(2, 3, h, w))
     assert [f.shape for f in flows] == [(2, 2, h // s, w // s) for s in (4, 8, 16, 32)]
-    assert torch.count_nonzero(flows[0]) == 0  # zero-initialised flow heads: an untrained net predicts 0
+    assert torch.count_nonzero(flows[0]) > 0  # UFlow's Glorot initialisation: an untrained net predicts flow
+    zeroed = build_model("pwc", zero_heads=True, **TINY).eval()
+    assert torch.count_nonzero(zeroed(torch.rand(2, 3, h, w), torch.rand(2, 3, h, w))[0]) == 0
     with pytest.raises(ValueError, match="divisible by 32"):
         model(torch.rand(1, 3, 50, 64), torch.rand(1, 3, 50, 64))
 
@@ -138,7 +140,7 @@ def test_registry_is_pluggable():
 
 def _objective_terms(cfg, steps=0):
     torch.manual_seed(0)
-    model = build_model("pwc", **TINY)
+    model = build_model("pwc", zero_heads=True, **TINY)  # zero flow at the start: everything in frame
     a, b = _translated_pair(128, 128, 2, 1)
     return UnsupervisedObjective(cfg)(model, a, b, steps)
 
@@ -188,7 +190,7 @@ def test_overfit_one_translated_pair(amp):
     torch.manual_seed(0)
     h = w = 64
     a, b = _translated_pair(h, w, 3, 2)
-    model = build_model("pwc", level_dropout=0.0, **TINY)
+    model = build_model("pwc", level_dropout=0.0, zero_heads=True, **TINY)
     objective = UnsupervisedObjective(LossConfig(selfsup=0, non_intersection=0, non_blocking=0, occlusion="none",
                                                  smooth=0.5))
     opt = torch.optim.Adam(model.parameters(), 1e-4)

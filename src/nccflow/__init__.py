@@ -5,7 +5,7 @@ Geometry" (IEEE T-ITS) in PyTorch: a UFlow-style PWC-Net, the census / smoothnes
 objective, and the paper's non-intersection and non-blocking losses.
 """
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 from .io import FlowFormatError, read_flow, read_image, read_sintel_mask, write_flow, write_image
 from .metrics import MetricAggregator, flow_metrics

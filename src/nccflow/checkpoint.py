@@ -17,7 +17,7 @@ import torch
 from torch import nn
 
 from . import __version__
-from .models import build_model
+from .models import build_model, upgrade_options
 
 __all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "model_from_checkpoint", "FORMAT"]
 
@@ -77,7 +77,8 @@ def model_from_checkpoint(data: dict, path: str | os.PathLike = "<checkpoint>") 
     """Rebuild the network of a loaded checkpoint and load its weights."""
     spec = data["model"]
     try:
-        model = build_model(spec["name"], **spec.get("options", {}))
+        options = upgrade_options(spec["name"], spec.get("options", {}), data.get("nccflow_version"))
+        model = build_model(spec["name"], **options)
         model.load_state_dict(data["state_dict"])
     except (ValueError, TypeError, RuntimeError, KeyError) as e:
         raise CheckpointError(f"{path}: its model {spec!r} does not match this nccflow ({e})") from e

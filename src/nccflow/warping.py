@@ -29,15 +29,21 @@ def backward_warp(image: Tensor, flow: Tensor) -> Tensor:
         flow: (B, 2, H, W) flow in pixels.
 
     Returns:
-        (B, C, H, W) warped tensor; differentiable in both arguments.
+        (B, C, H, W) warped tensor of ``image``'s dtype; differentiable in both arguments. The grid is
+        built and sampled in float32 (also under autocast).
     """
     b, _, h, w = flow.shape
-    coords = pixel_grid(b, h, w, flow) + flow
+    # The sampling positions stay float32 whatever the dtype of the image (mixed precision): in bfloat16 a
+    # coordinate of 255 has a resolution of 1 px. The sampling itself runs in float32, outside autocast.
+    flow32 = flow.float()
+    coords = pixel_grid(b, h, w, flow32) + flow32
     # align_corners=True maps -1 and 1 to the centres of the first and last pixels.
     gx = 2.0 * coords[:, 0] / max(w - 1, 1) - 1.0
     gy = 2.0 * coords[:, 1] / max(h - 1, 1) - 1.0
     grid = torch.stack([gx, gy], dim=-1)
-    return F.grid_sample(image, grid.to(image.dtype), mode="bilinear", padding_mode="zeros", align_corners=True)
+    with torch.autocast(image.device.type, enabled=False):
+        out = F.grid_sample(image.float(), grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    return out.to(image.dtype)
 
 
 def in_frame_mask(flow: Tensor) -> Tensor:

@@ -233,7 +233,8 @@ def _blocked(P, A, B, C, D) -> Tensor:
 @torch.no_grad()
 def _blocked_pairs(flow: Tensor):
     """The blocked (unit, P_i) pairs of eq. (10) over the batch, found without autograd: image indices ``bi``
-    (N,) and flat pixel indices ``pix`` (5, N) of P_i, A, B, C, D. Candidates are the P_i' inside the bounding box
+    (N,), flat pixel indices ``pix`` (5, N) of P_i, A, B, C, D, and the position ``k`` (N,) of P_i in the unit
+    (an index into ``_PERIPHERAL``). Candidates are the P_i' inside the bounding box
     of A'B'C'D' (a superset of the blocked ones); the exact test then runs on the candidates only."""
     _, _, h, w = flow.shape
     f = flow.detach()
@@ -267,10 +268,10 @@ def _blocked_pairs(flow: Tensor):
     cx = px_flat.index_select(0, bases.reshape(-1)).view(pix.shape)
     cy = py_flat.index_select(0, bases.reshape(-1)).view(pix.shape)
     keep = _blocked(*zip(cx, cy)).nonzero().squeeze(1)
-    return bi.index_select(0, keep), pix.index_select(1, keep)
+    return bi.index_select(0, keep), pix.index_select(1, keep), k.index_select(0, keep)
 
 
-def non_blocking_loss(flow: Tensor, mask: Tensor | None = None) -> Tensor:
+def non_blocking_loss(flow: Tensor, mask: Tensor | None = None, *, penalty: str = "paper") -> Tensor:
     """Optical-flow non-blocking loss, eqs. (8)-(11) of the NccFlow paper.
 
     For every 4x4 unit with top-left (x0, y0), the middle pixels A = (x0+1, y0+1), B = (x0+2, y0+1),
@@ -283,24 +284,33 @@ def non_blocking_loss(flow: Tensor, mask: Tensor | None = None) -> Tensor:
         term_i = exp(-1 / max(d_i, 1e-6)) m_{P_i} m_A m_B m_C m_D   for blocked P_i, else 0,
         E_k = (1/12) sum_i term_i   (eq. (11)),   per image sum_k E_k / ((H-3)(W-3)).
 
-    This is the paper's definition; the authors' released TensorFlow code of this loss has a typo and an
-    axis mix-up in its inside-test, which are not reproduced.
+    * ``penalty="paper"``: the definition above (eq. (11)).
+    * ``penalty="released"`` (the normalisation and penalty of the authors' TensorFlow code): term_i =
+      rho(exp(-1 / max(d_i, 1e-6))) m_{P_i}, rho(x) = (|x| + 0.01)^0.4; for each of the 12 positions of P_i
+      in the unit, the terms are summed over the image and divided by the sum of m_{P_i} over its blocked
+      pixels (a position with none contributes 0); the 12 are summed and divided by 12.
+
+    The geometry (blocked test, distance to the segments) is the paper's in both forms: the released code's
+    inside-test has a typo and an axis mix-up, which are not reproduced.
 
     Args:
         flow: (B, 2, H, W) flow in pixels, channel 0 = x (right), 1 = y (down); float32 or float64.
         mask: (B, 1, H, W) non-occlusion weights in [0, 1]; all ones when None.
+        penalty: ``"paper"`` or ``"released"``.
 
     Returns:
         Scalar tensor, the mean over the batch of the per-image losses (a graph-connected zero for images
         smaller than 4x4).
     """
     mask = _check_inputs(flow, None, mask, "non_blocking_loss")
+    if penalty not in PENALTIES:
+        raise ValueError(f"non_blocking_loss: penalty must be one of {PENALTIES}, got {penalty!r}")
     b, _, h, w = flow.shape
     zero = flow.sum() * 0.0
     if h < 4 or w < 4:
         return zero
     hq, wq = h - 3, w - 3
-    bi, pix = _blocked_pairs(flow)
+    bi, pix, k = _blocked_pairs(flow)
     grid_x, grid_y = (pix % w).to(flow.dtype), torch.div(pix, w, rounding_mode="floor").to(flow.dtype)
     u, v = _gather(flow, bi, pix)  # with autograd, on the blocked pixels only: the distances carry gradient
     xs, ys = u + grid_x, v + grid_y
@@ -312,8 +322,14 @@ def non_blocking_loss(flow: Tensor, mask: Tensor | None = None) -> Tensor:
         _segment_distance(ppx, ppy, qx, qy, dx, dy),
         _segment_distance(ppx, ppy, dx, dy, ax, ay),
     ]).amin(0)
-    term = torch.exp(-1.0 / dist) * masks.prod(0)
-    return zero + term.sum() / (12.0 * hq * wq * b)
+    if penalty == "paper":
+        term = torch.exp(-1.0 / dist) * masks.prod(0)
+        return zero + term.sum() / (12.0 * hq * wq * b)
+    slot = bi * len(_PERIPHERAL) + k  # one bin per (image, position of P_i)
+    num = zero.new_zeros(b * len(_PERIPHERAL)).index_add(0, slot, _robust(torch.exp(-1.0 / dist)) * masks[0])
+    den = zero.new_zeros(b * len(_PERIPHERAL)).index_add(0, slot, masks[0].detach())
+    per_position = torch.where(den > 0, num / den.clamp_min(1e-30), torch.zeros_like(num))
+    return zero + per_position.view(b, -1).sum(1).mean() / 12.0
 
 
 @torch.no_grad()
@@ -352,7 +368,7 @@ def geometry_violations(flow: Tensor, mask: Tensor | None = None, threshold: flo
             ok = hit & (m > threshold).all(0) & (interior.reshape(-1)[pix_p] | interior.reshape(-1)[pix_q])
             crossings += torch.bincount(bi[ok], minlength=b)
     if h >= 4 and w >= 4:
-        bi, pix = _blocked_pairs(flow)
+        bi, pix, _ = _blocked_pairs(flow)
         (m,) = _gather(mask, bi, pix)
         blocked += torch.bincount(bi[(m > threshold).all(0)], minlength=b)
     return {"crossings": crossings, "blocked": blocked}

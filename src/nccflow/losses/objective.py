@@ -35,7 +35,10 @@ class LossConfig:
         smooth_order: 1 or 2 (order k of eq. (2)); edge_constant: mu of eq. (2).
         occlusion: 'wang', 'brox' or 'none'; occlusion_after_steps: masking starts at this step (before,
             every in-frame pixel counts), guarding against the all-occluded degenerate solution.
-        penalty: 'paper' or 'released' variant of the non-intersection loss.
+        penalty: form of both geometric losses: 'paper' (eqs. (4)-(11), normalised by the number of units)
+            or 'released' (the authors' code: each direction / position normalised by its number of hits,
+            the form that produced the paper's numbers); see :func:`non_intersection_loss`,
+            :func:`non_blocking_loss`.
         selfsup_start_step / selfsup_ramp_steps: a5 is 0 before the start step, then ramps linearly to its
             value over the ramp (the trainer sets the start to half of training by default).
         selfsup_crop: pixels cropped on each side for the student; sigma_teacher / sigma_student: UFlow's
@@ -132,7 +135,8 @@ class UnsupervisedObjective:
             lambda full, low, a, b, m: smoothness_loss(low, a, cfg.smooth_order, cfg.edge_constant))
         add("non_intersection", cfg.non_intersection,
             lambda full, low, a, b, m: non_intersection_loss(full, a, m, penalty=cfg.penalty))
-        add("non_blocking", cfg.non_blocking, lambda full, low, a, b, m: non_blocking_loss(full, m))
+        add("non_blocking", cfg.non_blocking,
+            lambda full, low, a, b, m: non_blocking_loss(full, m, penalty=cfg.penalty))
 
         weight = cfg.selfsup_weight(step)
         terms["selfsup_weight"] = torch.tensor(weight)

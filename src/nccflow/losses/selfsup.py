@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..warping import backward_warp, resize_flow
+from ..warping import backward_warp, in_frame_mask, resize_flow
 
 __all__ = ["fb_consistency", "crop_and_resize", "crop_flow", "selfsup_loss"]
 
@@ -54,17 +54,20 @@ def selfsup_loss(teacher_fw: Tensor, teacher_bw: Tensor, student_fw: Tensor, stu
 
     Returns:
         Scalar: sum(mask * robust_l1(teacher - student)) / (B h w), robust_l1(x) = sqrt(x^2 + 0.001^2),
-        mask = teacher consistency x (1 - student consistency), without gradient.
+        mask = teacher consistency x teacher in-frame x (1 - student consistency x student in-frame), without
+        gradient (UFlow's ``compute_loss``: the in-frame masks are the validity of the warps).
     """
     h, w = teacher_fw.shape[-2:]
     cy, cx = int(round(crop_fraction[0] * h)), int(round(crop_fraction[1] * w))
     with torch.no_grad():
         t_fw, t_bw = teacher_fw.detach(), teacher_bw.detach()
-        teacher_conf = fb_consistency(t_fw, t_bw, sigma_teacher)[..., cy:h - cy, cx:w - cx]
+        # UFlow's masks: consistent and inside the frame for the teacher, not both for the student.
+        teacher_conf = (fb_consistency(t_fw, t_bw, sigma_teacher) * in_frame_mask(t_fw))[..., cy:h - cy, cx:w - cx]
         teacher_conf = F.interpolate(teacher_conf, size=student_fw.shape[-2:], mode="bilinear",
                                      align_corners=False)
         target = resize_flow(t_fw[..., cy:h - cy, cx:w - cx], tuple(student_fw.shape[-2:]))
-        student_conf = fb_consistency(student_fw.detach(), student_bw.detach(), sigma_student)
+        s_fw = student_fw.detach()
+        student_conf = fb_consistency(s_fw, student_bw.detach(), sigma_student) * in_frame_mask(s_fw)
         mask = teacher_conf * (1.0 - student_conf)
     error = torch.sqrt((target - student_fw) ** 2 + 0.001**2)
     return (mask * error).sum() / mask.numel()

@@ -13,10 +13,11 @@ from torch import Tensor
 __all__ = ["smoothness_loss", "edge_weights"]
 
 
-def edge_weights(image: Tensor, edge_constant: float = 150.0) -> tuple[Tensor, Tensor]:
-    """Edge weights exp(-(mu/3) sum_c |dI/dx|) of shape (B, 1, H, W-1) and likewise (B, 1, H-1, W) for y."""
-    gx = (image[..., :, 1:] - image[..., :, :-1]).abs().sum(1, keepdim=True)
-    gy = (image[..., 1:, :] - image[..., :-1, :]).abs().sum(1, keepdim=True)
+def edge_weights(image: Tensor, edge_constant: float = 150.0, stride: int = 1) -> tuple[Tensor, Tensor]:
+    """Edge weights exp(-(mu/3) sum_c |I(p + s) - I(p)|) for stride s along x, (B, 1, H, W-s), and along y,
+    (B, 1, H-s, W) (UFlow's ``image_grads`` with its ``stride``)."""
+    gx = (image[..., :, stride:] - image[..., :, :-stride]).abs().sum(1, keepdim=True)
+    gy = (image[..., stride:, :] - image[..., :-stride, :]).abs().sum(1, keepdim=True)
     return torch.exp(-edge_constant / 3.0 * gx), torch.exp(-edge_constant / 3.0 * gy)
 
 
@@ -31,17 +32,20 @@ def smoothness_loss(flow: Tensor, image: Tensor, order: int = 1, edge_constant: 
 
     Returns:
         Scalar: the mean over pixels and both directions of |grad^k flow| weighted by the edge weights
-        (0 exactly for a constant flow, and for a linear one with ``order=2``).
+        (0 exactly for a constant flow, and for a linear one with ``order=2``). As in UFlow, the weight of a
+        first difference f(x+1) - f(x) comes from I(x+1) - I(x), and that of a second difference
+        f(x+2) - 2 f(x+1) + f(x) from I(x+2) - I(x): the image gradient spans the same pixels as the
+        stencil, centred on it, so an image edge on either side of x+1 lowers the penalty.
     """
     if order not in (1, 2):
         raise ValueError(f"smoothness order must be 1 or 2, got {order}")
     if image.shape[-2:] != flow.shape[-2:]:
         image = F.interpolate(image, size=flow.shape[-2:], mode="area")
-    wx, wy = edge_weights(image.detach(), edge_constant)
+    wx, wy = edge_weights(image.detach(), edge_constant, stride=order)
     if order == 1:
         dx = flow[..., :, 1:] - flow[..., :, :-1]
         dy = flow[..., 1:, :] - flow[..., :-1, :]
         return 0.5 * ((wx * dx.abs()).mean() + (wy * dy.abs()).mean())
     dxx = flow[..., :, 2:] - 2 * flow[..., :, 1:-1] + flow[..., :, :-2]
     dyy = flow[..., 2:, :] - 2 * flow[..., 1:-1, :] + flow[..., :-2, :]
-    return 0.5 * ((wx[..., :, 1:] * dxx.abs()).mean() + (wy[..., 1:, :] * dyy.abs()).mean())
+    return 0.5 * ((wx * dxx.abs()).mean() + (wy * dyy.abs()).mean())

@@ -1,9 +1,8 @@
 """Flow networks and their registry.
 
 Every registered network maps two (B, 3, H, W) RGB images in [0, 1] to a list of flows, finest first, and
-exposes ``multiple`` (input sides must be divisible by it) and ``output_stride`` (resolution of the finest
-flow). The objective only relies on that contract, so a second architecture is added with
-:func:`register_model` and nothing else changes.
+exposes ``multiple`` (input sides must be divisible by it). The objective only relies on that contract, so a
+second architecture is added with :func:`register_model` and nothing else changes.
 """
 
 from __future__ import annotations
@@ -15,7 +14,8 @@ from torch import nn
 from .cost_volume import cost_volume, cost_volume_naive
 from .pwc import PWCFlow
 
-__all__ = ["build_model", "register_model", "MODELS", "PWCFlow", "cost_volume", "cost_volume_naive"]
+__all__ = ["build_model", "register_model", "upgrade_options", "MODELS", "PWCFlow", "cost_volume",
+           "cost_volume_naive"]
 
 MODELS: dict[str, Callable[..., nn.Module]] = {}
 
@@ -40,3 +40,18 @@ def build_model(name: str = "pwc", **options) -> nn.Module:
     if name not in MODELS:
         raise ValueError(f"unknown model {name!r}; registered: {sorted(MODELS)}")
     return MODELS[name](**options)
+
+
+# Options that did not exist in nccflow 0.1, with the behaviour its networks had: a network stored by 0.1
+# (checkpoint or configuration) is rebuilt as it was trained.
+_LEGACY = {"pwc": {"flow_head": "dense", "init": "torch", "zero_heads": True}}
+
+
+def upgrade_options(name: str, options: dict, written_by: str | None) -> dict:
+    """The options of a stored network completed for this version: ``written_by`` is the nccflow version
+    that stored them; for 0.1 the options missing here get that version's behaviour."""
+    options = dict(options)
+    if str(written_by or "").startswith("0.1."):
+        for key, value in _LEGACY.get(name, {}).items():
+            options.setdefault(key, value)
+    return options

@@ -64,8 +64,8 @@ def cost_volume(f1: Tensor, f2: Tensor, max_displacement: int = 4) -> Tensor:
     if f1.shape != f2.shape or f1.ndim != 4:
         raise ValueError(f"cost_volume needs two (B, C, H, W) maps of one shape, got {tuple(f1.shape)} and "
                          f"{tuple(f2.shape)}")
-    if torch.jit.is_tracing() or torch.onnx.is_in_onnx_export():
-        return cost_volume_naive(f1, f2, max_displacement)  # exporters cannot see into a custom Function
+    if torch.jit.is_tracing() or torch.onnx.is_in_onnx_export() or torch.compiler.is_compiling():
+        return cost_volume_naive(f1, f2, max_displacement)  # exporters and compilers: plain ops only
     if not (torch.is_grad_enabled() and (f1.requires_grad or f2.requires_grad)):
         # Inference: the shifted-slice loop is as fast, and no graph is built either way.
         with torch.no_grad():

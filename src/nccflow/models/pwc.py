@@ -2,6 +2,10 @@
 
 Reads top to bottom as the architecture: a feature pyramid, a coarse-to-fine flow decoder with warping,
 feature normalisation and a local cost volume at each level, and a dilated refinement network at 1/4.
+The defaults are UFlow's (``uflow_model.py``): the flow head reads the 32-channel context, weights are
+Glorot-uniform with zero biases, and level dropout zeroes a level's *residual* flow and context so that the
+coarse estimate passes through. The options that differ from UFlow are documented per argument and in the
+fidelity table of ``docs/recipes.md``.
 """
 
 from __future__ import annotations
@@ -13,7 +17,11 @@ from torch import Tensor, nn
 from ..warping import backward_warp
 from .cost_volume import cost_volume
 
-__all__ = ["FeaturePyramid", "FlowDecoder", "RefinementNetwork", "PWCFlow"]
+__all__ = ["FeaturePyramid", "FlowDecoder", "RefinementNetwork", "PWCFlow", "normalize_features", "level_keep"]
+
+FLOW_HEADS = ("context", "dense")
+INITS = ("glorot", "torch")
+FEATURE_NORMS = ("sample", "batch")
 
 
 def _conv(cin: int, cout: int, stride: int = 1, dilation: int = 1, act: bool = True) -> nn.Sequential:
@@ -21,13 +29,6 @@ def _conv(cin: int, cout: int, stride: int = 1, dilation: int = 1, act: bool = T
     if act:
         layers.append(nn.LeakyReLU(0.1))
     return nn.Sequential(*layers)
-
-
-def _zero_init(head: nn.Sequential) -> None:
-    # A flow head starting at zero makes the untrained network predict zero flow instead of tens of pixels
-    # (each coarse-level pixel is 32 input pixels), which otherwise drives early training out of the frame.
-    nn.init.zeros_(head[0].weight)
-    nn.init.zeros_(head[0].bias)
 
 
 class FeaturePyramid(nn.Module):
@@ -54,33 +55,50 @@ class FeaturePyramid(nn.Module):
         return features
 
 
-def normalize_features(f1: Tensor, f2: Tensor) -> tuple[Tensor, Tensor]:
-    """Centre and scale both feature maps by moments over channels, space and both images (UFlow)."""
-    mean = 0.5 * (f1.mean((1, 2, 3), keepdim=True) + f2.mean((1, 2, 3), keepdim=True))
-    var = 0.5 * (((f1 - mean) ** 2).mean((1, 2, 3), keepdim=True) + ((f2 - mean) ** 2).mean((1, 2, 3), keepdim=True))
+def normalize_features(f1: Tensor, f2: Tensor, pool_batch: bool = False) -> tuple[Tensor, Tensor]:
+    """Centre and scale both feature maps by moments over channels, space and both images (UFlow's
+    ``normalize_features`` with ``moments_across_channels`` and ``moments_across_images``).
+
+    Args:
+        f1, f2: (B, C, H, W) features of the two images.
+        pool_batch: also pool the moments over the batch (UFlow); False keeps them per sample, which is the
+            same at batch 1 and makes inference independent of what else is in the batch.
+    """
+    dims = (0, 1, 2, 3) if pool_batch else (1, 2, 3)
+    mean = 0.5 * (f1.mean(dims, keepdim=True) + f2.mean(dims, keepdim=True))
+    var = 0.5 * (((f1 - mean) ** 2).mean(dims, keepdim=True) + ((f2 - mean) ** 2).mean(dims, keepdim=True))
     std = torch.sqrt(var + 1e-16)
     return (f1 - mean) / std, (f2 - mean) / std
 
 
+def level_keep(p: float, training: bool, like: Tensor) -> Tensor | None:
+    """UFlow's level dropout: a scalar 0/1 factor (0 with probability ``p``) during training, else None."""
+    if not training or p <= 0:
+        return None
+    return (torch.rand((), device=like.device) > p).to(like.dtype)
+
+
 class FlowDecoder(nn.Module):
     """Dense decoder of one level: densely connected 3x3 convs on [context, flow, cost volume, features],
-    ending in a residual flow (2 channels) and a context (the last layer's features)."""
+    ending in a residual flow (2 channels) and a context (the last layer's features).
 
-    def __init__(self, cin: int, widths=(128, 128, 96, 64, 32)) -> None:
+    ``head="context"`` (UFlow) computes the flow from the last layer's output; ``"dense"`` from the whole
+    dense concatenation (the head of nccflow 0.1 models)."""
+
+    def __init__(self, cin: int, widths=(128, 128, 96, 64, 32), head: str = "context") -> None:
         super().__init__()
         self.layers = nn.ModuleList()
         for width in widths:
             self.layers.append(_conv(cin, width))
             cin += width
-        self.to_flow = _conv(cin, 2, act=False)
-        _zero_init(self.to_flow)
-        self.context_channels = widths[-1]
+        self.dense_head = head == "dense"
+        self.to_flow = _conv(cin if self.dense_head else widths[-1], 2, act=False)
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
         for layer in self.layers:
             y = layer(x)
             x = torch.cat([y, x], 1)
-        return self.to_flow(x), y
+        return self.to_flow(x if self.dense_head else y), y
 
 
 class RefinementNetwork(nn.Module):
@@ -92,13 +110,11 @@ class RefinementNetwork(nn.Module):
         for width, dilation in zip(widths, dilations):
             layers.append(_conv(cin, width, dilation=dilation))
             cin = width
-        head = _conv(cin, 2, act=False)
-        _zero_init(head)
-        self.body = nn.Sequential(*layers, head)
+        self.body = nn.Sequential(*layers, _conv(cin, 2, act=False))  # the last conv is the flow head
 
     def forward(self, context: Tensor, flow: Tensor) -> Tensor:
-        # The flow itself stays float32 under mixed precision: only the residual is computed at low precision.
-        return flow + self.body(torch.cat([context, flow.to(context.dtype)], 1)).float()
+        """The residual flow (float32) to add to ``flow``."""
+        return self.body(torch.cat([context, flow.to(context.dtype)], 1)).float()
 
 
 class PWCFlow(nn.Module):
@@ -110,24 +126,39 @@ class PWCFlow(nn.Module):
         channels: feature channels per pyramid level (32 in UFlow).
         decoder_widths: dense decoder widths ([128, 128, 96, 64, 32] in UFlow); scale them down for CPU.
         max_displacement: cost-volume radius (4: 81 channels).
-        level_dropout: probability, per level and training step, of zeroing the upsampled flow and context.
+        level_dropout: probability, per level and training step, of zeroing that level's residual flow and
+            context (UFlow: 0.1, every decoded level and the refinement); the coarser estimate passes through.
         refine: whether to apply the dilated refinement network at the output level.
+        flow_head: ``"context"`` (UFlow) or ``"dense"`` (see :class:`FlowDecoder`).
+        init: ``"glorot"`` (UFlow, Keras' default: Glorot-uniform weights, zero biases) or ``"torch"``
+            (PyTorch's default initialisation).
+        zero_heads: start every flow head at zero weights and bias, so the untrained network predicts zero
+            flow (not UFlow; the CPU presets use it, see ``docs/recipes.md``).
+        feature_norm: ``"sample"`` (moments per sample) or ``"batch"`` (pooled over the batch, UFlow); the
+            same at batch 1.
 
     ``forward(image1, image2)`` takes (B, 3, H, W) RGB in [0, 1] with H, W divisible by 2**num_levels
     (:attr:`multiple`) and returns the list of flows, finest (1/4) first, each (B, 2, H/s, W/s) in pixels
-    of its own level. :meth:`full_resolution` upsamples the finest one, scaling its values.
+    of its own level, float32.
     """
 
     def __init__(self, num_levels: int = 5, output_level: int = 2, channels: int = 32,
                  decoder_widths=(128, 128, 96, 64, 32), max_displacement: int = 4, level_dropout: float = 0.1,
-                 refine: bool = True, refine_widths=(128, 128, 128, 96, 64, 32)) -> None:
+                 refine: bool = True, refine_widths=(128, 128, 128, 96, 64, 32), flow_head: str = "context",
+                 init: str = "glorot", zero_heads: bool = False, feature_norm: str = "sample") -> None:
         super().__init__()
         if not 1 <= output_level <= num_levels:
             raise ValueError(f"output_level must be in [1, {num_levels}], got {output_level}")
+        for name, value, allowed in (("flow_head", flow_head, FLOW_HEADS), ("init", init, INITS),
+                                     ("feature_norm", feature_norm, FEATURE_NORMS)):
+            if value not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
+        if not 0 <= level_dropout < 1:
+            raise ValueError(f"level_dropout must be in [0, 1), got {level_dropout}")
         self.num_levels, self.output_level = num_levels, output_level
         self.max_displacement, self.level_dropout = max_displacement, level_dropout
+        self.pool_batch = feature_norm == "batch"
         self.multiple = 2**num_levels
-        self.output_stride = 2**output_level
         self.pyramid = FeaturePyramid(num_levels, channels)
         ctx = decoder_widths[-1]
         cv = (2 * max_displacement + 1) ** 2
@@ -136,10 +167,27 @@ class PWCFlow(nn.Module):
         for level in range(num_levels, output_level - 1, -1):
             coarsest = level == num_levels
             cin = cv + channels + (0 if coarsest else ctx + 2)
-            self.decoders[str(level)] = FlowDecoder(cin, decoder_widths)
+            self.decoders[str(level)] = FlowDecoder(cin, decoder_widths, flow_head)
             if not coarsest:
                 self.context_up[str(level)] = nn.ConvTranspose2d(ctx, ctx, 4, stride=2, padding=1)
         self.refinement = RefinementNetwork(ctx + 2, refine_widths) if refine else None
+        self._initialise(init, zero_heads)
+
+    def _initialise(self, init: str, zero_heads: bool) -> None:
+        if init == "glorot":
+            for m in self.modules():
+                if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):
+                    nn.init.xavier_uniform_(m.weight)
+                    nn.init.zeros_(m.bias)
+        if zero_heads:
+            # The untrained network then predicts zero flow instead of tens of pixels (each coarse-level
+            # pixel is 32 input pixels), which otherwise can drive early training out of the frame.
+            heads = [d.to_flow[0] for d in self.decoders.values()]
+            if self.refinement is not None:
+                heads.append(self.refinement.body[-1][0])
+            for head in heads:
+                nn.init.zeros_(head.weight)
+                nn.init.zeros_(head.bias)
 
     def forward(self, image1: Tensor, image2: Tensor) -> list[Tensor]:
         h, w = image1.shape[-2:]
@@ -153,28 +201,22 @@ class PWCFlow(nn.Module):
         for level in range(self.num_levels, self.output_level - 1, -1):
             f1, f2 = feats1[level - 1], feats2[level - 1]
             if flow is None:
-                warped = f2
+                warped, inputs = f2, []
             else:
                 flow_up = 2.0 * F.interpolate(flow, scale_factor=2, mode="bilinear", align_corners=False)
                 context_up = self.context_up[str(level)](context)
-                if self.training and self.level_dropout > 0:
-                    keep = (torch.rand((), device=flow.device) > self.level_dropout).to(flow.dtype)
-                    flow_up, context_up = flow_up * keep, context_up * keep
-                warped = backward_warp(f2, flow_up)
-            n1, n2 = normalize_features(f1, warped)
+                warped, inputs = backward_warp(f2, flow_up), [context_up, flow_up.to(f1.dtype)]
+            n1, n2 = normalize_features(f1, warped, self.pool_batch)
             cost = F.leaky_relu(cost_volume(n1, n2, self.max_displacement), 0.1)
-            inputs = [cost, f1] if flow is None else [context_up, flow_up, cost, f1]
-            delta, context = self.decoders[str(level)](torch.cat(inputs, 1))
+            delta, context = self.decoders[str(level)](torch.cat([*inputs, cost, f1], 1))
             delta = delta.float()  # accumulate the flow in float32 under mixed precision (bf16 has 8 mantissa bits)
+            keep = level_keep(self.level_dropout, self.training, delta)
+            if keep is not None:  # level dropout: this level's residual and context only
+                delta, context = delta * keep, context * keep.to(context.dtype)
             flow = delta if flow is None else flow_up + delta
             flows.append(flow)
         if self.refinement is not None:
-            flow = self.refinement(context, flow)
-            flows[-1] = flow
+            residual = self.refinement(context, flow)
+            keep = level_keep(self.level_dropout, self.training, residual)
+            flows[-1] = flow + (residual if keep is None else residual * keep)
         return flows[::-1]
-
-    def full_resolution(self, flow: Tensor, size: tuple[int, int]) -> Tensor:
-        """Upsample a flow of the output level to ``size`` = (H, W), scaling its values."""
-        from ..warping import resize_flow
-
-        return resize_flow(flow, size)
