@@ -1,11 +1,15 @@
-# Stage 2: unsupervised training on Sintel (clean + final) at 448x1024 from the chairs checkpoint, learning rate
-# 1e-4 halving every 20k steps down to 1e-8. Train on 'training' and evaluate on it (the paper's "train" rows,
-# braces in Table I), or train on 'test' and evaluate on 'training' (its "test" rows).
+# Stage 2 on Sintel (clean + final) from the chairs checkpoint: pairs resized to 448x1024, up-down flips,
+# the paper's schedule (1e-4, halving every 2e5 steps after 3e5, down to 1e-8; 4e6 steps as in the authors'
+# code), self-supervision from step 1e5 with a 1e5-step ramp, validation on the whole of Sintel clean and final
+# with one best checkpoint each. Train on 'training' and evaluate on it (the paper's braced "train" rows), or
+# train on 'test' and evaluate on 'training' (its "test" rows).
 #   nccflow train --config configs/sintel.yaml --set data.train=sintel:/data/Sintel:test \
-#                 --set data.val=sintel-clean:/data/Sintel:training --set init_from=runs/chairs/checkpoints/best.pt
+#                 --set data.val=sintel-clean:/data/Sintel:training+sintel-final:/data/Sintel:training \
+#                 --set init_from=runs/chairs/checkpoints/best.pt
 preset: sintel
 init_from: runs/chairs/checkpoints/best.pt
-optim:
-  steps: 75000
-  decay_every: 20000
+loss:
+  non_intersection: 0.01
+  non_blocking: 0.01
+  penalty: released
 out_dir: runs/sintel

@@ -3,9 +3,9 @@
 * Photometric (:class:`PhotometricAugmentation`): random colour-channel permutation, hue rotation,
   brightness, contrast, saturation and Gaussian noise, the same for both frames of a pair. The network sees
   the augmented images; the losses see the originals.
-* Geometric (:func:`random_geometric`): horizontal / vertical flips, random scaling and a random crop,
-  applied to both frames and, when present, to the ground-truth flow, validity and occlusion consistently
-  (flip negates the flow component, scaling scales the flow values).
+* Geometric (:func:`random_geometric`): resize to the training size, horizontal / vertical flips, random
+  scaling and a random crop, applied to both frames and, when present, to the ground-truth flow, validity and
+  occlusion consistently (flip negates the flow component, resizing and scaling scale the flow values).
 """
 
 from __future__ import annotations
@@ -90,63 +90,107 @@ class PhotometricAugmentation:
 
 @dataclass
 class GeometricConfig:
-    """Geometric augmentation of a training sample."""
+    """Geometric augmentation of a training sample, applied in UFlow's order (``uflow_data.py``,
+    ``uflow_augmentation.geometric_augmentation``): resize to ``resize_to``, flips, random scale, random crop.
 
-    crop_size: tuple[int, int] | None = None  # (H, W) of the random crop; None keeps the full frame
+    Attributes:
+        resize_to: (H, W) every pair is first resized to (UFlow's training size: Chairs 384x512, Sintel
+            448x1024, KITTI 640x640), the flow scaled with it; None keeps the frames' own size.
+        crop_size: (H, W) of the final random crop; None crops to ``resize_to`` (UFlow crops to the training
+            size, which only cuts something after an up-scaling) or keeps the frame.
+        prob_flip_lr, prob_flip_ud: probabilities of a left-right / up-down flip.
+        scale_range: log-uniform random scale factor (never below what the crop needs).
+    """
+
+    resize_to: tuple[int, int] | None = None
+    crop_size: tuple[int, int] | None = None
     prob_flip_lr: float = 0.5
     prob_flip_ud: float = 0.0
-    scale_range: tuple[float, float] = (1.0, 1.0)  # log-uniform random scale factor
+    scale_range: tuple[float, float] = (1.0, 1.0)
 
     def to_dict(self) -> dict:
         return asdict(self)
 
+    def crop(self) -> tuple[int, int] | None:
+        """The (H, W) of the final crop: ``crop_size``, else ``resize_to``, else None (no crop)."""
+        return tuple(self.crop_size or self.resize_to or ()) or None
+
+    def crop_problem(self, image_size: tuple[int, int]) -> str | None:
+        """Why a sample of ``image_size`` = (H, W) cannot give the crop (None when it can): the crop must fit
+        in the frame after ``resize_to`` (the random scale never goes below what the crop needs)."""
+        crop = self.crop()
+        if crop is None:
+            return None
+        h, w = tuple(self.resize_to) if self.resize_to else tuple(image_size)
+        if self.scale_range != (1.0, 1.0):
+            return None
+        if crop[0] > h or crop[1] > w:
+            after = f" (after resizing to {h}x{w})" if self.resize_to else ""
+            return f"crop {crop[0]}x{crop[1]} is larger than the {image_size[0]}x{image_size[1]} frames{after}"
+        return None
+
+
+def _resize_sample(images, flow, valid, occ, size: tuple[int, int]):
+    """Resize frames (bilinear), flow (nearest, values scaled: sparse ground truth stays exact where valid),
+    validity and occlusion (nearest) to ``size`` = (H, W)."""
+    h, w = images.shape[-2:]
+    nh, nw = size
+    if (nh, nw) == (h, w):
+        return images, flow, valid, occ
+    images = F.interpolate(images, size=(nh, nw), mode="bilinear", align_corners=False)
+    if flow is not None:
+        flow = F.interpolate(flow[None], size=(nh, nw), mode="nearest")[0]
+        flow = flow * torch.tensor([nw / w, nh / h]).view(2, 1, 1)
+    if valid is not None:
+        valid = F.interpolate(valid[None, None].float(), size=(nh, nw), mode="nearest")[0, 0] > 0.5
+    if occ is not None:
+        occ = F.interpolate(occ[None, None].float(), size=(nh, nw), mode="nearest")[0, 0] > 0.5
+    return images, flow, valid, occ
+
+
+def _flip(images, flow, valid, occ, dim: int):
+    images = images.flip(dim)
+    if flow is not None:
+        sign = [-1.0, 1.0] if dim == -1 else [1.0, -1.0]
+        flow = flow.flip(dim) * torch.tensor(sign).view(2, 1, 1)
+    valid = valid.flip(dim) if valid is not None else None
+    occ = occ.flip(dim) if occ is not None else None
+    return images, flow, valid, occ
+
 
 def random_geometric(sample: dict, config: GeometricConfig, rng: np.random.Generator) -> dict:
-    """Apply flips, scaling and cropping to a dataset sample.
+    """Apply resizing, flips, scaling and cropping to a dataset sample, in that order.
 
     Args:
         sample: dict with ``images`` (2, 3, H, W) float tensor and optionally ``flow`` (2, H, W), ``valid``
             and ``occ`` (H, W) tensors (as yielded by :mod:`nccflow.data`).
         config: the augmentation ranges.
-        rng: numpy generator (per worker) for reproducibility.
+        rng: numpy generator (per sample) for reproducibility.
 
     Returns:
-        A new dict with the transformed entries (others copied as they are).
+        A new dict with the transformed entries (others copied as they are); the flow stays in pixels of the
+        transformed frames (scaled by the resize and the scale, negated by the flips).
     """
     out = dict(sample)
-    images = sample["images"]
-    flow, valid, occ = sample.get("flow"), sample.get("valid"), sample.get("occ")
+    parts = (sample["images"], sample.get("flow"), sample.get("valid"), sample.get("occ"))
+    if config.resize_to is not None:
+        parts = _resize_sample(*parts, tuple(config.resize_to))
     if rng.random() < config.prob_flip_lr:
-        images = images.flip(-1)
-        if flow is not None:
-            flow = flow.flip(-1) * torch.tensor([-1.0, 1.0]).view(2, 1, 1)
-        valid = valid.flip(-1) if valid is not None else None
-        occ = occ.flip(-1) if occ is not None else None
+        parts = _flip(*parts, dim=-1)
     if rng.random() < config.prob_flip_ud:
-        images = images.flip(-2)
-        if flow is not None:
-            flow = flow.flip(-2) * torch.tensor([1.0, -1.0]).view(2, 1, 1)
-        valid = valid.flip(-2) if valid is not None else None
-        occ = occ.flip(-2) if occ is not None else None
+        parts = _flip(*parts, dim=-2)
+    crop = config.crop()
     lo, hi = config.scale_range
-    h, w = images.shape[-2:]
+    h, w = parts[0].shape[-2:]
     if (lo, hi) != (1.0, 1.0):
         s = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
-        if config.crop_size is not None:  # never scale below the crop
-            s = max(s, config.crop_size[0] / h, config.crop_size[1] / w)
-        nh, nw = max(1, round(h * s)), max(1, round(w * s))
-        images = F.interpolate(images, size=(nh, nw), mode="bilinear", align_corners=False)
-        if flow is not None:
-            # Nearest keeps sparse ground truth (KITTI) exact at the pixels that remain valid.
-            flow = F.interpolate(flow[None], size=(nh, nw), mode="nearest")[0]
-            flow = flow * torch.tensor([nw / w, nh / h]).view(2, 1, 1)
-        if valid is not None:
-            valid = F.interpolate(valid[None, None].float(), size=(nh, nw), mode="nearest")[0, 0] > 0.5
-        if occ is not None:
-            occ = F.interpolate(occ[None, None].float(), size=(nh, nw), mode="nearest")[0, 0] > 0.5
-        h, w = nh, nw
-    if config.crop_size is not None:
-        ch, cw = config.crop_size
+        if crop is not None:  # never scale below the crop
+            s = max(s, crop[0] / h, crop[1] / w)
+        parts = _resize_sample(*parts, (max(1, round(h * s)), max(1, round(w * s))))
+        h, w = parts[0].shape[-2:]
+    images, flow, valid, occ = parts
+    if crop is not None:
+        ch, cw = crop
         if ch > h or cw > w:
             raise ValueError(f"crop {ch}x{cw} is larger than the {h}x{w} sample "
                              f"({sample.get('meta', {}).get('name', 'unnamed')})")

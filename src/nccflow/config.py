@@ -1,15 +1,26 @@
 """Training configuration: typed dataclasses, named presets, YAML files and ``key=value`` overrides.
 
-One source of truth: a preset gives a complete :class:`TrainConfig`; a YAML file and then command-line
-``--set section.key=value`` overrides are merged on top, each key checked against the dataclasses (an unknown
-key is an error, not a silent no-op). The resolved configuration is stored, as plain data, in every
-checkpoint.
+One source of truth: a preset gives a complete :class:`TrainConfig`; a YAML file, then typed updates (the
+command line's own flags) and then ``--set section.key=value`` overrides are merged on top. Every key is
+checked against the dataclasses' type hints, including the items of tuples and fields whose default is
+``None``; numbers written as strings (YAML 1.1 reads ``1e-4`` as one) are parsed; the free-form sections
+``model.options`` and ``data.synthetic`` are checked against the network's and the synthetic generator's own
+parameters; and :func:`validate` rejects impossible values. Every mistake is one :class:`ConfigError` naming
+the key. The resolved configuration is stored, as plain data, in every checkpoint.
+
+The four presets of the paper's protocol (``chairs``, ``sintel``, ``kitti``) and the CPU preset
+(``synthetic``) are defined here; ``docs/recipes.md`` documents them against UFlow's and the NccFlow
+authors' settings in a fidelity table that ``tests/test_fidelity.py`` checks against these values.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import os
+import re
+import types
+import typing
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -19,11 +30,11 @@ from .augment import GeometricConfig, PhotometricConfig
 from .losses.objective import LossConfig
 
 __all__ = ["ModelConfig", "DataConfig", "AugmentConfig", "OptimConfig", "TrainConfig", "PRESETS",
-           "preset", "load_config", "apply_overrides", "config_from_dict", "ConfigError"]
+           "preset", "load_config", "apply_overrides", "config_from_dict", "validate", "ConfigError"]
 
 
 class ConfigError(ValueError):
-    """An unknown preset or key, or a value of the wrong type."""
+    """An unknown preset or key, a value of the wrong type or an impossible value; names the key."""
 
 
 @dataclass
@@ -39,17 +50,19 @@ class DataConfig:
     """Training and validation data as dataset spec strings (see :mod:`nccflow.data.spec`).
 
     Attributes:
-        train, val: specs; ``val`` may be empty (no validation) and must have ground truth.
+        train: spec of the training data; ``+`` joins several datasets into one mix.
+        val: spec of the validation data (must have ground truth), or empty for none. Each ``+``-separated
+            part is a validation set of its own, reported and selected on separately.
         synthetic: :class:`nccflow.data.SyntheticConfig` overrides for ``synthetic`` specs (e.g. size).
         workers: DataLoader workers per process.
-        val_max_samples: cap on the validation pairs evaluated each time.
+        val_max_samples: evaluate only the first N pairs of each validation set; None for the whole set.
     """
 
     train: str = "synthetic:2000:0"
     val: str = "synthetic:64:1000"
     synthetic: dict = field(default_factory=dict)
     workers: int = 2
-    val_max_samples: int = 64
+    val_max_samples: int | None = 64
 
 
 @dataclass
@@ -63,14 +76,16 @@ class AugmentConfig:
 class OptimConfig:
     """Adam with a constant or exponentially decaying learning rate.
 
-    ``schedule="exponential"`` halves the rate every ``decay_every`` steps, never below ``min_lr``; a linear
-    warm-up of ``warmup_steps`` comes first. ``batch_size`` is per process: the effective batch under
+    ``schedule="exponential"`` keeps ``lr`` for ``decay_after`` steps and then halves it every
+    ``decay_every`` steps (continuously, as UFlow's ``lr_decay_type='exponential'``), never below ``min_lr``;
+    a linear warm-up of ``warmup_steps`` comes first. ``batch_size`` is per process: the effective batch under
     DistributedDataParallel is ``batch_size * world_size``.
     """
 
     lr: float = 1e-4
     betas: tuple[float, float] = (0.9, 0.999)
     schedule: str = "constant"
+    decay_after: int = 0
     decay_every: int = 50_000
     min_lr: float = 1e-8
     warmup_steps: int = 0
@@ -81,23 +96,33 @@ class OptimConfig:
 
 @dataclass
 class TrainConfig:
-    """Everything a training run needs. ``selfsup_start_fraction`` sets the step at which self-supervision
-    starts (``loss.selfsup_start_step``) as a fraction of ``optim.steps`` (the paper: half of training);
-    ``init_from`` names a checkpoint whose network weights start a new run (the optimiser starts fresh)."""
+    """Everything a training run needs.
+
+    Attributes:
+        selfsup_start_fraction: when set, self-supervision starts (``loss.selfsup_start_step``) at this
+            fraction of ``optim.steps`` (UFlow: half of training); None keeps ``loss.selfsup_start_step``.
+        init_from: a checkpoint whose network weights start a new run (the optimiser starts fresh).
+        amp: mixed precision: bfloat16 autocast on CPUs and on GPUs that support it, float16 with a gradient
+            scaler on other GPUs; flows, warping grids and losses stay float32.
+        val_every: validate every N steps (0: never); val_metrics: the metrics to keep a best checkpoint for,
+            as ``SET/METRIC`` (``sintel-clean/epe``) or ``METRIC`` for the first set (see
+            :meth:`nccflow.train.Trainer.validate`); the first one is ``checkpoints/best.pt``.
+    """
 
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     data: DataConfig = field(default_factory=DataConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
-    selfsup_start_fraction: float = 0.5
-    init_from: str = ""  # checkpoint whose weights start the run (e.g. FlyingChairs pre-training)
+    selfsup_start_fraction: float | None = 0.5
+    init_from: str = ""
     out_dir: str = "runs/nccflow"
     seed: int = 0
     device: str = "auto"
-    amp: bool = False  # mixed precision: float16 autocast on CUDA, bfloat16 on CPUs (AMX)
+    amp: bool = False
     log_every: int = 10
     val_every: int = 500
+    val_metrics: tuple[str, ...] = ("epe",)
     checkpoint_every: int = 500
     keep_last: int = 3
     tensorboard: bool = True
@@ -115,44 +140,80 @@ def _plain(obj):
 
 
 # ---------------------------------------------------------------------------------------------- presets
-# CPU-sized PWC-Net for the built-in data: a quarter of UFlow's decoder widths.
-SMALL_PWC = {"channels": 16, "decoder_widths": [32, 32, 24, 16, 8], "refine_widths": [32, 32, 32, 24, 16, 8]}
+# CPU-sized PWC-Net for the built-in data: a quarter of UFlow's decoder widths, with the head, initialisation
+# and zero-initialised flow heads of nccflow 0.1 (the shipped synthetic-cpu model was trained with them).
+SMALL_PWC = {"channels": 16, "decoder_widths": [32, 32, 24, 16, 8], "refine_widths": [32, 32, 32, 24, 16, 8],
+             "flow_head": "dense", "init": "torch", "zero_heads": True}
+
+# UFlow's photometric augmentation (uflow_augmentation.photometric_augmentation defaults): a random colour
+# channel permutation (all six, always drawn) and a hue rotation of up to half a turn; nothing else.
+UFLOW_PHOTOMETRIC = PhotometricConfig(prob_channel_swap=1.0, max_hue_delta=0.5, brightness_delta=0.0,
+                                      contrast_range=(1.0, 1.0), saturation_range=(1.0, 1.0), max_noise_std=0.0)
+
+
+def _paper(train: str, val: str, size: tuple[int, int], flip_ud: float, out: str) -> TrainConfig:
+    """What the three paper presets share: UFlow's network and constants, the paper's loss weights, the
+    authors' ('released') normalisation of the geometric losses, resize to the training size, UFlow's
+    photometric augmentation, batch 1, validation on the whole validation sets."""
+    cfg = TrainConfig()
+    cfg.data = DataConfig(train=train, val=val, workers=4, val_max_samples=None)
+    cfg.augment = AugmentConfig(photometric=True, photometric_options=dataclasses.replace(UFLOW_PHOTOMETRIC),
+                                geometric=GeometricConfig(resize_to=size, crop_size=None, prob_flip_lr=0.0,
+                                                          prob_flip_ud=flip_ud))
+    cfg.val_every = 5000
+    cfg.checkpoint_every = 5000
+    cfg.out_dir = out
+    return cfg
 
 
 def _chairs() -> TrainConfig:
-    cfg = TrainConfig()
-    cfg.data = DataConfig(train="chairs:data/FlyingChairs_release:train", val="chairs:data/FlyingChairs_release:val")
-    cfg.augment.geometric = GeometricConfig(crop_size=(384, 512), prob_flip_lr=0.5)
-    cfg.optim = OptimConfig(lr=1e-4, schedule="constant", steps=75_000, batch_size=1)
-    cfg.loss = LossConfig(smooth=4.0, smooth_order=1, occlusion="wang")
-    cfg.out_dir = "runs/chairs"
+    """Stage 1 (pre-training) of Section V-A: UFlow's FlyingChairs setting (1e6 steps at a constant 1e-4,
+    which is also what the paper states), self-supervision from step 5e5 with a 1e5-step ramp."""
+    cfg = _paper("chairs:data/FlyingChairs_release:train", "chairs:data/FlyingChairs_release:val", (384, 512),
+                 0.0, "runs/chairs")
+    cfg.optim = OptimConfig(lr=1e-4, schedule="constant", steps=1_000_000, batch_size=1)
+    cfg.loss = LossConfig(smooth=4.0, smooth_order=1, occlusion="wang", penalty="released",
+                          selfsup_ramp_steps=100_000)
+    cfg.selfsup_start_fraction = 0.5
+    return cfg
+
+
+def _training_stage(cfg: TrainConfig) -> TrainConfig:
+    """Stage 2 of Section V-A, from the paper and the authors' code where they differ from UFlow: "the
+    learning rate decays 0.5 times per 200 epochs from 1e-4 to 1e-8" (epochs of 1000 steps; the authors' code:
+    constant for 3e5 steps, then halving every 2e5, 4e6 steps in all), self-supervision from step 1e5 with a
+    1e5-step ramp (authors' code)."""
+    cfg.optim = OptimConfig(lr=1e-4, schedule="exponential", decay_after=300_000, decay_every=200_000,
+                            min_lr=1e-8, steps=4_000_000, batch_size=1)
+    cfg.selfsup_start_fraction = None
+    cfg.init_from = ""
     return cfg
 
 
 def _sintel() -> TrainConfig:
-    cfg = TrainConfig()
-    cfg.data = DataConfig(train="sintel:data/Sintel:training", val="sintel-clean:data/Sintel:training")
-    cfg.augment.geometric = GeometricConfig(crop_size=(448, 1024), prob_flip_lr=0.5, prob_flip_ud=0.5)
-    cfg.optim = OptimConfig(lr=1e-4, schedule="exponential", decay_every=20_000, steps=75_000, batch_size=1)
-    cfg.loss = LossConfig(smooth=4.0, smooth_order=1, occlusion="wang")
-    cfg.out_dir = "runs/sintel"
+    cfg = _paper("sintel:data/Sintel:training", "sintel-clean:data/Sintel:training+sintel-final:data/Sintel:training",
+                 (448, 1024), 0.5, "runs/sintel")
+    cfg = _training_stage(cfg)
+    cfg.loss = LossConfig(smooth=4.0, smooth_order=1, occlusion="wang", penalty="released",
+                          selfsup_start_step=100_000, selfsup_ramp_steps=100_000)
+    cfg.val_metrics = ("sintel-clean/epe", "sintel-final/epe")
     return cfg
 
 
 def _kitti() -> TrainConfig:
-    cfg = TrainConfig()
-    cfg.data = DataConfig(train="kitti-multiview:data/KITTI2015_multiview:training",
-                          val="kitti2015:data/KITTI2015:training")
-    cfg.augment.geometric = GeometricConfig(crop_size=(640, 640), prob_flip_lr=0.5)
-    cfg.optim = OptimConfig(lr=1e-4, schedule="exponential", decay_every=20_000, steps=75_000, batch_size=1)
-    cfg.loss = LossConfig(smooth=2.0, smooth_order=2, occlusion="brox")
-    cfg.out_dir = "runs/kitti"
+    cfg = _paper("kitti-multiview:data/KITTI2015_multiview:training", "kitti2015:data/KITTI2015:training",
+                 (640, 640), 0.0, "runs/kitti")
+    cfg = _training_stage(cfg)
+    cfg.loss = LossConfig(smooth=2.0, smooth_order=2, occlusion="brox", penalty="released",
+                          selfsup_start_step=100_000, selfsup_ramp_steps=100_000)
+    cfg.val_metrics = ("kitti2015/epe", "kitti2015/flall")
     return cfg
 
 
 def _synthetic() -> TrainConfig:
-    """The built-in data at a size where a CPU run is useful. Measured on a 2-core CPU with one thread per run and
-    two runs side by side: 0.37 s per step before self-supervision starts (half of training), 0.67 s after."""
+    """The built-in data at a size where a CPU run is useful (its own short schedule, not the paper's).
+    Measured on a 2-core CPU with one thread per run and two runs side by side: 0.37 s per step before
+    self-supervision starts (half of training), 0.67 s after."""
     cfg = TrainConfig()
     cfg.model = ModelConfig("pwc", dict(SMALL_PWC))
     cfg.data = DataConfig(train="synthetic:4000:0", val="synthetic:64:1000", synthetic={"size": [96, 128]},
@@ -177,88 +238,203 @@ def preset(name: str) -> TrainConfig:
     return PRESETS[name]()
 
 
-# ---------------------------------------------------------------------------------------------- merging
-def _coerce(value, target_type, key: str):
-    """Convert a YAML value to the type of the dataclass field it replaces."""
-    if target_type is None or value is None:
-        return value
-    if isinstance(target_type, type) and dataclasses.is_dataclass(target_type):
+# ---------------------------------------------------------------------------------------------- typing
+_NUMBER = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
+
+
+def _describe(tp) -> str:
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+def _number(value, target: type, key: str):
+    """int or float from a number or a numeric string (``"1e-4"``, ``"1e6"``); never from a bool."""
+    if isinstance(value, str) and _NUMBER.match(value.strip()):
+        value = float(value) if any(c in value for c in ".eE") else int(value)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{key}: expected {'an integer' if target is int else 'a number'}, got {value!r}")
+    if target is int:
+        if isinstance(value, float) and not value.is_integer():
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        return int(value)
+    return float(value)
+
+
+def _coerce(value, tp, key: str):
+    """``value`` converted to the type hint ``tp``, or a :class:`ConfigError` naming ``key``."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        if len(inner) == 1:
+            return _coerce(value, inner[0], key)
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
-            raise ConfigError(f"{key}: expected a mapping for {target_type.__name__}, got {value!r}")
-        return _merge(target_type(), value, key)
-    if isinstance(target_type, bool) or target_type is bool:
+            raise ConfigError(f"{key}: expected a mapping for {tp.__name__}, got {value!r}")
+        return _merge(tp(), value, key)
+    if tp is bool:
         if isinstance(value, bool):
             return value
         raise ConfigError(f"{key}: expected true or false, got {value!r}")
-    if target_type is float and isinstance(value, (int, float)) and not isinstance(value, bool):
-        return float(value)
-    if target_type is int and isinstance(value, int) and not isinstance(value, bool):
-        return value
-    if target_type is str and isinstance(value, str):
-        return value
-    if target_type in (tuple, list) and isinstance(value, (list, tuple)):
-        return tuple(value) if target_type is tuple else list(value)
-    if target_type is dict and isinstance(value, dict):
-        return value
-    raise ConfigError(f"{key}: expected {target_type.__name__}, got {value!r} ({type(value).__name__})")
-
-
-def _field_type(instance, name):
-    current = getattr(instance, name)
-    if dataclasses.is_dataclass(current):
-        return type(current)
-    if current is None:
-        return None
-    return type(current)
+    if tp in (int, float):
+        return _number(value, tp, key)
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise ConfigError(f"{key}: expected a string, got {value!r}")
+    if tp is dict or origin is dict:
+        if isinstance(value, dict):
+            return dict(value)
+        raise ConfigError(f"{key}: expected a mapping, got {value!r}")
+    if origin in (tuple, list) or tp in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{key}: expected a list, got {value!r}")
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(value) != len(args):
+                raise ConfigError(f"{key}: expected {len(args)} items, got {len(value)} ({list(value)})")
+            items = [_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args))]
+        else:
+            item = args[0] if args else None
+            items = [v if item is None else _coerce(v, item, f"{key}[{i}]") for i, v in enumerate(value)]
+        return tuple(items) if (origin or tp) is tuple else items
+    raise ConfigError(f"{key}: unsupported type {_describe(tp)}")
 
 
 def _merge(instance, updates: dict, prefix: str = ""):
-    """Return a copy of dataclass ``instance`` with ``updates`` (nested dicts) applied, checking every key."""
-    names = {f.name for f in dataclasses.fields(instance)}
+    """A copy of dataclass ``instance`` with ``updates`` (nested dicts) applied, every key and value checked."""
+    if not isinstance(updates, dict):
+        raise ConfigError(f"{prefix or 'config'}: expected a mapping, got {updates!r}")
+    hints = typing.get_type_hints(type(instance))
+    names = [f.name for f in dataclasses.fields(instance)]
     changes = {}
     for key, value in updates.items():
-        full = f"{prefix}.{key}" if prefix else key
+        full = f"{prefix}.{key}" if prefix else str(key)
         if key not in names:
             raise ConfigError(f"unknown configuration key {full!r}; valid keys here: {', '.join(sorted(names))}")
         current = getattr(instance, key)
-        if dataclasses.is_dataclass(current) and isinstance(value, dict):
-            changes[key] = _merge(current, value, full)
+        if dataclasses.is_dataclass(current):
+            changes[key] = _merge(current, value, full) if isinstance(value, dict) else _coerce(value, hints[key], full)
+        elif isinstance(current, dict) and isinstance(value, dict):  # free-form sections: update, not replace
+            changes[key] = {**current, **value}
         else:
-            changes[key] = _coerce(value, _field_type(instance, key), full)
+            changes[key] = _coerce(value, hints[key], full)
     try:
         return dataclasses.replace(instance, **changes)
-    except (ValueError, TypeError) as e:  # __post_init__ validation of a section
+    except (ValueError, TypeError) as e:  # a section's own __post_init__ check
         raise ConfigError(f"{prefix or 'config'}: {e}") from e
 
 
+# ---------------------------------------------------------------------------------------------- checks
+def _check_model_options(config: TrainConfig) -> None:
+    from .models import MODELS
+
+    name = config.model.name
+    if name not in MODELS:
+        raise ConfigError(f"model.name: unknown model {name!r}; registered: {', '.join(sorted(MODELS))}")
+    params = inspect.signature(MODELS[name]).parameters
+    if any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        return
+    checked = {}
+    for key, value in config.model.options.items():
+        if key not in params:
+            raise ConfigError(f"unknown configuration key 'model.options.{key}': not an option of model {name!r}; "
+                              f"valid: {', '.join(params)}")
+        default = params[key].default
+        if isinstance(default, (bool, int, float, str)) and default is not None:
+            checked[key] = _coerce(value, type(default), f"model.options.{key}")
+        else:
+            checked[key] = value
+    config.model.options = checked
+
+
+def _check_synthetic(config: TrainConfig) -> None:
+    from .data import SyntheticConfig
+
+    checked = _merge(SyntheticConfig(), config.data.synthetic, "data.synthetic")
+    config.data.synthetic = {k: _plain(getattr(checked, k)) for k in config.data.synthetic}
+
+
+def _require(ok: bool, key: str, expected: str, value) -> None:
+    if not ok:
+        raise ConfigError(f"{key}: expected {expected}, got {value!r}")
+
+
+def validate(config: TrainConfig) -> TrainConfig:
+    """Check the values that types cannot (ranges, choices, the free-form sections); returns ``config``
+    (with ``model.options`` and ``data.synthetic`` converted to their types) or raises :class:`ConfigError`."""
+    o, d, g = config.optim, config.data, config.augment.geometric
+    _require(o.batch_size >= 1, "optim.batch_size", "an integer >= 1", o.batch_size)
+    _require(o.steps >= 1, "optim.steps", "an integer >= 1", o.steps)
+    _require(o.lr > 0, "optim.lr", "a positive number", o.lr)
+    _require(all(0 <= b < 1 for b in o.betas), "optim.betas", "two numbers in [0, 1)", list(o.betas))
+    _require(o.schedule in ("constant", "exponential"), "optim.schedule", "'constant' or 'exponential'", o.schedule)
+    _require(o.decay_every >= 1, "optim.decay_every", "an integer >= 1", o.decay_every)
+    for key in ("decay_after", "warmup_steps"):
+        _require(getattr(o, key) >= 0, f"optim.{key}", "an integer >= 0", getattr(o, key))
+    _require(0 <= o.min_lr <= o.lr, "optim.min_lr", f"a number in [0, optim.lr = {o.lr}]", o.min_lr)
+    _require(o.grad_clip >= 0, "optim.grad_clip", "a number >= 0 (0: no clipping)", o.grad_clip)
+    _require(bool(d.train.strip()), "data.train", "a dataset spec", d.train)
+    _require(d.workers >= 0, "data.workers", "an integer >= 0", d.workers)
+    _require(d.val_max_samples is None or d.val_max_samples >= 1, "data.val_max_samples",
+             "an integer >= 1 or null (the whole set)", d.val_max_samples)
+    _require(re.fullmatch(r"auto|cpu|cuda(:\d+)?|mps", config.device) is not None, "device",
+             "auto, cpu, cuda, cuda:N or mps", config.device)
+    for key in ("log_every", "val_every", "checkpoint_every"):
+        _require(getattr(config, key) >= 0, key, "an integer >= 0", getattr(config, key))
+    _require(config.log_every >= 1, "log_every", "an integer >= 1", config.log_every)
+    _require(config.keep_last >= 1, "keep_last", "an integer >= 1", config.keep_last)
+    _require(config.selfsup_start_fraction is None or 0 <= config.selfsup_start_fraction <= 1,
+             "selfsup_start_fraction", "a number in [0, 1] or null", config.selfsup_start_fraction)
+    _require(len(config.val_metrics) >= 1, "val_metrics", "at least one metric", list(config.val_metrics))
+    for name, size in (("augment.geometric.crop_size", g.crop_size), ("augment.geometric.resize_to", g.resize_to)):
+        _require(size is None or min(size) >= 1, name, "two integers >= 1 (H, W) or null", size)
+    lo, hi = g.scale_range
+    _require(0 < lo <= hi, "augment.geometric.scale_range", "0 < min <= max", list(g.scale_range))
+    for key in ("prob_flip_lr", "prob_flip_ud"):
+        _require(0 <= getattr(g, key) <= 1, f"augment.geometric.{key}", "a probability in [0, 1]", getattr(g, key))
+    _check_model_options(config)
+    _check_synthetic(config)
+    return config
+
+
+# ---------------------------------------------------------------------------------------------- sources
 def config_from_dict(data: dict, base: TrainConfig | None = None) -> TrainConfig:
-    """Build a :class:`TrainConfig` from plain data (as stored in checkpoints or YAML)."""
-    return _merge(base or TrainConfig(), data)
+    """Build a :class:`TrainConfig` from plain data (as stored in checkpoints or YAML), checked."""
+    return validate(_merge(base or TrainConfig(), data))
+
+
+def _nested(key: str, value) -> dict:
+    nested: dict = {}
+    cursor = nested
+    parts = key.strip().split(".")
+    for part in parts[:-1]:
+        cursor = cursor.setdefault(part, {})
+    cursor[parts[-1]] = value
+    return nested
 
 
 def apply_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
-    """Apply ``section.key=value`` strings; values are parsed as YAML (``1e-4``, ``[96, 128]``, ``true``)."""
+    """Apply ``section.key=value`` strings; values are parsed as YAML (``1e-4``, ``[96, 128]``, ``true``,
+    ``null``), numbers in strings converted by the field's type."""
     for item in overrides:
         if "=" not in item:
             raise ConfigError(f"override {item!r}: expected section.key=value")
         key, raw = item.split("=", 1)
+        if not raw.strip():  # "data.val=" is the empty string, not YAML's null
+            config = _merge(config, _nested(key, ""))
+            continue
         try:
             value = yaml.safe_load(raw)
         except yaml.YAMLError as e:
             raise ConfigError(f"override {item!r}: value is not valid YAML ({e})") from e
-        nested: dict = {}
-        cursor = nested
-        parts = key.strip().split(".")
-        for part in parts[:-1]:
-            cursor = cursor.setdefault(part, {})
-        cursor[parts[-1]] = value
-        config = _merge(config, nested)
+        config = _merge(config, _nested(key, value))
     return config
 
 
 def load_config(preset_name: str | None = "synthetic", yaml_path: str | os.PathLike | None = None,
-                overrides: list[str] | None = None) -> TrainConfig:
-    """Preset, then YAML file (which may name its own ``preset:``), then overrides."""
+                overrides: list[str] | None = None, updates: dict | None = None) -> TrainConfig:
+    """Preset, then YAML file (which may name its own ``preset:``), then ``updates`` (typed values as nested
+    dicts or dotted keys, e.g. ``{"optim.lr": 1e-5}``), then ``key=value`` overrides; validated."""
     data = {}
     if yaml_path is not None:
         path = Path(yaml_path)
@@ -274,4 +450,6 @@ def load_config(preset_name: str | None = "synthetic", yaml_path: str | os.PathL
     config = preset(preset_name) if preset_name else TrainConfig()
     if data:
         config = _merge(config, data)
-    return apply_overrides(config, overrides or [])
+    for key, value in (updates or {}).items():
+        config = _merge(config, _nested(key, value))
+    return validate(apply_overrides(config, overrides or []))
