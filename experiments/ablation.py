@@ -76,7 +76,7 @@ def run_one(variant: str, seed: int, args) -> dict:
     metrics = {"synthetic test": evaluate(est, test, progress=False)["image"]}
     for name, spec in real_sample_specs().items():
         metrics[name] = evaluate(est, from_spec(spec), progress=False)["image"]
-    curve = [(r["step"], r["val_epe"]) for r in result.history if "val_epe" in r]
+    curve = [(r["step"], next(iter(r["val"].values()))["epe"]) for r in result.history if "val" in r]
     return {"variant": variant, "seed": seed, "steps": args.steps, "minutes": minutes, "metrics": metrics,
             "curve": curve}
 

@@ -1,14 +1,21 @@
-"""Training loop: unsupervised NccFlow training on one CPU/GPU or many GPUs (DistributedDataParallel).
+"""Training: unsupervised NccFlow training on one CPU/GPU or many GPUs (DistributedDataParallel).
 
-* Deterministic and exactly resumable: the batch of step ``s`` (indices and augmentation seeds) is a pure
-  function of (seed, s, rank), and checkpoints hold the model, optimiser, schedule, step, RNG states and the
-  resolved configuration, so ``resume`` continues the same loss curve.
-* Checkpoints are written atomically (temporary file + rename); the last ``keep_last`` and the best by
-  validation EPE are kept; only rank 0 writes checkpoints and logs.
-* A non-finite loss stops the run naming the non-finite terms and the last good checkpoint; Ctrl-C saves a
-  checkpoint of the last completed step and exits cleanly.
-* Launch several processes with ``torchrun --nproc_per_node N -m nccflow train ...`` (NCCL on GPUs, gloo on
-  CPUs).
+:class:`Trainer` holds one run; its phases are methods with one job each: set-up and resume
+(:meth:`Trainer.__init__`), one optimisation step (:meth:`Trainer.train_step`), validation
+(:meth:`Trainer.validate`), checkpointing (:meth:`Trainer.save`), logging (:class:`RunLog`) and the loop that
+calls them (:meth:`Trainer.run`). :func:`train` runs a whole configuration in one call.
+
+* Deterministic and exactly resumable: the batch of step ``s`` (indices and augmentation seeds, photometric
+  augmentation included) is a pure function of (seed, s), split between the ranks; the data loader draws from
+  its own generator, so the global RNG (level dropout) is used by the network alone; checkpoints hold the
+  model, optimiser, schedule, gradient scaler, step, every rank's RNG state and the resolved configuration,
+  so a resumed run continues the same loss curve with the default presets.
+* Under DistributedDataParallel the ranks' batches together are the batch one process would draw with
+  ``batch_size x world``; a non-finite loss is reduced over the ranks and stops all of them together;
+  validation is shared between the ranks; the process group is destroyed at the end.
+* Checkpoints are written atomically; the last ``keep_last`` and one best per validation metric are kept;
+  only rank 0 writes checkpoints and logs.
+* Ctrl-C saves a checkpoint of the last completed step and exits cleanly.
 """
 
 from __future__ import annotations
@@ -18,25 +25,27 @@ import logging
 import math
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
-import torch.distributed as dist
-from torch.utils.data import DataLoader, Dataset, Sampler
+from torch.utils.data import ConcatDataset, DataLoader, Dataset, Sampler
 from tqdm import tqdm
 
 from .augment import PhotometricAugmentation, random_geometric
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from .config import TrainConfig, config_from_dict
+from .config import ConfigError, OptimConfig, TrainConfig, config_from_dict
 from .data import from_spec
+from .distributed import Distributed
 from .estimator import Estimator
-from .evaluate import evaluate
+from .evaluate import evaluate_shard, summarize
 from .losses import UnsupervisedObjective
-from .models import build_model
+from .metrics import MetricAggregator
+from .models import build_model, upgrade_options
 
-__all__ = ["train", "TrainingError", "TrainResult", "find_latest_checkpoint"]
+__all__ = ["train", "Trainer", "TrainingError", "TrainResult", "RunLog", "find_latest_checkpoint", "lr_factor",
+           "amp_dtype", "step_batch"]
 
 log = logging.getLogger("nccflow.train")
 
@@ -47,102 +56,87 @@ class TrainingError(RuntimeError):
 
 @dataclass
 class TrainResult:
+    """What a run ended with. ``best`` maps each validation metric (``SET/METRIC``) to its best value and the
+    checkpoint holding it; ``best_checkpoint`` is that of the first metric (``checkpoints/best.pt``)."""
+
     step: int
     out_dir: Path
     last_checkpoint: Path | None
     best_checkpoint: Path | None
-    best_epe: float
-    history: list[dict]
+    best: dict = field(default_factory=dict)
+    history: list[dict] = field(default_factory=list)
     interrupted: bool = False
 
 
-class _StepBatches(Sampler):
-    """Yields, for every step from ``start``, the batch of (dataset index, augmentation seed) of one rank:
-    a pure function of (seed, step, rank), which makes resuming exact without saving sampler state."""
+# ---------------------------------------------------------------------------------------------- pure parts
+def step_batch(length: int, batch: int, seed: int, step: int, rank: int = 0, world: int = 1) -> list[tuple[int, int]]:
+    """The (dataset index, augmentation seed) pairs of ``rank`` at ``step``: the global batch of
+    ``batch * world`` samples is a pure function of (seed, step), and rank r takes its r-th slice."""
+    rng = np.random.default_rng([seed, step, 0])
+    idx = rng.integers(0, length, size=batch * world)
+    seeds = rng.integers(0, 2**31, size=batch * world)
+    part = slice(rank * batch, (rank + 1) * batch)
+    return [(int(i), int(s)) for i, s in zip(idx[part], seeds[part])]
 
-    def __init__(self, length: int, batch: int, seed: int, start: int, stop: int, rank: int) -> None:
-        self.length, self.batch, self.seed = length, batch, seed
-        self.start, self.stop, self.rank = start, stop, rank
+
+def lr_factor(optim: OptimConfig, step: int) -> float:
+    """Learning-rate multiplier at ``step``: linear warm-up, then constant, or for ``exponential`` constant
+    for ``decay_after`` steps and halving every ``decay_every`` after that; never below ``min_lr / lr``."""
+    f = 1.0
+    if optim.warmup_steps > 0 and step < optim.warmup_steps:
+        f = (step + 1) / optim.warmup_steps
+    if optim.schedule == "exponential":
+        f *= 0.5 ** (max(step - optim.decay_after, 0) / optim.decay_every)
+    return max(f, optim.min_lr / optim.lr)
+
+
+def amp_dtype(device: torch.device, enabled: bool) -> torch.dtype | None:
+    """The autocast dtype of ``train.amp``: bfloat16 on CPUs and on GPUs that support it, float16 on other
+    GPUs (trained with a gradient scaler); None when mixed precision is off or the device has none."""
+    if not enabled:
+        return None
+    if device.type == "cuda":
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    if device.type == "cpu":
+        return torch.bfloat16
+    return None
+
+
+class _StepBatches(Sampler):
+    """Yields :func:`step_batch` for every step in [start, stop)."""
+
+    def __init__(self, length: int, batch: int, seed: int, start: int, stop: int, rank: int, world: int) -> None:
+        self.args = (length, batch, seed)
+        self.start, self.stop, self.rank, self.world = start, stop, rank, world
 
     def __iter__(self):
         for step in range(self.start, self.stop):
-            rng = np.random.default_rng([self.seed, step, self.rank])
-            idx = rng.integers(0, self.length, size=self.batch)
-            seeds = rng.integers(0, 2**31, size=self.batch)
-            yield [(int(i), int(s)) for i, s in zip(idx, seeds)]
+            yield step_batch(*self.args, step, self.rank, self.world)
 
     def __len__(self) -> int:
         return self.stop - self.start
 
 
 class _Augmented(Dataset):
-    """Training view of a dataset: geometric augmentation seeded per sample by the batch sampler."""
+    """Training view of a dataset: geometric augmentation, then the photometric one (what the network sees,
+    ``net_images``), both seeded by the sample's own seed."""
 
     def __init__(self, dataset: Dataset, config: TrainConfig) -> None:
         self.dataset, self.config = dataset, config
+        aug = config.augment
+        self.photometric = PhotometricAugmentation(aug.photometric_options) if aug.photometric else None
 
     def __len__(self) -> int:
         return len(self.dataset)
 
     def __getitem__(self, item):
         index, seed = item
-        sample = self.dataset[index]
-        sample = random_geometric(sample, self.config.augment.geometric, np.random.default_rng(seed))
-        return {"images": sample["images"]}
-
-
-def _lr_factor(config: TrainConfig):
-    opt = config.optim
-
-    def factor(step: int) -> float:
-        f = 1.0
-        if opt.warmup_steps > 0 and step < opt.warmup_steps:
-            f = (step + 1) / opt.warmup_steps
-        if opt.schedule == "exponential":
-            f *= 0.5 ** (step / max(opt.decay_every, 1))
-        elif opt.schedule != "constant":
-            raise TrainingError(f"optim.schedule must be 'constant' or 'exponential', got {opt.schedule!r}")
-        return max(f, opt.min_lr / opt.lr)
-
-    return factor
-
-
-def _frames_only(dataset) -> None:
-    """Unsupervised training reads only the frames: spare synthetic parts the cost of their ground truth."""
-    from torch.utils.data import ConcatDataset
-
-    from .data import SyntheticFlow
-
-    for part in dataset.datasets if isinstance(dataset, ConcatDataset) else [dataset]:
-        if isinstance(part, SyntheticFlow):
-            part.ground_truth = "none"
-
-
-def find_latest_checkpoint(out_dir: str | os.PathLike) -> Path | None:
-    """The checkpoint of the highest step in ``out_dir/checkpoints`` (None if there is none)."""
-    folder = Path(out_dir) / "checkpoints"
-    steps = sorted(folder.glob("step_*.pt"))
-    return steps[-1] if steps else None
-
-
-def _setup_distributed(config: TrainConfig):
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        if config.device == "auto":
-            device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-        else:
-            device = torch.device(config.device)
-        return 0, 1, device
-    use_cuda = torch.cuda.is_available() and config.device in ("auto", "cuda")
-    if not dist.is_initialized():
-        dist.init_process_group("nccl" if use_cuda else "gloo")
-    rank, local = dist.get_rank(), int(os.environ.get("LOCAL_RANK", "0"))
-    if use_cuda:
-        torch.cuda.set_device(local)
-        device = torch.device("cuda", local)
-    else:
-        device = torch.device("cpu")
-    return rank, dist.get_world_size(), device
+        sample = random_geometric(self.dataset[index], self.config.augment.geometric, np.random.default_rng(seed))
+        out = {"images": sample["images"]}
+        if self.photometric is not None:
+            a, b = self.photometric(sample["images"][0:1], sample["images"][1:2], torch.Generator().manual_seed(seed))
+            out["net_images"] = torch.cat([a, b])
+        return out
 
 
 def _rng_state(device: torch.device) -> dict:
@@ -158,9 +152,447 @@ def _set_rng_state(state: dict, device: torch.device) -> None:
         torch.cuda.set_rng_state(state["cuda"], device)
 
 
+def find_latest_checkpoint(out_dir: str | os.PathLike) -> Path | None:
+    """The checkpoint of the highest step in ``out_dir/checkpoints`` (None if there is none)."""
+    folder = Path(out_dir) / "checkpoints"
+    steps = sorted(folder.glob("step_*.pt"))
+    return steps[-1] if steps else None
+
+
+def _parts(dataset) -> list:
+    return list(dataset.datasets) if isinstance(dataset, ConcatDataset) else [dataset]
+
+
+def _split_spec(spec: str) -> list[str]:
+    return [p.strip() for p in spec.split("+") if p.strip()]
+
+
+def _labels(specs: list[str]) -> list[str]:
+    """Short names of validation sets: the spec's dataset name, numbered when repeated."""
+    names = [s.partition(":")[0].strip().lower() for s in specs]
+    return [n if names.count(n) == 1 else f"{n}#{names[:i + 1].count(n)}" for i, n in enumerate(names)]
+
+
+VAL_METRICS = tuple(f"{m}{s}" for m in ("epe", "flall", "px1", "px3", "px5") for s in ("", "_noc", "_occ"))
+
+
+def _higher_is_better(metric: str) -> bool:
+    return metric.startswith("px")
+
+
+# ---------------------------------------------------------------------------------------------- logging
+class RunLog:
+    """The run's records: ``metrics.jsonl`` (one JSON object per line), TensorBoard when installed, and the
+    progress bar; everything on rank 0 only."""
+
+    def __init__(self, out: Path, active: bool, tensorboard: bool, progress: bool, start: int, total: int) -> None:
+        self.active = active
+        self.path = out / "metrics.jsonl"
+        self.history: list[dict] = []
+        self.writer = None
+        if active and tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+
+                self.writer = SummaryWriter(str(out / "tensorboard"))
+            except ImportError:
+                log.warning("tensorboard is not installed: no TensorBoard logs (pip install tensorboard); "
+                            "metrics still go to %s", self.path)
+        self.bar = tqdm(total=total, initial=start, disable=not (progress and active), desc="train",
+                        dynamic_ncols=True)
+
+    def truncate(self, step: int) -> None:
+        """Drop the records past ``step`` (the lost tail of an interrupted run) and a torn last line."""
+        if not (self.active and self.path.exists()):
+            return
+        kept = []
+        for number, line in enumerate(self.path.read_text().splitlines(), 1):
+            if not line.strip():
+                continue
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                log.warning("%s: line %d is not JSON (a write cut short?); dropped", self.path, number)
+                continue
+            if record.get("step", 0) <= step:
+                kept.append(line)
+        self.path.write_text("".join(k + "\n" for k in kept))
+
+    def record(self, record: dict) -> None:
+        if not self.active:
+            return
+        self.history.append(record)
+        with open(self.path, "a") as f:
+            f.write(json.dumps(record) + "\n")
+        if self.writer is not None:
+            for key, value in _flat(record).items():
+                if key != "step" and isinstance(value, (int, float)):
+                    self.writer.add_scalar(key if key.startswith("val/") else f"train/{key}", value, record["step"])
+
+    def close(self) -> None:
+        self.bar.close()
+        if self.writer is not None:
+            self.writer.close()
+
+
+def _flat(record: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in record.items():
+        key = f"{prefix}/{k}" if prefix else k
+        out.update(_flat(v, key) if isinstance(v, dict) else {key: v})
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- trainer
+class Trainer:
+    """One training run (see the module docstring).
+
+    Args:
+        config: the resolved configuration (see :mod:`nccflow.config`).
+        resume: False, True (the latest checkpoint in ``config.out_dir``) or a checkpoint path; the run then
+            continues with the configuration stored in the checkpoint (only ``optim.steps`` may change).
+        progress: show a progress bar (rank 0 only).
+    """
+
+    def __init__(self, config: TrainConfig, resume: bool | str | os.PathLike = False, progress: bool = True) -> None:
+        self.dist = Distributed.setup(config.device)
+        try:
+            state = self._resolve(config, resume)
+            self._build_model(state)
+            self._build_data()
+            self.log = RunLog(self.out, self.dist.is_main, self.config.tensorboard, progress, self.step,
+                              self.config.optim.steps)
+            if state is not None:
+                self.log.truncate(self.step)
+        except BaseException:
+            self.dist.close()
+            raise
+
+    # ---- set-up and resume
+    def _resolve(self, config: TrainConfig, resume) -> dict | None:
+        """Settle the configuration and start step (from the checkpoint when resuming); returns its state."""
+        self.out = Path(config.out_dir)
+        self.ckpt_dir = self.out / "checkpoints"
+        self.step, state = 0, None
+        if resume:
+            path = find_latest_checkpoint(self.out) if resume is True else Path(resume)
+            if path is None:
+                raise TrainingError(f"--resume: no checkpoint in {self.ckpt_dir} to resume from")
+            state = load_checkpoint(path, map_location="cpu")
+            if "optimizer" not in state or "step" not in state:
+                raise CheckpointError(f"{path}: a model-only checkpoint cannot be resumed (no optimiser state)")
+            config = self._stored_config(state, config, path)
+            self.step = int(state["step"])
+            log.info("resuming from %s at step %d", path, self.step)
+        if config.selfsup_start_fraction is not None:
+            config.loss.selfsup_start_step = int(round(config.selfsup_start_fraction * config.optim.steps))
+        self.config = config
+        return state
+
+    def _stored_config(self, state: dict, requested: TrainConfig, path: Path) -> TrainConfig:
+        data = dict(state["config"])
+        model = dict(data.get("model", {}))
+        model["options"] = upgrade_options(model.get("name", "pwc"), model.get("options", {}),
+                                           state.get("nccflow_version"))
+        data["model"] = model
+        saved = config_from_dict(data)
+        saved.out_dir = requested.out_dir
+        want, stored = requested.to_dict(), saved.to_dict()
+        ignored = [k for k in want if k not in ("out_dir", "optim") and want[k] != stored[k]]
+        ignored += [f"optim.{k}" for k, v in want["optim"].items() if k != "steps" and v != stored["optim"][k]]
+        if ignored and self.dist.is_main:
+            log.warning("resume: continuing with the configuration stored in %s; requested changes to %s are "
+                        "ignored (only optim.steps may change on resume)", path, ", ".join(ignored))
+        if saved.optim.steps != requested.optim.steps and self.dist.is_main:
+            log.info("resume: training length changed from %d to %d steps", saved.optim.steps, requested.optim.steps)
+        saved.optim.steps = requested.optim.steps
+        return saved
+
+    def _build_model(self, state: dict | None) -> None:
+        """Network, optimiser, schedule and gradient scaler; weights from the checkpoint or ``init_from``."""
+        cfg, device = self.config, self.dist.device
+        torch.manual_seed(cfg.seed + self.dist.rank)
+        self.model = build_model(cfg.model.name, **cfg.model.options).to(device)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas))
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda s: lr_factor(cfg.optim, s))
+        self.amp_dtype = amp_dtype(device, cfg.amp)
+        if cfg.amp and self.amp_dtype is None:
+            log.warning("amp: no mixed precision on %s; training in float32", device)
+        self.scaler = torch.amp.GradScaler(device.type, enabled=self.amp_dtype == torch.float16)
+        self.best = {m: {"value": None, "path": None} for m in self._metric_keys()}
+        if state is None and cfg.init_from:
+            self._load_init(cfg.init_from)
+        if state is not None:
+            self.model.load_state_dict(state["state_dict"])
+            self.optimizer.load_state_dict(state["optimizer"])
+            self.scheduler.load_state_dict(state["scheduler"])
+            if state.get("scaler"):
+                self.scaler.load_state_dict(state["scaler"])
+            for key, best in (state.get("best") or {}).items():
+                if key in self.best:
+                    self.best[key] = best
+            rng = (state.get("rng") or {}).get(str(self.dist.rank))
+            if rng:
+                _set_rng_state(rng, device)
+            else:
+                log.warning("resume: %s holds no RNG state for rank %d (saved with another world size?); the "
+                            "level-dropout draws of this rank start afresh", state.get("step"), self.dist.rank)
+        self.net = self.model
+        if self.dist.world > 1:
+            ids = [device.index] if device.type == "cuda" else None
+            self.net = torch.nn.parallel.DistributedDataParallel(self.model, device_ids=ids)
+        self.objective = UnsupervisedObjective(cfg.loss)
+
+    def _load_init(self, path: str) -> None:
+        init = load_checkpoint(path)
+        if init["model"]["name"] != self.config.model.name:
+            raise TrainingError(f"init_from {path}: holds a {init['model']['name']!r} network, the run trains "
+                                f"{self.config.model.name!r}")
+        try:
+            self.model.load_state_dict(init["state_dict"])
+        except RuntimeError as e:
+            raise TrainingError(f"init_from {path}: weights do not fit the configured network ({e})") from e
+        log.info("initialised the network from %s", path)
+
+    def _synthetic_options(self) -> dict:
+        options = dict(self.config.data.synthetic)
+        if "size" in options:
+            options["size"] = tuple(options["size"])
+        return options
+
+    def _build_data(self) -> None:
+        """Training loader (checked against the crop before any step) and the validation sets."""
+        cfg, d = self.config, self.dist
+        train_set = from_spec(cfg.data.train, **self._synthetic_options())
+        from .data import SyntheticFlow
+
+        for spec, part in zip(_split_spec(cfg.data.train), _parts(train_set)):
+            if isinstance(part, SyntheticFlow):
+                part.ground_truth = "none"  # unsupervised training reads only the frames
+            self._check_fits(spec, part)
+        specs = _split_spec(cfg.data.val) if cfg.data.val else []
+        self.val_sets = [(label, from_spec(spec, **self._synthetic_options()))
+                         for label, spec in zip(_labels(specs), specs)]
+        labels = {lbl for lbl, _ in self.val_sets}
+        for key in self._metric_keys():
+            label, _, metric = key.partition("/")
+            if label not in labels:
+                raise ConfigError(f"val_metrics: {key!r} names no validation set; the sets are {', '.join(labels)}")
+            if metric not in VAL_METRICS:
+                raise ConfigError(f"val_metrics: {key!r}: unknown metric {metric!r}; expected one of "
+                                  f"{', '.join(VAL_METRICS)}")
+        if cfg.data.val and cfg.data.val.strip() == cfg.data.train.strip() and d.is_main:
+            log.warning("the validation set is the training set (%s): validation is not a held-out measure",
+                        cfg.data.val)
+        self.stop = cfg.optim.steps
+        self.train_set = _Augmented(train_set, cfg)
+
+    def _check_fits(self, spec: str, dataset) -> None:
+        """A crop larger than a dataset's frames, or a self-supervision crop that leaves nothing, is a
+        :class:`ConfigError` before training starts, naming the dataset, its frame size and the crop."""
+        if len(dataset) == 0:
+            return
+        h, w = dataset[0]["images"].shape[-2:]
+        geometric = self.config.augment.geometric
+        problem = geometric.crop_problem((h, w))
+        if problem:
+            raise ConfigError(f"augment.geometric: {problem} of the training set {spec!r}; resize to the training "
+                              "size first (augment.geometric.resize_to, as the chairs/sintel/kitti presets do) or "
+                              "choose a smaller crop_size")
+        th, tw = geometric.crop() or (h, w)
+        crop = self.config.loss.selfsup_crop
+        if self.config.loss.selfsup > 0 and 2 * crop >= min(th, tw):
+            raise ConfigError(f"loss.selfsup_crop: {crop} px on each side leaves nothing of the {th}x{tw} training "
+                              f"pairs of {spec!r}")
+
+    def _metric_keys(self) -> list[str]:
+        """``val_metrics`` as ``SET/METRIC`` keys (a bare ``METRIC`` refers to the first validation set)."""
+        specs = _split_spec(self.config.data.val) if self.config.data.val else []
+        first = _labels(specs)[0] if specs else ""
+        return [m if "/" in m else f"{first}/{m}" for m in self.config.val_metrics] if specs else []
+
+    def _loader(self, stop: int) -> DataLoader:
+        cfg, d = self.config, self.dist
+        sampler = _StepBatches(len(self.train_set), cfg.optim.batch_size, cfg.seed, self.step, stop, d.rank, d.world)
+        # Its own generator: creating the loader's iterator must not draw from the global RNG (level dropout),
+        # or a resumed run would diverge from the uninterrupted one.
+        return DataLoader(self.train_set, batch_sampler=sampler, num_workers=cfg.data.workers,
+                          pin_memory=d.device.type == "cuda",
+                          generator=torch.Generator().manual_seed(cfg.seed * 7919 + d.rank))
+
+    # ---- one step
+    def train_step(self, batch: dict) -> dict:
+        """One optimisation step on a batch from the loader; returns the objective's terms (detached).
+        A non-finite loss on any rank raises :class:`TrainingError` on every rank, before the update."""
+        device = self.dist.device
+        images = batch["images"].to(device, non_blocking=True)
+        net = batch.get("net_images")
+        net = net.to(device, non_blocking=True) if net is not None else images
+        with torch.autocast(device.type, dtype=self.amp_dtype or torch.float32, enabled=self.amp_dtype is not None):
+            total, terms = self.objective(self.net, images[:, 0], images[:, 1], self.step, net[:, 0], net[:, 1])
+        finite = bool(torch.isfinite(total)) and all(bool(torch.isfinite(v).all()) for v in terms.values())
+        if not self.dist.all_true(finite):
+            bad = [k for k, v in terms.items() if not torch.isfinite(v).all()]
+            where = (f"{', '.join(bad) or 'total'} ({', '.join(f'{k}={v.item():.4g}' for k, v in terms.items())})"
+                     if not finite else f"on another rank (rank {self.dist.rank} was finite)")
+            raise TrainingError(f"non-finite loss at step {self.step}: {where}; last good checkpoint: "
+                                f"{find_latest_checkpoint(self.out) or 'none written yet'} (left untouched)")
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(total).backward()
+        if self.config.optim.grad_clip > 0:
+            self.scaler.unscale_(self.optimizer)
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.optim.grad_clip)
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        self.scheduler.step()
+        self.step += 1
+        return terms
+
+    # ---- validation
+    def validate(self) -> dict | None:
+        """Evaluate every validation set (the first ``data.val_max_samples`` pairs of each, or all), shared
+        between the ranks, at the training size; keep the best checkpoint of every metric in
+        ``val_metrics``. Returns ``{"step", "val": {SET: {metric: value}}}`` (per-image means) on every rank,
+        or None without validation sets."""
+        if not self.val_sets:
+            return None
+        d, cfg = self.dist, self.config
+        g = cfg.augment.geometric
+        size = tuple(g.resize_to or g.crop_size or ()) or None
+        estimator = Estimator(self.model, device=d.device, size=size)
+        results = {}
+        try:
+            for label, dataset in self.val_sets:
+                limit = cfg.data.val_max_samples
+                count = len(dataset) if limit is None else min(limit, len(dataset))
+                agg, rows = evaluate_shard(estimator, dataset, range(count)[d.rank::d.world], progress=False)
+                parts = d.gather((agg, rows))
+                merged = MetricAggregator.merged([a for a, _ in parts if len(a)])
+                results[label] = summarize(merged, [r for _, rs in parts for r in rs])["image"]
+        finally:
+            self.model.train()
+        record = {"step": self.step, "val": {k: {m: results[k][m] for m in VAL_METRICS if m in results[k]}
+                                             for k in results}}
+        for key in self._metric_keys():
+            label, _, metric = key.partition("/")
+            self._keep_best(key, results[label][metric])
+        return record
+
+    def _keep_best(self, key: str, value: float) -> None:
+        best = self.best[key]
+        better = best["value"] is None or (value > best["value"] if _higher_is_better(key.partition("/")[2])
+                                           else value < best["value"])
+        if not better or math.isnan(value):
+            return
+        path = self.ckpt_dir / ("best.pt" if key == self._metric_keys()[0] else f"best-{key.replace('/', '-')}.pt")
+        self.best[key] = {"value": value, "path": str(path)}
+        if self.dist.is_main:
+            cfg = self.config
+            save_checkpoint(path, cfg.model.name, cfg.model.options, self.model.state_dict(), step=self.step,
+                            config=cfg.to_dict(), best=self.best, metric=key)
+
+    # ---- checkpoints
+    def save(self, gather_rng: bool = True) -> Path | None:
+        """Write ``checkpoints/step_NNNNNNNN.pt`` of the current step (rank 0; every rank's RNG state is
+        gathered first, a collective all ranks enter) and keep the last ``keep_last``; returns the path."""
+        states = self.dist.gather(_rng_state(self.dist.device)) if gather_rng else [_rng_state(self.dist.device)]
+        if not self.dist.is_main:
+            return None
+        cfg = self.config
+        path = save_checkpoint(self.ckpt_dir / f"step_{self.step:08d}.pt", cfg.model.name, cfg.model.options,
+                               self.model.state_dict(), optimizer=self.optimizer.state_dict(),
+                               scheduler=self.scheduler.state_dict(), scaler=self.scaler.state_dict(),
+                               step=self.step, rng={str(r): s for r, s in enumerate(states)},
+                               config=cfg.to_dict(), best=self.best)
+        for old in sorted(self.ckpt_dir.glob("step_*.pt"))[:-cfg.keep_last]:
+            old.unlink()
+        return path
+
+    # ---- the loop
+    def _log_step(self, terms: dict, elapsed: float, steps: int) -> None:
+        # Six significant digits, not six decimals: a tiny geometric term must not be logged as 0.
+        record = {"step": self.step, "lr": self.scheduler.get_last_lr()[0], "steps_per_s": steps / max(elapsed, 1e-9),
+                  **{k: float(f"{v.item():.6g}") for k, v in terms.items()}}
+        self.log.record(record)
+        self.log.bar.set_postfix({k: f"{record[k]:.3g}" for k in ("total", "census", "smooth", "visible_fraction")
+                                  if k in record})
+
+    def _watch_collapse(self, terms: dict) -> None:
+        vis = terms["visible_fraction"].item()
+        self._collapse = self._collapse + 1 if vis < 0.05 else 0
+        if self._collapse == 20 and self.dist.is_main:
+            log.warning("step %d: the occlusion mask marks %.1f%% of the pixels visible for 20 steps: the forward "
+                        "and backward flows disagree everywhere (degenerate solution); consider a later "
+                        "loss.occlusion_after_steps or occlusion 'wang'", self.step, 100 * vis)
+
+    def _announce(self) -> None:
+        cfg, d = self.config, self.dist
+        if not d.is_main:
+            return
+        device = d.device
+        log.info("device: %s%s; world size %d; batch %d per process, effective batch %d; learning rate %g%s",
+                 device, f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else " (no CUDA)",
+                 d.world, cfg.optim.batch_size, cfg.optim.batch_size * d.world, cfg.optim.lr,
+                 f"; mixed precision {self.amp_dtype}" if self.amp_dtype else "")
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+        log.debug("resolved configuration:\n%s", json.dumps(cfg.to_dict(), indent=2))
+
+    def run(self, max_steps: int | None = None) -> TrainResult:
+        """Train from the current step to ``optim.steps`` (or ``max_steps`` more, saving then: used to test
+        resumption), validating and checkpointing as configured; returns a :class:`TrainResult`."""
+        cfg, d = self.config, self.dist
+        stop = self.stop if max_steps is None else min(self.stop, self.step + max_steps)
+        self._announce()
+        self._collapse, interrupted, last = 0, False, None
+        if self.step >= stop and d.is_main:
+            log.info("the run is already at step %d of %d: nothing to train", self.step, stop)
+        t_last, steps_since = time.perf_counter(), 0
+        self.net.train()
+        try:
+            for batch in self._loader(stop):
+                terms = self.train_step(batch)
+                steps_since += 1
+                self._watch_collapse(terms)
+                if self.step % cfg.log_every == 0 or self.step == stop:
+                    now = time.perf_counter()
+                    if d.is_main:
+                        self._log_step(terms, now - t_last, steps_since)
+                    t_last, steps_since = now, 0
+                self.log.bar.update(1)
+                if cfg.val_every > 0 and (self.step % cfg.val_every == 0 or self.step == cfg.optim.steps):
+                    self._after_validation(self.validate())
+                if cfg.checkpoint_every > 0 and self.step % cfg.checkpoint_every == 0 and self.step != stop:
+                    last = self.save() or last
+        except KeyboardInterrupt:
+            interrupted = True
+            if d.is_main:
+                self.log.bar.write(f"interrupted: saving a checkpoint of step {self.step}")
+        finally:
+            self.log.close()
+        # After Ctrl-C the ranks may stand at different points: no collective then.
+        last = self.save(gather_rng=not interrupted or d.world == 1) or last
+        first = self._metric_keys()[0] if self._metric_keys() else None
+        best_path = self.best[first]["path"] if first and self.best[first]["path"] else None
+        return TrainResult(step=self.step, out_dir=self.out, last_checkpoint=last if d.is_main else None,
+                           best_checkpoint=Path(best_path) if best_path else None, best=dict(self.best),
+                           history=self.log.history, interrupted=interrupted)
+
+    def _after_validation(self, record: dict | None) -> None:
+        if record is None or not self.dist.is_main:
+            return
+        self.log.record(record)
+        text = "; ".join(f"{k} EPE {v['epe']:.3f}" for k, v in record["val"].items())
+        self.log.bar.write(f"step {self.step}: validation {text}")
+
+    def close(self) -> None:
+        """Leave the process group (if this trainer joined it)."""
+        self.dist.close()
+
+
 def train(config: TrainConfig, resume: bool | str | os.PathLike = False, progress: bool = True,
           max_steps_this_run: int | None = None) -> TrainResult:
-    """Run (or resume) training as configured; returns a :class:`TrainResult`.
+    """Run (or resume) training as configured; returns a :class:`TrainResult` (see :class:`Trainer`).
 
     Args:
         config: the resolved configuration (see :mod:`nccflow.config`).
@@ -169,225 +601,8 @@ def train(config: TrainConfig, resume: bool | str | os.PathLike = False, progres
         max_steps_this_run: stop after this many steps of this call (the schedule still follows
             ``optim.steps``), saving a checkpoint; used to test resumption.
     """
-    rank, world, device = _setup_distributed(config)
-    is_main = rank == 0
-    out = Path(config.out_dir)
-    ckpt_dir = out / "checkpoints"
-    if is_main:
-        ckpt_dir.mkdir(parents=True, exist_ok=True)
-    start_step, state = 0, None
-    if resume:
-        path = find_latest_checkpoint(out) if resume is True else Path(resume)
-        if path is None:
-            raise TrainingError(f"--resume: no checkpoint in {ckpt_dir} to resume from")
-        state = load_checkpoint(path, map_location="cpu")
-        if "optimizer" not in state or "step" not in state:
-            raise CheckpointError(f"{path}: a model-only checkpoint cannot be resumed (no optimiser state)")
-        saved = config_from_dict(state["config"])
-        saved.out_dir = config.out_dir
-        requested, stored = config.to_dict(), saved.to_dict()
-        ignored = [k for k in requested if k not in ("out_dir", "optim") and requested[k] != stored[k]]
-        ignored += [f"optim.{k}" for k, v in requested["optim"].items() if k != "steps" and v != stored["optim"][k]]
-        if ignored and is_main:
-            log.warning("resume: continuing with the configuration stored in %s; requested changes to %s are "
-                        "ignored (only optim.steps may change on resume)", path, ", ".join(ignored))
-        if saved.optim.steps != config.optim.steps and is_main:
-            log.info("resume: training length changed from %d to %d steps", saved.optim.steps, config.optim.steps)
-        saved.optim.steps = config.optim.steps
-        config = saved
-        start_step = int(state["step"])
-        log.info("resuming from %s at step %d", path, start_step)
-
-    if config.selfsup_start_fraction is not None and config.selfsup_start_fraction >= 0:
-        config.loss.selfsup_start_step = int(round(config.selfsup_start_fraction * config.optim.steps))
-
-    torch.manual_seed(config.seed + rank)
-    model = build_model(config.model.name, **config.model.options).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=config.optim.lr, betas=tuple(config.optim.betas))
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_factor(config))
-    if state is None and config.init_from:
-        init = load_checkpoint(config.init_from)
-        if init["model"]["name"] != config.model.name:
-            raise TrainingError(f"init_from {config.init_from}: holds a {init['model']['name']!r} network, the run "
-                                f"trains {config.model.name!r}")
-        try:
-            model.load_state_dict(init["state_dict"])
-        except RuntimeError as e:
-            raise TrainingError(f"init_from {config.init_from}: weights do not fit the configured network ({e})") from e
-        log.info("initialised the network from %s", config.init_from)
-    if state is not None:
-        model.load_state_dict(state["state_dict"])
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        rng = state.get("rng", {}).get(str(rank)) or state.get("rng", {}).get("0")
-        if rng:
-            _set_rng_state(rng, device)
-    net = model
-    if world > 1:
-        ids = [device.index] if device.type == "cuda" else None
-        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
-
-    if is_main:
-        log.info("device: %s%s; world size %d; batch %d per process, effective batch %d; learning rate %g",
-                 device, f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else " (no CUDA)",
-                 world, config.optim.batch_size, config.optim.batch_size * world, config.optim.lr)
-        log.info("resolved configuration:\n%s", json.dumps(config.to_dict(), indent=2))
-        if config.data.val and config.data.val.strip() == config.data.train.strip():
-            log.warning("the validation set is the training set (%s): validation EPE is not a held-out measure",
-                        config.data.val)
-
-    synthetic = dict(config.data.synthetic)
-    if "size" in synthetic:
-        synthetic["size"] = tuple(synthetic["size"])
-    train_set = from_spec(config.data.train, **synthetic)
-    _frames_only(train_set)
-    val_set = from_spec(config.data.val, **synthetic) if config.data.val else None
-    stop = config.optim.steps
-    if max_steps_this_run is not None:
-        stop = min(stop, start_step + max_steps_this_run)
-    loader = DataLoader(_Augmented(train_set, config),
-                        batch_sampler=_StepBatches(len(train_set), config.optim.batch_size, config.seed, start_step,
-                                                   stop, rank),
-                        num_workers=config.data.workers, persistent_workers=False,
-                        pin_memory=device.type == "cuda")
-    objective = UnsupervisedObjective(config.loss)
-    photometric = PhotometricAugmentation(config.augment.photometric_options) if config.augment.photometric else None
-
-    metrics_file = out / "metrics.jsonl"
-    if is_main and state is not None and metrics_file.exists():
-        # Records past the resumed step belong to the interrupted run's lost tail: drop them so the file holds
-        # one record per step, as an uninterrupted run would.
-        kept = [line for line in metrics_file.read_text().splitlines()
-                if line.strip() and json.loads(line).get("step", 0) <= start_step]
-        metrics_file.write_text("".join(k + "\n" for k in kept))
-    writer = None
-    if is_main and config.tensorboard:
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-
-            writer = SummaryWriter(str(out / "tensorboard"))
-        except ImportError:
-            writer = None
-    history: list[dict] = []
-    best_epe = state.get("best_epe", math.inf) if state is not None else math.inf
-    best_path = ckpt_dir / "best.pt"
-    last_path = find_latest_checkpoint(out) if is_main else None
-    step = start_step
-    collapse = 0
-    interrupted = False
-
-    def save(current_step: int) -> Path | None:
-        nonlocal last_path
-        if not is_main:
-            return None
-        rng = {str(rank): _rng_state(device)}
-        path = save_checkpoint(ckpt_dir / f"step_{current_step:08d}.pt", config.model.name, config.model.options,
-                               model.state_dict(), optimizer=opt.state_dict(), scheduler=sched.state_dict(),
-                               step=current_step, rng=rng, config=config.to_dict(), best_epe=best_epe)
-        for old in sorted(ckpt_dir.glob("step_*.pt"))[:-max(config.keep_last, 1)]:
-            old.unlink()
-        last_path = path
-        return path
-
-    def validate(current_step: int) -> dict | None:
-        nonlocal best_epe
-        if val_set is None:
-            return None
-        model.eval()
-        result = evaluate(Estimator(model, device=device), val_set, max_samples=config.data.val_max_samples,
-                          progress=False)
-        model.train()
-        epe = result["image"]["epe"]
-        record = {"step": current_step, "val_epe": epe, "val_flall": result["image"]["flall"]}
-        if writer is not None:  # a panel of the first validation pair: image | flow | ground truth | error
-            from .viz import make_panel
-
-            sample = val_set[0]
-            with torch.no_grad():
-                flow = Estimator(model, device=device).predict_batch(sample["images"][0:1], sample["images"][1:2])[0]
-            model.train()
-            panel = make_panel(sample["images"][0].permute(1, 2, 0).numpy(), flow.permute(1, 2, 0).cpu().numpy(),
-                               sample["flow"].permute(1, 2, 0).numpy(), sample["valid"].numpy())
-            writer.add_image("val/panel", panel, current_step, dataformats="HWC")
-        if epe < best_epe:
-            best_epe = epe
-            save_checkpoint(best_path, config.model.name, config.model.options, model.state_dict(),
-                            step=current_step, config=config.to_dict(), best_epe=epe)
-        return record
-
-    bar = tqdm(total=stop, initial=start_step, disable=not (progress and is_main), desc="train", dynamic_ncols=True)
-    t_last = time.perf_counter()
-    net.train()
+    trainer = Trainer(config, resume, progress)
     try:
-        for batch in loader:
-            images = batch["images"].to(device, non_blocking=True)
-            im1, im2 = images[:, 0], images[:, 1]
-            n1 = n2 = None
-            if photometric is not None:
-                gen = torch.Generator().manual_seed(config.seed * 1_000_003 + step * 7919 + rank)
-                n1, n2 = photometric(im1, im2, gen)
-            # Mixed precision: float16 on CUDA, bfloat16 on CPUs (fast where the CPU has AMX / AVX512-BF16).
-            amp_dtype = torch.float16 if device.type == "cuda" else torch.bfloat16
-            with torch.autocast(device.type, dtype=amp_dtype, enabled=config.amp):
-                total, terms = objective(net, im1, im2, step, n1, n2)
-            bad = [k for k, v in terms.items() if not torch.isfinite(v).all()]
-            if bad or not torch.isfinite(total):
-                raise TrainingError(
-                    f"non-finite loss at step {step}: {', '.join(bad) or 'total'} "
-                    f"({', '.join(f'{k}={v.item():.4g}' for k, v in terms.items())}); "
-                    f"last good checkpoint: {last_path or 'none written yet'} (left untouched)")
-            opt.zero_grad(set_to_none=True)
-            total.backward()
-            if config.optim.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), config.optim.grad_clip)
-            opt.step()
-            sched.step()
-            step += 1
-            vis = terms["visible_fraction"].item()
-            collapse = collapse + 1 if vis < 0.05 else 0
-            if collapse == 20 and is_main:
-                log.warning("step %d: the occlusion mask marks %.1f%% of the pixels visible for 20 steps: the "
-                            "forward and backward flows disagree everywhere (degenerate solution); consider a "
-                            "later loss.occlusion_after_steps or occlusion 'wang'", step, 100 * vis)
-            if is_main and (step % config.log_every == 0 or step == stop):
-                now = time.perf_counter()
-                # Six significant digits, not six decimals: a tiny geometric term must not be logged as 0.
-                record = {"step": step, "lr": sched.get_last_lr()[0],
-                          "steps_per_s": config.log_every / max(now - t_last, 1e-9),
-                          **{k: float(f"{v.item():.6g}") for k, v in terms.items()}}
-                t_last = now
-                history.append(record)
-                with open(metrics_file, "a") as f:
-                    f.write(json.dumps(record) + "\n")
-                if writer is not None:
-                    for k, v in record.items():
-                        if k != "step":
-                            writer.add_scalar(f"train/{k}", v, step)
-                bar.set_postfix({k: f"{record[k]:.3g}" for k in ("total", "census", "smooth", "visible_fraction")
-                                 if k in record})
-            bar.update(1)
-            if is_main and config.val_every > 0 and (step % config.val_every == 0 or step == config.optim.steps):
-                record = validate(step)
-                if record:
-                    history.append(record)
-                    with open(metrics_file, "a") as f:
-                        f.write(json.dumps(record) + "\n")
-                    if writer is not None:
-                        writer.add_scalar("val/epe", record["val_epe"], step)
-                    bar.write(f"step {step}: validation EPE {record['val_epe']:.3f} px (best {best_epe:.3f})")
-            if config.checkpoint_every > 0 and step % config.checkpoint_every == 0 and step != stop:
-                save(step)
-    except KeyboardInterrupt:
-        interrupted = True
-        if is_main:
-            bar.write(f"interrupted: saving a checkpoint of step {step}")
+        return trainer.run(max_steps_this_run)
     finally:
-        bar.close()
-    save(step)
-    if writer is not None:
-        writer.close()
-    if world > 1:
-        dist.barrier()
-    return TrainResult(step=step, out_dir=out, last_checkpoint=last_path,
-                       best_checkpoint=best_path if best_path.exists() else None, best_epe=best_epe,
-                       history=history, interrupted=interrupted)
+        trainer.close()
