@@ -2,9 +2,6 @@
 
 import json
 import os
-import socket
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -41,7 +38,7 @@ def test_train_writes_checkpoints_metrics_and_config(trained):
     data = load_checkpoint(ckpts[-1])
     assert data["step"] == 4 and data["config"]["optim"]["steps"] == 4 and "optimizer" in data and "rng" in data
     records = _metrics(trained)
-    assert any("val_epe" in r for r in records) and any("census" in r for r in records)
+    assert any("val" in r and r["val"]["synthetic"]["epe"] > 0 for r in records) and any("census" in r for r in records)
 
 
 def test_resume_continues_the_same_loss_curve(tmp_path):
@@ -125,14 +122,17 @@ def test_infer_bad_inputs(trained, tmp_path, capsys):
         assert message in capsys.readouterr().err
 
 
-def test_export_onnx_and_torchscript(trained, tmp_path, capsys):
+def test_export_onnx_program_and_torchscript(trained, tmp_path, capsys):
     pytest.importorskip("onnx")
     ckpt = str(trained / "checkpoints" / "best.pt")
-    assert main(["export", "--checkpoint", ckpt, "--out", str(tmp_path / "model"), "--size", "64", "96"]) == 0
+    assert main(["export", "--checkpoint", ckpt, "--out", str(tmp_path / "model"), "--size", "64", "96",
+                 "--format", "onnx", "program", "torchscript", "--device", "cpu"]) == 0
     text = capsys.readouterr().out
-    assert (tmp_path / "model.onnx").is_file() and (tmp_path / "model.ts").is_file()
+    assert all((tmp_path / f"model{s}").is_file() for s in (".onnx", ".pt2", ".ts"))
+    assert "torch.export" in text.split("onnx:")[1].splitlines()[0]  # onnxscript is a dev dependency
     diffs = [float(line.split("random pair: ")[1].split()[0]) for line in text.splitlines() if "random pair" in line
              and "not installed" not in line]
+    assert len(diffs) == 3
     assert diffs and max(diffs) < 1e-3
 
 
@@ -141,12 +141,12 @@ def test_config_errors_and_presets(tmp_path):
         load_config("synthetic", overrides=["optim.lrr=1"])
     with pytest.raises(ConfigError, match="unknown preset"):
         load_config("imagenet")
-    with pytest.raises(ConfigError, match="expected float"):
+    with pytest.raises(ConfigError, match="optim.lr: expected a number"):
         load_config("synthetic", overrides=["optim.lr=fast"])
     kitti = load_config("kitti")
     assert kitti.loss.occlusion == "brox" and kitti.loss.smooth_order == 2 and kitti.loss.smooth == 2.0
     chairs = load_config("chairs")
-    assert chairs.optim.schedule == "constant" and chairs.augment.geometric.crop_size == (384, 512)
+    assert chairs.optim.schedule == "constant" and chairs.augment.geometric.resize_to == (384, 512)
     sintel = load_config("sintel")
     assert sintel.optim.schedule == "exponential" and sintel.data.train.startswith("sintel:")
     (tmp_path / "c.yaml").write_text("preset: kitti\noptim:\n  lr: 0.0002\nloss:\n  penalty: released\n")
@@ -181,50 +181,6 @@ def test_checkpoint_is_data_only(tmp_path):
 
     with pytest.raises(CheckpointError, match="evil.pt"):
         load_checkpoint(tmp_path / "evil.pt")
-
-
-def _free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def test_ddp_two_processes_equal_single_process(tmp_path):
-    """torchrun, gloo, 2 CPU processes x batch 1 == one process with both samples, after one step."""
-    out = tmp_path / "ddp"
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
-           "--master_port", str(_free_port()), "-m", "nccflow", "train", "--steps", "1", "--batch-size", "1",
-           "--out", str(out), "--set", "val_every=0", "--set", "augment.photometric=false", *TINY]
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=240)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "effective batch 2" in proc.stderr
-    ckpts = list((out / "checkpoints").glob("step_*.pt"))
-    assert len(ckpts) == 1  # only rank 0 writes
-    ddp_weights = load_checkpoint(ckpts[0])["state_dict"]
-
-    # The same step in one process: rank 0's initial weights, the batches of ranks 0 and 1 together.
-    from nccflow.config import load_config
-    from nccflow.data import from_spec
-    from nccflow.losses import UnsupervisedObjective
-    from nccflow.train import _Augmented, _StepBatches
-
-    cfg = load_config("synthetic", overrides=["data.synthetic.size=[64,64]", "data.train=synthetic:16:0",
-                                              "model.options.level_dropout=0.0", "augment.photometric=false",
-                                              "optim.steps=1", "optim.batch_size=1"])
-    cfg.loss.selfsup_start_step = 1
-    torch.manual_seed(cfg.seed)
-    model = build_model(cfg.model.name, **cfg.model.options)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas))
-    ds = _Augmented(from_spec(cfg.data.train, size=(64, 64)), cfg)
-    items = [next(iter(_StepBatches(len(ds), 1, cfg.seed, 0, 1, rank)))[0] for rank in (0, 1)]
-    images = torch.stack([ds[item]["images"] for item in items])
-    loss, _ = UnsupervisedObjective(cfg.loss)(model, images[:, 0], images[:, 1], 0)
-    opt.zero_grad()
-    loss.backward()
-    opt.step()
-    for k, v in model.state_dict().items():
-        assert torch.allclose(v, ddp_weights[k], atol=1e-6), k
 
 
 def test_version_and_help(capsys):

@@ -20,57 +20,29 @@ from nccflow.io import write_flow, write_image
 from nccflow.warping import backward_warp
 
 from .helpers import write_moving_bar_video
+from .standins import flow, image, write_chairs, write_kitti, write_sintel
 
 RNG = np.random.default_rng(0)
 
 
 def _img(h=8, w=12):
-    return (RNG.random((h, w, 3)) * 255).astype(np.uint8)
+    return image(RNG, (h, w))
 
 
 def _flow(h=8, w=12):
-    return RNG.normal(size=(h, w, 2)).astype(np.float32)
+    return flow(RNG, (h, w))
 
 
 def make_chairs(root, n=3, labels="1 1 2"):
-    data = root / "FlyingChairs_release" / "data"
-    data.mkdir(parents=True)
-    for i in range(1, n + 1):
-        write_image(data / f"{i:05d}_img1.ppm", _img())
-        write_image(data / f"{i:05d}_img2.ppm", _img())
-        write_flow(data / f"{i:05d}_flow.flo", _flow())
-    (root / "FlyingChairs_release" / "FlyingChairs_train_val.txt").write_text("\n".join(labels.split()) + "\n")
-    return root / "FlyingChairs_release"
+    return write_chairs(root, RNG, n, labels)
 
 
 def make_sintel(root, scenes=("alley_1", "bamboo_2"), frames=3):
-    for scene in scenes:
-        for p in ("clean", "final"):
-            d = root / "training" / p / scene
-            d.mkdir(parents=True)
-            for t in range(1, frames + 1):
-                write_image(d / f"frame_{t:04d}.png", _img())
-        for folder in ("flow", "occlusions", "invalid"):
-            (root / "training" / folder / scene).mkdir(parents=True)
-        for t in range(1, frames):
-            write_flow(root / "training" / "flow" / scene / f"frame_{t:04d}.flo", _flow())
-            write_image(root / "training" / "occlusions" / scene / f"frame_{t:04d}.png",
-                        np.where(RNG.random((8, 12)) > 0.8, 255, 0).astype(np.uint8))
-            write_image(root / "training" / "invalid" / scene / f"frame_{t:04d}.png", np.zeros((8, 12), np.uint8))
-    return root
+    return write_sintel(root, RNG, scenes, frames)
 
 
 def make_kitti(root, folder="image_2", n=2, multiview=False):
-    img = root / "training" / folder
-    img.mkdir(parents=True)
-    (root / "training" / "flow_occ").mkdir()
-    (root / "training" / "flow_noc").mkdir()
-    for i in range(n):
-        for t in range(0, 21) if multiview else (10, 11):
-            write_image(img / f"{i:06d}_{t:02d}.png", _img())
-        for gt in ("flow_occ", "flow_noc"):
-            write_flow(root / "training" / gt / f"{i:06d}_10.png", _flow(), RNG.random((8, 12)) > 0.5)
-    return root
+    return write_kitti(root, RNG, folder, n, multiview)
 
 
 def test_flyingchairs_layout_and_split(tmp_path):

@@ -1,79 +1,78 @@
-"""Smoke test of the full-scale recipes in configs/: each runs two steps on tiny stand-in data written in the
-official folder layouts, chained as in the paper (chairs pre-training -> Sintel and KITTI from its weights)."""
+"""The full-scale recipes in configs/ at the real image sizes: each runs two steps on stand-in datasets written in
+the official layouts at the benchmarks' own sizes (Chairs 384x512, Sintel 436x1024, KITTI 375x1242), with its
+own augmentation, network and validation settings, unmodified apart from the data paths and the step count;
+chained as in the paper (chairs pre-training, then Sintel and KITTI from its best checkpoint)."""
 
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
-from nccflow.config import load_config
-from nccflow.io import write_flow, write_image
+from nccflow.checkpoint import load_checkpoint
+from nccflow.config import ConfigError, load_config
 from nccflow.train import train
 
+from .standins import CHAIRS, KITTI, SINTEL, write_chairs, write_kitti, write_sintel
+
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-H, W = 64, 96
-RNG = np.random.default_rng(0)
-
-
-def _img():
-    return (RNG.random((H, W, 3)) * 255).astype(np.uint8)
-
-
-def _flo():
-    return RNG.normal(size=(H, W, 2)).astype(np.float32)
 
 
 @pytest.fixture(scope="module")
 def layouts(tmp_path_factory):
     root = tmp_path_factory.mktemp("datasets")
-    chairs = root / "FlyingChairs_release"
-    (chairs / "data").mkdir(parents=True)
-    for i in (1, 2, 3):
-        write_image(chairs / "data" / f"{i:05d}_img1.ppm", _img())
-        write_image(chairs / "data" / f"{i:05d}_img2.ppm", _img())
-        write_flow(chairs / "data" / f"{i:05d}_flow.flo", _flo())
-    (chairs / "FlyingChairs_train_val.txt").write_text("1\n1\n2\n")
-    sintel = root / "Sintel"
-    for split in ("training", "test"):
-        for p in ("clean", "final"):
-            d = sintel / split / p / "alley_1"
-            d.mkdir(parents=True)
-            for t in (1, 2, 3):
-                write_image(d / f"frame_{t:04d}.png", _img())
-    (sintel / "training" / "flow" / "alley_1").mkdir(parents=True)
-    for t in (1, 2):
-        write_flow(sintel / "training" / "flow" / "alley_1" / f"frame_{t:04d}.flo", _flo())
-    mv = root / "KITTI_multiview" / "training" / "image_2"
-    mv.mkdir(parents=True)
-    for t in range(21):
-        write_image(mv / f"000000_{t:02d}.png", _img())
-    kitti = root / "KITTI2015" / "training"
-    (kitti / "image_2").mkdir(parents=True)
-    (kitti / "flow_occ").mkdir()
-    write_image(kitti / "image_2" / "000000_10.png", _img())
-    write_image(kitti / "image_2" / "000000_11.png", _img())
-    write_flow(kitti / "flow_occ" / "000000_10.png", _flo(), RNG.random((H, W)) > 0.8)
+    rng = np.random.default_rng(0)
+    write_chairs(root, rng, n=3, labels="1 1 2", size=CHAIRS)
+    write_sintel(root / "Sintel", rng, scenes=("alley_1",), frames=3, size=SINTEL)
+    write_kitti(root / "KITTI_multiview", rng, multiview=True, n=1, size=KITTI, gt=())
+    write_kitti(root / "KITTI2015", rng, n=1, size=KITTI)
     return root
 
 
-def _run(name, layouts, tmp_path, extra):
-    overrides = ["optim.steps=2", "val_every=2", "checkpoint_every=0", "data.workers=0", "tensorboard=false",
-                 f"augment.geometric.crop_size=[{H},{W}]", "data.val_max_samples=1", "loss.selfsup_crop=8", f"out_dir={tmp_path / name}",
-                 *extra]
+def _run(name, tmp_path, data, init=None):
+    overrides = [f"data.train={data[0]}", f"data.val={data[1]}", "optim.steps=2", f"out_dir={tmp_path / name}"]
+    if init is not None:
+        overrides.append(f"init_from={init}")
     cfg = load_config(None, CONFIGS / f"{name}.yaml", overrides)
     return cfg, train(cfg, progress=False)
 
 
-def test_recipes_chain(layouts, tmp_path):
-    cfg, chairs = _run("chairs", layouts, tmp_path, [
-        f"data.train=chairs:{layouts}/FlyingChairs_release:train", f"data.val=chairs:{layouts}/FlyingChairs_release:val"])
-    assert cfg.optim.lr == 1e-4 and cfg.optim.schedule == "constant" and cfg.loss.occlusion == "wang"
-    assert chairs.step == 2 and chairs.last_checkpoint.is_file() and chairs.best_checkpoint.is_file()
-    init = f"init_from={chairs.best_checkpoint}"
-    cfg, sintel = _run("sintel", layouts, tmp_path, [
-        f"data.train=sintel:{layouts}/Sintel:test", f"data.val=sintel-clean:{layouts}/Sintel:training", init])
-    assert cfg.optim.schedule == "exponential" and sintel.step == 2
-    cfg, kitti = _run("kitti", layouts, tmp_path, [
-        f"data.train=kitti-multiview:{layouts}/KITTI_multiview:training",
-        f"data.val=kitti2015:{layouts}/KITTI2015:training", init])
-    assert cfg.loss.occlusion == "brox" and cfg.loss.smooth_order == 2 and kitti.step == 2
+def test_recipes_run_at_the_real_sizes(layouts, tmp_path):
+    root = layouts
+    cfg, chairs = _run("chairs", tmp_path, (f"chairs:{root}/FlyingChairs_release:train",
+                                            f"chairs:{root}/FlyingChairs_release:val"))
+    assert cfg.augment.geometric.resize_to == (384, 512) and cfg.loss.penalty == "released"
+    assert chairs.step == 2 and chairs.best_checkpoint.name == "best.pt"
+    stored = load_checkpoint(chairs.last_checkpoint)
+    assert stored["config"]["augment"]["geometric"]["resize_to"] == [384, 512] and set(stored["rng"]) == {"0"}
+
+    cfg, sintel = _run("sintel", tmp_path, (f"sintel:{root}/Sintel:training",
+                                            f"sintel-clean:{root}/Sintel:training+sintel-final:{root}/Sintel:training"),
+                       init=chairs.best_checkpoint)
+    assert cfg.augment.geometric.resize_to == (448, 1024) and cfg.augment.geometric.prob_flip_ud == 0.5
+    assert sintel.step == 2 and set(sintel.best) == {"sintel-clean/epe", "sintel-final/epe"}
+    assert all(Path(b["path"]).is_file() for b in sintel.best.values())
+    val = [r for r in sintel.history if "val" in r][-1]["val"]
+    assert set(val) == {"sintel-clean", "sintel-final"} and val["sintel-clean"]["epe_occ"] > 0
+
+    cfg, kitti = _run("kitti", tmp_path, (f"kitti-multiview:{root}/KITTI_multiview:training",
+                                          f"kitti2015:{root}/KITTI2015:training"), init=chairs.best_checkpoint)
+    assert cfg.augment.geometric.resize_to == (640, 640) and cfg.loss.smooth_order == 2
+    assert kitti.step == 2 and set(kitti.best) == {"kitti2015/epe", "kitti2015/flall"}
+    val = [r for r in kitti.history if "val" in r][-1]["val"]["kitti2015"]
+    assert val["epe_noc"] > 0 and "flall_noc" in val
+    # The network sees the training size at evaluation too: the weights are UFlow-sized and finite.
+    weights = load_checkpoint(kitti.last_checkpoint)["state_dict"]
+    assert all(torch.isfinite(v).all() for v in weights.values())
+
+
+def test_a_crop_larger_than_the_frames_is_one_clear_error(layouts, tmp_path):
+    root = layouts
+    cfg = load_config(None, CONFIGS / "kitti.yaml", [
+        f"data.train=kitti-multiview:{root}/KITTI_multiview:training", "data.val=", "init_from=",
+        "augment.geometric.resize_to=null", "augment.geometric.crop_size=[640,640]", f"out_dir={tmp_path / 'k'}"])
+    with pytest.raises(ConfigError) as err:
+        train(cfg, progress=False)
+    message = str(err.value)
+    assert "crop 640x640" in message and "375x1242" in message and "kitti-multiview:" in message
+    assert not (tmp_path / "k" / "checkpoints").exists()

@@ -24,27 +24,28 @@ def _setup_logging(verbose: bool) -> None:
 def _estimator(args):
     from .estimator import load_estimator
 
-    return load_estimator(args.checkpoint, device=args.device)
+    return load_estimator(args.checkpoint, device=args.device, resolution=getattr(args, "resolution", "train"))
 
 
 # -------------------------------------------------------------------------------------------- commands
+# Typed training flags and the configuration keys they set (argparse has already converted their values).
+TRAIN_FLAGS = (("steps", "optim.steps"), ("batch_size", "optim.batch_size"), ("lr", "optim.lr"), ("out", "out_dir"),
+               ("train_data", "data.train"), ("val_data", "data.val"), ("device", "device"), ("seed", "seed"))
+
+
 def cmd_train(args) -> int:
     from .config import load_config
     from .train import train
 
-    overrides = list(args.set or [])
-    for flag, key in (("steps", "optim.steps"), ("batch_size", "optim.batch_size"), ("lr", "optim.lr"),
-                      ("out", "out_dir"), ("train_data", "data.train"), ("val_data", "data.val"),
-                      ("device", "device"), ("seed", "seed")):
-        value = getattr(args, flag)
-        if value is not None:
-            overrides.append(f"{key}={value}")
-    config = load_config(args.preset, args.config, overrides)
+    updates = {key: getattr(args, flag) for flag, key in TRAIN_FLAGS if getattr(args, flag) is not None}
+    config = load_config(args.preset, args.config, list(args.set or []), updates=updates)
     result = train(config, resume=args.resume if args.resume in (False, True) else Path(args.resume),
                    progress=not args.no_progress)
     if int(os.environ.get("RANK", "0")) == 0:  # under torchrun only rank 0 reports
+        best = "; ".join(f"best {k} {v['value']:.3f}: {v['path']}" for k, v in result.best.items()
+                         if v["value"] is not None) or "no validation"
         print(f"{'interrupted' if result.interrupted else 'finished'} at step {result.step}; "
-              f"last checkpoint: {result.last_checkpoint}; best: {result.best_checkpoint} (EPE {result.best_epe:.3f})")
+              f"last checkpoint: {result.last_checkpoint}; {best}")
     return 130 if result.interrupted else 0
 
 
@@ -59,6 +60,8 @@ def cmd_eval(args) -> int:
         flow_dir = Path(args.write_flow) / spec.split(":")[0] if args.write_flow else None
         results[spec] = evaluate(estimator, dataset, max_samples=args.max_samples, write_flow_dir=flow_dir,
                                  progress=not args.no_progress)
+        if getattr(dataset, "ground_truth", "") and "+" not in dataset.ground_truth:
+            print(f"{spec}: only {dataset.ground_truth}/ exists; all figures use it alone")
     print(format_table(results))
     out = Path(args.out)
     write_results(results, out / "results.json", out / "results.csv")
@@ -113,19 +116,24 @@ def cmd_demo(args) -> int:
 
 def cmd_export(args) -> int:
     from .checkpoint import load_checkpoint, model_from_checkpoint
-    from .export import export_onnx, export_torchscript
+    from .distributed import device_from_name
+    from .estimator import SHIPPED_MODELS
+    from .export import export_onnx, export_program, export_torchscript
 
-    model = model_from_checkpoint(load_checkpoint(args.checkpoint), args.checkpoint)
+    path = SHIPPED_MODELS.get(args.checkpoint, args.checkpoint)
+    model = model_from_checkpoint(load_checkpoint(path), path).to(device_from_name(args.device or "auto"))
     size = tuple(args.size)
     out = Path(args.out)
+    writers = {"onnx": (".onnx", lambda p: export_onnx(model, p, size, args.opset)),
+               "program": (".pt2", lambda p: export_program(model, p, size)),
+               "torchscript": (".ts", lambda p: export_torchscript(model, p, size))}
     for fmt in args.format:
-        if fmt == "onnx":
-            res = export_onnx(model, out.with_suffix(".onnx"), size, args.opset)
-        else:
-            res = export_torchscript(model, out.with_suffix(".ts"), size)
+        suffix, write = writers[fmt]
+        res = write(out.with_suffix(suffix))
         diff = res["max_abs_diff"]
-        print(f"{fmt}: {res['path']} (max abs difference to PyTorch on a random pair: "
-              f"{'onnxruntime not installed' if diff is None else f'{diff:.3g} px'})")
+        via = f", {res['exporter']}" if "exporter" in res else ""
+        print(f"{fmt}: {res['path']} (max abs difference to PyTorch on {res['device']}, random pair: "
+              f"{'onnxruntime not installed' if diff is None else f'{diff:.3g} px'}{via})")
     return 0
 
 
@@ -174,6 +182,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-samples", type=int)
     p.add_argument("--write-flow", help="also save every prediction under this folder")
     p.add_argument("--out", default="eval", help="folder for results.json and results.csv")
+    p.add_argument("--resolution", choices=["train", "native"], default="train",
+                   help="run the network at the checkpoint's training size (default; images resized, flow "
+                        "rescaled back, as UFlow evaluates) or at each pair's native size")
     common(p)
     p.set_defaults(func=cmd_eval)
 
@@ -202,12 +213,14 @@ def build_parser() -> argparse.ArgumentParser:
     common(p, checkpoint=False)
     p.set_defaults(func=cmd_demo)
 
-    p = sub.add_parser("export", help="export a checkpoint to ONNX and/or TorchScript")
-    p.add_argument("--checkpoint", required=True)
+    p = sub.add_parser("export", help="export a checkpoint to ONNX, torch.export and/or TorchScript")
+    p.add_argument("--checkpoint", required=True, help="nccflow checkpoint file, or a shipped model's name")
     p.add_argument("--out", required=True, help="output path without extension")
-    p.add_argument("--format", nargs="+", default=["onnx", "torchscript"], choices=["onnx", "torchscript"])
+    p.add_argument("--format", nargs="+", default=["onnx", "program"], choices=["onnx", "program", "torchscript"],
+                   help="onnx (.onnx), program (torch.export, .pt2), torchscript (.ts, deprecated by torch)")
     p.add_argument("--size", type=int, nargs=2, default=[384, 512], metavar=("H", "W"))
-    p.add_argument("--opset", type=int, default=17)
+    p.add_argument("--opset", type=int, default=18)
+    p.add_argument("--device", default=None, help="device to export and check on (default: CUDA when available)")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("synth", help="write synthetic pairs to disk in the FlyingChairs layout")

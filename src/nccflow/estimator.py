@@ -13,7 +13,7 @@ from torch import Tensor, nn
 from .losses.occlusion import brox_visibility
 from .warping import resize_flow
 
-__all__ = ["Estimator", "load_estimator", "SHIPPED_MODELS"]
+__all__ = ["Estimator", "load_estimator", "training_size", "SHIPPED_MODELS"]
 
 _WEIGHTS = Path(__file__).parent / "weights"
 SHIPPED_MODELS = {"synthetic-cpu": _WEIGHTS / "synthetic-cpu.pt"}
@@ -43,22 +43,33 @@ class Estimator:
     """Wraps a flow network (trained or not) for inference on arbitrary image sizes.
 
     Images are padded (replicate) to the network's multiple, or, with ``mode="resize"``, resized to the
-    nearest multiple (flow values scaled back). ``max_side`` optionally downsizes large inputs first.
+    nearest multiple (flow values scaled back). ``max_side`` optionally downsizes large inputs first. With
+    ``size`` = (H, W), every pair is resized to exactly that size (UFlow's evaluation at the training size:
+    ``uflow_model.infer`` resizes to the training height and width and rescales the flow back).
 
     Args:
         model: a network following the nccflow model contract (see :mod:`nccflow.models`).
         device: torch device; CUDA when available by default.
         mode: ``"pad"`` or ``"resize"``.
+        max_side: downsize inputs whose longer side exceeds it (ignored with ``size``).
+        size: (H, W), multiples of the network's multiple, to run the network at; None for the input size.
     """
 
-    def __init__(self, model: nn.Module, device=None, mode: str = "pad", max_side: int | None = None) -> None:
+    def __init__(self, model: nn.Module, device=None, mode: str = "pad", max_side: int | None = None,
+                 size: tuple[int, int] | None = None) -> None:
         if mode not in ("pad", "resize"):
             raise ValueError(f"mode must be 'pad' or 'resize', got {mode!r}")
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.model = model.to(self.device).eval()
         self.mode, self.max_side = mode, max_side
         self.multiple = int(getattr(model, "multiple", 32))
+        if size is not None:
+            size = (int(size[0]), int(size[1]))
+            if min(size) < 1 or size[0] % self.multiple or size[1] % self.multiple:
+                raise ValueError(f"size must be two positive multiples of {self.multiple} (H, W), got {size}")
+        self.size = size
         self.recommended: dict = {}
+        self.checkpoint: dict = {}
 
     @torch.no_grad()
     def predict_batch(self, image1: Tensor, image2: Tensor, occlusion: bool = False):
@@ -70,12 +81,15 @@ class Estimator:
         h, w = image1.shape[-2:]
         x1, x2 = image1.to(self.device, torch.float32), image2.to(self.device, torch.float32)
         th, tw = h, w
-        if self.max_side and max(h, w) > self.max_side:
+        if self.size is not None:
+            th, tw = self.size
+        elif self.max_side and max(h, w) > self.max_side:
             s = self.max_side / max(h, w)
             th, tw = max(1, round(h * s)), max(1, round(w * s))
         m = self.multiple
         if self.mode == "resize" or (th, tw) != (h, w):
-            th, tw = (max(m, round(th / m) * m), max(m, round(tw / m) * m)) if self.mode == "resize" else (th, tw)
+            if self.mode == "resize" and self.size is None:
+                th, tw = max(m, round(th / m) * m), max(m, round(tw / m) * m)
             x1 = F.interpolate(x1, size=(th, tw), mode="bilinear", align_corners=False)
             x2 = F.interpolate(x2, size=(th, tw), mode="bilinear", align_corners=False)
         ph, pw = -th % m, -tw % m
@@ -116,11 +130,26 @@ class Estimator:
         return out[0].permute(1, 2, 0).cpu().numpy()
 
 
-def load_estimator(checkpoint: str | os.PathLike, device=None, **options) -> Estimator:
+def training_size(data: dict) -> tuple[int, int] | None:
+    """The (H, W) a checkpoint was trained at when its pairs were resized to one size (``resize_to``, or the
+    crop of a fixed crop), from the configuration stored in it; None when it trained at the frames' sizes."""
+    geometric = (data.get("config") or {}).get("augment", {}).get("geometric", {})
+    size = geometric.get("resize_to") or geometric.get("crop_size")
+    return (int(size[0]), int(size[1])) if size else None
+
+
+def load_estimator(checkpoint: str | os.PathLike, device=None, resolution: str = "train", **options) -> Estimator:
     """Load an :class:`Estimator` from an nccflow checkpoint file, or a shipped model by name
-    (``"synthetic-cpu"``). Raises :class:`nccflow.checkpoint.CheckpointError` for anything else."""
+    (``"synthetic-cpu"``). Raises :class:`nccflow.checkpoint.CheckpointError` for anything else.
+
+    ``resolution="train"`` (default) runs the network at the checkpoint's training size when it has one (see
+    :func:`training_size`; the images are resized to it and the flow rescaled back, as UFlow evaluates);
+    ``"native"`` runs it at each input's own size (padded to the network's multiple). ``options`` go to
+    :class:`Estimator` and win over both."""
     from .checkpoint import CheckpointError, load_checkpoint, model_from_checkpoint
 
+    if resolution not in ("train", "native"):
+        raise ValueError(f"resolution must be 'train' or 'native', got {resolution!r}")
     path = SHIPPED_MODELS.get(str(checkpoint), Path(checkpoint))
     if str(checkpoint) in SHIPPED_MODELS and not path.is_file():
         raise CheckpointError(f"shipped model {checkpoint!r} is not installed ({path} missing)")
@@ -128,7 +157,10 @@ def load_estimator(checkpoint: str | os.PathLike, device=None, **options) -> Est
     # A checkpoint may recommend inference options (e.g. the shipped model's max_side); the caller's win.
     recommended = dict(data.get("estimator", {}))
     kwargs = {k: v for k, v in recommended.items() if k in ("mode", "max_side")}
+    if resolution == "train" and training_size(data) is not None:
+        kwargs["size"] = training_size(data)
     kwargs.update(options)
     est = Estimator(model_from_checkpoint(data, path), device=device, **kwargs)
     est.recommended = recommended
+    est.checkpoint = {"path": str(path), "step": data.get("step")}
     return est

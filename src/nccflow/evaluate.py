@@ -19,7 +19,8 @@ from tqdm import tqdm
 from .io import write_flow
 from .metrics import MetricAggregator
 
-__all__ = ["evaluate", "format_table", "write_results", "write_sintel_submission", "write_kitti_submission",
+__all__ = ["evaluate", "evaluate_shard", "summarize", "format_table", "write_results", "write_sintel_submission",
+           "write_kitti_submission",
            "zero_flow_estimator"]
 
 TABLE_KEYS = ("epe", "epe_noc", "epe_occ", "flall", "px1", "px3", "px5", "s0-10", "s10-40", "s40+")
@@ -39,24 +40,14 @@ def zero_flow_estimator():
     return _ZeroFlow()
 
 
-def evaluate(estimator, dataset, max_samples: int | None = None, write_flow_dir: str | Path | None = None,
-             progress: bool = True, flow_format: str = ".flo") -> dict:
-    """Metrics of ``estimator`` on ``dataset`` (samples must have ``flow``).
-
-    Args:
-        estimator: an :class:`~nccflow.Estimator` (or anything with ``predict_batch``).
-        dataset: a reader of :mod:`nccflow.data` yielding ground truth.
-        max_samples: evaluate only the first N pairs.
-        write_flow_dir: also save every prediction there (``<name>.flo`` or ``.png`` by ``flow_format``).
-
-    Returns:
-        ``{"image": {...}, "pixel": {...}, "count": n, "per_sample": [...]}``.
-    """
-    count = len(dataset) if max_samples is None else min(max_samples, len(dataset))
+def evaluate_shard(estimator, dataset, indices, write_flow_dir: str | Path | None = None, progress: bool = True,
+                   flow_format: str = ".flo") -> tuple[MetricAggregator, list[dict]]:
+    """Metrics of ``estimator`` on the samples ``indices`` of ``dataset``: the aggregator and per-sample rows
+    (one process's share of a validation; :func:`evaluate` for a whole set)."""
     agg = MetricAggregator()
     per_sample = []
     out_dir = Path(write_flow_dir) if write_flow_dir else None
-    for i in tqdm(range(count), desc="eval", disable=not progress):
+    for i in tqdm(list(indices), desc="eval", disable=not progress):
         sample = dataset[i]
         if "flow" not in sample:
             raise ValueError(f"evaluate: sample {i} of {type(dataset).__name__} has no ground-truth flow")
@@ -71,7 +62,40 @@ def evaluate(estimator, dataset, max_samples: int | None = None, write_flow_dir:
             target = out_dir / f"{name}{flow_format}"
             target.parent.mkdir(parents=True, exist_ok=True)
             write_flow(target, flow[0].permute(1, 2, 0).numpy())
-    return {"image": agg.compute("image"), "pixel": agg.compute("pixel"), "count": count, "per_sample": per_sample}
+    return agg, per_sample
+
+
+def summarize(agg: MetricAggregator, per_sample: list[dict]) -> dict:
+    """The result dict of :func:`evaluate` from an aggregator and its per-sample rows."""
+    return {"image": agg.compute("image"), "pixel": agg.compute("pixel"), "count": len(per_sample),
+            "per_sample": per_sample}
+
+
+def evaluate(estimator, dataset, max_samples: int | None = None, write_flow_dir: str | Path | None = None,
+             progress: bool = True, flow_format: str = ".flo") -> dict:
+    """Metrics of ``estimator`` on ``dataset`` (samples must have ``flow``).
+
+    Args:
+        estimator: an :class:`~nccflow.Estimator` (or anything with ``predict_batch``).
+        dataset: a reader of :mod:`nccflow.data` yielding ground truth.
+        max_samples: evaluate only the first N pairs.
+        write_flow_dir: also save every prediction there (``<name>.flo`` or ``.png`` by ``flow_format``).
+
+    Returns:
+        ``{"image": {...}, "pixel": {...}, "count": n, "per_sample": [...]}``; where the dataset says which
+        ground truth it used (KITTI), also ``"ground_truth"``; where the estimator ran at a fixed size,
+        ``"resolution"`` ("HxW", else "native"); and the ``"checkpoint"`` (path, step) it came from.
+    """
+    count = len(dataset) if max_samples is None else min(max_samples, len(dataset))
+    agg, per_sample = evaluate_shard(estimator, dataset, range(count), write_flow_dir, progress, flow_format)
+    result = summarize(agg, per_sample)
+    size = getattr(estimator, "size", None)
+    result["resolution"] = f"{size[0]}x{size[1]}" if size else "native"
+    if getattr(dataset, "ground_truth", ""):
+        result["ground_truth"] = dataset.ground_truth
+    if getattr(estimator, "checkpoint", None):
+        result["checkpoint"] = estimator.checkpoint
+    return result
 
 
 def format_table(results: dict[str, dict]) -> str:
@@ -88,21 +112,30 @@ def format_table(results: dict[str, dict]) -> str:
                 cells.append("-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}")
             lines.append(f"| {name} | {label} | {res['count']} | " + " | ".join(cells) + " |")
     lines.append("")
+    for name, res in results.items():
+        notes = [f"{k}: {res[k]}" for k in ("ground_truth", "resolution") if res.get(k)]
+        if res.get("checkpoint"):
+            notes.append(f"checkpoint: {res['checkpoint']['path']} (step {res['checkpoint']['step']})")
+        if notes:
+            lines.append(f"{name}: " + "; ".join(notes))
     lines.append("EPE in px; flall = % of pixels with EPE > 3 px and > 5 % of |gt|; px1/px3/px5 = % of pixels with "
                  "EPE below 1/3/5 px; s0-10 etc. = EPE over pixels of that ground-truth speed.")
     return "\n".join(lines)
 
 
 def write_results(results: dict[str, dict], json_path: str | Path, csv_path: str | Path) -> None:
-    """Write results as JSON (everything, per-sample included) and CSV (one row per dataset x aggregation)."""
+    """Write results as JSON (everything, per-sample included) and CSV (one row per dataset x aggregation,
+    with the resolution and the checkpoint that produced it)."""
     Path(json_path).parent.mkdir(parents=True, exist_ok=True)
     Path(json_path).write_text(json.dumps(results, indent=2, default=float))
     with open(csv_path, "w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["dataset", "aggregation", "pairs", *TABLE_KEYS])
+        writer.writerow(["dataset", "aggregation", "pairs", *TABLE_KEYS, "resolution", "checkpoint", "step"])
         for name, res in results.items():
+            ckpt = res.get("checkpoint") or {}
             for agg in ("image", "pixel"):
-                writer.writerow([name, agg, res["count"], *(res[agg].get(k, math.nan) for k in TABLE_KEYS)])
+                writer.writerow([name, agg, res["count"], *(res[agg].get(k, math.nan) for k in TABLE_KEYS),
+                                 res.get("resolution", ""), ckpt.get("path", ""), ckpt.get("step", "")])
 
 
 def write_sintel_submission(estimator, root: str | Path, out_dir: str | Path, progress: bool = True) -> Path:

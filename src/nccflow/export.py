@@ -1,67 +1,118 @@
-"""Export a trained network to ONNX (opset >= 16, needed for ``grid_sample``) and TorchScript, and verify
-the exported model against PyTorch on a random pair."""
+"""Export a trained network for deployment, each export checked numerically against eager PyTorch on the
+device the model is on:
+
+* :func:`export_program`: ``torch.export`` (an ``ExportedProgram`` saved as ``.pt2``, loaded back with
+  ``torch.export.load``), the successor of TorchScript in torch 2.x;
+* :func:`export_onnx`: ONNX (opset >= 16, needed for ``grid_sample``) with the ``torch.export``-based exporter
+  when ``onnxscript`` is installed, else with the older TorchScript-based one; checked with onnxruntime;
+* :func:`export_torchscript`: TorchScript tracing (deprecated by torch 2.13; kept for older runtimes).
+"""
 
 from __future__ import annotations
 
+import importlib.util
+import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["FlowOnly", "export_onnx", "export_torchscript"]
+__all__ = ["FlowOnly", "export_program", "export_onnx", "export_torchscript"]
 
 
 class FlowOnly(nn.Module):
-    """Wraps a network to return only its full-resolution flow, (B, 2, H, W), for deployment."""
+    """Wraps a network to return only its full-resolution flow, (B, 2, H, W) in pixels, for deployment."""
 
     def __init__(self, model: nn.Module) -> None:
         super().__init__()
         self.model = model.eval()
+        self.eval()
 
     def forward(self, image1: torch.Tensor, image2: torch.Tensor) -> torch.Tensor:
         flow = self.model(image1, image2)[0]
         h, w = image1.shape[-2:]
         up = nn.functional.interpolate(flow, size=(h, w), mode="bilinear", align_corners=False)
-        scale = torch.stack([torch.tensor(w / flow.shape[-1]), torch.tensor(h / flow.shape[-2])]).view(1, 2, 1, 1)
-        return up * scale.to(up.dtype)
+        # The scale is built on the flow's device and dtype (a CPU constant would meet a CUDA output).
+        sx, sy = w / flow.shape[-1], h / flow.shape[-2]
+        return torch.cat([up[:, :1] * sx, up[:, 1:] * sy], 1)
 
 
-def export_onnx(model: nn.Module, path: str | Path, size: tuple[int, int] = (384, 512), opset: int = 17) -> dict:
-    """Export to ONNX at a fixed input size; verify with onnxruntime when it is installed.
+def _inputs(model: nn.Module, size: tuple[int, int]):
+    device = next(model.parameters()).device
+    g = torch.Generator().manual_seed(0)
+    x1, x2 = torch.rand(1, 3, *size, generator=g), torch.rand(1, 3, *size, generator=g)
+    return device, x1.to(device), x2.to(device)
 
-    Returns ``{"path", "max_abs_diff"}`` (the difference is None without onnxruntime).
+
+def _check_size(model: nn.Module, size: tuple[int, int]) -> None:
+    m = int(getattr(model, "multiple", 1))
+    if len(size) != 2 or min(size) < 1 or size[0] % m or size[1] % m:
+        raise ValueError(f"export size must be two positive multiples of {m} (H W), got {list(size)}")
+
+
+def export_program(model: nn.Module, path: str | Path, size: tuple[int, int] = (384, 512)) -> dict:
+    """``torch.export`` the flow network at a fixed input size to ``path`` (``.pt2``), reload it and compare
+    with eager PyTorch on the model's device. Returns ``{"path", "max_abs_diff", "device"}`` (px)."""
+    _check_size(model, size)
+    wrapper = FlowOnly(model)
+    device, x1, x2 = _inputs(model, size)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with torch.no_grad():
+        program = torch.export.export(wrapper, (x1, x2))
+        torch.export.save(program, str(path))
+        loaded = torch.export.load(str(path)).module()
+        diff = float((loaded(x1, x2) - wrapper(x1, x2)).abs().max())
+    return {"path": path, "max_abs_diff": diff, "device": str(device)}
+
+
+def export_onnx(model: nn.Module, path: str | Path, size: tuple[int, int] = (384, 512), opset: int = 18) -> dict:
+    """Export to ONNX at a fixed input size; verify with onnxruntime when it is installed (its CUDA provider
+    when the model is on CUDA and the provider exists, else the CPU one), against PyTorch on the model's device.
+
+    Returns ``{"path", "max_abs_diff", "device", "exporter"}``; the difference is None without onnxruntime.
     """
     if opset < 16:
         raise ValueError(f"ONNX opset must be >= 16 (grid_sample), got {opset}")
+    _check_size(model, size)
     wrapper = FlowOnly(model)
-    x1, x2 = torch.rand(1, 3, *size), torch.rand(1, 3, *size)
+    device, x1, x2 = _inputs(model, size)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    torch.onnx.export(wrapper, (x1, x2), str(path), input_names=["image1", "image2"], output_names=["flow"],
-                      opset_version=opset, dynamo=False)
-    diff = None
+    dynamo = importlib.util.find_spec("onnxscript") is not None
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(wrapper, (x1, x2), str(path), input_names=["image1", "image2"], output_names=["flow"],
+                          opset_version=opset, dynamo=dynamo, **({"verbose": False} if dynamo else {}))
+        ref = wrapper(x1, x2).cpu().numpy()
+    result = {"path": path, "max_abs_diff": None, "device": str(device),
+              "exporter": "torch.export" if dynamo else "torchscript (onnxscript not installed)"}
     try:
         import onnxruntime as ort
     except ImportError:
-        return {"path": path, "max_abs_diff": None}
-    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    got = session.run(None, {"image1": x1.numpy(), "image2": x2.numpy()})[0]
-    with torch.no_grad():
-        ref = wrapper(x1, x2).numpy()
-    diff = float(np.abs(got - ref).max())
-    return {"path": path, "max_abs_diff": diff}
+        return result
+    providers = ["CPUExecutionProvider"]
+    if device.type == "cuda" and "CUDAExecutionProvider" in ort.get_available_providers():
+        providers.insert(0, "CUDAExecutionProvider")
+    session = ort.InferenceSession(str(path), providers=providers)
+    got = session.run(None, {"image1": x1.cpu().numpy(), "image2": x2.cpu().numpy()})[0]
+    result["max_abs_diff"] = float(np.abs(got - ref).max())
+    return result
 
 
 def export_torchscript(model: nn.Module, path: str | Path, size: tuple[int, int] = (384, 512)) -> dict:
-    """Trace to TorchScript and verify against eager PyTorch; returns ``{"path", "max_abs_diff"}``."""
+    """Trace to TorchScript (deprecated in torch 2.13) and verify against eager PyTorch on the model's device;
+    returns ``{"path", "max_abs_diff", "device"}``."""
+    _check_size(model, size)
     wrapper = FlowOnly(model)
-    x1, x2 = torch.rand(1, 3, *size), torch.rand(1, 3, *size)
+    device, x1, x2 = _inputs(model, size)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with torch.no_grad():
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
         traced = torch.jit.trace(wrapper, (x1, x2), check_trace=False)
         traced.save(str(path))
-        loaded = torch.jit.load(str(path))
+        loaded = torch.jit.load(str(path), map_location=device)
         diff = float((loaded(x1, x2) - wrapper(x1, x2)).abs().max())
-    return {"path": path, "max_abs_diff": diff}
+    return {"path": path, "max_abs_diff": diff, "device": str(device)}

@@ -148,6 +148,16 @@ class MetricAggregator:
             new.append(metrics)
         return new
 
+    @classmethod
+    def merged(cls, parts: list[MetricAggregator]) -> MetricAggregator:
+        """One aggregator holding the images of all ``parts`` (e.g. the shards of several processes)."""
+        out = cls()
+        for part in parts:
+            out._images.extend(part._images)
+            for k, v in part._total.items():
+                out._total[k] = out._total.get(k, 0.0) + v
+        return out
+
     def compute(self, aggregation: str = "image") -> dict:
         """Metrics over everything added so far: ``"image"`` (per-image mean) or ``"pixel"`` (pooled)."""
         if aggregation not in AGGREGATIONS:

@@ -49,8 +49,11 @@ def require_dir(folder: Path, pattern: str) -> Path:
 
 
 def load_pair(img1: Path, img2: Path, flow: Path | None = None, occ: Path | None = None,
-              invalid: Path | None = None) -> dict:
-    """Read two frames (and optional ground truth) into the standard sample dict (without ``meta``)."""
+              invalid: Path | None = None, flow_noc: Path | None = None) -> dict:
+    """Read two frames (and optional ground truth) into the standard sample dict (without ``meta``).
+
+    ``flow_noc`` (KITTI) is the ground truth of the non-occluded pixels only: ``occ`` is then True where
+    ``flow`` is valid but ``flow_noc`` is not, so that the ``_noc`` / ``_occ`` metrics are KITTI's."""
     a, b = read_image(img1), read_image(img2)
     if a.shape != b.shape:
         raise DatasetLayoutError(f"{img1} and {img2} differ in size: {a.shape[:2]} vs {b.shape[:2]}")
@@ -67,6 +70,12 @@ def load_pair(img1: Path, img2: Path, flow: Path | None = None, occ: Path | None
         sample["valid"] = torch.from_numpy(valid)
     if occ is not None:
         sample["occ"] = torch.from_numpy(read_sintel_mask(occ))
+    if flow_noc is not None:
+        f_noc, valid_noc = read_flow(flow_noc)
+        if f_noc.shape[:2] != a.shape[:2]:
+            raise DatasetLayoutError(f"{flow_noc}: flow of size {f_noc.shape[:2]} does not match its image {img1} "
+                                     f"of size {a.shape[:2]}")
+        sample["occ"] = torch.from_numpy(~valid_noc)
     return sample
 
 
@@ -84,7 +93,8 @@ class PairDataset(Dataset):
 
     def __getitem__(self, index: int) -> dict:
         item = self.items[index]
-        sample = load_pair(item["img1"], item["img2"], item.get("flow"), item.get("occ"), item.get("invalid"))
+        sample = load_pair(item["img1"], item["img2"], item.get("flow"), item.get("occ"), item.get("invalid"),
+                           item.get("flow_noc"))
         sample["meta"] = {"dataset": self.name, "name": item["name"], "img1": str(item["img1"]),
                           "img2": str(item["img2"])}
         return sample

@@ -107,17 +107,36 @@ class Sintel(PairDataset):
 
 
 class _KITTI(PairDataset):
+    """KITTI flow pairs. ``gt`` chooses the ground truth of the training split:
+
+    * ``"both"`` (default): ``flow_occ`` (all pixels) as the flow, and ``flow_noc`` for the non-occluded
+      subset, so that EPE / Fl are reported on all pixels and ``_noc`` on the non-occluded ones; when only
+      one of the two folders exists, that one is used alone and :attr:`ground_truth` says which.
+    * ``"occ"`` or ``"noc"``: that folder alone.
+    """
+
     image_folder = "image_2"
 
-    def __init__(self, root: str | Path, split: str = "training", gt: str = "occ") -> None:
+    def __init__(self, root: str | Path, split: str = "training", gt: str = "both") -> None:
         super().__init__()
         if split not in ("training", "testing"):
             raise ValueError(f"KITTI split must be 'training' or 'testing', got {split!r}")
-        if gt not in ("occ", "noc"):
-            raise ValueError(f"KITTI ground truth must be 'occ' or 'noc', got {gt!r}")
+        if gt not in ("both", "occ", "noc"):
+            raise ValueError(f"KITTI ground truth must be 'both', 'occ' or 'noc', got {gt!r}")
         root = Path(root)
         base = require_dir(root / split, f"{self.image_folder}/ (and flow_occ/, flow_noc/ for training)")
         images = require_dir(base / self.image_folder, "NNNNNN_10.png and NNNNNN_11.png")
+        self.ground_truth = ""
+        if split == "training":
+            present = [g for g in ("occ", "noc") if (base / f"flow_{g}").is_dir()]
+            if gt == "both":
+                if not present:
+                    raise DatasetLayoutError(f"{base}: expected flow_occ/ and flow_noc/ (KITTI ground truth); "
+                                             f"{describe(base)}")
+                folders = present
+            else:
+                folders = [gt]
+            self.ground_truth = "+".join(f"flow_{g}" for g in folders)
         firsts = sorted(images.glob("*_10.png"), key=natural_key)
         for a in firsts:
             frame = a.name[:-len("_10.png")]
@@ -126,23 +145,26 @@ class _KITTI(PairDataset):
                 raise DatasetLayoutError(f"{b}: missing second frame of {a}")
             item = {"img1": a, "img2": b, "name": frame}
             if split == "training":
-                flow = base / f"flow_{gt}" / a.name
-                if not flow.is_file():
-                    raise DatasetLayoutError(f"{flow}: missing ground truth for {a}; expected "
-                                             f"{base}/flow_{gt}/NNNNNN_10.png; {describe(flow.parent)}")
-                item["flow"] = flow
+                paths = {g: base / f"flow_{g}" / a.name for g in folders}
+                for path in paths.values():
+                    if not path.is_file():
+                        raise DatasetLayoutError(f"{path}: missing ground truth for {a}; expected "
+                                                 f"{path.parent}/NNNNNN_10.png; {describe(path.parent)}")
+                item["flow"] = paths.get("occ", paths.get("noc"))
+                if len(paths) == 2:
+                    item["flow_noc"] = paths["noc"]
             self.items.append(item)
         self._check_nonempty(images, "NNNNNN_10.png / NNNNNN_11.png pairs")
 
 
 class KITTI2015(_KITTI):
-    """KITTI 2015 flow pairs (``image_2``); ``gt="occ"`` (all pixels) or ``"noc"`` (non-occluded)."""
+    """KITTI 2015 flow pairs (``image_2``); ground truth ``gt="both"``, ``"occ"`` or ``"noc"``."""
 
     name = "kitti2015"
 
 
 class KITTI2012(_KITTI):
-    """KITTI 2012 flow pairs (``colored_0``); ``gt="occ"`` or ``"noc"``."""
+    """KITTI 2012 flow pairs (``colored_0``); ground truth ``gt="both"``, ``"occ"`` or ``"noc"``."""
 
     name = "kitti2012"
     image_folder = "colored_0"

@@ -1,7 +1,9 @@
 """Dataset spec strings: ``NAME:ROOT[:SPLIT]``, several joined with ``+`` into one training mix.
 
 NAME is one of ``chairs``, ``sintel-clean``, ``sintel-final``, ``sintel`` (both passes), ``kitti2015``,
-``kitti2012``, ``kitti-multiview``, ``things``, ``frames``, ``video``, ``synthetic``. Examples:
+``kitti2012`` (both ground truths: all pixels from ``flow_occ``, the ``_noc`` figures from ``flow_noc``),
+``kitti2015-occ``, ``kitti2015-noc``, ``kitti2012-occ``, ``kitti2012-noc`` (one ground-truth folder alone),
+``kitti-multiview``, ``things``, ``frames``, ``video``, ``synthetic``. Examples:
 ``chairs:/data/FlyingChairs_release:train``, ``sintel-clean:/data/Sintel:training``,
 ``kitti2015:/data/KITTI2015:training``, ``frames:./my_frames``, ``video:clip.mp4``, and for the built-in
 data ``synthetic:LENGTH[:SEED]`` (``synthetic:200:7``; ``synthetic`` alone gives 1000 pairs of seed 0).
@@ -17,8 +19,9 @@ from .synthetic import SyntheticFlow
 
 __all__ = ["from_spec", "SPEC_NAMES"]
 
-SPEC_NAMES = ("chairs", "sintel-clean", "sintel-final", "sintel", "kitti2015", "kitti2012", "kitti-multiview",
-              "things", "frames", "video", "synthetic")
+SPEC_NAMES = ("chairs", "sintel-clean", "sintel-final", "sintel", "kitti2015", "kitti2012", "kitti2015-occ",
+              "kitti2015-noc", "kitti2012-occ", "kitti2012-noc", "kitti-multiview", "things", "frames", "video",
+              "synthetic")
 
 
 def _one(spec: str, **synthetic_options) -> Dataset:
@@ -46,10 +49,10 @@ def _one(spec: str, **synthetic_options) -> Dataset:
     if name.startswith("sintel"):
         passes = {"sintel-clean": "clean", "sintel-final": "final", "sintel": "both"}[name]
         return Sintel(root, split or "training", passes)
-    if name == "kitti2015":
-        return KITTI2015(root, split or "training")
-    if name == "kitti2012":
-        return KITTI2012(root, split or "training")
+    if name.startswith(("kitti2015", "kitti2012")):
+        reader = KITTI2015 if name.startswith("kitti2015") else KITTI2012
+        gt = name.partition("-")[2] or "both"
+        return reader(root, split or "training", gt)
     if name == "kitti-multiview":
         return KITTIMultiview(root, split or "training")
     if name == "things":
