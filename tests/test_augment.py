@@ -68,3 +68,22 @@ def test_cost_volume_gradcheck():
     f2 = torch.randn(1, 3, 4, 5, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(lambda a, b: cost_volume(a, b, 2), (f1, f2))
     assert torch.allclose(cost_volume(f1, f2, 2), cost_volume_naive(f1, f2, 2))
+
+
+def test_resize_to_the_training_size_scales_the_flow():
+    """UFlow's first step: a 436x1024 Sintel-sized pair resized to 448x1024 (and a KITTI-sized one to 640x640),
+    the flow values scaled by the same factors, before flips and the crop to the same size."""
+    import numpy as np
+    import torch
+
+    from nccflow.augment import GeometricConfig, random_geometric
+
+    for (h, w), size in (((436, 1024), (448, 1024)), ((375, 1242), (640, 640))):
+        flow = torch.stack([torch.full((h, w), 3.0), torch.full((h, w), -2.0)])
+        sample = {"images": torch.rand(2, 3, h, w), "flow": flow, "valid": torch.ones(h, w, dtype=torch.bool)}
+        out = random_geometric(sample, GeometricConfig(resize_to=size, prob_flip_lr=0.0), np.random.default_rng(0))
+        assert out["images"].shape == (2, 3, *size) and out["valid"].shape == size
+        assert torch.allclose(out["flow"][0], torch.tensor(3.0 * size[1] / w))
+        assert torch.allclose(out["flow"][1], torch.tensor(-2.0 * size[0] / h))
+    assert GeometricConfig(resize_to=(448, 1024)).crop_problem((436, 1024)) is None
+    assert "crop 448x1024 is larger than the 436x1024" in GeometricConfig(crop_size=(448, 1024)).crop_problem((436, 1024))

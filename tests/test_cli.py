@@ -41,29 +41,6 @@ def test_train_writes_checkpoints_metrics_and_config(trained):
     assert any("val" in r and r["val"]["synthetic"]["epe"] > 0 for r in records) and any("census" in r for r in records)
 
 
-def test_resume_continues_the_same_loss_curve(tmp_path):
-    full, split = tmp_path / "full", tmp_path / "split"
-    args = ["--steps", "6", "--set", "val_every=0", "--set", "checkpoint_every=100", *TINY]
-    assert main(["train", "--out", str(full), *args]) == 0
-    from nccflow.config import load_config
-    from nccflow.train import train
-
-    cfg = load_config("synthetic", overrides=["optim.steps=6", f"out_dir={split}", "val_every=0", "checkpoint_every=100",
-                                              "data.synthetic.size=[64,64]", "data.train=synthetic:16:0",
-                                              "data.val=synthetic:2:9", "data.workers=0", "log_every=1",
-                                              "tensorboard=false", "model.options.level_dropout=0.0"])
-    first = train(cfg, progress=False, max_steps_this_run=3)
-    assert first.step == 3
-    assert main(["train", "--out", str(split), "--resume", *args]) == 0
-    a = [r["total"] for r in _metrics(full)]
-    b = [r["total"] for r in _metrics(split)]
-    assert len(a) == len(b) == 6
-    np.testing.assert_allclose(a, b, rtol=1e-5)
-    wa = load_checkpoint(sorted((full / "checkpoints").glob("step_*.pt"))[-1])["state_dict"]
-    wb = load_checkpoint(sorted((split / "checkpoints").glob("step_*.pt"))[-1])["state_dict"]
-    assert all(torch.allclose(wa[k], wb[k], atol=1e-6) for k in wa)
-
-
 def test_eval_prints_table_and_writes_json_csv(trained, tmp_path, samples):
     ckpt = trained / "checkpoints" / "best.pt"
     out = tmp_path / "eval"

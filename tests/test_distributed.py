@@ -1,14 +1,19 @@
 """DistributedDataParallel under torchrun (gloo, 2 CPU processes) against one process on the same batch."""
 
+import json
 import os
 import socket
 import subprocess
 import sys
 
+import pytest
 import torch
 
-from nccflow.checkpoint import load_checkpoint
+from nccflow.checkpoint import load_checkpoint, model_from_checkpoint
 from nccflow.config import load_config
+from nccflow.data import from_spec
+from nccflow.estimator import Estimator
+from nccflow.evaluate import evaluate
 from nccflow.train import step_batch, train
 
 # The synthetic preset at 64x64 with every flow head live (not zero-initialised), photometric augmentation and
@@ -31,11 +36,18 @@ def test_rank_batches_are_slices_of_the_joint_batch():
     assert step_batch(100, 2, 3, 7, 0, 2) != step_batch(100, 2, 3, 7, 1, 2)
 
 
+def _validation(folder):
+    lines = (folder / "metrics.jsonl").read_text().splitlines()
+    return [json.loads(line)["val"] for line in lines if '"val"' in line]
+
+
 def test_ddp_two_processes_equal_one_process_on_the_joint_batch(tmp_path):
-    """3 steps of 2 ranks x batch 1 == 3 steps of 1 process x batch 2: every parameter of every layer."""
+    """3 steps of 2 ranks x batch 1 == 3 steps of 1 process x batch 2: every parameter of every layer; the
+    validation, shared between the two ranks (3 pairs: 2 on rank 0, 1 on rank 1), equals one process's."""
     ddp = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    args = [a for s in SETTINGS for a in ("--set", s)]
+    settings = [*SETTINGS, "data.val=synthetic:3:9", "val_every=3"]
+    args = [a for s in settings for a in ("--set", s)]
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
            "--master_port", str(_free_port()), "-m", "nccflow", "train", "--batch-size", "1", "--out", str(ddp),
            "--no-progress", *args]
@@ -47,7 +59,7 @@ def test_ddp_two_processes_equal_one_process_on_the_joint_batch(tmp_path):
     saved = load_checkpoint(ckpts[0])
     assert set(saved["rng"]) == {"0", "1"} and not torch.equal(saved["rng"]["0"]["torch"], saved["rng"]["1"]["torch"])
 
-    config = load_config("synthetic", overrides=[*SETTINGS, "optim.batch_size=2", f"out_dir={tmp_path / 'one'}"])
+    config = load_config("synthetic", overrides=[*settings, "optim.batch_size=2", f"out_dir={tmp_path / 'one'}"])
     reference = load_checkpoint(train(config, progress=False).last_checkpoint)["state_dict"]
     weights = saved["state_dict"]
     assert weights.keys() == reference.keys()
@@ -59,3 +71,45 @@ def test_ddp_two_processes_equal_one_process_on_the_joint_batch(tmp_path):
     for name, value in weights.items():
         diff = (value - reference[name]).abs()
         assert diff.median() < 1e-6 and diff.max() < 0.5 * lr, (name, diff.median().item(), diff.max().item())
+    # The shared validation of the final weights equals one process evaluating the same weights on all 3 pairs.
+    (shared,) = _validation(ddp)
+    model = model_from_checkpoint(saved)
+    alone = evaluate(Estimator(model, device="cpu"), from_spec("synthetic:3:9", size=(64, 64)), progress=False)
+    assert shared["synthetic"]["epe"] == pytest.approx(alone["image"]["epe"], rel=1e-6)
+    assert shared["synthetic"]["flall"] == pytest.approx(alone["image"]["flall"], rel=1e-6)
+
+
+SCRIPT = """
+import os, sys
+import nccflow.losses.objective as objective
+from nccflow.config import load_config
+from nccflow.train import TrainingError, train
+
+real, calls = objective.smoothness_loss, []
+
+def nan_on_rank_1_at_step_1(*args, **kwargs):
+    calls.append(1)
+    value = real(*args, **kwargs)
+    return value * float("nan") if os.environ["RANK"] == "1" and len(calls) > 2 else value
+
+objective.smoothness_loss = nan_on_rank_1_at_step_1
+try:
+    train(load_config("synthetic", overrides=sys.argv[1:]), progress=False)
+except TrainingError as e:
+    print(f"rank {os.environ['RANK']} stopped: {e}", flush=True)
+    sys.exit(3)
+"""
+
+
+def test_a_non_finite_loss_on_one_rank_stops_every_rank(tmp_path):
+    script = tmp_path / "nan_run.py"
+    script.write_text(SCRIPT)
+    settings = [s for s in SETTINGS if not s.startswith("optim.steps")] + ["optim.steps=5", f"out_dir={tmp_path / 'r'}"]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
+           "--master_port", str(_free_port()), str(script), *settings]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"},
+                          timeout=240)
+    assert proc.returncode != 0
+    assert "rank 1 stopped: non-finite loss at step 1: smooth" in proc.stdout, proc.stdout + proc.stderr[-2000:]
+    assert "rank 0 stopped: non-finite loss at step 1: on another rank" in proc.stdout
+    assert not list((tmp_path / "r" / "checkpoints").glob("step_*.pt"))  # nothing written after the bad step

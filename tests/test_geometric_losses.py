@@ -94,6 +94,25 @@ def test_hand_built_blocking():
     assert non_blocking_loss(flow, mask).item() == pytest.approx(expected / 2, rel=1e-12)
 
 
+def test_released_non_blocking_normalises_by_hits():
+    """The authors' form: per position of P_i, the sum of rho(exp(-1/d)) m_P over its blocked pixels divided by
+    the sum of m_P; the 12 positions summed and divided by 12. So the hand case gives rho(exp(-1/0.375)) / 12
+    whatever the image size and whatever the weight of the blocked pixel, where the paper's form divides by the
+    number of units and scales with the weight."""
+    rho = (math.exp(-1 / 0.375) + 0.01) ** 0.4
+    for size in (4, 9):
+        flow = torch.zeros(1, 2, size, size, dtype=torch.float64)
+        flow[0, :, 0, 0] = torch.tensor([1.5, 1.375])
+        mask = torch.ones(1, 1, size, size, dtype=torch.float64)
+        mask[0, 0, 0, 0] = 0.5
+        assert non_blocking_loss(flow, penalty="released").item() == pytest.approx(rho / 12, rel=1e-12)
+        assert non_blocking_loss(flow, mask, penalty="released").item() == pytest.approx(rho / 12, rel=1e-12)
+        paper = math.exp(-1 / 0.375) / (12 * (size - 3) ** 2)
+        assert non_blocking_loss(flow).item() == pytest.approx(paper, rel=1e-12)
+    with pytest.raises(ValueError, match="penalty"):
+        non_blocking_loss(flow, penalty="authors")
+
+
 def test_concave_quadrilateral_case_of_fig5b():
     # Concave A'B'C'D': D' pulled in to (1.6, 1.4), inside triangle A'B'C'. A point in the notch A'C'D' lies
     # in A'B'C' (the AC split says "inside") but in neither A'B'D' nor B'C'D': not blocked.

@@ -411,7 +411,8 @@ class Trainer:
         first = _labels(specs)[0] if specs else ""
         return [m if "/" in m else f"{first}/{m}" for m in self.config.val_metrics] if specs else []
 
-    def _loader(self, stop: int) -> DataLoader:
+    def loader(self, stop: int) -> DataLoader:
+        """The training batches from the current step to ``stop`` (one per step, this rank's share)."""
         cfg, d = self.config, self.dist
         sampler = _StepBatches(len(self.train_set), cfg.optim.batch_size, cfg.seed, self.step, stop, d.rank, d.world)
         # Its own generator: creating the loader's iterator must not draw from the global RNG (level dropout),
@@ -550,7 +551,7 @@ class Trainer:
         t_last, steps_since = time.perf_counter(), 0
         self.net.train()
         try:
-            for batch in self._loader(stop):
+            for batch in self.loader(stop):
                 terms = self.train_step(batch)
                 steps_since += 1
                 self._watch_collapse(terms)

@@ -1,0 +1,83 @@
+"""CUDA against the CPU: every custom autograd function forward and backward, mixed precision, a training step
+and export on the GPU. Skipped where there is no CUDA (``benchmarks/gpu_check.py`` runs them on a GPU)."""
+
+import pytest
+import torch
+
+from nccflow.export import export_onnx, export_program
+from nccflow.losses import LossConfig, UnsupervisedObjective, non_blocking_loss, non_intersection_loss
+from nccflow.losses.photometric import census_loss
+from nccflow.models import build_model, cost_volume
+from nccflow.train import amp_dtype
+
+pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+TINY = dict(channels=8, decoder_widths=(16, 16, 8, 8, 8), refine_widths=(16, 16, 8, 8, 8, 8))
+
+
+def _both(fn, *inputs):
+    """fn's value and input gradients on the CPU and on CUDA (float64 inputs, float32 compute on both)."""
+    out = []
+    for device in ("cpu", "cuda"):
+        xs = [x.detach().to(device).requires_grad_(x.requires_grad) for x in inputs]
+        value = fn(*xs)
+        grads = torch.autograd.grad(value.sum(), [x for x in xs if x.requires_grad])
+        out.append((value.detach().cpu(), [g.cpu() for g in grads]))
+    return out
+
+
+def _close(cpu, gpu, rtol=1e-4, atol=1e-5):
+    assert torch.allclose(cpu[0], gpu[0], rtol=rtol, atol=atol)
+    for a, b in zip(cpu[1], gpu[1]):
+        assert torch.allclose(a, b, rtol=rtol, atol=atol)
+
+
+def test_cost_volume_on_cuda_equals_cpu():
+    g = torch.Generator().manual_seed(0)
+    f1 = torch.randn(2, 16, 24, 32, generator=g, requires_grad=True)
+    f2 = torch.randn(2, 16, 24, 32, generator=g, requires_grad=True)
+    _close(*_both(lambda a, b: cost_volume(a, b, 4), f1, f2))
+
+
+def test_census_on_cuda_equals_cpu():
+    g = torch.Generator().manual_seed(1)
+    a = torch.rand(2, 3, 40, 48, generator=g)
+    b = torch.rand(2, 3, 40, 48, generator=g, requires_grad=True)
+    mask = (torch.rand(2, 1, 40, 48, generator=g) > 0.2).float()
+    _close(*_both(lambda x, y, m: census_loss(x, y, m), a, b, mask))
+
+
+@pytest.mark.parametrize("penalty", ["paper", "released"])
+def test_geometric_losses_on_cuda_equal_cpu(penalty):
+    g = torch.Generator().manual_seed(2)
+    flow = (3 * torch.randn(2, 2, 32, 40, generator=g)).requires_grad_(True)
+    image = torch.rand(2, 3, 32, 40, generator=g)
+    mask = torch.rand(2, 1, 32, 40, generator=g)
+    _close(*_both(lambda f, i, m: non_intersection_loss(f, i, m, penalty=penalty), flow, image, mask))
+    _close(*_both(lambda f, m: non_blocking_loss(f, m, penalty=penalty), flow, mask))
+
+
+def test_mixed_precision_step_on_cuda():
+    device = torch.device("cuda")
+    dtype = amp_dtype(device, True)
+    assert dtype in (torch.bfloat16, torch.float16)
+    model = build_model("pwc", **TINY).to(device).train()
+    a, b = torch.rand(1, 3, 128, 128, device=device), torch.rand(1, 3, 128, 128, device=device)
+    objective = UnsupervisedObjective(LossConfig(selfsup_start_step=0, selfsup_crop=16))
+    scaler = torch.amp.GradScaler("cuda", enabled=dtype == torch.float16)
+    torch.manual_seed(0)
+    ref, _ = objective(model, a, b, 10)
+    torch.manual_seed(0)
+    with torch.autocast("cuda", dtype=dtype):
+        total, _ = objective(model, a, b, 10)
+    assert total.dtype == torch.float32 and total.item() == pytest.approx(ref.item(), rel=0.02)
+    scaler.scale(total).backward()
+    assert all(p.grad is None or torch.isfinite(p.grad).all() for p in model.parameters())
+
+
+def test_export_of_a_cuda_model(tmp_path):
+    model = build_model("pwc", **TINY).cuda().eval()
+    res = export_program(model, tmp_path / "m.pt2", (64, 96))
+    assert res["device"].startswith("cuda") and res["max_abs_diff"] < 1e-3
+    pytest.importorskip("onnxruntime")
+    res = export_onnx(model, tmp_path / "m.onnx", (64, 96))
+    assert res["max_abs_diff"] < 1e-3

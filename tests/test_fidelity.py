@@ -1,0 +1,179 @@
+"""Known answers for the parts that follow UFlow's protocol (issue 15), mixed precision (issue 11.4) and
+KITTI's two ground truths (issue 11.2)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+import nccflow.models.pwc as pwc
+from nccflow.checkpoint import save_checkpoint
+from nccflow.cli import main
+from nccflow.data import from_spec
+from nccflow.estimator import load_estimator
+from nccflow.evaluate import evaluate, zero_flow_estimator
+from nccflow.losses import LossConfig, UnsupervisedObjective
+from nccflow.losses.smoothness import edge_weights, smoothness_loss
+from nccflow.models import build_model
+from nccflow.warping import backward_warp, resize_flow
+
+from .standins import write_kitti
+
+TINY = dict(channels=8, decoder_widths=(16, 16, 8, 8, 8), refine_widths=(16, 16, 8, 8, 8, 8))
+
+
+def test_level_dropout_passes_the_coarse_flow_through(monkeypatch):
+    """Dropping every level but the coarsest leaves the coarsest flow, upsampled, as the output (UFlow); the old
+    behaviour (zeroing the upsampled coarse flow) would give a zero flow."""
+    torch.manual_seed(0)
+    model = build_model("pwc", level_dropout=0.1, **TINY).train()
+    calls = []
+
+    def keep_only_the_coarsest(p, training, like):
+        calls.append(1)
+        return like.new_ones(()) if len(calls) == 1 else like.new_zeros(())
+
+    monkeypatch.setattr(pwc, "level_keep", keep_only_the_coarsest)
+    a, b = torch.rand(1, 3, 64, 64), torch.rand(1, 3, 64, 64)
+    flows = model(a, b)
+    assert len(calls) == 5  # four decoded levels and the refinement
+    coarse = flows[-1]
+    assert coarse.abs().max() > 0
+    expected = coarse
+    for _ in range(3):
+        expected = 2.0 * F.interpolate(expected, scale_factor=2, mode="bilinear", align_corners=False)
+    assert torch.allclose(flows[0], expected, atol=1e-6)
+
+
+def test_level_dropout_draws_per_level_only_in_training():
+    model = build_model("pwc", level_dropout=0.5, **TINY)
+    a, b = torch.rand(1, 3, 64, 64), torch.rand(1, 3, 64, 64)
+    model.eval()
+    assert torch.equal(model(a, b)[0], model(a, b)[0])
+    model.train()
+    torch.manual_seed(1)
+    outs = {float(model(a, b)[0].abs().sum()) for _ in range(8)}
+    assert len(outs) > 1
+
+
+def test_self_supervision_ramp_matches_uflow():
+    """UFlow's weight_selfsup_fn: w * clip((step - (after - 1)) / ramp, 0, 1)."""
+    cfg = LossConfig(selfsup=0.6, selfsup_start_step=500_000, selfsup_ramp_steps=100_000)
+    for step in (0, 499_998, 499_999, 500_000, 549_999, 599_998, 599_999, 900_000):
+        uflow = 0.6 * min(max((step - (500_000 - 1)) / 100_000, 0.0), 1.0)
+        assert cfg.selfsup_weight(step) == pytest.approx(uflow, abs=1e-12), step
+    assert cfg.selfsup_weight(549_999) == pytest.approx(0.3)
+
+
+def test_second_order_smoothness_weights_are_centred_on_the_stencil():
+    """A step edge between columns 4 and 5: the second differences centred on column 4 and on column 5 both
+    straddle it and get weight exp(-150) ~ 0; every other stencil gets weight 1."""
+    image = torch.zeros(1, 3, 4, 10)
+    image[..., 5:] = 1.0
+    wx, wy = edge_weights(image, 150.0, stride=2)
+    assert wx.shape == (1, 1, 4, 8) and wy.shape == (1, 1, 2, 10)
+    centres = torch.arange(8) + 1  # stencil x, x+1, x+2 is centred on x + 1
+    straddling = (centres == 4) | (centres == 5)
+    assert torch.all(wx[0, 0, :, straddling] < 1e-30) and torch.all(wx[0, 0, :, ~straddling] == 1.0)
+    assert torch.all(wy == 1.0)
+    # A flow that bends at the edge on either side costs nothing; the same bend away from it does.
+    x = torch.arange(10.0)
+    for bend, cost in ((4, 0.0), (5, 0.0), (2, None)):
+        flow = torch.zeros(1, 2, 4, 10)
+        flow[:, 0] = (x - bend).clamp(min=0)
+        value = smoothness_loss(flow, image, order=2).item()
+        assert value == 0.0 if cost == 0.0 else value > 0.01
+
+
+def _translated_pair(h, w, dx):
+    g = torch.Generator().manual_seed(0)
+    base = F.interpolate(torch.rand(1, 3, h // 4, w // 4 + 4, generator=g), size=(h, w + 16), mode="bilinear")
+    return base[..., 8:8 + w], base[..., 8 + dx:8 + dx + w]
+
+
+def test_bfloat16_and_float32_steps_give_the_same_loss():
+    """The objective under bfloat16 autocast (train.amp on CPUs) within 1 % of float32, every term; the flow
+    and warping grids stay float32."""
+    torch.manual_seed(0)
+    model = build_model("pwc", **TINY).train()
+    a, b = _translated_pair(128, 128, 3)
+    objective = UnsupervisedObjective(LossConfig(selfsup_start_step=0, selfsup_crop=16))
+    torch.manual_seed(5)
+    total32, terms32 = objective(model, a, b, 10)
+    torch.manual_seed(5)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        total16, terms16 = objective(model, a, b, 10)
+    assert total16.dtype == torch.float32
+    assert total16.item() == pytest.approx(total32.item(), rel=0.01)
+    for key in ("census", "smooth", "selfsup"):
+        assert terms16[key].item() == pytest.approx(terms32[key].item(), rel=0.02, abs=1e-6), key
+
+
+def test_warping_grid_stays_float32_under_autocast():
+    """A bright column at x = 200 of a 256-wide bfloat16 map, sampled 0.25 px to the right: exactly 0.25 and
+    0.75 at columns 199 and 200 (a bfloat16 grid is off by up to 0.4 px there)."""
+    image = torch.zeros(1, 1, 4, 256, dtype=torch.bfloat16)
+    image[..., 200] = 1.0
+    flow = torch.full((1, 2, 4, 256), 0.25)
+    flow[:, 1] = 0.0
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = backward_warp(image, flow)
+    assert out.dtype == torch.bfloat16
+    assert out[0, 0, 0, 199].item() == 0.25 and out[0, 0, 0, 200].item() == 0.75
+
+
+def test_evaluation_at_the_training_size_matches_a_hand_resized_reference(tmp_path):
+    """A checkpoint trained at 64x96 evaluated on 50x70 pairs: resized to 64x96, flow resized back and scaled
+    (checked by hand), and natively; a missing rescale would change the EPE."""
+    torch.manual_seed(0)
+    model = build_model("pwc", **TINY).eval()
+    path = save_checkpoint(tmp_path / "m.pt", "pwc", TINY, model.state_dict(), step=7,
+                           config={"augment": {"geometric": {"resize_to": [64, 96]}}})
+    a, b = _translated_pair(50, 70, 2)
+    gt = torch.zeros(2, 50, 70)
+    gt[0] = 2.0
+
+    class Pairs(torch.utils.data.Dataset):
+        def __len__(self):
+            return 1
+
+        def __getitem__(self, i):
+            return {"images": torch.cat([a, b]), "flow": gt, "valid": torch.ones(50, 70, dtype=torch.bool)}
+
+    with torch.no_grad():
+        small = model(F.interpolate(a, size=(64, 96), mode="bilinear"), F.interpolate(b, size=(64, 96), mode="bilinear"))[0]
+        by_hand = resize_flow(resize_flow(small, (64, 96)), (50, 70))[0]
+        unscaled = F.interpolate(resize_flow(small, (64, 96)), size=(50, 70), mode="bilinear")[0]
+    epe = lambda f: float(((f - gt) ** 2).sum(0).sqrt().mean())  # noqa: E731
+    at_train = evaluate(load_estimator(path, device="cpu"), Pairs(), progress=False)
+    native = evaluate(load_estimator(path, device="cpu", resolution="native"), Pairs(), progress=False)
+    assert at_train["resolution"] == "64x96" and native["resolution"] == "native"
+    assert at_train["checkpoint"]["step"] == 7
+    assert at_train["image"]["epe"] == pytest.approx(epe(by_hand), rel=1e-5)
+    assert abs(epe(unscaled) - epe(by_hand)) > 1e-3 and abs(native["image"]["epe"] - epe(by_hand)) > 1e-3
+
+
+def test_kitti_reports_all_and_non_occluded_pixels(tmp_path, capsys):
+    rng = np.random.default_rng(3)
+    root = write_kitti(tmp_path / "KITTI", rng, n=2, size=(24, 40))
+    both, occ, noc = (from_spec(f"{name}:{root}:training") for name in ("kitti2015", "kitti2015-occ", "kitti2015-noc"))
+    assert both.ground_truth == "flow_occ+flow_noc" and occ.ground_truth == "flow_occ" and noc.ground_truth == "flow_noc"
+    zero = zero_flow_estimator()
+    r_both, r_occ, r_noc = (evaluate(zero, d, progress=False)["image"] for d in (both, occ, noc))
+    # Zero flow: EPE is the mean ground-truth magnitude over the pixels each folder marks valid.
+    assert r_both["epe"] == pytest.approx(r_occ["epe"]) and r_both["epe_noc"] == pytest.approx(r_noc["epe"])
+    s = both[0]
+    valid, nocmask = s["valid"], ~s["occ"]
+    mag = s["flow"].norm(dim=0)
+    assert r_both["epe_occ"] == pytest.approx(float(np.mean([
+        float(both[i]["flow"].norm(dim=0)[both[i]["valid"] & both[i]["occ"]].mean()) for i in range(2)])))
+    assert float(mag[valid & nocmask].mean()) > 0 and not math.isnan(r_both["flall_noc"])
+    # Only flow_occ/ downloaded: it is used alone, and eval says so.
+    (root / "training" / "flow_noc").rename(root / "training" / "flow_noc.away")
+    ckpt = save_checkpoint(tmp_path / "m.pt", "pwc", TINY, build_model("pwc", **TINY).state_dict())
+    assert main(["eval", "--checkpoint", str(ckpt), "--dataset", f"kitti2015:{root}:training", "--out",
+                 str(tmp_path / "e"), "--no-progress", "--device", "cpu"]) == 0
+    out = capsys.readouterr().out
+    assert "only flow_occ/ exists" in out and "ground_truth: flow_occ" in out
