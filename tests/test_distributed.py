@@ -113,3 +113,25 @@ def test_a_non_finite_loss_on_one_rank_stops_every_rank(tmp_path):
     assert "rank 1 stopped: non-finite loss at step 1: smooth" in proc.stdout, proc.stdout + proc.stderr[-2000:]
     assert "rank 0 stopped: non-finite loss at step 1: on another rank" in proc.stdout
     assert not list((tmp_path / "r" / "checkpoints").glob("step_*.pt"))  # nothing written after the bad step
+
+
+def _torchrun(*args, env=None):
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
+           "--master_port", str(_free_port()), "-m", "nccflow", "train", "--batch-size", "1", "--no-progress", *args]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"},
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+
+
+def test_ddp_resume_restores_every_ranks_rng(tmp_path):
+    """With level dropout on (each rank draws its own), 2 + 2 resumed steps under torchrun equal 4 steps: every
+    rank's RNG state is saved and restored, not rank 0's for all."""
+    settings = [s for s in SETTINGS if "level_dropout" not in s and not s.startswith("optim.steps")]
+    settings.append("model.options.level_dropout=0.5")
+    args = [a for s in settings for a in ("--set", s)]
+    _torchrun("--steps", "4", "--out", str(tmp_path / "full"), *args)
+    _torchrun("--steps", "2", "--out", str(tmp_path / "split"), *args)
+    _torchrun("--steps", "4", "--out", str(tmp_path / "split"), "--resume", *args)
+    full = load_checkpoint(tmp_path / "full" / "checkpoints" / "step_00000004.pt")["state_dict"]
+    split = load_checkpoint(tmp_path / "split" / "checkpoints" / "step_00000004.pt")["state_dict"]
+    assert all(torch.equal(full[k], split[k]) for k in full)
