@@ -22,10 +22,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from paths import SAMPLES  # noqa: E402  (shared with the tests)
 
 VARIANTS = {
     "baseline": {"loss.non_intersection": 0.0, "loss.non_blocking": 0.0},
@@ -37,7 +41,6 @@ VARIANTS = {
 # The evaluation splits: validation during training, test after it; training uses seed 0 (the preset).
 VAL_PAIRS, VAL_SEED, TEST_SEED = 32, 1000, 2000
 ROOT = Path(__file__).resolve().parents[1]
-SAMPLES = ROOT.parent / "shared" / "data" / "samples"
 
 
 def real_sample_specs() -> dict[str, str]:
@@ -58,7 +61,6 @@ def run_one(variant: str, seed: int, args) -> dict:
     from nccflow.estimator import Estimator
     from nccflow.evaluate import evaluate
     from nccflow.train import train
-
     out = Path(args.out) / "runs" / variant / f"seed{seed}"
     overrides = [f"{k}={v}" for k, v in VARIANTS[variant].items()] + [
         f"optim.steps={args.steps}", f"seed={seed}", f"out_dir={out}", f"val_every={args.val_every}",

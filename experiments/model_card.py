@@ -9,6 +9,7 @@ Needs ``opencv-python-headless`` (the ``baselines`` extra). Prints a markdown ta
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +19,8 @@ from nccflow import load_estimator
 from nccflow.data import SyntheticFlow, from_spec
 from nccflow.evaluate import evaluate, zero_flow_estimator
 
-SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "data" / "samples"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from paths import SAMPLES  # noqa: E402
 
 
 class OpenCVFlow:

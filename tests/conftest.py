@@ -1,8 +1,10 @@
+import sys
 from pathlib import Path
 
 import pytest
 
-SAMPLES = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "samples"
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+from paths import SAMPLES  # noqa: E402  (the one definition, shared with the experiments)
 
 
 @pytest.fixture(scope="session")

@@ -63,7 +63,7 @@ def test_infer_pair_folder_video_and_no_overwrite(trained, tmp_path, capsys):
         write_image(frames / f"f_{t}.png", (rng.random((40, 50, 3)) * 255).astype(np.uint8))
     out = tmp_path / "pair"
     assert main(["infer", str(frames / "f_0.png"), str(frames / "f_1.png"), "--checkpoint", ckpt, "--out", str(out),
-                 "--format", "flo", "kitti", "color", "--occlusion", "--no-progress"]) == 0
+                 "--format", "flo,kitti", "--format", "color", "--occlusion", "--no-progress"]) == 0
     flow, _ = read_flow(out / "f_0.flo")
     assert flow.shape == (40, 50, 2)
     assert {p.name for p in out.iterdir()} == {"f_0.flo", "f_0_kitti.png", "f_0_flow.png", "f_0_visible.png"}
@@ -103,7 +103,7 @@ def test_export_onnx_program_and_torchscript(trained, tmp_path, capsys):
     pytest.importorskip("onnx")
     ckpt = str(trained / "checkpoints" / "best.pt")
     assert main(["export", "--checkpoint", ckpt, "--out", str(tmp_path / "model"), "--size", "64", "96",
-                 "--format", "onnx", "program", "torchscript", "--device", "cpu"]) == 0
+                 "--format", "onnx,program,torchscript", "--device", "cpu"]) == 0
     text = capsys.readouterr().out
     assert all((tmp_path / f"model{s}").is_file() for s in (".onnx", ".pt2", ".ts"))
     assert "torch.export" in text.split("onnx:")[1].splitlines()[0]  # onnxscript is a dev dependency

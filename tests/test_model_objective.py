@@ -131,7 +131,30 @@ def test_estimator_any_size(size):
     assert resized.predict(a, a).shape == (*size, 2)
 
 
-def test_registry_is_pluggable():
+def test_registry_is_pluggable(monkeypatch):
+    """A second architecture is one decorator away: registered, built by name with its options, and trained
+    by the objective like the PWC-Net."""
+    import nccflow.models as models
+
+    monkeypatch.setattr(models, "MODELS", dict(models.MODELS))
+
+    @register_model("tiny-test-net")
+    class Tiny(torch.nn.Module):
+        multiple = 32
+
+        def __init__(self, scale: float = 1.0) -> None:
+            super().__init__()
+            self.scale = torch.nn.Parameter(torch.tensor(scale))
+
+        def forward(self, a, b):
+            return [self.scale * torch.ones(a.shape[0], 2, a.shape[2] // 4, a.shape[3] // 4)]
+
+    model = build_model("tiny-test-net", scale=2.0)
+    assert isinstance(model, Tiny) and model.scale.item() == 2.0
+    a, b = _translated_pair(64, 64, 1, 0)
+    total, terms = UnsupervisedObjective(LossConfig(selfsup=0))(model, a, b)
+    total.backward()
+    assert torch.isfinite(total) and model.scale.grad is not None
     with pytest.raises(ValueError, match="unknown model"):
         build_model("nope")
     with pytest.raises(ValueError, match="already registered"):

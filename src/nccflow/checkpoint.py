@@ -10,6 +10,7 @@ a half-written checkpoint in place of a good one.
 from __future__ import annotations
 
 import os
+import pickle
 import tempfile
 from pathlib import Path
 
@@ -19,7 +20,8 @@ from torch import nn
 from . import __version__
 from .models import build_model, upgrade_options
 
-__all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "model_from_checkpoint", "FORMAT"]
+__all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "model_from_checkpoint", "check_weights",
+           "plain_data", "FORMAT"]
 
 FORMAT = "nccflow-checkpoint"
 FORMAT_VERSION = 1
@@ -35,7 +37,7 @@ def save_checkpoint(path: str | os.PathLike, model_name: str, model_options: dic
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {"format": FORMAT, "format_version": FORMAT_VERSION, "nccflow_version": __version__,
-               "model": {"name": model_name, "options": _plain(model_options)}, "state_dict": state_dict,
+               "model": {"name": model_name, "options": plain_data(model_options)}, "state_dict": state_dict,
                **extra}
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
@@ -57,7 +59,15 @@ def load_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
         raise CheckpointError(f"{path}: no such checkpoint file")
     try:
         data = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as e:  # unpickling errors, zip errors, truncated files
+    except pickle.UnpicklingError as e:
+        if "weights_only" in str(e) or "global" in str(e).lower():
+            # torch's message suggests allow-listing the object, which would run the file's code: say what it is.
+            raise CheckpointError(f"{path}: the file holds Python code or objects (not only tensors and plain "
+                                  "data) and was not loaded; nccflow checkpoints are data only, so this one was "
+                                  "not written by nccflow or has been tampered with") from None
+        raise CheckpointError(f"{path}: not a readable nccflow checkpoint (expected a file written by nccflow; "
+                              f"{type(e).__name__})") from e
+    except Exception as e:  # zip errors, truncated files
         raise CheckpointError(f"{path}: not a readable nccflow checkpoint "
                               f"(expected a file written by nccflow; {type(e).__name__}: {e})") from e
     if not isinstance(data, dict) or data.get("format") != FORMAT:
@@ -73,23 +83,43 @@ def load_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
     return data
 
 
+def check_weights(model: nn.Module, state_dict: dict, path: str | os.PathLike = "<checkpoint>") -> None:
+    """Raise :class:`CheckpointError` unless ``state_dict`` has exactly the tensors (names and shapes) of
+    ``model`` (which may live on the ``meta`` device: nothing is allocated)."""
+    expected = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    got = {k: tuple(v.shape) for k, v in state_dict.items() if isinstance(v, torch.Tensor)}
+    missing, extra = sorted(set(expected) - set(got)), sorted(set(got) - set(expected))
+    wrong = [k for k in expected if k in got and expected[k] != got[k]]
+    if missing or extra or wrong:
+        what = (f"{wrong[0]} is {list(got[wrong[0]])} in the file but {list(expected[wrong[0]])} for its options"
+                if wrong else f"missing {missing[:3]}" if missing else f"unexpected {extra[:3]}")
+        raise CheckpointError(f"{path}: its weights do not match the network its options describe ({what})")
+
+
 def model_from_checkpoint(data: dict, path: str | os.PathLike = "<checkpoint>") -> nn.Module:
-    """Rebuild the network of a loaded checkpoint and load its weights."""
+    """Rebuild the network of a loaded checkpoint and load its weights. The options are checked against the
+    weights' shapes on the ``meta`` device first, so absurd options (``channels=30000``) allocate nothing."""
     spec = data["model"]
     try:
         options = upgrade_options(spec["name"], spec.get("options", {}), data.get("nccflow_version"))
+        with torch.device("meta"):
+            check_weights(build_model(spec["name"], **options), data["state_dict"], path)
         model = build_model(spec["name"], **options)
         model.load_state_dict(data["state_dict"])
     except (ValueError, TypeError, RuntimeError, KeyError) as e:
+        if isinstance(e, CheckpointError):
+            raise
         raise CheckpointError(f"{path}: its model {spec!r} does not match this nccflow ({e})") from e
     return model
 
 
-def _plain(obj):
+def plain_data(obj, strict: bool = True):
+    """``obj`` as plain data (dicts with string keys, lists, numbers, strings, None); tuples become lists.
+    With ``strict``, anything else is a TypeError (a checkpoint must not hold objects)."""
     if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
+        return {str(k): plain_data(v, strict) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return [plain_data(v, strict) for v in obj]
+    if not strict or obj is None or isinstance(obj, (bool, int, float, str)):
         return obj
     raise TypeError(f"checkpoint entries must be plain data, got {type(obj).__name__}")

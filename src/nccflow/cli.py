@@ -1,7 +1,11 @@
-"""The ``nccflow`` command line: train, eval, infer, demo, export and synth.
+"""The ``nccflow`` command line: train, eval, submit, infer, demo, export and synth.
 
 Run ``nccflow COMMAND --help`` for the options of each command. Training options come from a preset, a YAML
-file (``--config``) and ``--set section.key=value`` overrides, in that order.
+file (``--config``), the typed flags and ``--set section.key=value`` overrides, in that order.
+
+Every mistake of the user (a bad argument, a missing or malformed file, a folder in use, a full disk) is one
+line on stderr naming the argument or file, and exit code 2; an internal error keeps its traceback. This module
+imports nothing heavy at the top, so that ``nccflow --help`` and ``--version`` answer at once.
 """
 
 from __future__ import annotations
@@ -15,16 +19,70 @@ from pathlib import Path
 from . import __version__
 
 log = logging.getLogger("nccflow")
+DEFAULT_MODEL = "synthetic-cpu"  # the shipped model infer / eval / submit use without --checkpoint
+FORMATS = ("flo", "kitti", "color")
+EXPORT_FORMATS = ("onnx", "program", "torchscript")
+
+
+class UsageError(Exception):
+    """A command-line mistake found after parsing; the message names the argument."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (no usage dump), exit code 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _choices_list(allowed: tuple[str, ...]):
+    """``a,b`` (or the flag repeated) -> a list of names from ``allowed``."""
+
+    def parse(text: str) -> list[str]:
+        names = [t.strip() for t in text.split(",") if t.strip()]
+        bad = [n for n in names if n not in allowed]
+        if bad or not names:
+            raise argparse.ArgumentTypeError(f"expected names from {', '.join(allowed)} separated by commas, "
+                                             f"got {text!r}")
+        return names
+
+    return parse
 
 
 def _setup_logging(verbose: bool) -> None:
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
 
 
+def _device(args):
+    from .distributed import device_from_name
+
+    try:
+        return device_from_name(args.device or "auto")
+    except ValueError as e:
+        raise UsageError(f"argument --device: {e}") from None
+
+
 def _estimator(args):
     from .estimator import load_estimator
 
-    return load_estimator(args.checkpoint, device=args.device, resolution=getattr(args, "resolution", "train"))
+    return load_estimator(args.checkpoint, device=_device(args), resolution=getattr(args, "resolution", "train"))
+
+
+def _flatten(lists) -> list[str]:
+    out: list[str] = []
+    for names in lists or []:
+        out += [n for n in names if n not in out]
+    return out
 
 
 # -------------------------------------------------------------------------------------------- commands
@@ -34,13 +92,15 @@ TRAIN_FLAGS = (("steps", "optim.steps"), ("batch_size", "optim.batch_size"), ("l
 
 
 def cmd_train(args) -> int:
-    from .config import load_config
+    from .config import load_config, requested_keys
     from .train import train
 
     updates = {key: getattr(args, flag) for flag, key in TRAIN_FLAGS if getattr(args, flag) is not None}
-    config = load_config(args.preset, args.config, list(args.set or []), updates=updates)
+    overrides = list(args.set or [])
+    config = load_config(args.preset, args.config, overrides, updates=updates)
     result = train(config, resume=args.resume if args.resume in (False, True) else Path(args.resume),
-                   progress=not args.no_progress)
+                   progress=not args.no_progress, overwrite=args.overwrite,
+                   requested=requested_keys(args.config, overrides, updates))
     if int(os.environ.get("RANK", "0")) == 0:  # under torchrun only rank 0 reports
         best = "; ".join(f"best {k} {v['value']:.3f}: {v['path']}" for k, v in result.best.items()
                          if v["value"] is not None) or "no validation"
@@ -52,19 +112,21 @@ def cmd_train(args) -> int:
 def cmd_eval(args) -> int:
     from .data import from_spec
     from .evaluate import evaluate, format_table, write_results
+    from .outputs import OutputFolder
 
+    out = Path(args.out)
+    OutputFolder(out, args.overwrite).claim(["results.json", "results.csv"])  # refuse before any work
     estimator = _estimator(args)
     results = {}
     for spec in args.dataset:
         dataset = from_spec(spec)
         flow_dir = Path(args.write_flow) / spec.split(":")[0] if args.write_flow else None
         results[spec] = evaluate(estimator, dataset, max_samples=args.max_samples, write_flow_dir=flow_dir,
-                                 progress=not args.no_progress)
+                                 progress=not args.no_progress, overwrite=args.overwrite)
         if getattr(dataset, "ground_truth", "") and "+" not in dataset.ground_truth:
             print(f"{spec}: only {dataset.ground_truth}/ exists; all figures use it alone")
     print(format_table(results))
-    out = Path(args.out)
-    write_results(results, out / "results.json", out / "results.csv")
+    write_results(results, out / "results.json", out / "results.csv", overwrite=True)
     print(f"wrote {out / 'results.json'} and {out / 'results.csv'}")
     return 0
 
@@ -74,33 +136,43 @@ def cmd_submit(args) -> int:
 
     estimator = _estimator(args)
     if args.benchmark == "sintel":
-        path = write_sintel_submission(estimator, args.root, args.out, progress=not args.no_progress)
+        path = write_sintel_submission(estimator, args.root, args.out, progress=not args.no_progress,
+                                       overwrite=args.overwrite)
     else:
         path = write_kitti_submission(estimator, args.root, args.out, 2015 if args.benchmark == "kitti2015" else 2012,
-                                      progress=not args.no_progress)
+                                      progress=not args.no_progress, overwrite=args.overwrite)
     print(f"wrote the {args.benchmark} submission to {path}")
     return 0
 
 
-def cmd_infer(args) -> int:
+def _infer_dataset(inputs: list[Path], stride: int):
     from .data import FrameFolder, Video
-    from .infer import TwoImages, infer_dataset
+    from .data.footage import IMAGE_SUFFIXES
+    from .infer import TwoImages
 
-    inputs = [Path(p) for p in args.inputs]
     for p in inputs:
         if not p.exists():
-            raise FileNotFoundError(f"{p}: no such image, folder or video")
+            raise UsageError(f"{p}: no such image, folder or video")
     if len(inputs) == 2 and all(p.is_file() for p in inputs):
-        dataset = TwoImages(*inputs)
-    elif len(inputs) == 1 and inputs[0].is_dir():
-        dataset = FrameFolder(inputs[0], args.stride)
-    elif len(inputs) == 1 and inputs[0].is_file():
-        dataset = Video(inputs[0], args.stride)
-    else:
-        raise ValueError("infer takes two images, one folder of frames, or one video file")
+        return TwoImages(*inputs)
+    if len(inputs) == 1 and inputs[0].is_dir():
+        return FrameFolder(inputs[0], stride)
+    if len(inputs) == 1 and inputs[0].suffix.lower() in IMAGE_SUFFIXES:
+        raise UsageError(f"{inputs[0]}: one image has no flow; give two images (IMG1 IMG2), a folder of frames or "
+                         "a video")
+    if len(inputs) == 1:
+        return Video(inputs[0], stride)
+    raise UsageError(f"infer takes two images, one folder of frames or one video file, got {len(inputs)} paths")
+
+
+def cmd_infer(args) -> int:
+    from .infer import infer_dataset
+
+    dataset = _infer_dataset([Path(p) for p in args.inputs], args.stride)
     estimator = _estimator(args)
-    written = infer_dataset(estimator, dataset, args.out, formats=args.format, occlusion=args.occlusion,
-                            batch_size=args.batch_size, overwrite=args.overwrite, progress=not args.no_progress)
+    written = infer_dataset(estimator, dataset, args.out, formats=_flatten(args.format) or ["flo", "color"],
+                            occlusion=args.occlusion, batch_size=args.batch_size, overwrite=args.overwrite,
+                            progress=not args.no_progress)
     print(f"wrote {len(written)} files to {args.out}")
     return 0
 
@@ -108,32 +180,45 @@ def cmd_infer(args) -> int:
 def cmd_demo(args) -> int:
     from .demo import run_demo
 
-    report = run_demo(args.out, steps=args.steps, test_pairs=args.test_pairs, progress=not args.no_progress)
+    report = run_demo(args.out, steps=args.steps, test_pairs=args.test_pairs, progress=not args.no_progress,
+                      overwrite=args.overwrite)
     print(report.read_text())
     print(f"report: {report}\npanels: {report.parent / 'panels'}")
     return 0
 
 
 def cmd_export(args) -> int:
-    from .checkpoint import load_checkpoint, model_from_checkpoint
-    from .distributed import device_from_name
-    from .estimator import SHIPPED_MODELS
-    from .export import export_onnx, export_program, export_torchscript
+    import importlib.util
 
-    path = SHIPPED_MODELS.get(args.checkpoint, args.checkpoint)
-    model = model_from_checkpoint(load_checkpoint(path), path).to(device_from_name(args.device or "auto"))
+    from .checkpoint import load_checkpoint, model_from_checkpoint
+    from .estimator import resolve_checkpoint
+    from .export import export_onnx, export_program, export_torchscript
+    from .outputs import OutputFolder
+
     size = tuple(args.size)
+    if min(size) < 1 or size[0] % 32 or size[1] % 32:
+        raise UsageError(f"argument --size: expected two positive multiples of 32 (H W), got {list(size)}")
+    formats = _flatten(args.format) or ["onnx", "program"]
+    suffixes = {"onnx": ".onnx", "program": ".pt2", "torchscript": ".ts"}
+    skipped = []
+    if "onnx" in formats and importlib.util.find_spec("onnx") is None:
+        formats.remove("onnx")
+        skipped.append("onnx: skipped (the onnx package is not installed: pip install 'nccflow[export]')")
     out = Path(args.out)
-    writers = {"onnx": (".onnx", lambda p: export_onnx(model, p, size, args.opset)),
-               "program": (".pt2", lambda p: export_program(model, p, size)),
-               "torchscript": (".ts", lambda p: export_torchscript(model, p, size))}
-    for fmt in args.format:
-        suffix, write = writers[fmt]
-        res = write(out.with_suffix(suffix))
+    targets = OutputFolder(out.parent, args.overwrite).claim([out.name + suffixes[f] for f in formats])
+    path = resolve_checkpoint(args.checkpoint)
+    model = model_from_checkpoint(load_checkpoint(path), path).to(_device(args))
+    writers = {"onnx": lambda p: export_onnx(model, p, size, args.opset),
+               "program": lambda p: export_program(model, p, size),
+               "torchscript": lambda p: export_torchscript(model, p, size)}
+    for fmt, target in zip(formats, targets):
+        res = writers[fmt](target)
         diff = res["max_abs_diff"]
         via = f", {res['exporter']}" if "exporter" in res else ""
         print(f"{fmt}: {res['path']} (max abs difference to PyTorch on {res['device']}, random pair: "
               f"{'onnxruntime not installed' if diff is None else f'{diff:.3g} px'}{via})")
+    for line in skipped:
+        print(line)
     return 0
 
 
@@ -148,38 +233,44 @@ def cmd_synth(args) -> int:
 
 # -------------------------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="nccflow", description="Unsupervised optical flow with the NccFlow losses.")
+    parser = _Parser(prog="nccflow", description="Unsupervised optical flow with the NccFlow losses.")
     parser.add_argument("--version", action="version", version=f"nccflow {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true")
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    def common(p, checkpoint=True):
+    def common(p, checkpoint=True, overwrite="replace existing outputs"):
         if checkpoint:
-            p.add_argument("--checkpoint", required=True, help="nccflow checkpoint file, or 'synthetic-cpu'")
+            p.add_argument("--checkpoint", default=DEFAULT_MODEL,
+                           help=f"nccflow checkpoint file, or a shipped model's name (default: {DEFAULT_MODEL})")
             p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: CUDA when available)")
+        if overwrite:
+            p.add_argument("--overwrite", action="store_true", help=overwrite)
         p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     p = sub.add_parser("train", help="train a model without ground truth")
     p.add_argument("--preset", default="synthetic", help="chairs, sintel, kitti or synthetic (default)")
     p.add_argument("--config", help="YAML file with configuration overrides (may name its own preset)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override, e.g. --set loss.smooth=2")
-    p.add_argument("--steps", type=int)
-    p.add_argument("--batch-size", type=int)
+    p.add_argument("--steps", type=_positive)
+    p.add_argument("--batch-size", type=_positive)
     p.add_argument("--lr", type=float)
-    p.add_argument("--out", help="run folder (checkpoints, metrics.jsonl, tensorboard)")
+    p.add_argument("--out", help="run folder (checkpoints, metrics.jsonl, config.json, tensorboard)")
     p.add_argument("--train-data", help="dataset spec, e.g. chairs:/data/FlyingChairs_release:train")
     p.add_argument("--val-data", help="dataset spec with ground truth ('' for none)")
     p.add_argument("--device")
     p.add_argument("--seed", type=int)
     p.add_argument("--resume", nargs="?", const=True, default=False,
-                   help="resume from the latest checkpoint of the run folder, or from the given file; the run "
-                        "continues with the configuration stored in the checkpoint (only --steps may change)")
-    common(p, checkpoint=False)
+                   help="resume from the latest readable checkpoint of the run folder, or from the given file; "
+                        "the run continues with the configuration stored in the checkpoint (only --steps may change)")
+    p.add_argument("--overwrite", nargs="?", const="move", choices=["move", "delete"], default=None,
+                   help="start a new run in a folder that holds another run: move the old run aside to "
+                        "FOLDER.old-TIME (default) or delete it")
+    common(p, checkpoint=False, overwrite=None)
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("eval", help="evaluate a checkpoint on datasets with ground truth")
     p.add_argument("--dataset", action="append", required=True, help="dataset spec; repeat for several")
-    p.add_argument("--max-samples", type=int)
+    p.add_argument("--max-samples", type=_positive)
     p.add_argument("--write-flow", help="also save every prediction under this folder")
     p.add_argument("--out", default="eval", help="folder for results.json and results.csv")
     p.add_argument("--resolution", choices=["train", "native"], default="train",
@@ -198,57 +289,72 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("infer", help="flow of two images, a folder of frames or a video")
     p.add_argument("inputs", nargs="+", help="IMG1 IMG2 | FOLDER | VIDEO")
     p.add_argument("--out", required=True)
-    p.add_argument("--format", nargs="+", default=["flo", "color"], choices=["flo", "kitti", "color"])
+    p.add_argument("--format", action="append", type=_choices_list(FORMATS), metavar="F[,F...]",
+                   help=f"outputs among {', '.join(FORMATS)}, comma-separated or repeated (default: flo,color)")
     p.add_argument("--occlusion", action="store_true", help="also write forward-backward visibility masks")
-    p.add_argument("--stride", type=int, default=1, help="frame stride for folders and videos")
-    p.add_argument("--batch-size", type=int, default=4)
-    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--stride", type=_positive, default=1, help="frame stride for folders and videos")
+    p.add_argument("--batch-size", type=_positive, default=4)
     common(p)
     p.set_defaults(func=cmd_infer)
 
     p = sub.add_parser("demo", help="train on built-in synthetic data and report (a few minutes on a CPU)")
     p.add_argument("--out", default="nccflow-demo")
-    p.add_argument("--steps", type=int, default=1200)
-    p.add_argument("--test-pairs", type=int, default=64)
-    common(p, checkpoint=False)
+    p.add_argument("--steps", type=_positive, default=1200)
+    p.add_argument("--test-pairs", type=_positive, default=64)
+    common(p, checkpoint=False, overwrite="replace an earlier demo in --out (its run is moved aside)")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("export", help="export a checkpoint to ONNX, torch.export and/or TorchScript")
-    p.add_argument("--checkpoint", required=True, help="nccflow checkpoint file, or a shipped model's name")
+    p.add_argument("--checkpoint", default=DEFAULT_MODEL, help="nccflow checkpoint file, or a shipped model's name")
     p.add_argument("--out", required=True, help="output path without extension")
-    p.add_argument("--format", nargs="+", default=["onnx", "program"], choices=["onnx", "program", "torchscript"],
-                   help="onnx (.onnx), program (torch.export, .pt2), torchscript (.ts, deprecated by torch)")
+    p.add_argument("--format", action="append", type=_choices_list(EXPORT_FORMATS), metavar="F[,F...]",
+                   help="onnx (.onnx), program (torch.export, .pt2), torchscript (.ts, deprecated by torch); "
+                        "comma-separated or repeated (default: onnx,program)")
     p.add_argument("--size", type=int, nargs=2, default=[384, 512], metavar=("H", "W"))
     p.add_argument("--opset", type=int, default=18)
     p.add_argument("--device", default=None, help="device to export and check on (default: CUDA when available)")
+    p.add_argument("--overwrite", action="store_true", help="replace existing exported files")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("synth", help="write synthetic pairs to disk in the FlyingChairs layout")
     p.add_argument("--out", required=True)
-    p.add_argument("--num", type=int, default=100)
+    p.add_argument("--num", type=_positive, default=100)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--size", type=int, nargs=2, default=[384, 512], metavar=("H", "W"))
-    p.add_argument("--overwrite", action="store_true")
-    common(p, checkpoint=False)
+    p.add_argument("--size", type=_positive, nargs=2, default=[384, 512], metavar=("H", "W"))
+    common(p, checkpoint=False, overwrite="replace an earlier export (pairs it no longer has are removed)")
     p.set_defaults(func=cmd_synth)
     return parser
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    """The exceptions that are the user's or the environment's, shown as one line (imported lazily)."""
+    from .checkpoint import CheckpointError
+    from .config import ConfigError
+    from .data import DatasetLayoutError, DatasetSpecError, MissingDependencyError
+    from .io import FlowFormatError
+    from .runfolder import RunFolderError
+    from .train import TrainingError
+
+    return (UsageError, CheckpointError, ConfigError, DatasetLayoutError, DatasetSpecError, MissingDependencyError,
+            FlowFormatError, RunFolderError, TrainingError, OSError)
+
+
+def _describe(e: BaseException) -> str:
+    if isinstance(e, OSError) and e.filename and not isinstance(e, (FileExistsError,)) and e.strerror:
+        return f"{e.filename}: {e.strerror}"
+    return str(e)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     _setup_logging(args.verbose)
-    from .checkpoint import CheckpointError
-    from .config import ConfigError
-    from .data import DatasetLayoutError
-    from .io import FlowFormatError
-    from .train import TrainingError
-
     try:
         return args.func(args)
-    except (CheckpointError, ConfigError, DatasetLayoutError, FlowFormatError, TrainingError, FileExistsError,
-            FileNotFoundError, ValueError, ImportError) as e:
-        print(f"nccflow {args.command}: error: {e}", file=sys.stderr)
+    except Exception as e:
+        if not isinstance(e, _user_errors()):
+            raise  # an internal error: keep its traceback
+        print(f"nccflow {args.command}: error: {_describe(e)}", file=sys.stderr)
         return 2
 
 

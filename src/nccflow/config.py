@@ -27,10 +27,11 @@ from pathlib import Path
 import yaml
 
 from .augment import GeometricConfig, PhotometricConfig
+from .checkpoint import plain_data
 from .losses.objective import LossConfig
 
 __all__ = ["ModelConfig", "DataConfig", "AugmentConfig", "OptimConfig", "TrainConfig", "PRESETS",
-           "preset", "load_config", "apply_overrides", "config_from_dict", "validate", "ConfigError"]
+           "preset", "load_config", "apply_overrides", "config_from_dict", "validate", "requested_keys", "ConfigError"]
 
 
 class ConfigError(ValueError):
@@ -128,15 +129,7 @@ class TrainConfig:
     tensorboard: bool = True
 
     def to_dict(self) -> dict:
-        return _plain(asdict(self))
-
-
-def _plain(obj):
-    if isinstance(obj, dict):
-        return {k: _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    return obj
+        return plain_data(asdict(self), strict=False)
 
 
 # ---------------------------------------------------------------------------------------------- presets
@@ -351,7 +344,7 @@ def _check_synthetic(config: TrainConfig) -> None:
     from .data import SyntheticConfig
 
     checked = _merge(SyntheticConfig(), config.data.synthetic, "data.synthetic")
-    config.data.synthetic = {k: _plain(getattr(checked, k)) for k in config.data.synthetic}
+    config.data.synthetic = {k: plain_data(getattr(checked, k), strict=False) for k in config.data.synthetic}
 
 
 def _require(ok: bool, key: str, expected: str, value) -> None:
@@ -453,3 +446,25 @@ def load_config(preset_name: str | None = "synthetic", yaml_path: str | os.PathL
     for key, value in (updates or {}).items():
         config = _merge(config, _nested(key, value))
     return validate(apply_overrides(config, overrides or []))
+
+
+def requested_keys(yaml_path: str | os.PathLike | None = None, overrides: list[str] | None = None,
+                   updates: dict | None = None) -> set[str]:
+    """The dotted keys a user set through a YAML file, ``key=value`` overrides and typed updates (what a
+    resumed run reports as ignored when it differs from the stored configuration)."""
+
+    def dotted(data: dict, prefix: str = "") -> set[str]:
+        keys = set()
+        for k, v in data.items():
+            key = f"{prefix}.{k}" if prefix else str(k)
+            keys |= dotted(v, key) if isinstance(v, dict) and v else {key}
+        return keys
+
+    keys = set(updates or {})
+    keys |= {item.split("=", 1)[0].strip() for item in overrides or [] if "=" in item}
+    if yaml_path is not None and Path(yaml_path).is_file():
+        data = yaml.safe_load(Path(yaml_path).read_text()) or {}
+        if isinstance(data, dict):
+            data.pop("preset", None)
+            keys |= dotted(data)
+    return keys

@@ -16,6 +16,7 @@ from .config import load_config
 from .data import SyntheticFlow
 from .estimator import Estimator
 from .evaluate import evaluate, format_table, zero_flow_estimator
+from .outputs import OutputFolder
 from .train import train
 from .viz import write_panel
 
@@ -25,16 +26,20 @@ log = logging.getLogger("nccflow.demo")
 
 
 def run_demo(out_dir: str | Path = "nccflow-demo", steps: int = 1200, test_pairs: int = 64, seed: int = 0,
-             progress: bool = True) -> Path:
-    """Train and evaluate the demo model; returns the path of the report (``out_dir/report.md``)."""
+             progress: bool = True, overwrite: bool = False) -> Path:
+    """Train and evaluate the demo model; returns the path of the report (``out_dir/report.md``).
+
+    An earlier demo in ``out_dir`` is refused unless ``overwrite`` (its run is then moved aside to
+    ``out_dir/run.old-<time>``, its report and panels replaced)."""
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    report_path, *panel_paths = OutputFolder(out_dir, overwrite).claim(
+        ["report.md", *(f"panels/pair_{i:02d}.png" for i in range(min(4, test_pairs)))])
     config = load_config("synthetic", overrides=[
         f"out_dir={out_dir / 'run'}", f"optim.steps={steps}", f"seed={seed}", "val_every=0",
         f"checkpoint_every={max(steps // 4, 1)}", "tensorboard=false",
     ])
     t0 = time.perf_counter()
-    result = train(config, progress=progress)
+    result = train(config, progress=progress, overwrite="move" if overwrite else None)
     train_time = time.perf_counter() - t0
     size = tuple(config.data.synthetic["size"])
     test = SyntheticFlow(test_pairs, seed=10_000 + seed, size=size)
@@ -46,16 +51,14 @@ def run_demo(out_dir: str | Path = "nccflow-demo", steps: int = 1200, test_pairs
         "nccflow (trained)": evaluate(estimator, test, progress=False),
         "zero flow": evaluate(zero_flow_estimator(), test, progress=False),
     }
-    panels = out_dir / "panels"
-    panels.mkdir(exist_ok=True)
-    for i in range(4):
+    for i, panel in enumerate(panel_paths):
         sample = test[i]
         flow = estimator.predict_batch(sample["images"][0:1], sample["images"][1:2])[0]
-        write_panel(panels / f"pair_{i:02d}.png", sample["images"][0].permute(1, 2, 0).numpy(),
+        write_panel(panel, sample["images"][0].permute(1, 2, 0).numpy(),
                     flow.permute(1, 2, 0).numpy(), sample["flow"].permute(1, 2, 0).numpy())
     trained, zero = results["nccflow (trained)"]["image"]["epe"], results["zero flow"]["image"]["epe"]
     verdict = ("below" if trained < zero else "NOT below")
-    report = out_dir / "report.md"
+    report = report_path
     report.write_text(f"""# nccflow demo report
 
 Trained a small PWC-Net ({config.model.options}) without ground truth for {result.step} steps

@@ -21,9 +21,16 @@ def device_from_name(name: str) -> torch.device:
     this build cannot use is a ``ValueError`` naming it."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(name)
+    try:
+        device = torch.device(name)
+    except RuntimeError as e:
+        raise ValueError(f"device {name!r}: not a device (expected auto, cpu, cuda, cuda:N or mps)") from e
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device {name!r}: this PyTorch has no usable CUDA (build {torch.__version__}); use 'cpu'")
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        raise ValueError(f"device {name!r}: only {torch.cuda.device_count()} CUDA device(s) here")
+    if device.type not in ("cpu", "cuda", "mps"):
+        raise ValueError(f"device {name!r}: unsupported (expected auto, cpu, cuda, cuda:N or mps)")
     if device.type == "mps" and not torch.backends.mps.is_available():
         raise ValueError(f"device {name!r}: MPS is not available here; use 'cpu'")
     return device
@@ -78,6 +85,14 @@ class Distributed:
         out: list = [None] * self.world
         dist.all_gather_object(out, obj)
         return out
+
+    def broadcast(self, obj):
+        """Rank 0's ``obj`` on every rank (picklable objects)."""
+        if self.world == 1:
+            return obj
+        box = [obj]
+        dist.broadcast_object_list(box, src=0)
+        return box[0]
 
     def close(self) -> None:
         if self.owns_group and dist.is_initialized():

@@ -13,10 +13,23 @@ from torch import Tensor, nn
 from .losses.occlusion import brox_visibility
 from .warping import resize_flow
 
-__all__ = ["Estimator", "load_estimator", "training_size", "SHIPPED_MODELS"]
+__all__ = ["Estimator", "load_estimator", "training_size", "resolve_checkpoint", "SHIPPED_MODELS", "DEFAULT_MODEL"]
 
 _WEIGHTS = Path(__file__).parent / "weights"
 SHIPPED_MODELS = {"synthetic-cpu": _WEIGHTS / "synthetic-cpu.pt"}
+DEFAULT_MODEL = "synthetic-cpu"  # what infer / eval use without --checkpoint
+
+
+def resolve_checkpoint(checkpoint: str | os.PathLike) -> Path:
+    """The file of a checkpoint given as a path or as a shipped model's name (:data:`SHIPPED_MODELS`)."""
+    from .checkpoint import CheckpointError
+
+    if str(checkpoint) in SHIPPED_MODELS:
+        path = SHIPPED_MODELS[str(checkpoint)]
+        if not path.is_file():
+            raise CheckpointError(f"shipped model {checkpoint!r} is not installed ({path} missing)")
+        return path
+    return Path(checkpoint)
 
 
 def _to_tensor(image, name: str) -> Tensor:
@@ -59,7 +72,9 @@ class Estimator:
                  size: tuple[int, int] | None = None) -> None:
         if mode not in ("pad", "resize"):
             raise ValueError(f"mode must be 'pad' or 'resize', got {mode!r}")
-        self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        from .distributed import device_from_name
+
+        self.device = device_from_name(str(device or "auto"))
         self.model = model.to(self.device).eval()
         self.mode, self.max_side = mode, max_side
         self.multiple = int(getattr(model, "multiple", 32))
@@ -146,13 +161,11 @@ def load_estimator(checkpoint: str | os.PathLike, device=None, resolution: str =
     :func:`training_size`; the images are resized to it and the flow rescaled back, as UFlow evaluates);
     ``"native"`` runs it at each input's own size (padded to the network's multiple). ``options`` go to
     :class:`Estimator` and win over both."""
-    from .checkpoint import CheckpointError, load_checkpoint, model_from_checkpoint
+    from .checkpoint import load_checkpoint, model_from_checkpoint
 
     if resolution not in ("train", "native"):
         raise ValueError(f"resolution must be 'train' or 'native', got {resolution!r}")
-    path = SHIPPED_MODELS.get(str(checkpoint), Path(checkpoint))
-    if str(checkpoint) in SHIPPED_MODELS and not path.is_file():
-        raise CheckpointError(f"shipped model {checkpoint!r} is not installed ({path} missing)")
+    path = resolve_checkpoint(checkpoint)
     data = load_checkpoint(path)
     # A checkpoint may recommend inference options (e.g. the shipped model's max_side); the caller's win.
     recommended = dict(data.get("estimator", {}))

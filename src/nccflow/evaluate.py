@@ -16,8 +16,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from .data.base import DatasetLayoutError
 from .io import write_flow
 from .metrics import MetricAggregator
+from .outputs import OutputFolder
 
 __all__ = ["evaluate", "evaluate_shard", "summarize", "format_table", "write_results", "write_sintel_submission",
            "write_kitti_submission",
@@ -41,16 +43,18 @@ def zero_flow_estimator():
 
 
 def evaluate_shard(estimator, dataset, indices, write_flow_dir: str | Path | None = None, progress: bool = True,
-                   flow_format: str = ".flo") -> tuple[MetricAggregator, list[dict]]:
+                   flow_format: str = ".flo", overwrite: bool = False) -> tuple[MetricAggregator, list[dict]]:
     """Metrics of ``estimator`` on the samples ``indices`` of ``dataset``: the aggregator and per-sample rows
-    (one process's share of a validation; :func:`evaluate` for a whole set)."""
+    (one process's share of a validation; :func:`evaluate` for a whole set). Predictions written to
+    ``write_flow_dir`` follow the output policy of :mod:`nccflow.outputs`."""
     agg = MetricAggregator()
     per_sample = []
-    out_dir = Path(write_flow_dir) if write_flow_dir else None
+    out_dir = OutputFolder(write_flow_dir, overwrite) if write_flow_dir else None
     for i in tqdm(list(indices), desc="eval", disable=not progress):
         sample = dataset[i]
         if "flow" not in sample:
-            raise ValueError(f"evaluate: sample {i} of {type(dataset).__name__} has no ground-truth flow")
+            raise DatasetLayoutError(f"evaluate: sample {i} of {type(dataset).__name__} has no ground-truth flow "
+                                     "(evaluation needs a dataset with ground truth)")
         images = sample["images"]
         flow = estimator.predict_batch(images[0:1], images[1:2])
         flow = flow.detach().cpu()
@@ -59,8 +63,7 @@ def evaluate_shard(estimator, dataset, indices, write_flow_dir: str | Path | Non
         name = sample.get("meta", {}).get("name", str(i))
         per_sample.append({"name": name, **metrics})
         if out_dir is not None:
-            target = out_dir / f"{name}{flow_format}"
-            target.parent.mkdir(parents=True, exist_ok=True)
+            (target,) = out_dir.claim([f"{name}{flow_format}"])
             write_flow(target, flow[0].permute(1, 2, 0).numpy())
     return agg, per_sample
 
@@ -72,7 +75,7 @@ def summarize(agg: MetricAggregator, per_sample: list[dict]) -> dict:
 
 
 def evaluate(estimator, dataset, max_samples: int | None = None, write_flow_dir: str | Path | None = None,
-             progress: bool = True, flow_format: str = ".flo") -> dict:
+             progress: bool = True, flow_format: str = ".flo", overwrite: bool = False) -> dict:
     """Metrics of ``estimator`` on ``dataset`` (samples must have ``flow``).
 
     Args:
@@ -87,7 +90,7 @@ def evaluate(estimator, dataset, max_samples: int | None = None, write_flow_dir:
         ``"resolution"`` ("HxW", else "native"); and the ``"checkpoint"`` (path, step) it came from.
     """
     count = len(dataset) if max_samples is None else min(max_samples, len(dataset))
-    agg, per_sample = evaluate_shard(estimator, dataset, range(count), write_flow_dir, progress, flow_format)
+    agg, per_sample = evaluate_shard(estimator, dataset, range(count), write_flow_dir, progress, flow_format, overwrite)
     result = summarize(agg, per_sample)
     size = getattr(estimator, "size", None)
     result["resolution"] = f"{size[0]}x{size[1]}" if size else "native"
@@ -123,10 +126,12 @@ def format_table(results: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
-def write_results(results: dict[str, dict], json_path: str | Path, csv_path: str | Path) -> None:
+def write_results(results: dict[str, dict], json_path: str | Path, csv_path: str | Path,
+                  overwrite: bool = True) -> None:
     """Write results as JSON (everything, per-sample included) and CSV (one row per dataset x aggregation,
     with the resolution and the checkpoint that produced it)."""
-    Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+    folder = OutputFolder(Path(json_path).parent, overwrite)
+    json_path, csv_path = folder.claim([Path(json_path).name, Path(csv_path).name])
     Path(json_path).write_text(json.dumps(results, indent=2, default=float))
     with open(csv_path, "w", newline="") as f:
         writer = csv.writer(f)
@@ -138,35 +143,33 @@ def write_results(results: dict[str, dict], json_path: str | Path, csv_path: str
                                  res.get("resolution", ""), ckpt.get("path", ""), ckpt.get("step", "")])
 
 
-def write_sintel_submission(estimator, root: str | Path, out_dir: str | Path, progress: bool = True) -> Path:
+def write_sintel_submission(estimator, root: str | Path, out_dir: str | Path, progress: bool = True,
+                            overwrite: bool = False) -> Path:
     """Predict every test pair of Sintel (clean and final) into the server's layout:
-    ``out_dir/<pass>/<scene>/frame_NNNN.flo``."""
+    ``out_dir/<pass>/<scene>/frame_NNNN.flo`` (existing files refused unless ``overwrite``)."""
     from .data import Sintel
 
-    out_dir = Path(out_dir)
-    for pass_name in ("clean", "final"):
-        ds = Sintel(root, "test", pass_name)
-        for i in tqdm(range(len(ds)), desc=f"sintel {pass_name}", disable=not progress):
+    sets = [Sintel(root, "test", pass_name) for pass_name in ("clean", "final")]
+    folder = OutputFolder(out_dir, overwrite)
+    targets = iter(folder.claim(f"{item['name']}.flo" for ds in sets for item in ds.items))
+    for ds in sets:
+        for i in tqdm(range(len(ds)), desc=f"sintel {ds.items[0]['name'].split('/')[0]}", disable=not progress):
             sample = ds[i]
             flow = estimator.predict_batch(sample["images"][0:1], sample["images"][1:2])[0]
-            target = out_dir / f"{sample['meta']['name']}.flo"
-            target.parent.mkdir(parents=True, exist_ok=True)
-            write_flow(target, flow.permute(1, 2, 0).cpu().numpy())
-    return out_dir
+            write_flow(next(targets), flow.permute(1, 2, 0).cpu().numpy())
+    return Path(out_dir)
 
 
 def write_kitti_submission(estimator, root: str | Path, out_dir: str | Path, year: int = 2015,
-                           progress: bool = True) -> Path:
+                           progress: bool = True, overwrite: bool = False) -> Path:
     """Predict every KITTI test pair into ``out_dir/flow/NNNNNN_10.png`` (16-bit KITTI format), the layout
-    the KITTI server expects zipped."""
+    the KITTI server expects zipped (existing files refused unless ``overwrite``)."""
     from .data import KITTI2012, KITTI2015
 
     ds = (KITTI2015 if year == 2015 else KITTI2012)(root, "testing")
-    target_dir = Path(out_dir) / "flow"
-    target_dir.mkdir(parents=True, exist_ok=True)
+    targets = OutputFolder(out_dir, overwrite).claim(f"flow/{item['name']}_10.png" for item in ds.items)
     for i in tqdm(range(len(ds)), desc=f"kitti {year}", disable=not progress):
         sample = ds[i]
         flow = estimator.predict_batch(sample["images"][0:1], sample["images"][1:2])[0]
-        write_flow(target_dir / f"{sample['meta']['name']}_10.png", flow.permute(1, 2, 0).cpu().numpy(),
-                   np.ones(flow.shape[-2:], bool))
+        write_flow(targets[i], flow.permute(1, 2, 0).cpu().numpy(), np.ones(flow.shape[-2:], bool))
     return Path(out_dir)

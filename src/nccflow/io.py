@@ -39,6 +39,9 @@ KITTI_OFFSET = 2**15
 KITTI_MAX = (2**16 - 1 - KITTI_OFFSET) / KITTI_SCALE  # 511.98 px
 KITTI_MIN = -KITTI_OFFSET / KITTI_SCALE  # -512 px
 MAX_SIDE = 1 << 15  # no optical-flow benchmark comes near 32768 px; larger means a corrupt header
+# Decoded images larger than this many pixels are refused before their pixels are decoded (an 8K frame is
+# 33 Mpx; a 10000x10000 PNG of 27 KB would otherwise take gigabytes). Set NCCFLOW_MAX_PIXELS to change it.
+MAX_PIXELS = int(os.environ.get("NCCFLOW_MAX_PIXELS", "50000000"))
 
 
 class FlowFormatError(ValueError):
@@ -208,8 +211,11 @@ def write_flow(path: str | os.PathLike, flow: np.ndarray, valid: np.ndarray | No
     Args:
         path: output file; its extension picks the format.
         flow: (H, W, 2) array in pixels, channel 0 = x, 1 = y.
-        valid: optional bool (H, W); invalid pixels are stored as "unknown" (1e10 in .flo, B = 0 in
-            KITTI PNG, NaN in PFM).
+        valid: optional bool (H, W); invalid pixels, and pixels whose flow is NaN or infinite, are stored
+            as "unknown" (1e10 in .flo, B = 0 in KITTI PNG, NaN in PFM).
+
+    Raises:
+        FlowFormatError: an unknown extension or an empty (0 x W or H x 0) flow.
 
     ``.flo`` and ``.pfm`` round-trip exactly (float32); KITTI PNG quantises to 1/64 px and clips to
     [-512, 511.98] px, warning with the number of clipped pixels.
@@ -221,30 +227,55 @@ def write_flow(path: str | os.PathLike, flow: np.ndarray, valid: np.ndarray | No
     flow = np.asarray(flow)
     if flow.ndim != 3 or flow.shape[2] != 2:
         raise ValueError(f"write_flow({path}): flow must have shape (H, W, 2), got {flow.shape}")
+    if flow.shape[0] == 0 or flow.shape[1] == 0:
+        raise FlowFormatError(f"{path}: refusing to write an empty {flow.shape[0]}x{flow.shape[1]} flow "
+                              "(no format can hold it)")
     if valid is not None:
         valid = np.asarray(valid, bool)
         if valid.shape != flow.shape[:2]:
             raise ValueError(f"write_flow({path}): valid must have shape {flow.shape[:2]}, got {valid.shape}")
+    # A non-finite vector is unknown in every format (KITTI's PNG would otherwise store NaN as a valid -512 px).
+    finite = np.isfinite(flow).all(-1)
+    if not finite.all():
+        valid = finite if valid is None else valid & finite
+        flow = np.where(finite[..., None], flow, 0.0)
     writer(path, flow.astype(np.float32), valid)
 
 
-def _open_image(path: Path) -> Image.Image:
+def _too_large(path: Path, what: str, limit: int) -> FlowFormatError:
+    return FlowFormatError(f"{path}: {what} exceeds the limit of {limit / 1e6:g} Mpx per image (a decompression "
+                           "bomb, or set NCCFLOW_MAX_PIXELS to allow larger images)")
+
+
+def _open_image(path: Path, max_pixels: int | None = None) -> Image.Image:
+    """Open and decode an image, refusing one of more than ``max_pixels`` (default :data:`MAX_PIXELS`)
+    pixels before decoding it."""
     _check_exists(path)
+    limit = MAX_PIXELS if max_pixels is None else max_pixels
     try:
-        img = Image.open(path)
-        img.load()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            img = Image.open(path)
+            w, h = img.size
+            if w * h > limit:
+                raise _too_large(path, f"its {w}x{h} pixels ({w * h / 1e6:.0f} Mpx)", limit)
+            img.load()
+    except Image.DecompressionBombError as e:
+        raise _too_large(path, f"its size ({e})", limit) from e
     except (UnidentifiedImageError, OSError, SyntaxError) as e:
         raise FlowFormatError(f"{path}: not a readable image ({e})") from e
     return img
 
 
-def read_image(path: str | os.PathLike) -> np.ndarray:
+def read_image(path: str | os.PathLike, max_pixels: int | None = None) -> np.ndarray:
     """Read a PNG, JPEG or PPM image as uint8 (H, W, 3) RGB; grey images are expanded to 3 channels.
 
-    16-bit images are reduced to 8 bits by keeping the high byte; alpha is dropped.
+    16-bit images are reduced to 8 bits by keeping the high byte; alpha is dropped. An image of more than
+    ``max_pixels`` pixels (default :data:`MAX_PIXELS`, from ``NCCFLOW_MAX_PIXELS``) is refused with a
+    :class:`FlowFormatError` before it is decoded.
     """
     path = Path(path)
-    img = _open_image(path)
+    img = _open_image(path, max_pixels)
     if img.mode in ("I;16", "I;16B", "I;16L", "I"):
         arr = np.asarray(img).astype(np.uint32)
         arr = (arr >> 8).clip(0, 255).astype(np.uint8)

@@ -43,8 +43,10 @@ from .evaluate import evaluate_shard, summarize
 from .losses import UnsupervisedObjective
 from .metrics import MetricAggregator
 from .models import build_model, upgrade_options
+from .runfolder import RunFolder, RunFolderError
 
-__all__ = ["train", "Trainer", "TrainingError", "TrainResult", "RunLog", "find_latest_checkpoint", "lr_factor",
+__all__ = ["train", "Trainer", "TrainingError", "RunFolderError", "TrainResult", "RunLog", "find_latest_checkpoint",
+           "lr_factor",
            "amp_dtype", "step_batch"]
 
 log = logging.getLogger("nccflow.train")
@@ -222,8 +224,12 @@ class RunLog:
         if not self.active:
             return
         self.history.append(record)
-        with open(self.path, "a") as f:
-            f.write(json.dumps(record) + "\n")
+        try:
+            with open(self.path, "a") as f:
+                f.write(json.dumps(record) + "\n")
+        except OSError as e:
+            raise TrainingError(f"could not append to {self.path}: {e.strerror or e}; the checkpoints written so far "
+                                "are intact") from e
         if self.writer is not None:
             for key, value in _flat(record).items():
                 if key != "step" and isinstance(value, (int, float)):
@@ -254,10 +260,19 @@ class Trainer:
         progress: show a progress bar (rank 0 only).
     """
 
-    def __init__(self, config: TrainConfig, resume: bool | str | os.PathLike = False, progress: bool = True) -> None:
-        self.dist = Distributed.setup(config.device)
+    def __init__(self, config: TrainConfig, resume: bool | str | os.PathLike = False, progress: bool = True,
+                 overwrite: str | None = None, requested: set[str] | None = None) -> None:
         try:
-            state = self._resolve(config, resume)
+            self.dist = Distributed.setup(config.device)
+        except ValueError as e:  # a device this machine does not have
+            raise ConfigError(f"device: {e}") from None
+        self.folder = RunFolder(config.out_dir)
+        try:
+            problem = self._claim_folder(bool(resume), overwrite) if self.dist.is_main else None
+            problem = self.dist.broadcast(problem)
+            if problem:
+                raise RunFolderError(problem)
+            state = self._resolve(config, resume, requested)
             self._build_model(state)
             self._build_data()
             self.log = RunLog(self.out, self.dist.is_main, self.config.tensorboard, progress, self.step,
@@ -265,31 +280,81 @@ class Trainer:
             if state is not None:
                 self.log.truncate(self.step)
         except BaseException:
-            self.dist.close()
+            self.close()
             raise
 
     # ---- set-up and resume
-    def _resolve(self, config: TrainConfig, resume) -> dict | None:
+    def _claim_folder(self, resume: bool, overwrite: str | None) -> str | None:
+        """Rank 0: take the run folder's lock; refuse a new run into a folder that holds another run unless
+        ``overwrite`` (``move`` or ``delete``) says what to do with it. Returns the refusal, or None."""
+        try:
+            self.folder.acquire()
+            held = self.folder.holds_run()
+            if held and not resume:
+                if overwrite is None:
+                    self.folder.release()
+                    return (f"{self.folder.out}: holds another run ({held}); pass --resume to continue it, or "
+                            f"--overwrite move|delete to start a new run there (the old one moved to "
+                            f"{self.folder.out.name}.old-<time>, or deleted)")
+                moved = self.folder.clear(overwrite)
+                log.warning("%s: the earlier run was %s", self.folder.out, f"moved to {moved}" if moved else "deleted")
+            self.folder.remove_stale_temps()
+        except RunFolderError as e:
+            return str(e)
+        return None
+
+    def _checkpoint_to_resume(self, resume) -> Path:
+        """The checkpoint to resume: the given one, or the latest readable one of the run (rank 0 decides; an
+        unreadable latest checkpoint is renamed ``*.unreadable``, not deleted, and the previous one is used)."""
+        if resume is not True:
+            return Path(resume)
+        chosen, problems = None, []
+        if self.dist.is_main:
+            for path in sorted(self.ckpt_dir.glob("step_*.pt"), reverse=True):
+                try:
+                    load_checkpoint(path, map_location="cpu")
+                except CheckpointError as e:
+                    problems.append(path)
+                    aside = path.with_name(path.name + ".unreadable")
+                    path.rename(aside)
+                    log.warning("resume: %s is unreadable (%s); kept as %s, trying the previous checkpoint",
+                                path, e, aside.name)
+                    continue
+                chosen = path
+                break
+            if chosen is not None and problems:
+                log.warning("resume: using %s instead of the unreadable %s", chosen, problems[0].name)
+        chosen = self.dist.broadcast(chosen)
+        if chosen is None:
+            raise TrainingError(f"--resume: no readable checkpoint in {self.ckpt_dir} to resume from")
+        return chosen
+
+    def _resolve(self, config: TrainConfig, resume, requested: set[str] | None) -> dict | None:
         """Settle the configuration and start step (from the checkpoint when resuming); returns its state."""
         self.out = Path(config.out_dir)
         self.ckpt_dir = self.out / "checkpoints"
         self.step, state = 0, None
+        self.own_checkpoints: set[Path] = set()
         if resume:
-            path = find_latest_checkpoint(self.out) if resume is True else Path(resume)
-            if path is None:
-                raise TrainingError(f"--resume: no checkpoint in {self.ckpt_dir} to resume from")
+            path = self._checkpoint_to_resume(resume)
             state = load_checkpoint(path, map_location="cpu")
             if "optimizer" not in state or "step" not in state:
                 raise CheckpointError(f"{path}: a model-only checkpoint cannot be resumed (no optimiser state)")
-            config = self._stored_config(state, config, path)
+            config = self._stored_config(state, config, path, requested)
             self.step = int(state["step"])
+            if self.step >= config.optim.steps:
+                raise TrainingError(f"--resume: the run in {self.out} is already at step {self.step} and optim.steps "
+                                    f"is {config.optim.steps}: nothing to train (pass --steps N with N > {self.step} "
+                                    "to train further)")
+            # The resumed run's own checkpoints (rotation deletes only those and the ones this run writes).
+            self.own_checkpoints = {p for p in self.ckpt_dir.glob("step_*.pt") if int(p.stem[5:]) <= self.step}
             log.info("resuming from %s at step %d", path, self.step)
         if config.selfsup_start_fraction is not None:
             config.loss.selfsup_start_step = int(round(config.selfsup_start_fraction * config.optim.steps))
         self.config = config
         return state
 
-    def _stored_config(self, state: dict, requested: TrainConfig, path: Path) -> TrainConfig:
+    def _stored_config(self, state: dict, requested: TrainConfig, path: Path, keys: set[str] | None) -> TrainConfig:
         data = dict(state["config"])
         model = dict(data.get("model", {}))
         model["options"] = upgrade_options(model.get("name", "pwc"), model.get("options", {}),
@@ -297,9 +362,13 @@ class Trainer:
         data["model"] = model
         saved = config_from_dict(data)
         saved.out_dir = requested.out_dir
-        want, stored = requested.to_dict(), saved.to_dict()
-        ignored = [k for k in want if k not in ("out_dir", "optim") and want[k] != stored[k]]
-        ignored += [f"optim.{k}" for k, v in want["optim"].items() if k != "steps" and v != stored["optim"][k]]
+        want, stored = _flat(requested.to_dict()), _flat(saved.to_dict())
+        # Only what the caller asked for (``keys``, from the command line) can be "ignored"; without keys,
+        # every difference from the stored configuration is reported.
+        ignored = sorted(k for k in want if want[k] != stored.get(k) and k not in ("out_dir", "optim/steps")
+                         and (keys is None or any(k == q.replace(".", "/") or k.startswith(q.replace(".", "/") + "/")
+                                                  for q in keys)))
+        ignored = [k.replace("/", ".") for k in ignored]
         if ignored and self.dist.is_main:
             log.warning("resume: continuing with the configuration stored in %s; requested changes to %s are "
                         "ignored (only optim.steps may change on resume)", path, ", ".join(ignored))
@@ -344,7 +413,9 @@ class Trainer:
         self.objective = UnsupervisedObjective(cfg.loss)
 
     def _load_init(self, path: str) -> None:
-        init = load_checkpoint(path)
+        from .estimator import resolve_checkpoint
+
+        init = load_checkpoint(resolve_checkpoint(path))
         if init["model"]["name"] != self.config.model.name:
             raise TrainingError(f"init_from {path}: holds a {init['model']['name']!r} network, the run trains "
                                 f"{self.config.model.name!r}")
@@ -488,9 +559,7 @@ class Trainer:
         path = self.ckpt_dir / ("best.pt" if key == self._metric_keys()[0] else f"best-{key.replace('/', '-')}.pt")
         self.best[key] = {"value": value, "path": str(path)}
         if self.dist.is_main:
-            cfg = self.config
-            save_checkpoint(path, cfg.model.name, cfg.model.options, self.model.state_dict(), step=self.step,
-                            config=cfg.to_dict(), best=self.best, metric=key)
+            self._write(path, best=self.best, metric=key)
 
     # ---- checkpoints
     def save(self, gather_rng: bool = True) -> Path | None:
@@ -500,14 +569,27 @@ class Trainer:
         if not self.dist.is_main:
             return None
         cfg = self.config
-        path = save_checkpoint(self.ckpt_dir / f"step_{self.step:08d}.pt", cfg.model.name, cfg.model.options,
-                               self.model.state_dict(), optimizer=self.optimizer.state_dict(),
-                               scheduler=self.scheduler.state_dict(), scaler=self.scaler.state_dict(),
-                               step=self.step, rng={str(r): s for r, s in enumerate(states)},
-                               config=cfg.to_dict(), best=self.best)
-        for old in sorted(self.ckpt_dir.glob("step_*.pt"))[:-cfg.keep_last]:
-            old.unlink()
+        path = self._write(self.ckpt_dir / f"step_{self.step:08d}.pt", optimizer=self.optimizer.state_dict(),
+                           scheduler=self.scheduler.state_dict(), scaler=self.scaler.state_dict(),
+                           rng={str(r): s for r, s in enumerate(states)}, best=self.best)
+        self.own_checkpoints.add(path)
+        # Rotation deletes only this run's own checkpoints (the folder holds no other run's).
+        for old in sorted(self.own_checkpoints)[:-cfg.keep_last]:
+            old.unlink(missing_ok=True)
+            self.own_checkpoints.discard(old)
         return path
+
+    def _write(self, path: Path, **extra) -> Path:
+        """Write a checkpoint of the current weights; a failed write (full disk) is one :class:`TrainingError`
+        naming the folder, and leaves the previous checkpoints as they were."""
+        cfg = self.config
+        try:
+            return save_checkpoint(path, cfg.model.name, cfg.model.options, self.model.state_dict(), step=self.step,
+                                   config=cfg.to_dict(), **extra)
+        except OSError as e:
+            last = max(self.own_checkpoints, default=None)
+            raise TrainingError(f"could not write {path.name} in {path.parent}: {e.strerror or e}; "
+                                f"the previous checkpoint ({last or 'none written yet'}) is intact") from e
 
     # ---- the loop
     def _log_step(self, terms: dict, elapsed: float, steps: int) -> None:
@@ -587,12 +669,14 @@ class Trainer:
         self.log.bar.write(f"step {self.step}: validation {text}")
 
     def close(self) -> None:
-        """Leave the process group (if this trainer joined it)."""
+        """Release the run folder and leave the process group (if this trainer joined it)."""
+        self.folder.release()
         self.dist.close()
 
 
 def train(config: TrainConfig, resume: bool | str | os.PathLike = False, progress: bool = True,
-          max_steps_this_run: int | None = None) -> TrainResult:
+          max_steps_this_run: int | None = None, overwrite: str | None = None,
+          requested: set[str] | None = None) -> TrainResult:
     """Run (or resume) training as configured; returns a :class:`TrainResult` (see :class:`Trainer`).
 
     Args:
@@ -601,8 +685,11 @@ def train(config: TrainConfig, resume: bool | str | os.PathLike = False, progres
         progress: show a progress bar (rank 0 only).
         max_steps_this_run: stop after this many steps of this call (the schedule still follows
             ``optim.steps``), saving a checkpoint; used to test resumption.
+        overwrite: for a new run into a folder that holds another run: ``"move"`` it aside or ``"delete"`` it
+            (otherwise such a run is refused).
+        requested: the configuration keys the user set (dotted); on resume only those are reported as ignored.
     """
-    trainer = Trainer(config, resume, progress)
+    trainer = Trainer(config, resume, progress, overwrite, requested)
     try:
         return trainer.run(max_steps_this_run)
     finally:

@@ -16,7 +16,11 @@ from torch.utils.data import Dataset
 
 from ..io import read_flow, read_image, read_sintel_mask
 
-__all__ = ["DatasetLayoutError", "PairDataset", "natural_key", "load_pair"]
+__all__ = ["DatasetLayoutError", "MissingDependencyError", "PairDataset", "natural_key", "load_pair"]
+
+
+class MissingDependencyError(ImportError):
+    """An optional dependency a feature needs is not installed; the message says what to install."""
 
 
 class DatasetLayoutError(ValueError):

@@ -38,11 +38,23 @@ class FrameFolder(PairDataset):
             self.items.append({"img1": a, "img2": b, "name": a.stem})
 
 
+def _require_av():
+    try:
+        import av
+    except ImportError as e:
+        from .base import MissingDependencyError
+
+        raise MissingDependencyError("reading videos needs PyAV: pip install 'nccflow[video]'") from e
+    return av
+
+
 class Video(Dataset):
     """Consecutive pairs (frame t, frame t + stride) of a video file, decoded with PyAV (``pip install av``).
 
-    Frames are decoded once when the dataset is built and kept in memory as uint8; ``max_frames`` bounds
-    that for long videos.
+    Two ways to read it: :meth:`stream` decodes the video once, front to back, keeping only ``stride + 1``
+    frames in memory (what inference uses: peak memory independent of the video's length); indexing
+    (``len(video)``, ``video[i]``, what training uses) decodes the whole video into memory on first use, at
+    most ``max_frames`` frames.
     """
 
     name = "video"
@@ -53,23 +65,56 @@ class Video(Dataset):
             raise ValueError(f"frame stride must be >= 1, got {stride}")
         if not path.is_file():
             raise DatasetLayoutError(f"{path}: no such video file")
-        try:
-            import av
-        except ImportError as e:
-            raise ImportError("reading videos needs PyAV: pip install 'nccflow[video]'") from e
-        frames = []
-        try:
+        av = _require_av()
+        try:  # open it now, so that a file that is not a video fails here and not halfway through a run
             with av.open(str(path)) as container:
-                for frame in container.decode(video=0):
-                    frames.append(frame.to_ndarray(format="rgb24"))
-                    if max_frames and len(frames) >= max_frames:
-                        break
+                if not container.streams.video:
+                    raise FlowFormatError(f"{path}: holds no video stream")
+                self.frame_count = int(container.streams.video[0].frames or 0) or None
         except (av.error.FFmpegError, ValueError, IndexError) as e:
             raise FlowFormatError(f"{path}: not a readable video ({e})") from e
-        if len(frames) < stride + 1:
-            raise DatasetLayoutError(f"{path}: {len(frames)} frame(s) decoded, need at least {stride + 1}")
-        self.path, self.stride = path, stride
-        self.frames = frames
+        self.path, self.stride, self.max_frames = path, stride, max_frames
+        self._frames: list[np.ndarray] | None = None
+
+    def _decode(self):
+        av = _require_av()
+        try:
+            with av.open(str(self.path)) as container:
+                for t, frame in enumerate(container.decode(video=0)):
+                    if self.max_frames and t >= self.max_frames:
+                        return
+                    yield frame.to_ndarray(format="rgb24")
+        except (av.error.FFmpegError, ValueError, IndexError) as e:
+            raise FlowFormatError(f"{self.path}: not a readable video ({e})") from e
+
+    def _sample(self, index: int, first: np.ndarray, second: np.ndarray) -> dict:
+        images = torch.from_numpy(np.stack([first, second])).permute(0, 3, 1, 2).float() / 255.0
+        meta = {"dataset": "video", "name": f"{self.path.stem}_{index:06d}", "img1": f"{self.path}#{index}",
+                "img2": f"{self.path}#{index + self.stride}"}
+        return {"images": images, "meta": meta}
+
+    def stream(self):
+        """Yield the pair samples in order, decoding each frame once and holding ``stride + 1`` frames."""
+        window: list[np.ndarray] = []
+        index = 0
+        for frame in self._decode():
+            window.append(frame)
+            if len(window) > self.stride:
+                yield self._sample(index, window[0], window[self.stride])
+                window.pop(0)
+                index += 1
+        if index == 0:
+            raise DatasetLayoutError(f"{self.path}: {len(window)} frame(s) decoded, need at least {self.stride + 1}")
+
+    @property
+    def frames(self) -> list[np.ndarray]:
+        if self._frames is None:
+            frames = list(self._decode())
+            if len(frames) < self.stride + 1:
+                raise DatasetLayoutError(f"{self.path}: {len(frames)} frame(s) decoded, need at least "
+                                         f"{self.stride + 1}")
+            self._frames = frames
+        return self._frames
 
     def __len__(self) -> int:
         return len(self.frames) - self.stride
@@ -77,8 +122,4 @@ class Video(Dataset):
     def __getitem__(self, index: int) -> dict:
         if not 0 <= index < len(self):
             raise IndexError(f"Video index {index} out of range [0, {len(self)})")
-        pair = np.stack([self.frames[index], self.frames[index + self.stride]])
-        images = torch.from_numpy(pair).permute(0, 3, 1, 2).float() / 255.0
-        meta = {"dataset": "video", "name": f"{self.path.stem}_{index:06d}", "img1": f"{self.path}#{index}",
-                "img2": f"{self.path}#{index + self.stride}"}
-        return {"images": images, "meta": meta}
+        return self._sample(index, self.frames[index], self.frames[index + self.stride])

@@ -17,7 +17,11 @@ from .benchmarks import KITTI2012, KITTI2015, FlyingChairs, FlyingThings3D, KITT
 from .footage import FrameFolder, Video
 from .synthetic import SyntheticFlow
 
-__all__ = ["from_spec", "SPEC_NAMES"]
+__all__ = ["from_spec", "SPEC_NAMES", "DatasetSpecError"]
+
+
+class DatasetSpecError(ValueError):
+    """A dataset spec string that names no dataset, or arguments a reader refuses; names the spec."""
 
 SPEC_NAMES = ("chairs", "sintel-clean", "sintel-final", "sintel", "kitti2015", "kitti2012", "kitti2015-occ",
               "kitti2015-noc", "kitti2012-occ", "kitti2012-noc", "kitti-multiview", "things", "frames", "video",
@@ -25,20 +29,30 @@ SPEC_NAMES = ("chairs", "sintel-clean", "sintel-final", "sintel", "kitti2015", "
 
 
 def _one(spec: str, **synthetic_options) -> Dataset:
+    try:
+        return _build(spec, **synthetic_options)
+    except ValueError as e:
+        if type(e) is not ValueError:  # the readers' own errors (layout, format) already name the path
+            raise
+        raise DatasetSpecError(f"dataset spec {spec!r}: {e}") from e
+
+
+def _build(spec: str, **synthetic_options) -> Dataset:
     name, _, rest = spec.partition(":")
     name = name.strip().lower()
     if name not in SPEC_NAMES:
-        raise ValueError(f"dataset spec {spec!r}: unknown name {name!r}; expected one of {', '.join(SPEC_NAMES)}")
+        raise DatasetSpecError(f"dataset spec {spec!r}: unknown name {name!r}; expected one of "
+                               f"{', '.join(SPEC_NAMES)}")
     if name == "synthetic":
         parts = [p for p in rest.split(":") if p] if rest else []
         try:
             length = int(parts[0]) if parts else 1000
             seed = int(parts[1]) if len(parts) > 1 else 0
         except ValueError as e:
-            raise ValueError(f"dataset spec {spec!r}: expected synthetic[:LENGTH[:SEED]] with integers") from e
+            raise DatasetSpecError(f"dataset spec {spec!r}: expected synthetic[:LENGTH[:SEED]] with integers") from e
         return SyntheticFlow(length=length, seed=seed, **synthetic_options)
     if not rest:
-        raise ValueError(f"dataset spec {spec!r}: expected {name}:ROOT[:SPLIT]")
+        raise DatasetSpecError(f"dataset spec {spec!r}: expected {name}:ROOT[:SPLIT]")
     # The split is the last field only when it is a known word, so Windows-like roots with ':' still parse.
     root, _, split = rest.rpartition(":")
     known = {"train", "val", "validation", "all", "training", "test", "testing", "TRAIN", "TEST"}
@@ -69,6 +83,6 @@ def from_spec(spec: str, **synthetic_options) -> Dataset:
     """
     parts = [p for p in spec.split("+") if p.strip()]
     if not parts:
-        raise ValueError("empty dataset spec")
+        raise DatasetSpecError("empty dataset spec")
     datasets = [_one(p.strip(), **synthetic_options) for p in parts]
     return datasets[0] if len(datasets) == 1 else ConcatDataset(datasets)

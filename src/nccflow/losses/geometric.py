@@ -18,6 +18,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from .photometric import robust_l1  # rho(x) = (|x| + 0.01)^0.4, the robust penalty of eq. (1)
+
 __all__ = ["non_intersection_loss", "non_blocking_loss", "geometry_violations", "PENALTIES"]
 
 PENALTIES = ("paper", "released")
@@ -28,11 +30,6 @@ DIST_EPS = 1e-6
 _HALF_NEIGHBOURS = ((1, 0), (0, 1), (1, 1), (-1, 1))
 # Peripheral pixels of a 4x4 unit as (dx, dy) from its top-left corner: all but the middle 2x2.
 _PERIPHERAL = tuple((a, b) for b in range(4) for a in range(4) if not (a in (1, 2) and b in (1, 2)))
-
-
-def _robust(x: Tensor) -> Tensor:
-    """rho(x) = (|x| + 0.01)^0.4, the robust penalty of eq. (1) (DDFlow's)."""
-    return (x.abs() + 0.01) ** 0.4
 
 
 def _check_inputs(flow: Tensor, image: Tensor | None, mask: Tensor | None, fn: str) -> Tensor:
@@ -176,10 +173,10 @@ def non_intersection_loss(flow: Tensor, image: Tensor, mask: Tensor | None = Non
         (mp, mq), = _gather(mask, bi, pix)
         ip, iq = interior.reshape(-1)[pix_p], interior.reshape(-1)[pix_q]
         if not released:
-            pen = _robust(torch.exp(-((lam - mu) ** 2)))
+            pen = robust_l1(torch.exp(-((lam - mu) ** 2)))
             total = total + (wi * mp * mq * (ip + iq) * pen).sum()
             continue
-        pen = _robust(torch.exp(-((lam - 0.5) ** 2))) + _robust(torch.exp(-((mu - 0.5) ** 2)))
+        pen = robust_l1(torch.exp(-((lam - 0.5) ** 2))) + robust_l1(torch.exp(-((mu - 0.5) ** 2)))
         # Direction d has centre p and neighbour q; direction -d has centre q and neighbour p.
         for centre, neighbour_mask in ((ip, mq), (iq, mp)):
             sel = centre * neighbour_mask
@@ -326,7 +323,7 @@ def non_blocking_loss(flow: Tensor, mask: Tensor | None = None, *, penalty: str 
         term = torch.exp(-1.0 / dist) * masks.prod(0)
         return zero + term.sum() / (12.0 * hq * wq * b)
     slot = bi * len(_PERIPHERAL) + k  # one bin per (image, position of P_i)
-    num = zero.new_zeros(b * len(_PERIPHERAL)).index_add(0, slot, _robust(torch.exp(-1.0 / dist)) * masks[0])
+    num = zero.new_zeros(b * len(_PERIPHERAL)).index_add(0, slot, robust_l1(torch.exp(-1.0 / dist)) * masks[0])
     den = zero.new_zeros(b * len(_PERIPHERAL)).index_add(0, slot, masks[0].detach())
     per_position = torch.where(den > 0, num / den.clamp_min(1e-30), torch.zeros_like(num))
     return zero + per_position.view(b, -1).sum(1).mean() / 12.0

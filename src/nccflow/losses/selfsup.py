@@ -14,7 +14,7 @@ from torch import Tensor
 
 from ..warping import backward_warp, in_frame_mask, resize_flow
 
-__all__ = ["fb_consistency", "crop_and_resize", "crop_flow", "selfsup_loss"]
+__all__ = ["fb_consistency", "crop_and_resize", "selfsup_loss"]
 
 
 def fb_consistency(forward_flow: Tensor, backward_flow: Tensor, sigma: float) -> Tensor:
@@ -30,16 +30,6 @@ def crop_and_resize(images: Tensor, crop: int) -> Tensor:
     h, w = images.shape[-2:]
     inner = images[..., crop:h - crop, crop:w - crop]
     return F.interpolate(inner, size=(h, w), mode="bilinear", align_corners=False)
-
-
-def crop_flow(flow: Tensor, crop: float, size: tuple[int, int]) -> Tensor:
-    """The region of a flow that :func:`crop_and_resize` keeps, resized to ``size`` with scaled values.
-
-    ``crop`` is in pixels of ``flow``'s own resolution (may be fractional only if it is an integer there).
-    """
-    h, w = flow.shape[-2:]
-    c = int(round(crop))
-    return resize_flow(flow[..., c:h - c, c:w - c], size)
 
 
 def selfsup_loss(teacher_fw: Tensor, teacher_bw: Tensor, student_fw: Tensor, student_bw: Tensor,
