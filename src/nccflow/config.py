@@ -171,36 +171,31 @@ def _chairs() -> TrainConfig:
     return cfg
 
 
-def _training_stage(cfg: TrainConfig) -> TrainConfig:
+def _training_stage(train: str, val: str, size: tuple[int, int], flip_ud: float, out: str, smooth: float,
+                    order: int, occlusion: str, val_metrics: tuple[str, ...]) -> TrainConfig:
     """Stage 2 of Section V-A, from the paper and the authors' code where they differ from UFlow: "the
     learning rate decays 0.5 times per 200 epochs from 1e-4 to 1e-8" (epochs of 1000 steps; the authors' code:
     constant for 3e5 steps, then halving every 2e5, 4e6 steps in all), self-supervision from step 1e5 with a
-    1e5-step ramp (authors' code)."""
+    1e5-step ramp (authors' code); UFlow's per-dataset smoothness and occlusion."""
+    cfg = _paper(train, val, size, flip_ud, out)
     cfg.optim = OptimConfig(lr=1e-4, schedule="exponential", decay_after=300_000, decay_every=200_000,
                             min_lr=1e-8, steps=4_000_000, batch_size=1)
     cfg.selfsup_start_fraction = None
-    cfg.init_from = ""
+    cfg.loss = LossConfig(smooth=smooth, smooth_order=order, occlusion=occlusion, penalty="released",
+                          selfsup_start_step=100_000, selfsup_ramp_steps=100_000)
+    cfg.val_metrics = val_metrics
     return cfg
 
 
 def _sintel() -> TrainConfig:
-    cfg = _paper("sintel:data/Sintel:training", "sintel-clean:data/Sintel:training+sintel-final:data/Sintel:training",
-                 (448, 1024), 0.5, "runs/sintel")
-    cfg = _training_stage(cfg)
-    cfg.loss = LossConfig(smooth=4.0, smooth_order=1, occlusion="wang", penalty="released",
-                          selfsup_start_step=100_000, selfsup_ramp_steps=100_000)
-    cfg.val_metrics = ("sintel-clean/epe", "sintel-final/epe")
-    return cfg
+    return _training_stage("sintel:data/Sintel:training",
+                           "sintel-clean:data/Sintel:training+sintel-final:data/Sintel:training", (448, 1024), 0.5,
+                           "runs/sintel", 4.0, 1, "wang", ("sintel-clean/epe", "sintel-final/epe"))
 
 
 def _kitti() -> TrainConfig:
-    cfg = _paper("kitti-multiview:data/KITTI2015_multiview:training", "kitti2015:data/KITTI2015:training",
-                 (640, 640), 0.0, "runs/kitti")
-    cfg = _training_stage(cfg)
-    cfg.loss = LossConfig(smooth=2.0, smooth_order=2, occlusion="brox", penalty="released",
-                          selfsup_start_step=100_000, selfsup_ramp_steps=100_000)
-    cfg.val_metrics = ("kitti2015/epe", "kitti2015/flall")
-    return cfg
+    return _training_stage("kitti-multiview:data/KITTI2015_multiview:training", "kitti2015:data/KITTI2015:training",
+                           (640, 640), 0.0, "runs/kitti", 2.0, 2, "brox", ("kitti2015/epe", "kitti2015/flall"))
 
 
 def _synthetic() -> TrainConfig:
