@@ -107,7 +107,7 @@ def short_run(out: Path, device: torch.device, quick: bool) -> dict:
                                            f"device={device.type}", "augment.geometric.resize_to=null",
                                            f"loss.selfsup_crop={8 if quick else 64}"])
     t = time.perf_counter()
-    result = train(cfg, progress=False)
+    result = train(cfg, progress=False, overwrite="delete")  # a rerun of the check replaces its own run
     seconds = time.perf_counter() - t
     totals = [r["total"] for r in result.history if "total" in r]
     k = max(1, len(totals) // 10)

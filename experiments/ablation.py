@@ -60,7 +60,7 @@ def run_one(variant: str, seed: int, args) -> dict:
     from nccflow.data import SyntheticFlow, from_spec
     from nccflow.estimator import Estimator
     from nccflow.evaluate import evaluate
-    from nccflow.train import train
+    from nccflow.train import find_latest_checkpoint, train
     out = Path(args.out) / "runs" / variant / f"seed{seed}"
     overrides = [f"{k}={v}" for k, v in VARIANTS[variant].items()] + [
         f"optim.steps={args.steps}", f"seed={seed}", f"out_dir={out}", f"val_every={args.val_every}",
@@ -69,7 +69,8 @@ def run_one(variant: str, seed: int, args) -> dict:
     ]
     cfg = load_config("synthetic", overrides=overrides)
     t0 = time.perf_counter()
-    result = train(cfg, progress=False)
+    # An interrupted run of this variant and seed continues where it stopped (the folder holds its checkpoints).
+    result = train(cfg, progress=False, resume=find_latest_checkpoint(out) is not None)
     minutes = (time.perf_counter() - t0) / 60
     model = model_from_checkpoint(load_checkpoint(result.last_checkpoint), result.last_checkpoint)
     est = Estimator(model, device="cpu")
