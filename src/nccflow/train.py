@@ -28,12 +28,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import torch
-from torch.utils.data import ConcatDataset, DataLoader, Dataset, Sampler
-from tqdm import tqdm
+from torch.utils.data import ConcatDataset, DataLoader
 
-from .augment import PhotometricAugmentation, random_geometric
+from .batches import AugmentedPairs, StepBatches, step_batch
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .config import ConfigError, OptimConfig, TrainConfig, config_from_dict
 from .data import from_spec
@@ -44,6 +42,7 @@ from .losses import UnsupervisedObjective
 from .metrics import MetricAggregator
 from .models import build_model, upgrade_options
 from .runfolder import RunFolder, RunFolderError
+from .runlog import RunLog, flat_record
 
 __all__ = ["train", "Trainer", "TrainingError", "RunFolderError", "TrainResult", "RunLog", "find_latest_checkpoint",
            "lr_factor",
@@ -70,17 +69,7 @@ class TrainResult:
     interrupted: bool = False
 
 
-# ---------------------------------------------------------------------------------------------- pure parts
-def step_batch(length: int, batch: int, seed: int, step: int, rank: int = 0, world: int = 1) -> list[tuple[int, int]]:
-    """The (dataset index, augmentation seed) pairs of ``rank`` at ``step``: the global batch of
-    ``batch * world`` samples is a pure function of (seed, step), and rank r takes its r-th slice."""
-    rng = np.random.default_rng([seed, step, 0])
-    idx = rng.integers(0, length, size=batch * world)
-    seeds = rng.integers(0, 2**31, size=batch * world)
-    part = slice(rank * batch, (rank + 1) * batch)
-    return [(int(i), int(s)) for i, s in zip(idx[part], seeds[part])]
-
-
+# ---------------------------------------------------------------------------------------------- schedule
 def lr_factor(optim: OptimConfig, step: int) -> float:
     """Learning-rate multiplier at ``step``: linear warm-up, then constant, or for ``exponential`` constant
     for ``decay_after`` steps and halving every ``decay_every`` after that; never below ``min_lr / lr``."""
@@ -102,43 +91,6 @@ def amp_dtype(device: torch.device, enabled: bool) -> torch.dtype | None:
     if device.type == "cpu":
         return torch.bfloat16
     return None
-
-
-class _StepBatches(Sampler):
-    """Yields :func:`step_batch` for every step in [start, stop)."""
-
-    def __init__(self, length: int, batch: int, seed: int, start: int, stop: int, rank: int, world: int) -> None:
-        self.args = (length, batch, seed)
-        self.start, self.stop, self.rank, self.world = start, stop, rank, world
-
-    def __iter__(self):
-        for step in range(self.start, self.stop):
-            yield step_batch(*self.args, step, self.rank, self.world)
-
-    def __len__(self) -> int:
-        return self.stop - self.start
-
-
-class _Augmented(Dataset):
-    """Training view of a dataset: geometric augmentation, then the photometric one (what the network sees,
-    ``net_images``), both seeded by the sample's own seed."""
-
-    def __init__(self, dataset: Dataset, config: TrainConfig) -> None:
-        self.dataset, self.config = dataset, config
-        aug = config.augment
-        self.photometric = PhotometricAugmentation(aug.photometric_options) if aug.photometric else None
-
-    def __len__(self) -> int:
-        return len(self.dataset)
-
-    def __getitem__(self, item):
-        index, seed = item
-        sample = random_geometric(self.dataset[index], self.config.augment.geometric, np.random.default_rng(seed))
-        out = {"images": sample["images"]}
-        if self.photometric is not None:
-            a, b = self.photometric(sample["images"][0:1], sample["images"][1:2], torch.Generator().manual_seed(seed))
-            out["net_images"] = torch.cat([a, b])
-        return out
 
 
 def _rng_state(device: torch.device) -> dict:
@@ -180,73 +132,6 @@ VAL_METRICS = tuple(f"{m}{s}" for m in ("epe", "flall", "px1", "px3", "px5") for
 
 def _higher_is_better(metric: str) -> bool:
     return metric.startswith("px")
-
-
-# ---------------------------------------------------------------------------------------------- logging
-class RunLog:
-    """The run's records: ``metrics.jsonl`` (one JSON object per line), TensorBoard when installed, and the
-    progress bar; everything on rank 0 only."""
-
-    def __init__(self, out: Path, active: bool, tensorboard: bool, progress: bool, start: int, total: int) -> None:
-        self.active = active
-        self.path = out / "metrics.jsonl"
-        self.history: list[dict] = []
-        self.writer = None
-        if active and tensorboard:
-            try:
-                from torch.utils.tensorboard import SummaryWriter
-
-                self.writer = SummaryWriter(str(out / "tensorboard"))
-            except ImportError:
-                log.warning("tensorboard is not installed: no TensorBoard logs (pip install tensorboard); "
-                            "metrics still go to %s", self.path)
-        self.bar = tqdm(total=total, initial=start, disable=not (progress and active), desc="train",
-                        dynamic_ncols=True)
-
-    def truncate(self, step: int) -> None:
-        """Drop the records past ``step`` (the lost tail of an interrupted run) and a torn last line."""
-        if not (self.active and self.path.exists()):
-            return
-        kept = []
-        for number, line in enumerate(self.path.read_text().splitlines(), 1):
-            if not line.strip():
-                continue
-            try:
-                record = json.loads(line)
-            except json.JSONDecodeError:
-                log.warning("%s: line %d is not JSON (a write cut short?); dropped", self.path, number)
-                continue
-            if record.get("step", 0) <= step:
-                kept.append(line)
-        self.path.write_text("".join(k + "\n" for k in kept))
-
-    def record(self, record: dict) -> None:
-        if not self.active:
-            return
-        self.history.append(record)
-        try:
-            with open(self.path, "a") as f:
-                f.write(json.dumps(record) + "\n")
-        except OSError as e:
-            raise TrainingError(f"could not append to {self.path}: {e.strerror or e}; the checkpoints written so far "
-                                "are intact") from e
-        if self.writer is not None:
-            for key, value in _flat(record).items():
-                if key != "step" and isinstance(value, (int, float)):
-                    self.writer.add_scalar(key if key.startswith("val/") else f"train/{key}", value, record["step"])
-
-    def close(self) -> None:
-        self.bar.close()
-        if self.writer is not None:
-            self.writer.close()
-
-
-def _flat(record: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in record.items():
-        key = f"{prefix}/{k}" if prefix else k
-        out.update(_flat(v, key) if isinstance(v, dict) else {key: v})
-    return out
 
 
 # ---------------------------------------------------------------------------------------------- trainer
@@ -362,7 +247,7 @@ class Trainer:
         data["model"] = model
         saved = config_from_dict(data)
         saved.out_dir = requested.out_dir
-        want, stored = _flat(requested.to_dict()), _flat(saved.to_dict())
+        want, stored = flat_record(requested.to_dict()), flat_record(saved.to_dict())
         # Only what the caller asked for (``keys``, from the command line) can be "ignored"; without keys,
         # every difference from the stored configuration is reported.
         ignored = sorted(k for k in want if want[k] != stored.get(k) and k not in ("out_dir", "optim/steps")
@@ -456,7 +341,7 @@ class Trainer:
             log.warning("the validation set is the training set (%s): validation is not a held-out measure",
                         cfg.data.val)
         self.stop = cfg.optim.steps
-        self.train_set = _Augmented(train_set, cfg)
+        self.train_set = AugmentedPairs(train_set, cfg)
 
     def _check_fits(self, spec: str, dataset) -> None:
         """A crop larger than a dataset's frames, or a self-supervision crop that leaves nothing, is a
@@ -485,7 +370,7 @@ class Trainer:
     def loader(self, stop: int) -> DataLoader:
         """The training batches from the current step to ``stop`` (one per step, this rank's share)."""
         cfg, d = self.config, self.dist
-        sampler = _StepBatches(len(self.train_set), cfg.optim.batch_size, cfg.seed, self.step, stop, d.rank, d.world)
+        sampler = StepBatches(len(self.train_set), cfg.optim.batch_size, cfg.seed, self.step, stop, d.rank, d.world)
         # Its own generator: creating the loader's iterator must not draw from the global RNG (level dropout),
         # or a resumed run would diverge from the uninterrupted one.
         return DataLoader(self.train_set, batch_sampler=sampler, num_workers=cfg.data.workers,
@@ -596,9 +481,16 @@ class Trainer:
         # Six significant digits, not six decimals: a tiny geometric term must not be logged as 0.
         record = {"step": self.step, "lr": self.scheduler.get_last_lr()[0], "steps_per_s": steps / max(elapsed, 1e-9),
                   **{k: float(f"{v.item():.6g}") for k, v in terms.items()}}
-        self.log.record(record)
+        self._record(record)
         self.log.bar.set_postfix({k: f"{record[k]:.3g}" for k in ("total", "census", "smooth", "visible_fraction")
                                   if k in record})
+
+    def _record(self, record: dict) -> None:
+        try:
+            self.log.record(record)
+        except OSError as e:
+            raise TrainingError(f"could not append to {self.log.path}: {e.strerror or e}; the checkpoints written so "
+                                "far are intact") from e
 
     def _watch_collapse(self, terms: dict) -> None:
         vis = terms["visible_fraction"].item()
@@ -664,7 +556,7 @@ class Trainer:
     def _after_validation(self, record: dict | None) -> None:
         if record is None or not self.dist.is_main:
             return
-        self.log.record(record)
+        self._record(record)
         text = "; ".join(f"{k} EPE {v['epe']:.3f}" for k, v in record["val"].items())
         self.log.bar.write(f"step {self.step}: validation {text}")
 

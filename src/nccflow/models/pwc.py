@@ -135,7 +135,8 @@ class PWCFlow(nn.Module):
         zero_heads: start every flow head at zero weights and bias, so the untrained network predicts zero
             flow (not UFlow; the CPU presets use it, see ``docs/recipes.md``).
         feature_norm: ``"sample"`` (moments per sample) or ``"batch"`` (pooled over the batch, UFlow); the
-            same at batch 1.
+            same at batch 1. Note that the objective runs both directions as one batch, so ``"batch"`` pools
+            the forward and backward pairs together, where UFlow pools each direction's batch on its own.
 
     ``forward(image1, image2)`` takes (B, 3, H, W) RGB in [0, 1] with H, W divisible by 2**num_levels
     (:attr:`multiple`) and returns the list of flows, finest (1/4) first, each (B, 2, H/s, W/s) in pixels
