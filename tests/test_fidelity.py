@@ -159,7 +159,7 @@ def test_kitti_reports_all_and_non_occluded_pixels(tmp_path, capsys):
     rng = np.random.default_rng(3)
     root = write_kitti(tmp_path / "KITTI", rng, n=2, size=(24, 40))
     both, occ, noc = (from_spec(f"{name}:{root}:training") for name in ("kitti2015", "kitti2015-occ", "kitti2015-noc"))
-    assert both.ground_truth == "flow_occ+flow_noc" and occ.ground_truth == "flow_occ" and noc.ground_truth == "flow_noc"
+    assert both.gt_folders == "flow_occ+flow_noc" and occ.gt_folders == "flow_occ" and noc.gt_folders == "flow_noc"
     zero = zero_flow_estimator()
     r_both, r_occ, r_noc = (evaluate(zero, d, progress=False)["image"] for d in (both, occ, noc))
     # Zero flow: EPE is the mean ground-truth magnitude over the pixels each folder marks valid.

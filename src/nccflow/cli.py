@@ -123,8 +123,8 @@ def cmd_eval(args) -> int:
         flow_dir = Path(args.write_flow) / spec.split(":")[0] if args.write_flow else None
         results[spec] = evaluate(estimator, dataset, max_samples=args.max_samples, write_flow_dir=flow_dir,
                                  progress=not args.no_progress, overwrite=args.overwrite)
-        if getattr(dataset, "ground_truth", "") and "+" not in dataset.ground_truth:
-            print(f"{spec}: only {dataset.ground_truth}/ exists; all figures use it alone")
+        if getattr(dataset, "gt_folders", "") and "+" not in dataset.gt_folders:
+            print(f"{spec}: only {dataset.gt_folders}/ exists; all figures use it alone")
     print(format_table(results))
     write_results(results, out / "results.json", out / "results.csv", overwrite=True)
     print(f"wrote {out / 'results.json'} and {out / 'results.csv'}")

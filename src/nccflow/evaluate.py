@@ -94,8 +94,8 @@ def evaluate(estimator, dataset, max_samples: int | None = None, write_flow_dir:
     result = summarize(agg, per_sample)
     size = getattr(estimator, "size", None)
     result["resolution"] = f"{size[0]}x{size[1]}" if size else "native"
-    if getattr(dataset, "ground_truth", ""):
-        result["ground_truth"] = dataset.ground_truth
+    if getattr(dataset, "gt_folders", ""):
+        result["ground_truth"] = dataset.gt_folders
     if getattr(estimator, "checkpoint", None):
         result["checkpoint"] = estimator.checkpoint
     return result

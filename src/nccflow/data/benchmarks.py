@@ -111,7 +111,7 @@ class _KITTI(PairDataset):
 
     * ``"both"`` (default): ``flow_occ`` (all pixels) as the flow, and ``flow_noc`` for the non-occluded
       subset, so that EPE / Fl are reported on all pixels and ``_noc`` on the non-occluded ones; when only
-      one of the two folders exists, that one is used alone and :attr:`ground_truth` says which.
+      one of the two folders exists, that one is used alone and :attr:`gt_folders` says which.
     * ``"occ"`` or ``"noc"``: that folder alone.
     """
 
@@ -126,7 +126,7 @@ class _KITTI(PairDataset):
         root = Path(root)
         base = require_dir(root / split, f"{self.image_folder}/ (and flow_occ/, flow_noc/ for training)")
         images = require_dir(base / self.image_folder, "NNNNNN_10.png and NNNNNN_11.png")
-        self.ground_truth = ""
+        self.gt_folders = ""
         if split == "training":
             present = [g for g in ("occ", "noc") if (base / f"flow_{g}").is_dir()]
             if gt == "both":
@@ -136,7 +136,7 @@ class _KITTI(PairDataset):
                 folders = present
             else:
                 folders = [gt]
-            self.ground_truth = "+".join(f"flow_{g}" for g in folders)
+            self.gt_folders = "+".join(f"flow_{g}" for g in folders)
         firsts = sorted(images.glob("*_10.png"), key=natural_key)
         for a in firsts:
             frame = a.name[:-len("_10.png")]
