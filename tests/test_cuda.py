@@ -15,7 +15,7 @@ TINY = dict(channels=8, decoder_widths=(16, 16, 8, 8, 8), refine_widths=(16, 16,
 
 
 def _both(fn, *inputs):
-    """fn's value and input gradients on the CPU and on CUDA (float64 inputs, float32 compute on both)."""
+    """fn's value and the gradients of the inputs that require them, on the CPU and on CUDA (float32)."""
     out = []
     for device in ("cpu", "cuda"):
         xs = [x.detach().to(device).requires_grad_(x.requires_grad) for x in inputs]

@@ -177,3 +177,19 @@ def test_kitti_reports_all_and_non_occluded_pixels(tmp_path, capsys):
                  str(tmp_path / "e"), "--no-progress", "--device", "cpu"]) == 0
     out = capsys.readouterr().out
     assert "only flow_occ/ exists" in out and "ground_truth: flow_occ" in out
+
+
+def test_self_supervision_masks_include_the_in_frame_validity():
+    """UFlow's student mask is 1 - consistency x in-frame: a student flow of +0.5 px with its exact backward
+    flow is consistent everywhere, but its last column lands outside the frame, so only that column is
+    distilled (towards the teacher's zero flow): loss = h (sqrt(0.5^2 + 1e-6) + sqrt(0 + 1e-6)) / (h w), the
+    robust L1 summed over both flow channels over the mask's h w pixels, as UFlow does. Without the in-frame
+    factor the column would count with weight 1 - exp(-0.0625 / (0.03^2 (h^2 + w^2))) ~ 0.13."""
+    from nccflow.losses.selfsup import selfsup_loss
+
+    h = w = 16
+    teacher = torch.zeros(1, 2, h, w)
+    student_fw, student_bw = torch.zeros(1, 2, h, w), torch.zeros(1, 2, h, w)
+    student_fw[:, 0], student_bw[:, 0] = 0.5, -0.5
+    loss = selfsup_loss(teacher, teacher, student_fw, student_bw, (0.0, 0.0))
+    assert loss.item() == pytest.approx(h * (math.sqrt(0.25 + 1e-6) + 1e-3) / (h * w), rel=1e-5)

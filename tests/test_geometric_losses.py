@@ -111,6 +111,19 @@ def test_released_non_blocking_normalises_by_hits():
         assert non_blocking_loss(flow).item() == pytest.approx(paper, rel=1e-12)
     with pytest.raises(ValueError, match="penalty"):
         non_blocking_loss(flow, penalty="authors")
+    # Two blocked pixels, the top-left peripheral of unit x0 = 0 and the top-right one of unit x0 = 4 (both at
+    # distance 0.375): one hit at each of two positions gives 2 rho / 12; the paper's form divides by 5 units.
+    flow = torch.zeros(1, 2, 4, 8, dtype=torch.float64)
+    flow[0, :, 0, 0] = torch.tensor([1.5, 1.375])
+    flow[0, :, 0, 7] = torch.tensor([-1.5, 1.375])
+    assert geometry_violations(flow)["blocked"].tolist() == [2]
+    assert non_blocking_loss(flow, penalty="released").item() == pytest.approx(2 * rho / 12, rel=1e-12)
+    assert non_blocking_loss(flow).item() == pytest.approx(2 * math.exp(-1 / 0.375) / (12 * 5), rel=1e-12)
+    # The same two hits at one position (top-left of units x0 = 0 and x0 = 4) share one normaliser: rho / 12.
+    flow[0, :, 0, 7] = 0.0
+    flow[0, :, 0, 4] = torch.tensor([1.5, 1.375])
+    assert geometry_violations(flow)["blocked"].tolist() == [2]
+    assert non_blocking_loss(flow, penalty="released").item() == pytest.approx(rho / 12, rel=1e-12)
 
 
 def test_concave_quadrilateral_case_of_fig5b():

@@ -13,11 +13,10 @@ from torch import Tensor, nn
 from .losses.occlusion import brox_visibility
 from .warping import resize_flow
 
-__all__ = ["Estimator", "load_estimator", "training_size", "resolve_checkpoint", "SHIPPED_MODELS", "DEFAULT_MODEL"]
+__all__ = ["Estimator", "load_estimator", "training_size", "resolve_checkpoint", "SHIPPED_MODELS"]
 
 _WEIGHTS = Path(__file__).parent / "weights"
 SHIPPED_MODELS = {"synthetic-cpu": _WEIGHTS / "synthetic-cpu.pt"}
-DEFAULT_MODEL = "synthetic-cpu"  # what infer / eval use without --checkpoint
 
 
 def resolve_checkpoint(checkpoint: str | os.PathLike) -> Path:

@@ -36,7 +36,7 @@ from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .config import ConfigError, OptimConfig, TrainConfig, config_from_dict
 from .data import from_spec
 from .distributed import Distributed
-from .estimator import Estimator
+from .estimator import Estimator, training_size
 from .evaluate import evaluate_shard, summarize
 from .losses import UnsupervisedObjective
 from .metrics import MetricAggregator
@@ -188,16 +188,17 @@ class Trainer:
             return str(e)
         return None
 
-    def _checkpoint_to_resume(self, resume) -> Path:
-        """The checkpoint to resume: the given one, or the latest readable one of the run (rank 0 decides; an
-        unreadable latest checkpoint is renamed ``*.unreadable``, not deleted, and the previous one is used)."""
+    def _checkpoint_to_resume(self, resume) -> tuple[Path, dict]:
+        """The checkpoint to resume and its contents: the given one, or the latest readable one of the run (rank
+        0 decides; an unreadable latest checkpoint is renamed ``*.unreadable``, not deleted, and the previous one
+        is used)."""
         if resume is not True:
-            return Path(resume)
-        chosen, problems = None, []
+            return Path(resume), load_checkpoint(Path(resume), map_location="cpu")
+        chosen, problems, state = None, [], None
         if self.dist.is_main:
             for path in sorted(self.ckpt_dir.glob("step_*.pt"), reverse=True):
                 try:
-                    load_checkpoint(path, map_location="cpu")
+                    state = load_checkpoint(path, map_location="cpu")
                 except CheckpointError as e:
                     problems.append(path)
                     aside = path.with_name(path.name + ".unreadable")
@@ -212,7 +213,7 @@ class Trainer:
         chosen = self.dist.broadcast(chosen)
         if chosen is None:
             raise TrainingError(f"--resume: no readable checkpoint in {self.ckpt_dir} to resume from")
-        return chosen
+        return chosen, state if state is not None else load_checkpoint(chosen, map_location="cpu")
 
     def _resolve(self, config: TrainConfig, resume, requested: set[str] | None) -> dict | None:
         """Settle the configuration and start step (from the checkpoint when resuming); returns its state."""
@@ -221,8 +222,7 @@ class Trainer:
         self.step, state = 0, None
         self.own_checkpoints: set[Path] = set()
         if resume:
-            path = self._checkpoint_to_resume(resume)
-            state = load_checkpoint(path, map_location="cpu")
+            path, state = self._checkpoint_to_resume(resume)
             if "optimizer" not in state or "step" not in state:
                 raise CheckpointError(f"{path}: a model-only checkpoint cannot be resumed (no optimiser state)")
             config = self._stored_config(state, config, path, requested)
@@ -387,7 +387,9 @@ class Trainer:
         net = net.to(device, non_blocking=True) if net is not None else images
         with torch.autocast(device.type, dtype=self.amp_dtype or torch.float32, enabled=self.amp_dtype is not None):
             total, terms = self.objective(self.net, images[:, 0], images[:, 1], self.step, net[:, 0], net[:, 1])
-        finite = bool(torch.isfinite(total)) and all(bool(torch.isfinite(v).all()) for v in terms.values())
+        # One host synchronisation for all terms (each bool() of a CUDA tensor would be one).
+        values = torch.stack([total.detach(), *(v.to(total.device) for v in terms.values())])
+        finite = bool(torch.isfinite(values).all())
         if not self.dist.all_true(finite):
             bad = [k for k, v in terms.items() if not torch.isfinite(v).all()]
             where = (f"{', '.join(bad) or 'total'} ({', '.join(f'{k}={v.item():.4g}' for k, v in terms.items())})"
@@ -414,9 +416,8 @@ class Trainer:
         if not self.val_sets:
             return None
         d, cfg = self.dist, self.config
-        g = cfg.augment.geometric
-        size = tuple(g.resize_to or g.crop_size or ()) or None
-        estimator = Estimator(self.model, device=d.device, size=size)
+        # The size a checkpoint of this run will be evaluated at by `nccflow eval` (one definition for both).
+        estimator = Estimator(self.model, device=d.device, size=training_size({"config": cfg.to_dict()}))
         results = {}
         try:
             for label, dataset in self.val_sets:
