@@ -123,8 +123,12 @@ def test_video(tmp_path):
     pytest.importorskip("av")
     path = tmp_path / "clip.mp4"
     write_moving_bar_video(path, frames=5)
-    video = from_spec(f"video:{path}")
+    video = Video(path)
     assert len(video) == 4 and video[0]["images"].shape == (2, 3, 48, 64)
+    # the spec cleans the clip: the columns the bar never reaches are black in every frame, like pillarbox bars
+    cleaned = from_spec(f"video:{path}")
+    top, bottom, left, right = cleaned.box
+    assert (top, bottom) == (0, 48) and 8 <= left <= 11 and 34 <= right <= 38 and len(cleaned) == 4
     assert len(Video(path, stride=2)) == 3
     (tmp_path / "bad.mp4").write_bytes(b"\x00" * 100)
     with pytest.raises(ValueError, match="bad.mp4"):

@@ -76,3 +76,37 @@ def test_a_crop_larger_than_the_frames_is_one_clear_error(layouts, tmp_path):
     message = str(err.value)
     assert "crop 640x640" in message and "375x1242" in message and "kitti-multiview:" in message
     assert not (tmp_path / "k" / "checkpoints").exists()
+
+
+def test_the_footage_preset_runs_on_real_sized_clips(tmp_path):
+    """The footage preset as it ships (init from synthetic-cpu, 256x384 crops, synthetic mix, cleaning) on a
+    letterboxed 480x848 clip with a cut (the Sintel trailer's size) and a 540x960 clip at stride 2."""
+    from nccflow.io import write_image
+
+    rng = np.random.default_rng(0)
+
+    def clip(folder, size, frames, bars=0, cut_at=None):
+        folder.mkdir()
+        h, w = size
+        # two shots of different colours (a cut keeps the colours of a shot only by chance)
+        scenes = [np.kron(rng.integers(lo, lo + 128, (h // 8 + 1, w // 8 + 4, 3)), np.ones((8, 8, 1))).astype(np.uint8)
+                  for lo in (0, 128)]
+        for t in range(frames):
+            scene = scenes[int(cut_at is not None and t >= cut_at)]
+            frame = scene[:h, 2 * t:2 * t + w].copy()
+            frame[:bars], frame[h - bars:] = 0, 0
+            write_image(folder / f"{t:04d}.png", frame)
+        return folder
+
+    trailer = clip(tmp_path / "trailer", (480, 848), 5, bars=56, cut_at=3)
+    dashcam = clip(tmp_path / "dashcam", (540, 960), 4)
+    spec = f"frames:{trailer}+frames:{dashcam}:2+synthetic:2000:0"
+    cfg = load_config("footage", overrides=[f"data.train={spec}", "optim.steps=2", f"out_dir={tmp_path / 'run'}"])
+    result = train(cfg, progress=False)
+    assert result.step == 2 and not result.interrupted
+    stored = load_checkpoint(result.last_checkpoint)
+    assert stored["config"]["init_from"] == "synthetic-cpu" and stored["config"]["data"]["footage"]["skip_cuts"]
+    from nccflow.data import from_spec
+
+    trailer_set = from_spec(f"frames:{trailer}", cfg.data.footage)
+    assert len(trailer_set) == 3 and trailer_set.box == (56, 424, 0, 848)  # (2, 3) crosses the cut

@@ -293,7 +293,7 @@ def test_infer_format_and_default_model(tmp_path, capsys):
     assert main(["infer", "--format", "flo", *pair, "--out", str(tmp_path / "o"), "--no-progress"]) == 0
     assert [p.name for p in (tmp_path / "o").iterdir()] == ["a.flo"]
     assert main(["eval", "--dataset", "synthetic:1:2", "--out", str(tmp_path / "e"), "--no-progress"]) == 0
-    assert "synthetic-cpu.pt" in json.loads((tmp_path / "e" / "results.json").read_text())["synthetic:1:2"][
+    assert "footage-cpu.pt" in json.loads((tmp_path / "e" / "results.json").read_text())["synthetic:1:2"][
         "checkpoint"]["path"]
 
 

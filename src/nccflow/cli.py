@@ -19,7 +19,7 @@ from pathlib import Path
 from . import __version__
 
 log = logging.getLogger("nccflow")
-DEFAULT_MODEL = "synthetic-cpu"  # the shipped model infer / eval / submit use without --checkpoint
+DEFAULT_MODEL = "footage-cpu"  # the shipped model infer / eval / submit use without --checkpoint
 FORMATS = ("flo", "kitti", "color")
 EXPORT_FORMATS = ("onnx", "program", "torchscript")
 
@@ -120,6 +120,11 @@ def cmd_eval(args) -> int:
     results = {}
     for spec in args.dataset:
         dataset = from_spec(spec)
+        if getattr(dataset, "report", None):
+            r = dataset.report
+            print(f"{spec}: {len(dataset)} of {r['pairs']} pairs ({r['across_cut']} across {r['cuts']} scene cut(s), "
+                  f"{r['static']} static dropped); picture rows {r['box'][0]}-{r['box'][1]}, columns "
+                  f"{r['box'][2]}-{r['box'][3]}")
         flow_dir = Path(args.write_flow) / spec.split(":")[0] if args.write_flow else None
         results[spec] = evaluate(estimator, dataset, max_samples=args.max_samples, write_flow_dir=flow_dir,
                                  progress=not args.no_progress, overwrite=args.overwrite)
@@ -170,6 +175,12 @@ def cmd_infer(args) -> int:
 
     dataset = _infer_dataset([Path(p) for p in args.inputs], args.stride)
     estimator = _estimator(args)
+    if args.adapt:
+        steps = None if args.adapt is True else args.adapt
+        estimator = estimator.adapt(dataset, steps=steps, progress=not args.no_progress)
+        a = estimator.adapted
+        print(f"adapted on {a['pairs']} pair(s) for {a['steps']} steps at {a['network_size'][0]}x"
+              f"{a['network_size'][1]}: objective {a['objective_first']:.3f} -> {a['objective_last']:.3f}")
     written = infer_dataset(estimator, dataset, args.out, formats=_flatten(args.format) or ["flo", "color"],
                             occlusion=args.occlusion, batch_size=args.batch_size, overwrite=args.overwrite,
                             progress=not args.no_progress)
@@ -248,7 +259,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     p = sub.add_parser("train", help="train a model without ground truth")
-    p.add_argument("--preset", default="synthetic", help="chairs, sintel, kitti or synthetic (default)")
+    p.add_argument("--preset", default="synthetic", help="chairs, sintel, kitti, footage (your own clips: --train-data "
+                                                          "video:a.mp4+frames:b/) or synthetic (default)")
     p.add_argument("--config", help="YAML file with configuration overrides (may name its own preset)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override, e.g. --set loss.smooth=2")
     p.add_argument("--steps", type=_positive)
@@ -268,8 +280,10 @@ def build_parser() -> argparse.ArgumentParser:
     common(p, checkpoint=False, overwrite=None)
     p.set_defaults(func=cmd_train)
 
-    p = sub.add_parser("eval", help="evaluate a checkpoint on datasets with ground truth")
-    p.add_argument("--dataset", action="append", required=True, help="dataset spec; repeat for several")
+    p = sub.add_parser("eval", help="evaluate a checkpoint on datasets with ground truth, or label-free on footage")
+    p.add_argument("--dataset", action="append", required=True,
+                   help="dataset spec; repeat for several (video:/frames: specs, without ground truth, get the "
+                        "label-free figures)")
     p.add_argument("--max-samples", type=_positive)
     p.add_argument("--write-flow", help="also save every prediction under this folder")
     p.add_argument("--out", default="eval", help="folder for results.json and results.csv")
@@ -294,6 +308,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--occlusion", action="store_true", help="also write forward-backward visibility masks")
     p.add_argument("--stride", type=_positive, default=1, help="frame stride for folders and videos")
     p.add_argument("--batch-size", type=_positive, default=4)
+    p.add_argument("--adapt", nargs="?", type=_positive, const=True, default=False, metavar="STEPS",
+                   help="first fine-tune a copy of the model on the clip without ground truth, for STEPS steps "
+                        "(default: nccflow.adapt.AdaptConfig.steps, under a minute for a 1024x436 pair on a 2-core "
+                        "CPU); the checkpoint is not changed")
     common(p)
     p.set_defaults(func=cmd_infer)
 

@@ -8,8 +8,8 @@ checked against the dataclasses' type hints, including the items of tuples and f
 parameters; and :func:`validate` rejects impossible values. Every mistake is one :class:`ConfigError` naming
 the key. The resolved configuration is stored, as plain data, in every checkpoint.
 
-The four presets of the paper's protocol (``chairs``, ``sintel``, ``kitti``) and the CPU preset
-(``synthetic``) are defined here; ``docs/recipes.md`` documents them against UFlow's and the NccFlow
+The three presets of the paper's protocol (``chairs``, ``sintel``, ``kitti``), the CPU preset for the built-in
+data (``synthetic``) and the CPU preset for a user's own clips (``footage``) are defined here; ``docs/recipes.md`` documents them against UFlow's and the NccFlow
 authors' settings in a fidelity table that ``tests/test_fidelity.py`` checks against these values.
 """
 
@@ -28,6 +28,7 @@ import yaml
 
 from .augment import GeometricConfig, PhotometricConfig
 from .checkpoint import plain_data
+from .data.cleaning import CleaningConfig
 from .losses.objective import LossConfig
 
 __all__ = ["ModelConfig", "DataConfig", "AugmentConfig", "OptimConfig", "TrainConfig", "PRESETS",
@@ -55,6 +56,7 @@ class DataConfig:
         val: spec of the validation data (must have ground truth), or empty for none. Each ``+``-separated
             part is a validation set of its own, reported and selected on separately.
         synthetic: :class:`nccflow.data.SyntheticConfig` overrides for ``synthetic`` specs (e.g. size).
+        footage: how ``video`` and ``frames`` specs are cleaned (scene cuts, letterbox bars, static pairs).
         workers: DataLoader workers per process.
         val_max_samples: evaluate only the first N pairs of each validation set; None for the whole set.
     """
@@ -62,6 +64,7 @@ class DataConfig:
     train: str = "synthetic:2000:0"
     val: str = "synthetic:64:1000"
     synthetic: dict = field(default_factory=dict)
+    footage: CleaningConfig = field(default_factory=CleaningConfig)
     workers: int = 2
     val_max_samples: int | None = 64
 
@@ -216,11 +219,38 @@ def _synthetic() -> TrainConfig:
     return cfg
 
 
-PRESETS = {"chairs": _chairs, "sintel": _sintel, "kitti": _kitti, "synthetic": _synthetic}
+def _footage() -> TrainConfig:
+    """A user's own clips on a CPU, starting from the shipped ``synthetic-cpu`` network: the full NccFlow
+    objective (authors' normalisation of the geometric losses) on random 256x384 crops at the footage's native
+    resolution (left-right flips, scale 0.8-1.25), cleaned of cuts, letterbox bars and static pairs.
+    ``data.train`` is a placeholder: name the clips with ``--train`` (``video:a.mp4+frames:b/``; a part with
+    ``:K`` pairs frame t with frame t + K, for larger motions), optionally mixed with ``synthetic`` data, which is
+    rendered at the crop size (object motions up to 48 px). Validation: synthetic pairs with ground truth at
+    96x128 would need another size, so the preset validates on 256x384 synthetic pairs; the label-free figures of
+    ``nccflow eval`` on held-out clips are the measure for real footage."""
+    cfg = TrainConfig()
+    cfg.model = ModelConfig("pwc", dict(SMALL_PWC))
+    cfg.init_from = "synthetic-cpu"
+    cfg.data = DataConfig(train="frames:data/footage", val="synthetic:32:1000", synthetic={"size": [256, 384]},
+                          footage=CleaningConfig(skip_static=True), workers=2, val_max_samples=32)
+    cfg.augment.photometric = True
+    cfg.augment.geometric = GeometricConfig(crop_size=(256, 384), prob_flip_lr=0.5, scale_range=(0.8, 1.25))
+    cfg.optim = OptimConfig(lr=1e-4, schedule="constant", steps=3000, batch_size=2)
+    cfg.loss = LossConfig(occlusion="wang", penalty="released", selfsup_crop=16, selfsup_ramp_steps=200)
+    cfg.selfsup_start_fraction = 0.7
+    cfg.val_every = 500
+    cfg.checkpoint_every = 250
+    cfg.keep_last = 40
+    cfg.out_dir = "runs/footage"
+    return cfg
+
+
+PRESETS = {"chairs": _chairs, "sintel": _sintel, "kitti": _kitti, "synthetic": _synthetic, "footage": _footage}
 
 
 def preset(name: str) -> TrainConfig:
-    """A fresh :class:`TrainConfig` of a named preset (``chairs``, ``sintel``, ``kitti``, ``synthetic``)."""
+    """A fresh :class:`TrainConfig` of a named preset (``chairs``, ``sintel``, ``kitti``, ``synthetic``,
+    ``footage``)."""
     if name not in PRESETS:
         raise ConfigError(f"unknown preset {name!r}; available: {', '.join(PRESETS)}")
     return PRESETS[name]()

@@ -16,7 +16,9 @@ from .warping import resize_flow
 __all__ = ["Estimator", "load_estimator", "training_size", "resolve_checkpoint", "SHIPPED_MODELS"]
 
 _WEIGHTS = Path(__file__).parent / "weights"
-SHIPPED_MODELS = {"synthetic-cpu": _WEIGHTS / "synthetic-cpu.pt"}
+# footage-cpu: fine-tuned on real footage (the default of the command line); synthetic-cpu: its starting point,
+# trained on the built-in synthetic data only. Model cards: docs/model_card_footage.md, docs/model_card.md.
+SHIPPED_MODELS = {"footage-cpu": _WEIGHTS / "footage-cpu.pt", "synthetic-cpu": _WEIGHTS / "synthetic-cpu.pt"}
 
 
 def resolve_checkpoint(checkpoint: str | os.PathLike) -> Path:
@@ -85,6 +87,24 @@ class Estimator:
         self.recommended: dict = {}
         self.checkpoint: dict = {}
 
+    def working_size(self, h: int, w: int) -> tuple[int, int]:
+        """The (H, W) an (h, w) input is resized to before padding: ``size``, else downsized to ``max_side``."""
+        if self.size is not None:
+            return self.size
+        if self.max_side and max(h, w) > self.max_side:
+            s = self.max_side / max(h, w)
+            return max(1, round(h * s)), max(1, round(w * s))
+        return h, w
+
+    def adapt(self, frames, steps: int | None = None, progress: bool = True, **options) -> "Estimator":
+        """A copy fine-tuned without ground truth on ``frames`` (a sequence of consecutive (H, W, 3) frames, or
+        a dataset of pairs); this estimator is not modified. ``steps`` and ``options`` (lr, batch_size, loss,
+        seed) are the fields of :class:`nccflow.adapt.AdaptConfig`; see :func:`nccflow.adapt.adapt`."""
+        from .adapt import AdaptConfig, adapt
+
+        config = AdaptConfig(**options) if steps is None else AdaptConfig(steps=steps, **options)
+        return adapt(self, frames, config, progress=progress)
+
     @torch.no_grad()
     def predict_batch(self, image1: Tensor, image2: Tensor, occlusion: bool = False):
         """Flow of (B, 3, H, W) float pairs in [0, 1]: (B, 2, H, W) tensor, plus (B, 1, H, W) visibility
@@ -94,12 +114,7 @@ class Estimator:
                              f"{tuple(image1.shape)} and {tuple(image2.shape)}")
         h, w = image1.shape[-2:]
         x1, x2 = image1.to(self.device, torch.float32), image2.to(self.device, torch.float32)
-        th, tw = h, w
-        if self.size is not None:
-            th, tw = self.size
-        elif self.max_side and max(h, w) > self.max_side:
-            s = self.max_side / max(h, w)
-            th, tw = max(1, round(h * s)), max(1, round(w * s))
+        th, tw = self.working_size(h, w)
         m = self.multiple
         if self.mode == "resize" or (th, tw) != (h, w):
             if self.mode == "resize" and self.size is None:
@@ -145,16 +160,17 @@ class Estimator:
 
 
 def training_size(data: dict) -> tuple[int, int] | None:
-    """The (H, W) a checkpoint was trained at when its pairs were resized to one size (``resize_to``, or the
-    crop of a fixed crop), from the configuration stored in it; None when it trained at the frames' sizes."""
+    """The (H, W) a checkpoint was trained at when its pairs were resized to one size (``resize_to``), from the
+    configuration stored in it; None when it trained at the frames' own scale (crops of native frames, as the
+    ``footage`` preset does, are not a size to resize to)."""
     geometric = (data.get("config") or {}).get("augment", {}).get("geometric", {})
-    size = geometric.get("resize_to") or geometric.get("crop_size")
+    size = geometric.get("resize_to")
     return (int(size[0]), int(size[1])) if size else None
 
 
 def load_estimator(checkpoint: str | os.PathLike, device=None, resolution: str = "train", **options) -> Estimator:
     """Load an :class:`Estimator` from an nccflow checkpoint file, or a shipped model by name
-    (``"synthetic-cpu"``). Raises :class:`nccflow.checkpoint.CheckpointError` for anything else.
+    (``"footage-cpu"``, ``"synthetic-cpu"``). Raises :class:`nccflow.checkpoint.CheckpointError` for anything else.
 
     ``resolution="train"`` (default) runs the network at the checkpoint's training size when it has one (see
     :func:`training_size`; the images are resized to it and the flow rescaled back, as UFlow evaluates);

@@ -1,9 +1,11 @@
-"""Evaluation on benchmarks with ground truth, result tables, and test-server submission writers.
+"""Evaluation on benchmarks with ground truth, on footage without it, result tables, and test-server
+submission writers.
 
-:func:`evaluate` runs an :class:`~nccflow.Estimator` over a dataset and aggregates the metrics of
-:mod:`nccflow.metrics` both per image (KITTI's convention, and the paper's KITTI numbers) and pixel-pooled
-(Sintel's server); every table says which is which. ``_noc`` / ``_occ`` figures appear where the dataset has
-occlusion masks, Sintel speed bands always.
+:func:`evaluate` runs an :class:`~nccflow.Estimator` over a dataset. With ground truth it aggregates the
+metrics of :mod:`nccflow.metrics` both per image (KITTI's convention, and the paper's KITTI numbers) and
+pixel-pooled (Sintel's server); every table says which is which. ``_noc`` / ``_occ`` figures appear where the
+dataset has occlusion masks, Sintel speed bands always. Without ground truth (``video:`` and ``frames:``
+specs, a user's own clips) it reports the label-free figures of :mod:`nccflow.labelfree`, per-image means.
 """
 
 from __future__ import annotations
@@ -21,11 +23,15 @@ from .io import write_flow
 from .metrics import MetricAggregator
 from .outputs import OutputFolder
 
-__all__ = ["evaluate", "evaluate_shard", "summarize", "format_table", "write_results", "write_sintel_submission",
+__all__ = ["evaluate", "evaluate_shard", "evaluate_label_free", "summarize", "format_table", "write_results", "write_sintel_submission",
            "write_kitti_submission",
            "zero_flow_estimator"]
 
 TABLE_KEYS = ("epe", "epe_noc", "epe_occ", "flall", "px1", "px3", "px5", "s0-10", "s10-40", "s40+")
+LABEL_FREE_NOTE = ("label-free (no ground truth): census = census loss of eq. (1) and photo = mean |grey "
+                   "difference| (0-255) between frame 1 and frame 2 warped back, over visible in-frame pixels; fb = "
+                   "mean forward-backward inconsistency (px); occluded = fraction not visible or out of frame; "
+                   "crossings / blocked = non-intersection / non-blocking violations per 1000 visible pixels.")
 
 
 class _ZeroFlow:
@@ -68,6 +74,36 @@ def evaluate_shard(estimator, dataset, indices, write_flow_dir: str | Path | Non
     return agg, per_sample
 
 
+def evaluate_label_free(estimator, dataset, indices, write_flow_dir: str | Path | None = None,
+                        progress: bool = True, flow_format: str = ".flo", overwrite: bool = False) -> dict:
+    """Label-free figures (:func:`nccflow.labelfree.label_free_metrics`) of ``estimator`` on the samples
+    ``indices`` of a dataset without ground truth: ``{"label_free": {key: per-image mean}, "count",
+    "per_sample"}``. Each pair is run both ways in one batch; forward flows may be written as in
+    :func:`evaluate_shard`."""
+    import torch
+
+    from .labelfree import LABEL_FREE_KEYS, label_free_metrics
+
+    per_sample = []
+    out_dir = OutputFolder(write_flow_dir, overwrite) if write_flow_dir else None
+    for i in tqdm(list(indices), desc="eval (label-free)", disable=not progress):
+        sample = dataset[i]
+        x1, x2 = sample["images"][0:1], sample["images"][1:2]
+        flows = estimator.predict_batch(torch.cat([x1, x2]), torch.cat([x2, x1])).detach().cpu()
+        row = label_free_metrics(x1, x2, flows[0:1], flows[1:2])[0]
+        name = sample.get("meta", {}).get("name", str(i))
+        per_sample.append({"name": name, **row})
+        if out_dir is not None:
+            (target,) = out_dir.claim([f"{name}{flow_format}"])
+            write_flow(target, flows[0].permute(1, 2, 0).numpy())
+    means = {k: float(np.mean([r[k] for r in per_sample])) if per_sample else math.nan for k in LABEL_FREE_KEYS}
+    return {"label_free": means, "count": len(per_sample), "per_sample": per_sample}
+
+
+def _has_ground_truth(dataset) -> bool:
+    return len(dataset) > 0 and "flow" in dataset[0]
+
+
 def summarize(agg: MetricAggregator, per_sample: list[dict]) -> dict:
     """The result dict of :func:`evaluate` from an aggregator and its per-sample rows."""
     return {"image": agg.compute("image"), "pixel": agg.compute("pixel"), "count": len(per_sample),
@@ -76,24 +112,32 @@ def summarize(agg: MetricAggregator, per_sample: list[dict]) -> dict:
 
 def evaluate(estimator, dataset, max_samples: int | None = None, write_flow_dir: str | Path | None = None,
              progress: bool = True, flow_format: str = ".flo", overwrite: bool = False) -> dict:
-    """Metrics of ``estimator`` on ``dataset`` (samples must have ``flow``).
+    """Metrics of ``estimator`` on ``dataset``: against the ground truth where its samples have ``flow``, the
+    label-free figures of :mod:`nccflow.labelfree` where they have none (footage).
 
     Args:
         estimator: an :class:`~nccflow.Estimator` (or anything with ``predict_batch``).
-        dataset: a reader of :mod:`nccflow.data` yielding ground truth.
+        dataset: a reader of :mod:`nccflow.data`.
         max_samples: evaluate only the first N pairs.
         write_flow_dir: also save every prediction there (``<name>.flo`` or ``.png`` by ``flow_format``).
 
     Returns:
-        ``{"image": {...}, "pixel": {...}, "count": n, "per_sample": [...]}``; where the dataset says which
+        ``{"image": {...}, "pixel": {...}, "count": n, "per_sample": [...]}`` with ground truth, ``{"label_free":
+        {...}, "count": n, "per_sample": [...]}`` without; where the dataset says which
         ground truth it used (KITTI), also ``"ground_truth"``; where the estimator ran at a fixed size,
         ``"resolution"`` ("HxW", else "native"); and the ``"checkpoint"`` (path, step) it came from.
     """
     count = len(dataset) if max_samples is None else min(max_samples, len(dataset))
-    agg, per_sample = evaluate_shard(estimator, dataset, range(count), write_flow_dir, progress, flow_format, overwrite)
-    result = summarize(agg, per_sample)
+    if _has_ground_truth(dataset):
+        agg, per_sample = evaluate_shard(estimator, dataset, range(count), write_flow_dir, progress, flow_format,
+                                         overwrite)
+        result = summarize(agg, per_sample)
+    else:
+        result = evaluate_label_free(estimator, dataset, range(count), write_flow_dir, progress, flow_format, overwrite)
     size = getattr(estimator, "size", None)
-    result["resolution"] = f"{size[0]}x{size[1]}" if size else "native"
+    max_side = getattr(estimator, "max_side", None)
+    result["resolution"] = (f"{size[0]}x{size[1]}" if size else
+                            f"native, longer side at most {max_side} px" if max_side else "native")
     if getattr(dataset, "gt_folders", ""):
         result["ground_truth"] = dataset.gt_folders
     if getattr(estimator, "checkpoint", None):
@@ -101,19 +145,39 @@ def evaluate(estimator, dataset, max_samples: int | None = None, write_flow_dir:
     return result
 
 
-def format_table(results: dict[str, dict]) -> str:
-    """Markdown table, one row per (dataset, aggregation), columns :data:`TABLE_KEYS` (px fractions in %)."""
-    header = "| dataset | aggregation | pairs | " + " | ".join(TABLE_KEYS) + " |"
-    lines = [header, "|" + "---|" * (len(TABLE_KEYS) + 3)]
+def _cell(v, percent: bool = False) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    return f"{100 * v if percent else v:.3f}"
+
+
+def _ground_truth_rows(results: dict[str, dict]) -> list[str]:
+    lines = ["| dataset | aggregation | pairs | " + " | ".join(TABLE_KEYS) + " |", "|" + "---|" * (len(TABLE_KEYS) + 3)]
     for name, res in results.items():
         for agg, label in (("image", "per-image mean"), ("pixel", "pixel-pooled")):
-            cells = []
-            for key in TABLE_KEYS:
-                v = res[agg].get(key, math.nan)
-                if key.startswith("px"):
-                    v = 100 * v
-                cells.append("-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}")
+            cells = [_cell(res[agg].get(key, math.nan), key.startswith("px")) for key in TABLE_KEYS]
             lines.append(f"| {name} | {label} | {res['count']} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _label_free_rows(results: dict[str, dict]) -> list[str]:
+    from .labelfree import LABEL_FREE_KEYS
+
+    lines = ["| dataset | pairs | " + " | ".join(LABEL_FREE_KEYS) + " |", "|" + "---|" * (len(LABEL_FREE_KEYS) + 2)]
+    for name, res in results.items():
+        lines.append(f"| {name} | {res['count']} | " + " | ".join(_cell(res["label_free"][k]) for k in LABEL_FREE_KEYS)
+                     + " |")
+    return lines
+
+
+def format_table(results: dict[str, dict]) -> str:
+    """Markdown tables: with ground truth one row per (dataset, aggregation), columns :data:`TABLE_KEYS` (px
+    fractions in %); without, one row per dataset of label-free figures; then notes and legends."""
+    truth = {name: res for name, res in results.items() if "label_free" not in res}
+    free = {name: res for name, res in results.items() if "label_free" in res}
+    lines = _ground_truth_rows(truth) if truth else []
+    if free:
+        lines += ([""] if lines else []) + _label_free_rows(free)
     lines.append("")
     for name, res in results.items():
         notes = [f"{k}: {res[k]}" for k in ("ground_truth", "resolution") if res.get(k)]
@@ -121,26 +185,38 @@ def format_table(results: dict[str, dict]) -> str:
             notes.append(f"checkpoint: {res['checkpoint']['path']} (step {res['checkpoint']['step']})")
         if notes:
             lines.append(f"{name}: " + "; ".join(notes))
-    lines.append("EPE in px; flall = % of pixels with EPE > 3 px and > 5 % of |gt|; px1/px3/px5 = % of pixels with "
-                 "EPE below 1/3/5 px; s0-10 etc. = EPE over pixels of that ground-truth speed.")
+    if truth:
+        lines.append("EPE in px; flall = % of pixels with EPE > 3 px and > 5 % of |gt|; px1/px3/px5 = % of pixels "
+                     "with EPE below 1/3/5 px; s0-10 etc. = EPE over pixels of that ground-truth speed.")
+    if free:
+        lines.append(LABEL_FREE_NOTE)
     return "\n".join(lines)
 
 
 def write_results(results: dict[str, dict], json_path: str | Path, csv_path: str | Path,
                   overwrite: bool = True) -> None:
     """Write results as JSON (everything, per-sample included) and CSV (one row per dataset x aggregation,
-    with the resolution and the checkpoint that produced it)."""
+    with the resolution and the checkpoint that produced it; label-free results get the aggregation
+    ``label-free`` and their own columns)."""
+    from .labelfree import LABEL_FREE_KEYS
+
     folder = OutputFolder(Path(json_path).parent, overwrite)
     json_path, csv_path = folder.claim([Path(json_path).name, Path(csv_path).name])
     Path(json_path).write_text(json.dumps(results, indent=2, default=float))
     with open(csv_path, "w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["dataset", "aggregation", "pairs", *TABLE_KEYS, "resolution", "checkpoint", "step"])
+        writer.writerow(["dataset", "aggregation", "pairs", *TABLE_KEYS, *LABEL_FREE_KEYS, "resolution", "checkpoint",
+                         "step"])
         for name, res in results.items():
             ckpt = res.get("checkpoint") or {}
+            tail = [res.get("resolution", ""), ckpt.get("path", ""), ckpt.get("step", "")]
+            if "label_free" in res:
+                writer.writerow([name, "label-free", res["count"], *([""] * len(TABLE_KEYS)),
+                                 *(res["label_free"][k] for k in LABEL_FREE_KEYS), *tail])
+                continue
             for agg in ("image", "pixel"):
                 writer.writerow([name, agg, res["count"], *(res[agg].get(k, math.nan) for k in TABLE_KEYS),
-                                 res.get("resolution", ""), ckpt.get("path", ""), ckpt.get("step", "")])
+                                 *([""] * len(LABEL_FREE_KEYS)), *tail])
 
 
 def write_sintel_submission(estimator, root: str | Path, out_dir: str | Path, progress: bool = True,

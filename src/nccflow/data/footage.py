@@ -1,4 +1,11 @@
-"""A user's own footage: a folder of frames or a video file, as consecutive pairs (no ground truth)."""
+"""A user's own footage: a folder of frames or a video file, as consecutive pairs (no ground truth).
+
+Given a :class:`~nccflow.data.cleaning.CleaningConfig` (what ``video:`` and ``frames:`` dataset specs pass,
+so what training and evaluation read), a reader summarises the clip once when it is built and then skips
+pairs across scene cuts, crops letterbox bars and optionally skips static pairs; ``report`` says what it
+dropped. Without one (what ``nccflow infer`` uses, to write a flow for every pair at the frames' size) every
+pair is kept whole.
+"""
 
 from __future__ import annotations
 
@@ -9,9 +16,35 @@ import torch
 from torch.utils.data import Dataset
 
 from ..io import FlowFormatError
+from ..io import read_image
 from .base import DatasetLayoutError, PairDataset, describe, natural_key
+from .cleaning import CleaningConfig, clean_pairs, frame_summary, letterbox_box, letterbox_samples
 
 __all__ = ["FrameFolder", "Video", "IMAGE_SUFFIXES"]
+
+
+def _clean(frame, count: int, stride: int, cleaning: CleaningConfig, source) -> tuple[list[int], tuple | None, dict]:
+    """Kept first-frame indices, the crop box (None for the whole frame) and the report of a clip of ``count``
+    frames, ``frame(t)`` giving frame t as a uint8 (H, W, 3) array; each frame is summarised once."""
+    summaries = [frame_summary(frame(t)) for t in range(count)]
+    keep, report = clean_pairs(summaries, stride, cleaning)
+    h, w = summaries[0].thumb.shape[0] * 8, summaries[0].thumb.shape[1] * 8
+    box = None
+    if cleaning.crop_letterbox:
+        box = letterbox_box([frame(t) for t in letterbox_samples(count)], cleaning)
+        h, w = frame(0).shape[:2]
+    if box == (0, h, 0, w):
+        box = None
+    report["box"] = list(box) if box else [0, h, 0, w]
+    report["source"] = str(source)
+    return keep, box, report
+
+
+def _crop(sample: dict, box: tuple | None) -> dict:
+    if box is not None:
+        top, bottom, left, right = box
+        sample["images"] = sample["images"][..., top:bottom, left:right].contiguous()
+    return sample
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".bmp", ".tif", ".tiff")
 
@@ -22,7 +55,7 @@ class FrameFolder(PairDataset):
 
     name = "frames"
 
-    def __init__(self, root: str | Path, stride: int = 1) -> None:
+    def __init__(self, root: str | Path, stride: int = 1, cleaning: CleaningConfig | None = None) -> None:
         super().__init__()
         root = Path(root)
         if stride < 1:
@@ -36,6 +69,13 @@ class FrameFolder(PairDataset):
                                      f"({', '.join(IMAGE_SUFFIXES)}) for one pair; {describe(root)}")
         for a, b in zip(frames[:-stride], frames[stride:]):
             self.items.append({"img1": a, "img2": b, "name": a.stem})
+        self.box, self.report = None, None
+        if cleaning is not None:
+            keep, self.box, self.report = _clean(lambda t: read_image(frames[t]), len(frames), stride, cleaning, root)
+            self.items = [self.items[t] for t in keep]
+
+    def __getitem__(self, index: int) -> dict:
+        return _crop(super().__getitem__(index), self.box)
 
 
 def _require_av():
@@ -59,7 +99,8 @@ class Video(Dataset):
 
     name = "video"
 
-    def __init__(self, path: str | Path, stride: int = 1, max_frames: int | None = None) -> None:
+    def __init__(self, path: str | Path, stride: int = 1, max_frames: int | None = None,
+                 cleaning: CleaningConfig | None = None) -> None:
         path = Path(path)
         if stride < 1:
             raise ValueError(f"frame stride must be >= 1, got {stride}")
@@ -75,6 +116,9 @@ class Video(Dataset):
             raise FlowFormatError(f"{path}: not a readable video ({e})") from e
         self.path, self.stride, self.max_frames = path, stride, max_frames
         self._frames: list[np.ndarray] | None = None
+        self.box, self.report, self.keep = None, None, None
+        if cleaning is not None:  # decodes the clip now, before any DataLoader worker forks
+            self.keep, self.box, self.report = _clean(self.frames.__getitem__, len(self.frames), stride, cleaning, path)
 
     def _decode(self):
         av = _require_av()
@@ -94,7 +138,11 @@ class Video(Dataset):
         return {"images": images, "meta": meta}
 
     def stream(self):
-        """Yield the pair samples in order, decoding each frame once and holding ``stride + 1`` frames."""
+        """Yield the pair samples in order, decoding each frame once and holding ``stride + 1`` frames (a
+        cleaned video is already decoded: its kept pairs are yielded)."""
+        if self.keep is not None:
+            yield from (self[i] for i in range(len(self)))
+            return
         window: list[np.ndarray] = []
         index = 0
         for frame in self._decode():
@@ -117,9 +165,10 @@ class Video(Dataset):
         return self._frames
 
     def __len__(self) -> int:
-        return len(self.frames) - self.stride
+        return len(self.keep) if self.keep is not None else len(self.frames) - self.stride
 
     def __getitem__(self, index: int) -> dict:
         if not 0 <= index < len(self):
             raise IndexError(f"Video index {index} out of range [0, {len(self)})")
-        return self._sample(index, self.frames[index], self.frames[index + self.stride])
+        t = self.keep[index] if self.keep is not None else index
+        return _crop(self._sample(t, self.frames[t], self.frames[t + self.stride]), self.box)

@@ -7,6 +7,8 @@ NAME is one of ``chairs``, ``sintel-clean``, ``sintel-final``, ``sintel`` (both 
 ``chairs:/data/FlyingChairs_release:train``, ``sintel-clean:/data/Sintel:training``,
 ``kitti2015:/data/KITTI2015:training``, ``frames:./my_frames``, ``video:clip.mp4``, and for the built-in
 data ``synthetic:LENGTH[:SEED]`` (``synthetic:200:7``; ``synthetic`` alone gives 1000 pairs of seed 0).
+``frames:FOLDER:K`` and ``video:FILE:K`` pair frame t with frame t + K (K = 1 by default); their clips are
+cleaned (:mod:`nccflow.data.cleaning`) before use.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from __future__ import annotations
 from torch.utils.data import ConcatDataset, Dataset
 
 from .benchmarks import KITTI2012, KITTI2015, FlyingChairs, FlyingThings3D, KITTIMultiview, Sintel
+from .cleaning import CleaningConfig
 from .footage import FrameFolder, Video
 from .synthetic import SyntheticFlow
 
@@ -28,16 +31,16 @@ SPEC_NAMES = ("chairs", "sintel-clean", "sintel-final", "sintel", "kitti2015", "
               "synthetic")
 
 
-def _one(spec: str, **synthetic_options) -> Dataset:
+def _one(spec: str, footage: CleaningConfig | None, **synthetic_options) -> Dataset:
     try:
-        return _build(spec, **synthetic_options)
+        return _build(spec, footage, **synthetic_options)
     except ValueError as e:
         if type(e) is not ValueError:  # the readers' own errors (layout, format) already name the path
             raise
         raise DatasetSpecError(f"dataset spec {spec!r}: {e}") from e
 
 
-def _build(spec: str, **synthetic_options) -> Dataset:
+def _build(spec: str, footage: CleaningConfig | None, **synthetic_options) -> Dataset:
     name, _, rest = spec.partition(":")
     name = name.strip().lower()
     if name not in SPEC_NAMES:
@@ -72,17 +75,20 @@ def _build(spec: str, **synthetic_options) -> Dataset:
     if name == "things":
         return FlyingThings3D(root, split or "TRAIN")
     if name == "frames":
-        return FrameFolder(root, int(split) if split.isdigit() else 1)
-    return Video(root, int(split) if split.isdigit() else 1)
+        return FrameFolder(root, int(split) if split.isdigit() else 1, cleaning=footage)
+    return Video(root, int(split) if split.isdigit() else 1, cleaning=footage)
 
 
-def from_spec(spec: str, **synthetic_options) -> Dataset:
+def from_spec(spec: str, footage: CleaningConfig | None = None, **synthetic_options) -> Dataset:
     """Build a dataset from a spec string (see the module docstring); ``+`` concatenates several.
 
+    ``footage`` is how ``frames`` and ``video`` parts are cleaned (scene cuts, letterbox bars, static pairs;
+    :mod:`nccflow.data.cleaning`); None gives the default :class:`CleaningConfig` (cuts skipped, bars cropped).
     ``synthetic_options`` (e.g. ``size=(96, 128)``) are passed to :class:`SyntheticFlow` parts.
     """
+    footage = footage if footage is not None else CleaningConfig()
     parts = [p for p in spec.split("+") if p.strip()]
     if not parts:
         raise DatasetSpecError("empty dataset spec")
-    datasets = [_one(p.strip(), **synthetic_options) for p in parts]
+    datasets = [_one(p.strip(), footage, **synthetic_options) for p in parts]
     return datasets[0] if len(datasets) == 1 else ConcatDataset(datasets)

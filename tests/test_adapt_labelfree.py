@@ -1,0 +1,118 @@
+"""Issue 13: adaptation to a clip (Estimator.adapt, infer --adapt) and the label-free figures of eval."""
+
+import csv
+import hashlib
+
+import numpy as np
+import pytest
+import torch
+
+from nccflow import load_estimator
+from nccflow.cli import main
+from nccflow.data.synthetic import SyntheticConfig, render_pair
+from nccflow.io import read_flow, write_image
+from nccflow.labelfree import label_free_metrics
+
+H, W = 64, 96
+
+
+def _shifted_pair(shift: int = 3):
+    """Frame 2 is frame 1 moved right by ``shift`` px: the true forward flow is (+shift, 0)."""
+    rng = np.random.default_rng(0)
+    base = torch.from_numpy(rng.random((1, 3, H // 4, (W + shift) // 4 + 2))).float()
+    big = torch.nn.functional.interpolate(base, scale_factor=4, mode="bilinear", align_corners=False)
+    image1 = big[..., : H, shift:shift + W].contiguous()
+    image2 = big[..., : H, 0:W].contiguous()
+    return image1, image2
+
+
+def _uniform(u: float, v: float = 0.0):
+    flow = torch.zeros(1, 2, H, W)
+    flow[:, 0], flow[:, 1] = u, v
+    return flow
+
+
+def test_the_true_flow_explains_the_pair_and_zero_flow_does_not():
+    image1, image2 = _shifted_pair(3)
+    # frame1(x) = big(x + 3) = frame2(x + 3): forward flow +3, backward -3
+    right = label_free_metrics(image1, image2, _uniform(3.0), _uniform(-3.0))[0]
+    zero = label_free_metrics(image1, image2, _uniform(0.0), _uniform(0.0))[0]
+    assert right["photo"] < 0.5 and right["fb"] == pytest.approx(0.0, abs=1e-4)
+    assert zero["photo"] > 10 * right["photo"] and zero["census"] > 3 * right["census"]
+    assert right["occluded"] == pytest.approx(3 / W, abs=1e-6)  # the last 3 columns leave the frame
+    assert zero["occluded"] == pytest.approx(0.0)
+    assert right["crossings"] == 0 and right["blocked"] == 0
+
+
+def test_inconsistent_flows_are_seen_as_such():
+    image1, image2 = _shifted_pair(3)
+    inconsistent = label_free_metrics(image1, image2, _uniform(3.0), _uniform(3.0))[0]
+    assert inconsistent["fb"] == pytest.approx(6.0, abs=1e-4) and inconsistent["occluded"] > 0.9
+
+
+def test_crossing_flow_is_counted():
+    # even columns move down-right, odd ones down-left: p -> p + (0.55, 0.25) and its right neighbour
+    # q -> q + (-0.55, 0.25) cross at x = 0.5 (small enough to pass the forward-backward check)
+    flow = torch.zeros(1, 2, H, W)
+    flow[:, 0, :, ::2], flow[:, 0, :, 1::2], flow[:, 1] = 0.55, -0.55, 0.25
+    image1, image2 = _shifted_pair(0)
+    figures = label_free_metrics(image1, image2, flow, -flow)[0]
+    assert figures["occluded"] < 0.05 and figures["crossings"] > 100
+    assert label_free_metrics(image1, image2, flow.abs(), -flow.abs())[0]["crossings"] == 0
+
+
+def _clip(root, frames=3):
+    """Frames of one synthetic scene: a, b, a (a pair and its reverse)."""
+    sample = render_pair(1, SyntheticConfig(size=(H, W)))
+    a, b = (sample["images"].permute(0, 2, 3, 1).numpy() * 255).round().astype(np.uint8)
+    root.mkdir()
+    paths = []
+    for t, img in enumerate([a, b, a][:frames]):
+        paths.append(root / f"f_{t}.png")
+        write_image(paths[-1], img)
+    return root, [a, b, a][:frames]
+
+
+def test_adapt_returns_a_fine_tuned_copy_and_leaves_the_model_alone(tmp_path):
+    _, frames = _clip(tmp_path / "clip")
+    est = load_estimator("synthetic-cpu", device="cpu")
+    before = {k: v.clone() for k, v in est.model.state_dict().items()}
+    adapted = est.adapt(frames, steps=12, lr=1e-3, progress=False)
+    assert all(torch.equal(before[k], v) for k, v in est.model.state_dict().items())
+    assert adapted.model is not est.model and adapted.max_side == est.max_side
+    moved = [k for k, v in adapted.model.state_dict().items() if not torch.equal(before[k], v)]
+    assert moved, "adaptation changed no weight"
+    assert adapted.adapted["steps"] == 12 and adapted.adapted["pairs"] == 2
+    assert adapted.adapted["objective_last"] < adapted.adapted["objective_first"]
+    assert adapted.predict(frames[0], frames[1]).shape == (H, W, 2)
+
+
+def test_adapt_refuses_a_single_frame():
+    est = load_estimator("synthetic-cpu", device="cpu")
+    with pytest.raises(ValueError, match="at least two frames"):
+        est.adapt([np.zeros((H, W, 3), np.uint8)], steps=1, progress=False)
+
+
+def test_infer_adapt_on_a_folder_writes_flows_and_keeps_the_checkpoint(tmp_path, capsys):
+    from nccflow.estimator import SHIPPED_MODELS
+
+    root, _ = _clip(tmp_path / "clip")
+    digest = hashlib.sha256(SHIPPED_MODELS["synthetic-cpu"].read_bytes()).hexdigest()
+    out = tmp_path / "out"
+    assert main(["infer", str(root), "--adapt", "4", "--out", str(out), "--checkpoint", "synthetic-cpu",
+                 "--format", "flo", "--no-progress"]) == 0
+    assert "adapted on 2 pair(s) for 4 steps" in capsys.readouterr().out
+    assert read_flow(out / "f_0.flo")[0].shape == (H, W, 2) and (out / "f_1.flo").is_file()
+    assert hashlib.sha256(SHIPPED_MODELS["synthetic-cpu"].read_bytes()).hexdigest() == digest
+
+
+def test_eval_on_footage_reports_label_free_figures(tmp_path, capsys):
+    root, _ = _clip(tmp_path / "clip")
+    out = tmp_path / "ev"
+    assert main(["eval", "--dataset", f"frames:{root}", "--out", str(out), "--checkpoint", "synthetic-cpu",
+                 "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "| census | photo | fb | occluded | crossings | blocked |" in printed and "label-free" in printed
+    (row,) = list(csv.DictReader(open(out / "results.csv")))
+    assert row["aggregation"] == "label-free" and row["pairs"] == "2" and float(row["photo"]) >= 0
+    assert row["epe"] == ""
