@@ -116,3 +116,18 @@ def test_eval_on_footage_reports_label_free_figures(tmp_path, capsys):
     (row,) = list(csv.DictReader(open(out / "results.csv")))
     assert row["aggregation"] == "label-free" and row["pairs"] == "2" and float(row["photo"]) >= 0
     assert row["epe"] == ""
+
+
+def test_adapting_on_a_video_streams_it(tmp_path):
+    pytest.importorskip("av")
+    from nccflow.adapt import pairs_from_frames
+    from nccflow.data import Video
+
+    from .helpers import write_moving_bar_video
+
+    write_moving_bar_video(tmp_path / "v.mp4", frames=9)
+    video = Video(tmp_path / "v.mp4")
+    pairs = pairs_from_frames(video, max_pairs=3)
+    assert len(pairs) == 3 and pairs[0].shape == (2, 3, 48, 64)
+    assert video._frames is None  # never decoded whole
+    assert torch.equal(pairs[-1], Video(tmp_path / "v.mp4")[7]["images"])  # the last pair of the clip

@@ -52,6 +52,12 @@ def pairs_from_frames(frames, max_pairs: int = 64) -> list[torch.Tensor]:
     """Up to ``max_pairs`` (2, 3, H, W) float pairs in [0, 1] of consecutive frames, spread evenly over the
     clip: ``frames`` is a sequence of uint8 / float (H, W, 3) arrays (two or more, one size), or a dataset
     of :mod:`nccflow.data` (samples with ``images``)."""
+    if hasattr(frames, "stream") and getattr(frames, "keep", None) is None and getattr(frames, "frame_count", None):
+        # an uncleaned video: decoded once, front to back, holding only the pairs it keeps (not the whole clip)
+        picks = set(_spread(max(frames.frame_count - frames.stride, 1), max_pairs))
+        pairs = [s["images"] for i, s in enumerate(frames.stream()) if i in picks]
+        if pairs:
+            return pairs
     if len(frames) == 0:
         raise ValueError("adapt needs at least two frames, got none")
     if isinstance(frames[0], dict):
