@@ -1,4 +1,4 @@
-"""Numbers of the real-footage models (issue 13), every one printed to ``docs/footage-results.json``:
+"""Numbers of the real-footage models (issue 13), each part written to ``docs/footage-results/PART.json``:
 
     python experiments/footage_results.py [--part maxside|samples|adapt|synthetic|heldout|all]
 
@@ -11,11 +11,10 @@
 - ``synthetic``: the built-in synthetic test split (64 pairs, seed 2000, 96x128).
 - ``heldout``: label-free figures (:mod:`nccflow.labelfree`: census, photometric error, forward-backward
   consistency, occlusion fraction, geometry violations) on clips the models never saw: the held-out
-  permissive clips and the noncommercial ones (up to 12 pairs each, spread over the clip), also after
-  adapting ``footage-cpu`` on the clip.
+  permissive clips and the noncommercial ones (up to 4 pairs each, spread over the clip).
 
-Each part replaces its own entry in the JSON and leaves the others; ``docs/footage-results.md`` is then
-rewritten from the whole JSON. Needs ``opencv-python-headless`` (``baselines`` extra) and PyAV.
+Each part replaces its own file and leaves the others (parts can run side by side, one thread each);
+``docs/footage-results.md`` is then rewritten from all the files there. Needs ``opencv-python-headless`` (``baselines`` extra) and PyAV.
 """
 
 from __future__ import annotations
@@ -42,11 +41,11 @@ from model_card import OpenCVFlow  # noqa: E402
 from paths import FOOTAGE, ROOT, SAMPLES  # noqa: E402
 from train_footage_model import HELD_OUT  # noqa: E402
 
-OUT = ROOT / "docs" / "footage-results.json"
+OUT = ROOT / "docs" / "footage-results"
 TABLES = ROOT / "docs" / "footage-results.md"
 BASELINE = ROOT / "runs" / "footage-uflow" / "footage-uflow.pt"
 MAX_SIDES = (None, 1024, 768, 640, 512, 384)
-PAIRS_PER_CLIP = 12
+PAIRS_PER_CLIP = 4
 SAMPLE_GROUPS = {"chairs 00001-00003": "chairs:{}/FlyingChairs_release:all",
                  "sintel clean alley_1": "sintel-clean:{}/Sintel:training",
                  "sintel final alley_1": "sintel-final:{}/Sintel:training",
@@ -141,9 +140,6 @@ def part_heldout() -> dict:
     for clip, spec in held_out_clips().items():
         ds = spread(from_spec(spec))
         rows = {name: evaluate(m, ds, progress=False)["label_free"] for name, m in methods.items()}
-        adapted = methods["nccflow footage-cpu"].adapt(ds, progress=False)
-        rows[f"nccflow footage-cpu + adapt on the clip ({AdaptConfig().steps} steps)"] = evaluate(
-            adapted, ds, progress=False)["label_free"]
         table[clip] = {"pairs": len(ds), "methods": rows}
         print(clip, {k: round(v["census"], 3) for k, v in rows.items()}, flush=True)
     return table
@@ -154,8 +150,10 @@ PARTS = {"maxside": part_maxside, "samples": part_samples, "adapt": part_adapt, 
 
 
 def write_tables(data: dict) -> None:
-    lines = [f"# Real-footage results (written by `experiments/footage_results.py` from `footage-results.json`)", "",
-             f"Machine: {data.get('machine', '?')}.", ""]
+    lines = ["# Real-footage results", "", "Written by `experiments/footage_results.py` from `footage-results/*.json` "
+             "(the numbers as the script printed them); per part, the machine and threads it ran on:", ""]
+    lines += [f"- {part}: {entry['machine']}, {entry['seconds']:.0f} s" for part, entry in data.items()] + [""]
+    data = {part: entry["result"] for part, entry in data.items()}
     if "maxside" in data:
         lines += ["## Inference size chosen without labels (held-out permissive clips, mean census)", "",
                   "| max_side | census |", "|---|---|"]
@@ -181,6 +179,13 @@ def write_tables(data: dict) -> None:
     if "heldout" in data:
         lines += ["## Held-out clips, label-free (lower is better but for occluded; crossings / blocked per 1000 "
                   "visible pixels)", ""]
+        methods = list(next(iter(data["heldout"].values()))["methods"])
+        lines += [f"**Mean over the {len(data['heldout'])} clips**", "", "| method | " + " | ".join(LABEL_FREE_KEYS) + " |",
+                  "|---|" + "---|" * len(LABEL_FREE_KEYS)]
+        for name in methods:
+            means = [np.mean([e["methods"][name][k] for e in data["heldout"].values()]) for k in LABEL_FREE_KEYS]
+            lines.append(f"| {name} | " + " | ".join(f"{m:.3f}" for m in means) + " |")
+        lines.append("")
         for clip, entry in data["heldout"].items():
             lines += [f"**{clip}** ({entry['pairs']} pairs)", "", "| method | " + " | ".join(LABEL_FREE_KEYS) + " |",
                       "|---|" + "---|" * len(LABEL_FREE_KEYS)]
@@ -193,17 +198,21 @@ def write_tables(data: dict) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--part", choices=[*PARTS, "all"], default="all")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     args = parser.parse_args()
-    data = json.loads(OUT.read_text()) if OUT.is_file() else {}
-    data["machine"] = (f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch "
-                       f"{torch.__version__}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    OUT.mkdir(parents=True, exist_ok=True)
+    machine = (f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch thread(s), torch "
+               f"{torch.__version__}")
     for name in PARTS if args.part == "all" else [args.part]:
         t0 = time.perf_counter()
-        data[name] = PARTS[name]()
-        print(f"{name}: {time.perf_counter() - t0:.0f} s", flush=True)
-        OUT.write_text(json.dumps(data, indent=1))
-    write_tables(data)
-    print(f"wrote {OUT} and {TABLES}")
+        result = PARTS[name]()
+        entry = {"machine": machine, "seconds": time.perf_counter() - t0, "result": result}
+        (OUT / f"{name}.json").write_text(json.dumps(entry, indent=1))
+        print(f"{name}: {entry['seconds']:.0f} s; wrote {OUT / f'{name}.json'}", flush=True)
+    write_tables({p: json.loads((OUT / f"{p}.json").read_text()) for p in PARTS if (OUT / f"{p}.json").is_file()})
+    print(f"wrote {TABLES}")
 
 
 if __name__ == "__main__":

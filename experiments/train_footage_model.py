@@ -7,7 +7,8 @@ Fine-tunes the shipped ``synthetic-cpu`` network with the ``footage`` preset (30
 256x384 crops, self-supervision in the last 30 %) on the clips of ``../shared/data/footage/permissive/``
 (licences that allow shipping the weights) except the held-out ones, each clip at two frame strides (the
 second for larger motions), mixed with 2000 built-in synthetic pairs rendered at the crop size. No ground
-truth is read. ``--resume`` continues an interrupted run from its last checkpoint (exactly). Measured on the
+truth is read. ``--resume`` continues an interrupted run from its last checkpoint (exactly), or, on a finished run, only
+writes the weights again (with the current inference options). Measured on the
 2-core development machine with one thread per run and the two runs side by side: see docs/model_card_footage.md.
 The held-out clips (:data:`HELD_OUT`) are what ``experiments/footage_results.py`` chooses and reports on.
 """
@@ -18,18 +19,20 @@ import argparse
 import logging
 from pathlib import Path
 
+from paths import FOOTAGE
+
 from nccflow.checkpoint import load_checkpoint, save_checkpoint
 from nccflow.config import load_config
-from nccflow.train import train
-
-from paths import FOOTAGE
+from nccflow.train import find_latest_checkpoint, train
 
 WEIGHTS = Path(__file__).resolve().parents[1] / "src" / "nccflow" / "weights"
 # (clip, second stride): the first stride is always 1
 TRAIN_CLIPS = [("video:{}/sintel-trailer.mp4", 2), ("video:{}/udacity-highway.mp4", 3), ("frames:{}/sam2-bedroom", 2),
                ("video:{}/sam2-cups.mp4", 3), ("frames:{}/davis-tennis", 2)]
 HELD_OUT = {"udacity-city": "video:{}/udacity-city.mp4", "sam2-coffee": "video:{}/sam2-coffee.mp4"}
-MAX_SIDE = 640  # inference: larger frames are downsized to this longer side (the estimator option shipped)
+# The inference option shipped: None runs the network at each input's own size. Chosen without labels on the
+# held-out permissive clips by `experiments/footage_results.py --part maxside` (docs/footage-results.md).
+MAX_SIDE = None
 
 
 def train_spec(root: Path = FOOTAGE / "permissive") -> str:
@@ -54,8 +57,12 @@ def main() -> None:
     if args.baseline:
         overrides += ["loss.non_intersection=0", "loss.non_blocking=0"]
     cfg = load_config("footage", overrides=overrides)
-    result = train(cfg, resume=args.resume, progress=False)
-    data = load_checkpoint(result.last_checkpoint)
+    latest = find_latest_checkpoint(out) if args.resume else None
+    if latest is not None and load_checkpoint(latest)["step"] >= cfg.optim.steps:
+        print(f"{out} finished at step {cfg.optim.steps}: writing the weights from {latest}")
+    else:
+        latest = train(cfg, resume=args.resume, progress=False).last_checkpoint
+    data = load_checkpoint(latest)
     target = Path(args.target or (WEIGHTS / f"{name}.pt" if not args.baseline else Path(out) / f"{name}.pt"))
     objective = "UFlow (a3 = a4 = 0)" if args.baseline else "NccFlow"
     save_checkpoint(target, data["model"]["name"], data["model"]["options"], data["state_dict"],

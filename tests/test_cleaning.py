@@ -3,12 +3,11 @@ real footage in ../shared when it is there."""
 
 import numpy as np
 import pytest
+from paths import FOOTAGE
 
 from nccflow.data import FrameFolder, Video, from_spec
 from nccflow.data.cleaning import CleaningConfig, clean_pairs, frame_summary, scene_cuts
 from nccflow.io import write_image
-
-from paths import FOOTAGE
 
 H, W, BAR = 96, 128, 12
 

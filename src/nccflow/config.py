@@ -9,8 +9,9 @@ parameters; and :func:`validate` rejects impossible values. Every mistake is one
 the key. The resolved configuration is stored, as plain data, in every checkpoint.
 
 The three presets of the paper's protocol (``chairs``, ``sintel``, ``kitti``), the CPU preset for the built-in
-data (``synthetic``) and the CPU preset for a user's own clips (``footage``) are defined here; ``docs/recipes.md`` documents them against UFlow's and the NccFlow
-authors' settings in a fidelity table that ``tests/test_fidelity.py`` checks against these values.
+data (``synthetic``) and the CPU preset for a user's own clips (``footage``) are defined here;
+``docs/recipes.md`` documents them against UFlow's and the NccFlow authors' settings in a fidelity table that
+``tests/test_fidelity.py`` checks against these values.
 """
 
 from __future__ import annotations

@@ -96,7 +96,7 @@ class Estimator:
             return max(1, round(h * s)), max(1, round(w * s))
         return h, w
 
-    def adapt(self, frames, steps: int | None = None, progress: bool = True, **options) -> "Estimator":
+    def adapt(self, frames, steps: int | None = None, progress: bool = True, **options) -> Estimator:
         """A copy fine-tuned without ground truth on ``frames`` (a sequence of consecutive (H, W, 3) frames, or
         a dataset of pairs); this estimator is not modified. ``steps`` and ``options`` (lr, batch_size, loss,
         seed) are the fields of :class:`nccflow.adapt.AdaptConfig`; see :func:`nccflow.adapt.adapt`."""

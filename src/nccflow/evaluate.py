@@ -23,7 +23,8 @@ from .io import write_flow
 from .metrics import MetricAggregator
 from .outputs import OutputFolder
 
-__all__ = ["evaluate", "evaluate_shard", "evaluate_label_free", "summarize", "format_table", "write_results", "write_sintel_submission",
+__all__ = ["evaluate", "evaluate_shard", "evaluate_label_free",
+           "summarize", "format_table", "write_results", "write_sintel_submission",
            "write_kitti_submission",
            "zero_flow_estimator"]
 

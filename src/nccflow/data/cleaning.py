@@ -72,7 +72,8 @@ def frame_summary(frame: np.ndarray) -> FrameSummary:
     block = frame[:h, :w].reshape(h // THUMB, THUMB, w // THUMB, THUMB, 3)
     thumb = block.sum(axis=(1, 3), dtype=np.uint32).astype(np.float32) / (255.0 * THUMB * THUMB)
     q = np.minimum((thumb * BINS).astype(np.int64), BINS - 1)
-    hist = np.bincount(((q[..., 0] * BINS + q[..., 1]) * BINS + q[..., 2]).ravel(), minlength=BINS**3).astype(np.float64)
+    bins = ((q[..., 0] * BINS + q[..., 1]) * BINS + q[..., 2]).ravel()
+    hist = np.bincount(bins, minlength=BINS**3).astype(np.float64)
     return FrameSummary(thumb, hist / hist.sum())
 
 
