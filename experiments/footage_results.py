@@ -6,8 +6,7 @@
   held-out permissive clips for each candidate longer side (the smallest wins).
 - ``samples``: per-image EPE / Fl on the real samples of ../shared/data/samples at native resolution, per
   group, for the models (at their recommended inference options), zero flow, Farneback, DIS fast, DIS medium.
-- ``adapt``: the same for ``footage-cpu`` and the UFlow baseline adapted on each pair with the default
-  budget (:class:`nccflow.adapt.AdaptConfig`), with the seconds each adaptation took.
+- ``adapt``: the same for ``footage-cpu`` adapted on each pair with the default budget (:class:`nccflow.adapt.AdaptConfig`), with the seconds each adaptation took.
 - ``synthetic``: the built-in synthetic test split (64 pairs, seed 2000, 96x128).
 - ``heldout``: label-free figures (:mod:`nccflow.labelfree`: census, photometric error, forward-backward
   consistency, occlusion fraction, geometry violations) on clips the models never saw: the held-out
@@ -110,7 +109,7 @@ def part_adapt() -> dict:
     groups = _groups()
     table = {}
     for name, est in models().items():
-        if "synthetic" in name:
+        if name != "nccflow footage-cpu":  # the shipped default is the model a user adapts
             continue
         rows = {}
         for g, ds in groups.items():

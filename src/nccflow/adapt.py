@@ -36,7 +36,7 @@ class AdaptConfig:
         seed: seed of the pair draws and flips.
     """
 
-    steps: int = 30
+    steps: int = 24
     lr: float = 1e-4
     batch_size: int = 1
     max_pairs: int = 64
