@@ -11,6 +11,8 @@ decoders, context upsampling and refinement; warping; each loss), the backward p
 are timed as wholes, and the data pipeline (the chairs preset's augmentation of a 384x512 synthetic pair,
 frames only) is timed separately. Each part's share is of the step's wall time (data excluded, reported
 beside it); "other" is what no scope covers (feature normalisation, upsampling of flows, concatenations).
+Wall times under the profiler are longer than ``benchmarks/model.py``'s (the profiler's own overhead): read the
+shares. Output committed beside it: ``benchmarks/profile_step.txt``.
 """
 
 from __future__ import annotations
