@@ -2,6 +2,7 @@
 
     python experiments/footage_results.py [--part maxside|samples|adapt|synthetic|heldout|all]
 
+- ``training``: minutes of training steps of the two recipe runs, from their committed metrics logs.
 - ``maxside``: the inference size of ``footage-cpu`` chosen without labels: the mean census figure on the
   held-out permissive clips for each candidate longer side (the smallest wins).
 - ``samples``: per-image EPE / Fl on the real samples of ../shared/data/samples at native resolution, per
@@ -144,7 +145,23 @@ def part_heldout() -> dict:
     return table
 
 
-PARTS = {"maxside": part_maxside, "samples": part_samples, "adapt": part_adapt, "synthetic": part_synthetic,
+def part_training() -> dict:
+    """Minutes of training steps of the two recipe runs: the sum of the logged steps / steps_per_s over the
+    metrics logs copied beside the results (``train-footage-*.metrics.jsonl``); validation not included."""
+    out = {}
+    for name in ("footage-cpu", "footage-uflow"):
+        rows = [json.loads(line) for line in (OUT / f"train-{name}.metrics.jsonl").read_text().splitlines()
+                if '"steps_per_s"' in line]
+        seconds, previous = 0.0, 0
+        for row in rows:
+            seconds += (row["step"] - previous) / row["steps_per_s"]
+            previous = row["step"]
+        out[name] = {"steps": previous, "minutes": seconds / 60}
+        print(name, f"{seconds / 60:.1f} min of steps", flush=True)
+    return out
+
+
+PARTS = {"training": part_training, "maxside": part_maxside, "samples": part_samples, "adapt": part_adapt, "synthetic": part_synthetic,
          "heldout": part_heldout}
 
 
@@ -153,6 +170,9 @@ def write_tables(data: dict) -> None:
              "(the numbers as the script printed them); per part, the machine and threads it ran on:", ""]
     lines += [f"- {part}: {entry['machine']}, {entry['seconds']:.0f} s" for part, entry in data.items()] + [""]
     data = {part: entry["result"] for part, entry in data.items()}
+    if "training" in data:
+        lines += ["## Training time (steps only, from the runs' logged steps per second)", ""]
+        lines += [f"- {k}: {v['steps']} steps, {v['minutes']:.0f} min" for k, v in data["training"].items()] + [""]
     if "maxside" in data:
         lines += ["## Inference size chosen without labels (held-out permissive clips, mean census)", "",
                   "| max_side | census |", "|---|---|"]

@@ -131,3 +131,22 @@ def test_adapting_on_a_video_streams_it(tmp_path):
     assert len(pairs) == 3 and pairs[0].shape == (2, 3, 48, 64)
     assert video._frames is None  # never decoded whole
     assert torch.equal(pairs[-1], Video(tmp_path / "v.mp4")[7]["images"])  # the last pair of the clip
+
+
+def test_adapt_and_label_free_eval_at_the_sintel_size(tmp_path, capsys):
+    """The defaults at a real size: a 436x1024 pair (not a multiple of the network's 32: the working size is
+    rounded), adapted with the default configuration for one step, then evaluated label-free by the CLI."""
+    rng = np.random.default_rng(0)
+    base = np.kron(rng.integers(0, 256, (56, 132, 3)), np.ones((8, 8, 1))).astype(np.uint8)
+    root = tmp_path / "sintel-size"
+    root.mkdir()
+    frames = [base[:436, 2 * t:2 * t + 1024] for t in range(2)]
+    for t, f in enumerate(frames):
+        write_image(root / f"frame_{t}.png", f)
+    adapted = load_estimator("footage-cpu", device="cpu").adapt(frames, steps=1, progress=False)
+    assert adapted.adapted["network_size"] == [448, 1024]
+    assert adapted.predict(*frames).shape == (436, 1024, 2)
+    assert main(["eval", "--dataset", f"frames:{root}", "--out", str(tmp_path / "ev"), "--no-progress"]) == 0
+    (row,) = list(csv.DictReader(open(tmp_path / "ev" / "results.csv")))
+    assert row["resolution"] == "native" and "footage-cpu" in row["checkpoint"]
+    assert 0 <= float(row["occluded"]) < 1 and float(row["census"]) > 0

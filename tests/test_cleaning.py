@@ -126,6 +126,12 @@ def test_the_sintel_trailer_cuts_and_letterbox(permissive):
     assert 56 <= top <= 60 and 418 <= bottom <= 428 and (left, right) == (0, 848)
     # six hard cuts (checked by eye: the frames on both sides show different shots), each pair across one dropped
     assert trailer.report["cuts"] == 6 and len(trailer) == 651 - 6
+    # the margin the thresholds sit in: histogram distance of every consecutive pair, cuts against the rest
+    top, bottom, left, right = trailer.box  # the reader summarises the picture inside the bars
+    summaries = [frame_summary(f[top:bottom, left:right]) for f in trailer.frames]
+    distance = np.array([0.5 * np.abs(a.hist - b.hist).sum() for a, b in zip(summaries, summaries[1:])])
+    cuts = scene_cuts(summaries, CleaningConfig())
+    assert distance[cuts].min() > 0.35 and distance[~cuts].max() < 0.2
 
 
 @pytest.mark.parametrize("clip", ["udacity-highway.mp4", "udacity-city.mp4", "davis-tennis", "sam2-bedroom",

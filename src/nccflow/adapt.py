@@ -81,6 +81,24 @@ def _network_size(estimator, h: int, w: int) -> tuple[int, int]:
     return max(m, round(th / m) * m), max(m, round(tw / m) * m)
 
 
+def _optimise(model, objective, optimiser, pairs, size, config, rng, losses, progress) -> None:
+    """The adaptation steps: random pairs of the clip at the working ``size``, flipped at random."""
+    bar = tqdm(range(config.steps), desc="adapt", disable=not progress)
+    for step in bar:
+        picks = rng.integers(0, len(pairs), config.batch_size)
+        batch = torch.stack([pairs[i] for i in picks]).to(next(model.parameters()).device)
+        batch = F.interpolate(batch.flatten(0, 1), size=size, mode="bilinear", align_corners=False)
+        batch = batch.view(config.batch_size, 2, 3, *size)
+        if rng.random() < 0.5:
+            batch = batch.flip(-1)
+        total, _ = objective(model, batch[:, 0], batch[:, 1], step)
+        optimiser.zero_grad(set_to_none=True)
+        total.backward()
+        optimiser.step()
+        losses.append(float(total.detach()))
+        bar.set_postfix(objective=f"{losses[-1]:.3f}")
+
+
 def adapt(estimator, frames, config: AdaptConfig | None = None, progress: bool = True):
     """A copy of ``estimator`` whose network was fine-tuned without ground truth on ``frames``.
 
@@ -104,20 +122,9 @@ def adapt(estimator, frames, config: AdaptConfig | None = None, progress: bool =
     rng = np.random.default_rng(config.seed)
     size = _network_size(estimator, *pairs[0].shape[-2:])
     losses = []
-    bar = tqdm(range(config.steps), desc="adapt", disable=not progress)
-    for step in bar:
-        picks = rng.integers(0, len(pairs), config.batch_size)
-        batch = torch.stack([pairs[i] for i in picks]).to(estimator.device)
-        batch = F.interpolate(batch.flatten(0, 1), size=size, mode="bilinear", align_corners=False)
-        batch = batch.view(config.batch_size, 2, 3, *size)
-        if rng.random() < 0.5:
-            batch = batch.flip(-1)
-        total, _ = objective(model, batch[:, 0], batch[:, 1], step)
-        optimiser.zero_grad(set_to_none=True)
-        total.backward()
-        optimiser.step()
-        losses.append(float(total.detach()))
-        bar.set_postfix(objective=f"{losses[-1]:.3f}")
+    with torch.random.fork_rng(devices=[]):  # reproducible (level dropout draws from it), caller's RNG untouched
+        torch.manual_seed(config.seed)
+        _optimise(model, objective, optimiser, pairs, size, config, rng, losses, progress)
     adapted = Estimator(model.eval(), device=estimator.device, mode=estimator.mode, max_side=estimator.max_side,
                         size=estimator.size)
     adapted.recommended = dict(estimator.recommended)

@@ -1,17 +1,18 @@
 """Making real footage ready to learn from: scene cuts, letterbox bars, static and duplicate pairs.
 
 A clip is summarised once by small per-frame statistics (:func:`frame_summary`: a 1/8-scale colour thumbnail
-and a 512-bin colour histogram of it), and three pure decisions are taken from them:
+and a 512-bin colour histogram of it), and three pure decisions are taken from them
+(the readers find the letterbox bars first and summarise the picture inside them):
 
 - **scene cuts** (:func:`scene_cuts`): a pair of consecutive frames is a cut when the colour histograms of
   their thumbnails differ by more than ``cut_histogram`` in total-variation distance (half the L1 distance,
   0 = same colours, 1 = disjoint) *and* the thumbnails differ by more than ``cut_difference`` in mean
   absolute value (0-1 scale). Fast motion changes the thumbnails but hardly their colour histogram; a
-  cut changes both. On the footage in ``../shared/data/footage`` the cuts of the Sintel trailer have
-  histogram distances of 0.39-0.79 and every other pair of every clip at most 0.18 (``tests/test_cleaning.py``).
+  cut changes both. On the Sintel trailer in ``../shared/data/footage`` the six cuts lie above 0.35 and
+  every other pair below 0.2 (checked by ``tests/test_cleaning.py``, which also finds no cut in six other clips).
   A pair (t, t + stride) is dropped when any step between its frames is a cut. Not detected: gradual fades
   and dissolves, and a cut between two shots of the same colours (the thumbnail difference alone cannot tell
-  such a cut from fast motion).
+  such a cut from fast motion), and any cut in a picture smaller than 64 px on a side (too few thumbnail cells).
 - **letterbox bars** (:func:`letterbox_box`): a border row (column) belongs to a bar when the 99th
   percentile of its grey level, over its pixels in up to 24 frames spread over the clip, is at most ``letterbox_level``
   (0-255); the picture is the box inside the bars, and every frame of the clip is cropped to it.
@@ -31,6 +32,7 @@ __all__ = ["CleaningConfig", "FrameSummary", "frame_summary", "scene_cuts", "let
 
 THUMB = 8  # thumbnail = mean over THUMB x THUMB blocks
 BINS = 8  # per colour channel: 8 x 8 x 8 = 512 histogram bins
+MIN_THUMB = 8  # cuts are detected only in pictures of at least 8 x 8 thumbnail cells (64 x 64 px)
 
 
 @dataclass
@@ -122,7 +124,9 @@ def clean_pairs(summaries: list[FrameSummary], stride: int, config: CleaningConf
     keep = np.ones(count, dtype=bool)
     report = {"pairs": count, "cuts": 0, "across_cut": 0, "static": 0,
               "box": [0, 0, 0, 0]}
-    if config.skip_cuts and count > 0:
+    # a picture under 64 px on a side gives a thumbnail too coarse to tell a cut from motion: no cut detection
+    big_enough = count > 0 and min(summaries[0].thumb.shape[:2]) >= MIN_THUMB
+    if config.skip_cuts and big_enough:
         cuts = scene_cuts(summaries, config)
         report["cuts"] = int(cuts.sum())
         # pair (t, t + stride) crosses a cut when any of the steps t .. t + stride - 1 is one

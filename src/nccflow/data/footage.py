@@ -24,16 +24,15 @@ __all__ = ["FrameFolder", "Video", "IMAGE_SUFFIXES"]
 
 def _clean(frame, count: int, stride: int, cleaning: CleaningConfig, source) -> tuple[list[int], tuple | None, dict]:
     """Kept first-frame indices, the crop box (None for the whole frame) and the report of a clip of ``count``
-    frames, ``frame(t)`` giving frame t as a uint8 (H, W, 3) array; each frame is summarised once."""
-    summaries = [frame_summary(frame(t)) for t in range(count)]
-    keep, report = clean_pairs(summaries, stride, cleaning)
-    h, w = summaries[0].thumb.shape[0] * 8, summaries[0].thumb.shape[1] * 8
-    box = None
-    if cleaning.crop_letterbox:
-        box = letterbox_box([frame(t) for t in letterbox_samples(count)], cleaning)
-        h, w = frame(0).shape[:2]
+    frames, ``frame(t)`` giving frame t as a uint8 (H, W, 3) array. The bars are found first, and each frame is
+    summarised once inside them (black bars in both frames would dilute the difference of a cut)."""
+    h, w = frame(0).shape[:2]
+    box = letterbox_box([frame(t) for t in letterbox_samples(count)], cleaning) if cleaning.crop_letterbox else None
     if box == (0, h, 0, w):
         box = None
+    top, bottom, left, right = box or (0, h, 0, w)
+    summaries = [frame_summary(frame(t)[top:bottom, left:right]) for t in range(count)]
+    keep, report = clean_pairs(summaries, stride, cleaning)
     report["box"] = list(box) if box else [0, h, 0, w]
     report["source"] = str(source)
     return keep, box, report
