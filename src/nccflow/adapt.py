@@ -126,7 +126,7 @@ def adapt(estimator, frames, config: AdaptConfig | None = None, progress: bool =
         torch.manual_seed(config.seed)
         _optimise(model, objective, optimiser, pairs, size, config, rng, losses, progress)
     adapted = Estimator(model.eval(), device=estimator.device, mode=estimator.mode, max_side=estimator.max_side,
-                        size=estimator.size)
+                        size=estimator.size, precision=estimator.precision)
     adapted.recommended = dict(estimator.recommended)
     adapted.checkpoint = dict(estimator.checkpoint)
     adapted.adapted = {"steps": config.steps, "pairs": len(pairs), "network_size": list(size),

@@ -22,6 +22,7 @@ log = logging.getLogger("nccflow")
 DEFAULT_MODEL = "footage-cpu"  # the shipped model infer / eval / submit use without --checkpoint
 FORMATS = ("flo", "kitti", "color")
 EXPORT_FORMATS = ("onnx", "program", "torchscript")
+PRECISIONS = ("float32", "bfloat16")  # nccflow.precision.PRECISIONS, repeated to keep torch out of --help
 
 
 class UsageError(Exception):
@@ -75,7 +76,8 @@ def _device(args):
 def _estimator(args):
     from .estimator import load_estimator
 
-    return load_estimator(args.checkpoint, device=_device(args), resolution=getattr(args, "resolution", "train"))
+    return load_estimator(args.checkpoint, device=_device(args), resolution=getattr(args, "resolution", "train"),
+                          precision=args.precision)
 
 
 def _flatten(lists) -> list[str]:
@@ -254,6 +256,9 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--checkpoint", default=DEFAULT_MODEL,
                            help=f"nccflow checkpoint file, or a shipped model's name (default: {DEFAULT_MODEL})")
             p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: CUDA when available)")
+            p.add_argument("--precision", choices=PRECISIONS, default="float32",
+                           help="float32 (the reference, default) or bfloat16: about 4x faster on CPUs with AMX "
+                                "and on GPUs, flow differences of a few hundredths of a pixel (README, Performance)")
         if overwrite:
             p.add_argument("--overwrite", action="store_true", help=overwrite)
         p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 
@@ -11,6 +12,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .losses.occlusion import brox_visibility
+from .precision import check_precision, fast_bfloat16, inference_network, network_input
 from .warping import resize_flow
 
 __all__ = ["Estimator", "load_estimator", "training_size", "resolve_checkpoint", "SHIPPED_MODELS"]
@@ -67,16 +69,24 @@ class Estimator:
         mode: ``"pad"`` or ``"resize"``.
         max_side: downsize inputs whose longer side exceeds it (ignored with ``size``).
         size: (H, W), multiples of the network's multiple, to run the network at; None for the input size.
+        precision: ``"float32"`` (the reference) or ``"bfloat16"`` (a bfloat16 channels-last copy of the
+            network runs; about 4x faster on CPUs with AMX, flows still float32; see :mod:`nccflow.precision`).
+            ``model`` itself stays float32 (``adapt`` fine-tunes it).
     """
 
     def __init__(self, model: nn.Module, device=None, mode: str = "pad", max_side: int | None = None,
-                 size: tuple[int, int] | None = None) -> None:
+                 size: tuple[int, int] | None = None, precision: str = "float32") -> None:
         if mode not in ("pad", "resize"):
             raise ValueError(f"mode must be 'pad' or 'resize', got {mode!r}")
         from .distributed import device_from_name
 
         self.device = device_from_name(str(device or "auto"))
         self.model = model.to(self.device).eval()
+        self.precision = check_precision(precision)
+        if precision == "bfloat16" and not fast_bfloat16(self.device):
+            logging.getLogger("nccflow").warning("precision bfloat16: %s has no bfloat16 arithmetic in hardware; "
+                                                 "expect it to be slower than float32", self.device)
+        self.network = inference_network(self.model, precision)
         self.mode, self.max_side = mode, max_side
         self.multiple = int(getattr(model, "multiple", 32))
         if size is not None:
@@ -127,9 +137,8 @@ class Estimator:
             x2 = F.pad(x2, (0, pw, 0, ph), mode="replicate")
         if occlusion:
             b = x1.shape[0]
-            flows = self.model(torch.cat([x1, x2]), torch.cat([x2, x1]))[0]
-        else:
-            flows = self.model(x1, x2)[0]
+            x1, x2 = torch.cat([x1, x2]), torch.cat([x2, x1])
+        flows = self.network(network_input(x1, self.network), network_input(x2, self.network))[0].float()
         full = resize_flow(flows, x1.shape[-2:])[..., :th, :tw]
         flow = resize_flow(full, (h, w))
         if not occlusion:

@@ -126,7 +126,8 @@ def evaluate(estimator, dataset, max_samples: int | None = None, write_flow_dir:
         ``{"image": {...}, "pixel": {...}, "count": n, "per_sample": [...]}`` with ground truth, ``{"label_free":
         {...}, "count": n, "per_sample": [...]}`` without; where the dataset says which
         ground truth it used (KITTI), also ``"ground_truth"``; where the estimator ran at a fixed size,
-        ``"resolution"`` ("HxW", else "native"); and the ``"checkpoint"`` (path, step) it came from.
+        ``"resolution"`` ("HxW", else "native"); the network's ``"precision"``; and the ``"checkpoint"``
+        (path, step) it came from.
     """
     count = len(dataset) if max_samples is None else min(max_samples, len(dataset))
     if _has_ground_truth(dataset):
@@ -139,6 +140,7 @@ def evaluate(estimator, dataset, max_samples: int | None = None, write_flow_dir:
     max_side = getattr(estimator, "max_side", None)
     result["resolution"] = (f"{size[0]}x{size[1]}" if size else
                             f"native, longer side at most {max_side} px" if max_side else "native")
+    result["precision"] = getattr(estimator, "precision", "float32")
     if getattr(dataset, "gt_folders", ""):
         result["ground_truth"] = dataset.gt_folders
     if getattr(estimator, "checkpoint", None):

@@ -41,6 +41,7 @@ from .evaluate import evaluate_shard, summarize
 from .losses import UnsupervisedObjective
 from .metrics import MetricAggregator
 from .models import build_model, upgrade_options
+from .precision import channels_last, network_input
 from .runfolder import RunFolder, RunFolderError
 from .runlog import RunLog, flat_record
 
@@ -272,6 +273,8 @@ class Trainer:
         self.amp_dtype = amp_dtype(device, cfg.amp)
         if cfg.amp and self.amp_dtype is None:
             log.warning("amp: no mixed precision on %s; training in float32", device)
+        if self.amp_dtype is not None:
+            channels_last(self.model)  # the layout of the fast low-precision convolutions (nccflow.precision)
         self.scaler = torch.amp.GradScaler(device.type, enabled=self.amp_dtype == torch.float16)
         self.best = {m: {"value": None, "path": None} for m in self._metric_keys()}
         if state is None and cfg.init_from:
@@ -385,11 +388,13 @@ class Trainer:
         images = batch["images"].to(device, non_blocking=True)
         net = batch.get("net_images")
         net = net.to(device, non_blocking=True) if net is not None else images
+        x1, x2, n1, n2 = (network_input(x, self.model) for x in (images[:, 0], images[:, 1], net[:, 0], net[:, 1]))
         with torch.autocast(device.type, dtype=self.amp_dtype or torch.float32, enabled=self.amp_dtype is not None):
-            total, terms = self.objective(self.net, images[:, 0], images[:, 1], self.step, net[:, 0], net[:, 1])
-        # One host synchronisation for all terms (each bool() of a CUDA tensor would be one).
-        values = torch.stack([total.detach(), *(v.to(total.device) for v in terms.values())])
-        finite = bool(torch.isfinite(values).all())
+            total, terms = self.objective(self.net, x1, x2, self.step, n1, n2)
+        # One host synchronisation per step for all terms (each bool() or item() of a CUDA tensor is one).
+        values = torch.stack([total.detach(), *(v.to(total.device) for v in terms.values())]).tolist()
+        self._visible = values[1 + list(terms).index("visible_fraction")]
+        finite = all(math.isfinite(v) for v in values)
         if not self.dist.all_true(finite):
             bad = [k for k, v in terms.items() if not torch.isfinite(v).all()]
             where = (f"{', '.join(bad) or 'total'} ({', '.join(f'{k}={v.item():.4g}' for k, v in terms.items())})"
@@ -493,8 +498,8 @@ class Trainer:
             raise TrainingError(f"could not append to {self.log.path}: {e.strerror or e}; the checkpoints written so "
                                 "far are intact") from e
 
-    def _watch_collapse(self, terms: dict) -> None:
-        vis = terms["visible_fraction"].item()
+    def _watch_collapse(self) -> None:
+        vis = self._visible  # of the last step, read with its other terms
         self._collapse = self._collapse + 1 if vis < 0.05 else 0
         if self._collapse == 20 and self.dist.is_main:
             log.warning("step %d: the occlusion mask marks %.1f%% of the pixels visible for 20 steps: the forward "
@@ -520,7 +525,7 @@ class Trainer:
         cfg, d = self.config, self.dist
         stop = self.stop if max_steps is None else min(self.stop, self.step + max_steps)
         self._announce()
-        self._collapse, interrupted, last = 0, False, None
+        self._collapse, self._visible, interrupted, last = 0, 1.0, False, None
         if self.step >= stop and d.is_main:
             log.info("the run is already at step %d of %d: nothing to train", self.step, stop)
         t_last, steps_since = time.perf_counter(), 0
@@ -529,7 +534,7 @@ class Trainer:
             for batch in self.loader(stop):
                 terms = self.train_step(batch)
                 steps_since += 1
-                self._watch_collapse(terms)
+                self._watch_collapse()
                 if self.step % cfg.log_every == 0 or self.step == stop:
                     now = time.perf_counter()
                     if d.is_main:

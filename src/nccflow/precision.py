@@ -1,0 +1,61 @@
+"""Numeric precision and memory layout of the network: the float32 reference and the bfloat16 fast path.
+
+``"float32"`` is the reference: every published number of this project is float32 unless it says otherwise.
+``"bfloat16"`` runs the network with bfloat16 weights and activations in channels-last (NHWC) memory: oneDNN's
+AMX / AVX-512-BF16 convolutions on recent x86 CPUs and the tensor cores of GPUs are several times faster in that
+format (``benchmarks/speed.py``). The network keeps its flow estimates, warping grids and sampling in float32
+(see :class:`nccflow.models.PWCFlow`), so only the features lose precision (8 mantissa bits); the effect on the
+shipped models' benchmark errors is measured by ``benchmarks/speed.py --accuracy`` and stated in the README.
+Training under ``train.amp`` uses the same layout (:func:`channels_last`) with float32 master weights.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+from torch import Tensor, nn
+
+__all__ = ["PRECISIONS", "check_precision", "inference_network", "network_input", "channels_last",
+           "fast_bfloat16"]
+
+PRECISIONS = ("float32", "bfloat16")
+
+
+def check_precision(precision: str) -> str:
+    """``precision`` if it is one of :data:`PRECISIONS`, else a ValueError naming the choices."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    return precision
+
+
+def fast_bfloat16(device: torch.device) -> bool:
+    """Whether ``device`` has bfloat16 arithmetic in hardware (CUDA with bf16 support, or an x86 CPU with
+    AVX-512-BF16 / AMX as oneDNN reports it); elsewhere bfloat16 is emulated and slower than float32."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    if device.type == "cpu":
+        return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    return False
+
+
+def channels_last(module: nn.Module) -> nn.Module:
+    """``module`` with its 4-D weights in channels-last memory format (in place; values unchanged)."""
+    return module.to(memory_format=torch.channels_last)
+
+
+def inference_network(model: nn.Module, precision: str) -> nn.Module:
+    """The module to run for inference at ``precision``: ``model`` itself for float32; for bfloat16 a
+    channels-last bfloat16 copy in eval mode (``model`` is left as it is, the master copy)."""
+    if check_precision(precision) == "float32":
+        return model
+    return channels_last(copy.deepcopy(model).to(torch.bfloat16)).eval()
+
+
+def network_input(x: Tensor, network: nn.Module) -> Tensor:
+    """(B, C, H, W) images in the dtype and memory format of ``network``'s first weight (a no-op for a
+    float32 contiguous network)."""
+    weight = next(network.parameters())
+    if weight.dim() == 4 and weight.is_contiguous(memory_format=torch.channels_last) and not weight.is_contiguous():
+        x = x.contiguous(memory_format=torch.channels_last)
+    return x.to(weight.dtype)

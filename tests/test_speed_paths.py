@@ -1,0 +1,123 @@
+"""Every faster path against the straightforward one (issue 14): the banded cost volume against the 81-shift
+loop (values and gradients, every layout and awkward width), the bfloat16 inference network against float32 at
+Sintel size with the shipped default model, the channels-last layout of mixed-precision training against the
+plain layout, and the trainer's single host synchronisation per step."""
+
+import pytest
+import torch
+
+from nccflow import Estimator, load_estimator
+from nccflow.cli import PRECISIONS as CLI_PRECISIONS
+from nccflow.config import load_config
+from nccflow.data import SyntheticFlow
+from nccflow.data.synthetic import SyntheticConfig
+from nccflow.losses import LossConfig, UnsupervisedObjective
+from nccflow.models import build_model, cost_volume, cost_volume_naive
+from nccflow.models.cost_volume import TILE
+from nccflow.precision import PRECISIONS, channels_last, inference_network, network_input
+from nccflow.train import Trainer
+
+from .test_model_objective import TINY
+from .test_trainer import TINY as TRAINER_TINY
+
+
+@pytest.mark.parametrize("shape, r", [((1, 32, 7, 5), 4), ((2, 8, 6, 2 * TILE + 3), 4), ((1, 4, 5, 3), 2),
+                                      ((3, 6, 9, TILE), 3), ((1, 3, 4, TILE), 9), ((2, 2, 3, 40), 1)])
+@pytest.mark.parametrize("layout", [torch.contiguous_format, torch.channels_last])
+def test_banded_cost_volume_equals_the_shift_loop(shape, r, layout):
+    """Widths under, at and over a tile (padding columns), radii whose reach 2r exceeds a tile (r = 9),
+    batches > 1; double precision, so any indexing slip shows far above rounding."""
+    torch.manual_seed(0)
+    f1, f2 = (torch.randn(shape, dtype=torch.float64).contiguous(memory_format=layout).requires_grad_()
+              for _ in range(2))
+    fast, slow = cost_volume(f1, f2, r), cost_volume_naive(f1, f2, r)
+    assert fast.shape == slow.shape == (shape[0], (2 * r + 1) ** 2, *shape[2:])
+    assert torch.allclose(fast, slow, atol=1e-12)
+    weights = torch.randn_like(slow)
+    fast_grads = torch.autograd.grad((fast * weights).sum(), (f1, f2))
+    slow_grads = torch.autograd.grad((slow * weights).sum(), (f1, f2))
+    for a, b in zip(fast_grads, slow_grads):
+        assert torch.allclose(a, b, atol=1e-12)
+    if layout == torch.channels_last and shape[1] > 1:  # the layout is kept for the next convolution
+        assert fast.is_contiguous(memory_format=torch.channels_last)
+        assert all(g.is_contiguous(memory_format=torch.channels_last) for g in fast_grads)
+
+
+def test_banded_cost_volume_in_bfloat16_is_close_to_float32():
+    torch.manual_seed(0)
+    f1, f2 = torch.randn(2, 32, 28, 64), torch.randn(2, 32, 28, 64)
+    ref = cost_volume_naive(f1, f2)
+    low = cost_volume(f1.bfloat16().contiguous(memory_format=torch.channels_last), f2.bfloat16())
+    assert low.dtype == torch.bfloat16
+    assert (low.float() - ref).abs().max() < 0.02 * ref.abs().max()
+
+
+def test_precision_choices_agree_and_are_checked():
+    assert CLI_PRECISIONS == PRECISIONS
+    model = build_model("pwc", **TINY)
+    assert inference_network(model, "float32") is model
+    with pytest.raises(ValueError, match="precision must be one of"):
+        Estimator(model, device="cpu", precision="float16")
+
+
+def test_bfloat16_inference_follows_float32_at_sintel_size():
+    """The shipped default model at 436x1024 (padded to 448x1024 by the estimator) on a built-in synthetic
+    pair: the bfloat16 network's flow is float32, within a tenth of a pixel of the float32 flow on average,
+    and the estimator's master model stays float32 and untouched."""
+    pair = SyntheticFlow(1, seed=5, config=SyntheticConfig(size=(436, 1024)))[0]
+    x1, x2 = pair["images"][0:1], pair["images"][1:2]
+    reference = load_estimator("footage-cpu", device="cpu")
+    fast = load_estimator("footage-cpu", device="cpu", precision="bfloat16")
+    before = {k: v.clone() for k, v in fast.model.state_dict().items()}
+    a, b = reference.predict_batch(x1, x2), fast.predict_batch(x1, x2)
+    assert b.dtype == torch.float32 and b.shape == a.shape == (1, 2, 436, 1024)
+    difference = (a - b).norm(dim=1).mean().item()
+    moving = a.norm(dim=1).mean().item()
+    assert difference < 0.1 and moving > 1.0, (difference, moving)  # the flow is not trivially zero
+    assert next(fast.network.parameters()).dtype == torch.bfloat16
+    assert all(p.dtype == torch.float32 for p in fast.model.parameters())
+    assert all(torch.equal(before[k], v) for k, v in fast.model.state_dict().items())
+    _, visible = fast.predict_batch(x1, x2, occlusion=True)
+    assert visible.shape == (1, 1, 436, 1024)
+    assert fast.adapt([pair["images"][0].permute(1, 2, 0).numpy()] * 2, steps=1, progress=False).precision == "bfloat16"
+
+
+@pytest.mark.parametrize("amp", [False, True])
+def test_channels_last_training_step_equals_the_plain_layout(amp):
+    """The network with its weights and inputs in channels-last (what the trainer does under ``amp``) against
+    the contiguous layout: all flow levels and the weight gradients of a smooth function of them to float32
+    rounding (bfloat16: to its precision), and the full objective's value."""
+    torch.manual_seed(0)
+    plain = build_model("pwc", **TINY, level_dropout=0.0).train()
+    fast = channels_last(build_model("pwc", **TINY, level_dropout=0.0).train())
+    fast.load_state_dict(plain.state_dict())
+    x1, x2 = torch.rand(2, 3, 64, 96), torch.rand(2, 3, 64, 96)
+    probes = [torch.randn(2, 2, 64 // s, 96 // s) for s in (4, 8, 16, 32)]
+    objective = UnsupervisedObjective(LossConfig(selfsup=0.6, selfsup_crop=16))
+    results = []
+    for model, (a, b) in ((plain, (x1, x2)), (fast, (network_input(x1, fast), network_input(x2, fast)))):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp):
+            flows = model(a, b)
+            total, _ = objective(model, a, b, step=10)
+        smooth = sum((f * p).sum() for f, p in zip(flows, probes))
+        grads = torch.autograd.grad(smooth, list(model.parameters()))
+        results.append((total.detach(), torch.cat([f.flatten() for f in flows]).detach(),
+                        torch.cat([g.flatten() for g in grads])))
+    (t0, f0, g0), (t1, f1, g1) = results
+    tol = 3e-2 if amp else 1e-5
+    assert (f0 - f1).norm() <= tol * f0.norm()
+    assert (g0 - g1).norm() <= tol * g0.norm()
+    assert torch.allclose(t0, t1, rtol=tol)
+
+
+def test_trainer_amp_runs_channels_last_with_one_sync_per_step(tmp_path):
+    cfg = load_config("synthetic", overrides=[*TRAINER_TINY, "optim.steps=1", "amp=true", f"out_dir={tmp_path}"])
+    trainer = Trainer(cfg, progress=False)
+    try:
+        conv = trainer.model.pyramid.levels[0][0][0].weight
+        assert conv.is_contiguous(memory_format=torch.channels_last) and not conv.is_contiguous()
+        terms = trainer.train_step(next(iter(trainer.loader(1))))
+        assert trainer._visible == pytest.approx(terms["visible_fraction"].item())
+        assert torch.isfinite(terms["total"])
+    finally:
+        trainer.close()
