@@ -11,12 +11,12 @@ worker; the table gives the median of ``--repeats`` timed calls and the ratio cu
 Cases (random inputs; the UFlow-size PWC-Net unless it says "small", the size of the shipped CPU models):
 
 * inference at 448x1024, batch 1 and batch 8 (pairs per second), float32 and bfloat16. The baseline's
-  bfloat16 is the only way it had: ``torch.autocast`` around the float32 network; the current tree runs
-  ``Estimator(precision="bfloat16")``'s network (bfloat16 weights, channels-last, ``nccflow.precision``).
+  bfloat16 is the only way it had: ``torch.autocast`` around the float32 network; a tree with
+  ``nccflow.precision`` runs ``Estimator(precision="bfloat16")``'s network (bfloat16 weights, channels-last).
 * one full training step at 384x512, batch 1 (both directions, census, smoothness, both geometric losses,
   self-supervision with teacher and student passes, backward, Adam), float32 with and without
-  self-supervision, and under ``train.amp`` (bfloat16 autocast; the current tree's trainer also puts the
-  network and its inputs in channels-last).
+  self-supervision, and under ``train.amp`` (bfloat16 autocast; a tree with ``nccflow.precision`` also puts
+  the network and its inputs in channels-last, as its trainer does).
 * the small model with the ``footage`` preset's objective at its training size (256x384 crops, batch 2):
   steps per second with self-supervision off (the first 70 % of that recipe) and on, float32 and amp.
 
@@ -66,7 +66,14 @@ def _sync(device):
         torch.cuda.synchronize(device)
 
 
-def _inference_case(tree: str, device, batch: int, precision: str):
+def _has_precision() -> bool:
+    """Whether the imported nccflow has :mod:`nccflow.precision` (the trees before issue 14 do not)."""
+    import importlib.util
+
+    return importlib.util.find_spec("nccflow.precision") is not None
+
+
+def _inference_case(device, batch: int, precision: str):
     import torch
 
     from nccflow.models import build_model
@@ -74,7 +81,7 @@ def _inference_case(tree: str, device, batch: int, precision: str):
     torch.manual_seed(0)
     model = build_model("pwc").to(device).eval()
     x1, x2 = (torch.rand(batch, 3, *INFER, device=device) for _ in range(2))
-    if tree == "current":
+    if _has_precision():
         from nccflow.precision import inference_network, network_input
 
         net = inference_network(model, precision)
@@ -89,7 +96,7 @@ def _inference_case(tree: str, device, batch: int, precision: str):
     return run
 
 
-def _step_case(tree: str, device, model, loss, h: int, w: int, batch: int, amp: bool):
+def _step_case(device, model, loss, h: int, w: int, batch: int, amp: bool):
     """One optimisation step as the trainer takes it (``Trainer.train_step`` without the data loader)."""
     import torch
 
@@ -98,7 +105,7 @@ def _step_case(tree: str, device, model, loss, h: int, w: int, batch: int, amp: 
     objective = UnsupervisedObjective(loss)
     optimiser = torch.optim.Adam(model.parameters(), 1e-4)
     x1, x2 = (torch.rand(batch, 3, h, w, device=device) for _ in range(2))
-    if tree == "current" and amp:
+    if _has_precision() and amp:
         from nccflow.precision import channels_last, network_input
 
         channels_last(model)
@@ -113,7 +120,7 @@ def _step_case(tree: str, device, model, loss, h: int, w: int, batch: int, amp: 
     return run
 
 
-def build_case(tree: str, name: str, device):
+def build_case(name: str, device):
     import torch
 
     from nccflow.config import load_config
@@ -123,18 +130,18 @@ def build_case(tree: str, name: str, device):
     kind, opt = CASES[name]
     torch.manual_seed(0)
     if kind == "infer":
-        return _inference_case(tree, device, opt["batch"], opt["precision"])
+        return _inference_case(device, opt["batch"], opt["precision"])
     if kind == "train":
         loss = LossConfig(selfsup=0.6 if opt["selfsup"] else 0.0, selfsup_start_step=0)
-        return _step_case(tree, device, build_model("pwc").to(device).train(), loss, *UFLOW_STEP, 1, opt["amp"])
+        return _step_case(device, build_model("pwc").to(device).train(), loss, *UFLOW_STEP, 1, opt["amp"])
     cfg = load_config("footage")
     loss = cfg.loss
     loss.selfsup, loss.selfsup_start_step, loss.selfsup_ramp_steps = (0.6 if opt["selfsup"] else 0.0), 0, 0
     model = build_model(cfg.model.name, **cfg.model.options).to(device).train()
-    return _step_case(tree, device, model, loss, *FOOTAGE_STEP, opt["amp"])
+    return _step_case(device, model, loss, *FOOTAGE_STEP, opt["amp"])
 
 
-def worker(tree: str, device_name: str) -> None:
+def worker(device_name: str) -> None:
     """Answer case names from stdin with one JSON line each: the seconds of one call (the first call of a
     case is a warm-up, run before it is timed)."""
     import torch
@@ -144,7 +151,7 @@ def worker(tree: str, device_name: str) -> None:
     for line in sys.stdin:
         name = line.strip()
         if name not in built:
-            built[name] = build_case(tree, name, device)
+            built[name] = build_case(name, device)
             built[name]()
         _sync(device)
         t = time.perf_counter()
@@ -229,7 +236,7 @@ def main() -> None:
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
-        return worker(args.worker, args.device)
+        return worker(args.device)
     names = [n for n in CASES if not args.only or any(s in n for s in args.only)]
     times = {n: {"baseline": [], "current": []} for n in names}
     with tempfile.TemporaryDirectory() as tmp:

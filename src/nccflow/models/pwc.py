@@ -27,7 +27,7 @@ FEATURE_NORMS = ("sample", "batch")
 def _conv(cin: int, cout: int, stride: int = 1, dilation: int = 1, act: bool = True) -> nn.Sequential:
     layers: list[nn.Module] = [nn.Conv2d(cin, cout, 3, stride, padding=dilation, dilation=dilation)]
     if act:
-        layers.append(nn.LeakyReLU(0.1))
+        layers.append(nn.LeakyReLU(0.1, inplace=True))  # in place: one allocation less per layer
     return nn.Sequential(*layers)
 
 
