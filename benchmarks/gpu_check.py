@@ -33,6 +33,7 @@ from _timing import time_call  # noqa: E402
 from nccflow.config import load_config  # noqa: E402
 from nccflow.losses import UnsupervisedObjective  # noqa: E402
 from nccflow.models import build_model  # noqa: E402
+from nccflow.precision import channels_last, inference_network, network_input  # noqa: E402
 from nccflow.train import train  # noqa: E402
 
 
@@ -66,6 +67,9 @@ def training_step(preset: str, device: torch.device, dtype: torch.dtype | None, 
     opt = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr)
     objective = UnsupervisedObjective(cfg.loss)
     a, b = torch.rand(1, 3, *size, device=device), torch.rand(1, 3, *size, device=device)
+    if dtype is not None:  # as the trainer runs amp
+        channels_last(model)
+        a, b = network_input(a, model), network_input(b, model)
 
     def step():
         with torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
@@ -85,10 +89,13 @@ def training_step(preset: str, device: torch.device, dtype: torch.dtype | None, 
 def inference(device: torch.device, batch: int, dtype: torch.dtype | None, quick: bool) -> dict:
     size = (64, 128) if quick else (448, 1024)
     model = build_model("pwc").to(device).eval()
-    a, b = torch.rand(batch, 3, *size, device=device), torch.rand(batch, 3, *size, device=device)
+    autocast = dtype is not None and dtype != torch.bfloat16  # float16: autocast; bfloat16: Estimator's path
+    if dtype == torch.bfloat16:
+        model = inference_network(model, "bfloat16")
+    a, b = (network_input(torch.rand(batch, 3, *size, device=device), model) for _ in range(2))
 
     def run():
-        with torch.no_grad(), torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
+        with torch.no_grad(), torch.autocast(device.type, dtype=dtype or torch.float32, enabled=autocast):
             model(a, b)
 
     if device.type == "cuda":

@@ -1,7 +1,8 @@
 """Speed and memory of the UFlow PWC-Net and the full NccFlow objective on this machine.
 
-Prints: inference time at 448x1024 (batch 1), one full training step at 384x512 (both directions, census,
-smoothness, both geometric losses and self-supervision, backward and Adam step), each with peak extra memory
+Prints: inference time at 448x1024 (batch 1, float32), one full training step at 384x512 (both directions, census,
+smoothness, both geometric losses and self-supervision, backward and Adam step; float32, and amp as the trainer
+runs it), each with peak extra memory
 measured in a fresh process, and the cost volume against the naive 81-shift loop.
 Run as ``python benchmarks/model.py``.
 """
@@ -15,11 +16,12 @@ from _timing import measure_in_subprocess, peak_rss_growth, time_call
 
 from nccflow.losses import LossConfig, UnsupervisedObjective
 from nccflow.models import build_model, cost_volume, cost_volume_naive
+from nccflow.precision import channels_last, inference_network, network_input
 
 
-def inference(h, w):
-    model = build_model("pwc").eval()
-    x1, x2 = torch.rand(1, 3, h, w), torch.rand(1, 3, h, w)
+def inference(h, w, precision="float32"):
+    model = inference_network(build_model("pwc").eval(), precision)
+    x1, x2 = (network_input(torch.rand(1, 3, h, w), model) for _ in range(2))
 
     def run():
         with torch.no_grad():
@@ -33,6 +35,9 @@ def training_step(h, w, selfsup=True, amp=False):
     objective = UnsupervisedObjective(LossConfig(selfsup=0.6 if selfsup else 0.0, selfsup_start_step=0))
     opt = torch.optim.Adam(model.parameters(), 1e-4)
     x1, x2 = torch.rand(1, 3, h, w), torch.rand(1, 3, h, w)
+    if amp:  # as the trainer runs amp
+        channels_last(model)
+        x1, x2 = network_input(x1, model), network_input(x2, model)
 
     def run():
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp):
@@ -43,9 +48,10 @@ def training_step(h, w, selfsup=True, amp=False):
     return run
 
 
-def cost_volume_case(fn, h, w, train):
-    f1 = torch.randn(1, 32, h, w, requires_grad=train)
-    f2 = torch.randn(1, 32, h, w, requires_grad=train)
+def cost_volume_case(fn, h, w, train, bf16=False):
+    layout = dict(dtype=torch.bfloat16, memory_format=torch.channels_last) if bf16 else {}
+    f1 = torch.randn(1, 32, h, w).to(**layout).requires_grad_(train)
+    f2 = torch.randn(1, 32, h, w).to(**layout).requires_grad_(train)
 
     def run():
         if train:
@@ -58,11 +64,14 @@ def cost_volume_case(fn, h, w, train):
 
 CASES = {
     "inference 448x1024": lambda: inference(448, 1024),
+    "  same, bfloat16 (precision)": lambda: inference(448, 1024, "bfloat16"),
     "training step 384x512": lambda: training_step(384, 512),
     "  same, self-supervision off": lambda: training_step(384, 512, selfsup=False),
     "  same, bf16 autocast (amp)": lambda: training_step(384, 512, amp=True),
     "cost volume fwd 112x256": lambda: cost_volume_case(cost_volume, 112, 256, False),
     "naive 81-shift fwd 112x256": lambda: cost_volume_case(cost_volume_naive, 112, 256, False),
+    "cost volume fwd 112x256 bf16 NHWC": lambda: cost_volume_case(cost_volume, 112, 256, False, True),
+    "naive 81-shift fwd 112x256 bf16 NHWC": lambda: cost_volume_case(cost_volume_naive, 112, 256, False, True),
     "cost volume fwd+bwd 96x128": lambda: cost_volume_case(cost_volume, 96, 128, True),
     "naive 81-shift fwd+bwd 96x128": lambda: cost_volume_case(cost_volume_naive, 96, 128, True),
 }
@@ -89,7 +98,9 @@ def main() -> None:
           f"training step 384x512 < 4 s (measured {times['training step 384x512']:.3f})")
     print(f"cost volume speed-up over the naive loop: forward "
           f"{times['naive 81-shift fwd 112x256'] / times['cost volume fwd 112x256']:.2f}x, "
-          f"forward+backward {times['naive 81-shift fwd+bwd 96x128'] / times['cost volume fwd+bwd 96x128']:.2f}x")
+          f"forward+backward {times['naive 81-shift fwd+bwd 96x128'] / times['cost volume fwd+bwd 96x128']:.2f}x, "
+          f"forward in bfloat16 channels-last "
+          f"{times['naive 81-shift fwd 112x256 bf16 NHWC'] / times['cost volume fwd 112x256 bf16 NHWC']:.2f}x")
 
 
 if __name__ == "__main__":

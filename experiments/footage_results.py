@@ -38,7 +38,7 @@ from nccflow.labelfree import LABEL_FREE_KEYS
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from model_card import OpenCVFlow  # noqa: E402
-from paths import FOOTAGE, ROOT, SAMPLES  # noqa: E402
+from paths import FOOTAGE, ROOT, SAMPLE_GROUPS, SAMPLES  # noqa: E402
 from train_footage_model import HELD_OUT  # noqa: E402
 
 OUT = ROOT / "docs" / "footage-results"
@@ -46,10 +46,6 @@ TABLES = ROOT / "docs" / "footage-results.md"
 BASELINE = ROOT / "runs" / "footage-uflow" / "footage-uflow.pt"
 MAX_SIDES = (None, 1024, 768, 640, 512, 384)
 PAIRS_PER_CLIP = 4
-SAMPLE_GROUPS = {"chairs 00001-00003": "chairs:{}/FlyingChairs_release:all",
-                 "sintel clean alley_1": "sintel-clean:{}/Sintel:training",
-                 "sintel final alley_1": "sintel-final:{}/Sintel:training",
-                 "kitti 2015 000000": "kitti2015:{}/KITTI2015:training"}
 
 
 def held_out_clips() -> dict[str, str]:

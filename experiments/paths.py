@@ -7,3 +7,8 @@ ROOT = Path(__file__).resolve().parents[1]
 SAMPLES = ROOT.parent / "shared" / "data" / "samples"
 # ../shared/data/footage beside the checkout: real clips without ground truth (permissive/ may feed shipped weights).
 FOOTAGE = ROOT.parent / "shared" / "data" / "footage"
+# The real samples as groups of dataset specs ({} is SAMPLES): the rows of every results table on them.
+SAMPLE_GROUPS = {"chairs 00001-00003": "chairs:{}/FlyingChairs_release:all",
+                 "sintel clean alley_1": "sintel-clean:{}/Sintel:training",
+                 "sintel final alley_1": "sintel-final:{}/Sintel:training",
+                 "kitti 2015 000000": "kitti2015:{}/KITTI2015:training"}

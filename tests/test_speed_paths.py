@@ -121,3 +121,34 @@ def test_trainer_amp_runs_channels_last_with_one_sync_per_step(tmp_path):
         assert torch.isfinite(terms["total"])
     finally:
         trainer.close()
+
+
+def test_cli_precision_bfloat16_infer_and_eval(tmp_path, capsys):
+    """``--precision bfloat16`` with the default model: infer writes the flow of a real-size (436x1024) pair
+    close to the float32 one; eval records the precision; a wrong value is one clear line."""
+    from nccflow.cli import main
+    from nccflow.io import read_flow, write_image
+
+    pair = SyntheticFlow(1, seed=3, config=SyntheticConfig(size=(436, 1024)))[0]["images"]
+    for t in range(2):
+        write_image(tmp_path / f"f_{t}.png", (pair[t].permute(1, 2, 0).numpy() * 255).round().astype("uint8"))
+    flows = {}
+    for precision in PRECISIONS:
+        out = tmp_path / precision
+        assert main(["infer", str(tmp_path / "f_0.png"), str(tmp_path / "f_1.png"), "--out", str(out), "--format", "flo",
+                     "--precision", precision, "--no-progress"]) == 0
+        flows[precision] = read_flow(out / "f_0.flo")[0]
+    assert flows["bfloat16"].shape == (436, 1024, 2)
+    assert abs(flows["bfloat16"] - flows["float32"]).mean() < 0.1
+    assert main(["eval", "--dataset", "synthetic:2:5", "--out", str(tmp_path / "eval"), "--precision", "bfloat16",
+                 "--no-progress"]) == 0
+    import json
+
+    assert json.loads((tmp_path / "eval" / "results.json").read_text())["synthetic:2:5"]["precision"] == "bfloat16"
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as stop:  # argparse's exit, as for every bad argument
+        main(["infer", str(tmp_path / "f_0.png"), str(tmp_path / "f_1.png"), "--out", str(tmp_path / "x"),
+              "--precision", "half"])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--precision" in err[0] and "bfloat16" in err[0]

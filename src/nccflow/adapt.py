@@ -3,7 +3,8 @@
 :func:`adapt` fine-tunes a *copy* of an estimator's network on pairs of the clip with the objective of eq. (3)
 (census, edge-aware smoothness, non-intersection and non-blocking; self-supervision off by default, as it
 doubles the cost of a step) at the resolution the estimator runs the network at, so that what is adapted is
-what inference will see. The estimator it came from is never modified.
+what inference will see. The estimator it came from is never modified. A ``precision="bfloat16"`` estimator
+adapts under bfloat16 autocast (float32 master weights), as ``train.amp`` trains.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from .losses.objective import LossConfig, UnsupervisedObjective
+from .precision import channels_last, network_input
 
 __all__ = ["AdaptConfig", "adapt", "pairs_from_frames"]
 
@@ -81,17 +83,21 @@ def _network_size(estimator, h: int, w: int) -> tuple[int, int]:
     return max(m, round(th / m) * m), max(m, round(tw / m) * m)
 
 
-def _optimise(model, objective, optimiser, pairs, size, config, rng, losses, progress) -> None:
-    """The adaptation steps: random pairs of the clip at the working ``size``, flipped at random."""
+def _optimise(model, objective, optimiser, pairs, size, config, rng, losses, progress, amp: bool) -> None:
+    """The adaptation steps: random pairs of the clip at the working ``size``, flipped at random; ``amp``:
+    bfloat16 autocast in channels-last, as the trainer's ``amp`` (float32 master weights)."""
+    device = next(model.parameters()).device
     bar = tqdm(range(config.steps), desc="adapt", disable=not progress)
     for step in bar:
         picks = rng.integers(0, len(pairs), config.batch_size)
-        batch = torch.stack([pairs[i] for i in picks]).to(next(model.parameters()).device)
+        batch = torch.stack([pairs[i] for i in picks]).to(device)
         batch = F.interpolate(batch.flatten(0, 1), size=size, mode="bilinear", align_corners=False)
         batch = batch.view(config.batch_size, 2, 3, *size)
         if rng.random() < 0.5:
             batch = batch.flip(-1)
-        total, _ = objective(model, batch[:, 0], batch[:, 1], step)
+        x1, x2 = network_input(batch[:, 0], model), network_input(batch[:, 1], model)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
+            total, _ = objective(model, x1, x2, step)
         optimiser.zero_grad(set_to_none=True)
         total.backward()
         optimiser.step()
@@ -117,6 +123,9 @@ def adapt(estimator, frames, config: AdaptConfig | None = None, progress: bool =
     config = config or AdaptConfig()
     pairs = pairs_from_frames(frames, config.max_pairs)
     model = copy.deepcopy(estimator.model).to(estimator.device).train()
+    amp = estimator.precision == "bfloat16"  # a bfloat16 estimator also adapts in mixed precision
+    if amp:
+        channels_last(model)
     objective = UnsupervisedObjective(config.loss)
     optimiser = torch.optim.Adam(model.parameters(), lr=config.lr)
     rng = np.random.default_rng(config.seed)
@@ -124,7 +133,7 @@ def adapt(estimator, frames, config: AdaptConfig | None = None, progress: bool =
     losses = []
     with torch.random.fork_rng(devices=[]):  # reproducible (level dropout draws from it), caller's RNG untouched
         torch.manual_seed(config.seed)
-        _optimise(model, objective, optimiser, pairs, size, config, rng, losses, progress)
+        _optimise(model, objective, optimiser, pairs, size, config, rng, losses, progress, amp)
     adapted = Estimator(model.eval(), device=estimator.device, mode=estimator.mode, max_side=estimator.max_side,
                         size=estimator.size, precision=estimator.precision)
     adapted.recommended = dict(estimator.recommended)

@@ -108,7 +108,8 @@ class TrainConfig:
             fraction of ``optim.steps`` (UFlow: half of training); None keeps ``loss.selfsup_start_step``.
         init_from: a checkpoint whose network weights start a new run (the optimiser starts fresh).
         amp: mixed precision: bfloat16 autocast on CPUs and on GPUs that support it, float16 with a gradient
-            scaler on other GPUs; flows, warping grids and losses stay float32.
+            scaler on other GPUs, with the network and its inputs in channels-last memory (the layout of the fast
+            low-precision convolutions); flows, warping grids and losses stay float32.
         val_every: validate every N steps (0: never); val_metrics: the metrics to keep a best checkpoint for,
             as ``SET/METRIC`` (``sintel-clean/epe``) or ``METRIC`` for the first set (see
             :meth:`nccflow.train.Trainer.validate`); the first one is ``checkpoints/best.pt``.

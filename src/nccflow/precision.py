@@ -5,7 +5,7 @@
 AMX / AVX-512-BF16 convolutions on recent x86 CPUs and the tensor cores of GPUs are several times faster in that
 format (``benchmarks/speed.py``). The network keeps its flow estimates, warping grids and sampling in float32
 (see :class:`nccflow.models.PWCFlow`), so only the features lose precision (8 mantissa bits); the effect on the
-shipped models' benchmark errors is measured by ``benchmarks/speed.py --accuracy`` and stated in the README.
+shipped models' benchmark errors is measured by ``benchmarks/precision_accuracy.py`` and stated in the README.
 Training under ``train.amp`` uses the same layout (:func:`channels_last`) with float32 master weights.
 """
 
