@@ -117,7 +117,7 @@ def test_trainer_amp_runs_channels_last_with_one_sync_per_step(tmp_path):
         conv = trainer.model.pyramid.levels[0][0][0].weight
         assert conv.is_contiguous(memory_format=torch.channels_last) and not conv.is_contiguous()
         terms = trainer.train_step(next(iter(trainer.loader(1))))
-        assert trainer._visible == pytest.approx(terms["visible_fraction"].item())
+        assert trainer.host_terms == pytest.approx({k: v.item() for k, v in terms.items()})
         assert torch.isfinite(terms["total"])
     finally:
         trainer.close()

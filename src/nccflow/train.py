@@ -382,7 +382,8 @@ class Trainer:
 
     # ---- one step
     def train_step(self, batch: dict) -> dict:
-        """One optimisation step on a batch from the loader; returns the objective's terms (detached).
+        """One optimisation step on a batch from the loader; returns the objective's terms (detached), also kept
+        as floats in ``host_terms`` (read in the step's one host synchronisation).
         A non-finite loss on any rank raises :class:`TrainingError` on every rank, before the update."""
         device = self.dist.device
         images = batch["images"].to(device, non_blocking=True)
@@ -393,7 +394,7 @@ class Trainer:
             total, terms = self.objective(self.net, x1, x2, self.step, n1, n2)
         # One host synchronisation per step for all terms (each bool() or item() of a CUDA tensor is one).
         values = torch.stack([total.detach(), *(v.to(total.device) for v in terms.values())]).tolist()
-        self._visible = values[1 + list(terms).index("visible_fraction")]
+        self.host_terms = dict(zip(terms, values[1:]))  # what logging and the collapse watch read: no more syncs
         finite = all(math.isfinite(v) for v in values)
         if not self.dist.all_true(finite):
             bad = [k for k, v in terms.items() if not torch.isfinite(v).all()]
@@ -483,10 +484,10 @@ class Trainer:
                                 f"the previous checkpoint ({last or 'none written yet'}) is intact") from e
 
     # ---- the loop
-    def _log_step(self, terms: dict, elapsed: float, steps: int) -> None:
+    def _log_step(self, elapsed: float, steps: int) -> None:
         # Six significant digits, not six decimals: a tiny geometric term must not be logged as 0.
         record = {"step": self.step, "lr": self.scheduler.get_last_lr()[0], "steps_per_s": steps / max(elapsed, 1e-9),
-                  **{k: float(f"{v.item():.6g}") for k, v in terms.items()}}
+                  **{k: float(f"{v:.6g}") for k, v in self.host_terms.items()}}
         self._record(record)
         self.log.bar.set_postfix({k: f"{record[k]:.3g}" for k in ("total", "census", "smooth", "visible_fraction")
                                   if k in record})
@@ -499,7 +500,7 @@ class Trainer:
                                 "far are intact") from e
 
     def _watch_collapse(self) -> None:
-        vis = self._visible  # of the last step, read with its other terms
+        vis = self.host_terms["visible_fraction"]
         self._collapse = self._collapse + 1 if vis < 0.05 else 0
         if self._collapse == 20 and self.dist.is_main:
             log.warning("step %d: the occlusion mask marks %.1f%% of the pixels visible for 20 steps: the forward "
@@ -525,20 +526,20 @@ class Trainer:
         cfg, d = self.config, self.dist
         stop = self.stop if max_steps is None else min(self.stop, self.step + max_steps)
         self._announce()
-        self._collapse, self._visible, interrupted, last = 0, 1.0, False, None
+        self._collapse, interrupted, last = 0, False, None
         if self.step >= stop and d.is_main:
             log.info("the run is already at step %d of %d: nothing to train", self.step, stop)
         t_last, steps_since = time.perf_counter(), 0
         self.net.train()
         try:
             for batch in self.loader(stop):
-                terms = self.train_step(batch)
+                self.train_step(batch)
                 steps_since += 1
                 self._watch_collapse()
                 if self.step % cfg.log_every == 0 or self.step == stop:
                     now = time.perf_counter()
                     if d.is_main:
-                        self._log_step(terms, now - t_last, steps_since)
+                        self._log_step(now - t_last, steps_since)
                     t_last, steps_since = now, 0
                 self.log.bar.update(1)
                 if cfg.val_every > 0 and (self.step % cfg.val_every == 0 or self.step == cfg.optim.steps):

@@ -61,5 +61,5 @@ def resize_flow(flow: Tensor, size: tuple[int, int]) -> Tensor:
     if (h, w) == tuple(size):
         return flow
     out = F.interpolate(flow, size=size, mode="bilinear", align_corners=False)
-    scale = torch.tensor([size[1] / w, size[0] / h], dtype=flow.dtype, device=flow.device).view(1, 2, 1, 1)
-    return out * scale
+    # Python scalars, not a constant tensor: no host-to-device copy (a synchronisation on a GPU) per call.
+    return torch.stack([out[:, 0] * (size[1] / w), out[:, 1] * (size[0] / h)], 1)

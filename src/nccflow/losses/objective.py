@@ -139,7 +139,7 @@ class UnsupervisedObjective:
             lambda full, low, a, b, m: non_blocking_loss(full, m, penalty=cfg.penalty))
 
         weight = cfg.selfsup_weight(step)
-        terms["selfsup_weight"] = torch.tensor(weight)
+        terms["selfsup_weight"] = fw.new_full((), weight)  # made on the device: no host-to-device copy
         if weight > 0:
             value = self._selfsup(model, image1, image2, fw, bw, n1, n2)
             terms["selfsup"] = value.detach()
