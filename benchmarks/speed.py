@@ -10,7 +10,8 @@ worker; the table gives the median of ``--repeats`` timed calls and the ratio cu
 
 Cases (random inputs; the UFlow-size PWC-Net unless it says "small", the size of the shipped CPU models):
 
-* inference at 448x1024, batch 1 and batch 8 (pairs per second), float32 and bfloat16. The baseline's
+* inference at 448x1024, batch 1 and batch 8 (pairs per second), float32 and bfloat16; the small model (the
+  shipped ones) at batch 1. The baseline's
   bfloat16 is the only way it had: ``torch.autocast`` around the float32 network; a tree with
   ``nccflow.precision`` runs ``Estimator(precision="bfloat16")``'s network (bfloat16 weights, channels-last).
 * one full training step at 384x512, batch 1 (both directions, census, smoothness, both geometric losses,
@@ -49,6 +50,8 @@ CASES = {
     "inference 448x1024 b1 bfloat16": ("infer", {"batch": 1, "precision": "bfloat16"}),
     "inference 448x1024 b8 float32": ("infer", {"batch": 8, "precision": "float32"}),
     "inference 448x1024 b8 bfloat16": ("infer", {"batch": 8, "precision": "bfloat16"}),
+    "small inference 448x1024 b1 float32": ("infer", {"batch": 1, "precision": "float32", "small": True}),
+    "small inference 448x1024 b1 bfloat16": ("infer", {"batch": 1, "precision": "bfloat16", "small": True}),
     "train step 384x512 float32": ("train", {"selfsup": True, "amp": False}),
     "train step 384x512 float32, no self-sup": ("train", {"selfsup": False, "amp": False}),
     "train step 384x512 amp (bf16)": ("train", {"selfsup": True, "amp": True}),
@@ -73,13 +76,15 @@ def _has_precision() -> bool:
     return importlib.util.find_spec("nccflow.precision") is not None
 
 
-def _inference_case(device, batch: int, precision: str):
+def _inference_case(device, batch: int, precision: str, small: bool = False):
     import torch
 
+    from nccflow.config import load_config
     from nccflow.models import build_model
 
     torch.manual_seed(0)
-    model = build_model("pwc").to(device).eval()
+    options = load_config("footage").model.options if small else {}
+    model = build_model("pwc", **options).to(device).eval()
     x1, x2 = (torch.rand(batch, 3, *INFER, device=device) for _ in range(2))
     if _has_precision():
         from nccflow.precision import inference_network, network_input
@@ -130,7 +135,7 @@ def build_case(name: str, device):
     kind, opt = CASES[name]
     torch.manual_seed(0)
     if kind == "infer":
-        return _inference_case(device, opt["batch"], opt["precision"])
+        return _inference_case(device, opt["batch"], opt["precision"], opt.get("small", False))
     if kind == "train":
         loss = LossConfig(selfsup=0.6 if opt["selfsup"] else 0.0, selfsup_start_step=0)
         return _step_case(device, build_model("pwc").to(device).train(), loss, *UFLOW_STEP, 1, opt["amp"])
@@ -186,6 +191,12 @@ def baseline_tree(rev: str, where: Path) -> Path:
     return where / "src"
 
 
+def revision() -> str:
+    """The checked-out commit of this tree, marked ``-dirty`` with uncommitted changes."""
+    out = subprocess.run(["git", "-C", str(ROOT), "describe", "--always", "--dirty"], capture_output=True, text=True)
+    return out.stdout.strip() or "unknown"
+
+
 def machine(device: str) -> str:
     import torch
 
@@ -205,7 +216,7 @@ def machine(device: str) -> str:
 
 def report(times: dict, names: list[str], rev: str, device: str, repeats: int) -> str:
     lines = [f"# python benchmarks/speed.py --repeats {repeats} --device {device}; "
-             f"{time.strftime('%Y-%m-%d')}; {machine(device)}",
+             f"{time.strftime('%Y-%m-%d')}; {machine(device)}; current tree: {revision()}",
              f"# baseline: revision {rev}; median of {repeats} calls after one warm-up, trees interleaved",
              f"{'case':<52} {'baseline s':>10} {'current s':>10} {'ratio':>6}"]
     med = {k: {t: statistics.median(v) for t, v in per.items()} for k, per in times.items()}
