@@ -4,8 +4,8 @@
 
 The baseline revision (default: the last commit before the speed work of issue 14) is checked out in a
 temporary git worktree. One worker process per tree imports its own ``nccflow`` and keeps each case built; the
-parent asks them in turn, case by case and repeat by repeat (baseline, current, baseline, ...), so both trees
-see the same machine state and the ratios are fair on a shared, noisy machine. Each case is warmed up once per
+parent asks them in turn, case by case and repeat by repeat (baseline then current, current then baseline, ...),
+so both trees see the same machine state and the ratios are fair on a shared, noisy machine. Each case is warmed up once per
 worker; the table gives the median of ``--repeats`` timed calls and the ratio current / baseline.
 
 Cases (random inputs; the UFlow-size PWC-Net unless it says "small", the size of the shipped CPU models):
@@ -217,7 +217,8 @@ def machine(device: str) -> str:
 def report(times: dict, names: list[str], rev: str, device: str, repeats: int) -> str:
     lines = [f"# python benchmarks/speed.py --repeats {repeats} --device {device}; "
              f"{time.strftime('%Y-%m-%d')}; {machine(device)}; current tree: {revision()}",
-             f"# baseline: revision {rev}; median of {repeats} calls after one warm-up, trees interleaved",
+             f"# baseline: revision {rev}; median of {repeats} calls after one warm-up, trees interleaved "
+             "(which goes first alternates)",
              f"{'case':<52} {'baseline s':>10} {'current s':>10} {'ratio':>6}"]
     med = {k: {t: statistics.median(v) for t, v in per.items()} for k, per in times.items()}
     for name in names:
@@ -255,8 +256,10 @@ def main() -> None:
                    "current": Worker("current", ROOT / "src", args.device)}
         try:
             for name in names:
-                for _ in range(args.repeats):
-                    for tree, w in workers.items():
+                for repeat in range(args.repeats):
+                    # Alternate which tree goes first, so that neither always runs right after the other.
+                    order = list(workers.items()) if repeat % 2 == 0 else list(workers.items())[::-1]
+                    for tree, w in order:
                         times[name][tree].append(w.time(name))
                 print(f"  {name}: {statistics.median(times[name]['baseline']):.3f} -> "
                       f"{statistics.median(times[name]['current']):.3f} s", file=sys.stderr, flush=True)
