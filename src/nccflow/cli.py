@@ -257,8 +257,8 @@ def build_parser() -> argparse.ArgumentParser:
                            help=f"nccflow checkpoint file, or a shipped model's name (default: {DEFAULT_MODEL})")
             p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: CUDA when available)")
             p.add_argument("--precision", choices=PRECISIONS, default="float32",
-                           help="float32 (the reference, default) or bfloat16: faster on CPUs with AMX (about 4x for "
-                                "the UFlow-size network), flows within hundredths of a pixel (README, Performance)")
+                           help="float32 (the reference, default) or bfloat16: 2.6x faster for the shipped model on an "
+                                "AMX CPU, flows within hundredths of a pixel (README, Performance)")
         if overwrite:
             p.add_argument("--overwrite", action="store_true", help=overwrite)
         p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -70,7 +70,8 @@ class Estimator:
         max_side: downsize inputs whose longer side exceeds it (ignored with ``size``).
         size: (H, W), multiples of the network's multiple, to run the network at; None for the input size.
         precision: ``"float32"`` (the reference) or ``"bfloat16"`` (a bfloat16 channels-last copy of the
-            network runs; about 4x faster on CPUs with AMX, flows still float32; see :mod:`nccflow.precision`).
+            network runs: on an AMX CPU 2.6x faster for the shipped size, 4.6x for UFlow's, ``benchmarks/speed.txt``;
+            flows still float32; see :mod:`nccflow.precision`).
             ``model`` itself stays float32 (``adapt`` fine-tunes it).
     """
 
