@@ -8,10 +8,11 @@ row-major over (dy, dx), dy slowest.
 rows are cut into tiles of ``TILE`` pixels, and one batched matmul multiplies each tile of f1 (T x C) with
 the T + 2r pixels of f2 it can reach (C x (T + 2r)); the 2r + 1 diagonals of that T x (T + 2r) product are
 the costs of the 2r + 1 horizontal displacements. This does (T + 2r) / (2r + 1) times the multiply-adds of
-the shifted-slice loop (1.3x for r = 4, T = 16) but in (2r + 1) large matmuls instead of (2r + 1)^2
+the shifted-slice loop (2.7x for r = 4, T = 16) but in (2r + 1) large matmuls instead of (2r + 1)^2
 elementwise products and reductions over the channels, each of which read and wrote the whole feature map
 (for the speed-up at UFlow's finest level, in float32 and bfloat16, see ``benchmarks/model.py``). It is a
-custom autograd function whose backward uses the same banded products and saves only the two inputs.
+custom autograd function whose backward uses the same banded products and saves only the two inputs (in
+their tiled and padded layout).
 :func:`cost_volume_naive`, plain autograd through the shifted slices, is the reference.
 """
 
