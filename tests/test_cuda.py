@@ -31,11 +31,25 @@ def _close(cpu, gpu, rtol=1e-4, atol=1e-5):
         assert torch.allclose(a, b, rtol=rtol, atol=atol)
 
 
-def test_cost_volume_on_cuda_equals_cpu():
+@pytest.mark.parametrize("width", [32, 37])  # whole row tiles, and a padded last tile
+def test_cost_volume_on_cuda_equals_cpu(width):
     g = torch.Generator().manual_seed(0)
-    f1 = torch.randn(2, 16, 24, 32, generator=g, requires_grad=True)
-    f2 = torch.randn(2, 16, 24, 32, generator=g, requires_grad=True)
+    f1 = torch.randn(2, 16, 24, width, generator=g, requires_grad=True)
+    f2 = torch.randn(2, 16, 24, width, generator=g, requires_grad=True)
     _close(*_both(lambda a, b: cost_volume(a, b, 4), f1, f2))
+
+
+def test_bfloat16_estimator_on_cuda_follows_float32_on_the_cpu():
+    """The shipped default model at Sintel size: the CUDA bfloat16 network within a tenth of a pixel of the
+    CPU float32 flow on average."""
+    from nccflow import load_estimator
+
+    g = torch.Generator().manual_seed(3)
+    x1 = torch.rand(1, 3, 436, 1024, generator=g)
+    x2 = torch.roll(x1, shifts=(2, 3), dims=(2, 3))
+    reference = load_estimator("footage-cpu", device="cpu").predict_batch(x1, x2)
+    fast = load_estimator("footage-cpu", device="cuda", precision="bfloat16").predict_batch(x1, x2).cpu()
+    assert (reference - fast).norm(dim=1).mean() < 0.1
 
 
 def test_census_on_cuda_equals_cpu():

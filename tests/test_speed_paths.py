@@ -110,6 +110,46 @@ def test_channels_last_training_step_equals_the_plain_layout(amp):
     assert torch.allclose(t0, t1, rtol=tol)
 
 
+def test_amp_step_of_the_chairs_preset_at_its_real_size_follows_float32(tmp_path):
+    """The chairs preset as it ships (UFlow-size network, 384x512) with self-supervision in force: the first
+    training step under ``amp`` (channels-last, bfloat16) gives the objective of the float32 step to bfloat16
+    precision, and both update the weights."""
+    totals, weights = {}, {}
+    for amp in (False, True):
+        cfg = load_config("chairs", overrides=["data.train=synthetic:2:0", "data.synthetic.size=[384,512]",
+                                               "data.val=", "data.workers=0", "tensorboard=false", "optim.steps=1",
+                                               "selfsup_start_fraction=null", "loss.selfsup_start_step=0",
+                                               f"amp={str(amp).lower()}", f"out_dir={tmp_path / str(amp)}"])
+        trainer = Trainer(cfg, progress=False)
+        try:
+            before = trainer.model.decoders["2"].layers[0][0].weight.detach().clone()
+            terms = trainer.train_step(next(iter(trainer.loader(1))))
+            assert "selfsup" in terms and trainer.amp_dtype == (torch.bfloat16 if amp else None)
+            totals[amp] = terms["total"].item()
+            weights[amp] = (trainer.model.decoders["2"].layers[0][0].weight.detach() - before).norm().item()
+        finally:
+            trainer.close()
+    assert totals[True] == pytest.approx(totals[False], rel=0.03), totals
+    assert weights[False] > 0 and weights[True] > 0
+
+
+def test_amp_training_resumes_exactly(tmp_path):
+    """Channels-last weights and their Adam state survive a checkpoint: 3 steps in one go and 1 + 2 resumed
+    under ``amp`` log the same losses (the third depends on the Adam moments saved after the first)."""
+    def config(name, steps):
+        return load_config("synthetic", overrides=[*TRAINER_TINY, "amp=true", f"optim.steps={steps}", "data.val=",
+                                                   f"out_dir={tmp_path / name}"])
+
+    from nccflow.train import train
+
+    full = train(config("full", 3), progress=False)
+    train(config("split", 3), progress=False, max_steps_this_run=1)
+    resumed = train(config("split", 3), resume=True, progress=False)
+    a = [r["total"] for r in full.history if "total" in r]
+    b = [r["total"] for r in resumed.history if "total" in r]
+    assert resumed.step == 3 and len(a) == 3 and b[-2:] == pytest.approx(a[-2:], rel=1e-5)
+
+
 def test_trainer_amp_runs_channels_last_with_one_sync_per_step(tmp_path):
     cfg = load_config("synthetic", overrides=[*TRAINER_TINY, "optim.steps=1", "amp=true", f"out_dir={tmp_path}"])
     trainer = Trainer(cfg, progress=False)
