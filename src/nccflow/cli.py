@@ -1,4 +1,4 @@
-"""The ``nccflow`` command line: train, eval, submit, infer, demo, export and synth.
+"""The ``nccflow`` command line: train, eval, submit, infer, corpus, demo, export and synth.
 
 Run ``nccflow COMMAND --help`` for the options of each command. Training options come from a preset, a YAML
 file (``--config``), the typed flags and ``--set section.key=value`` overrides, in that order.
@@ -190,6 +190,32 @@ def cmd_infer(args) -> int:
     return 0
 
 
+def cmd_corpus(args) -> int:
+    from .corpus import run_corpus
+
+    formats = _flatten(args.format)
+    if "none" in formats and len(formats) > 1:
+        others = ", ".join(f for f in formats if f != "none")
+        raise UsageError(f"argument --format: 'none' cannot be combined with {others}")
+    if args.max_frames is not None and args.max_frames < args.stride + 1:
+        raise UsageError(f"argument --max-frames: {args.max_frames} frame(s) make no pair at --stride {args.stride}")
+    summary = run_corpus(args.corpus, args.out, checkpoint=args.checkpoint, formats=[f for f in formats if f != "none"],
+                         occlusion=args.occlusion, label_free=not args.no_label_free, stride=args.stride,
+                         max_frames=args.max_frames, batch_size=args.batch_size, device=_device(args),
+                         precision=args.precision, max_side=args.max_side, verify=args.verify,
+                         retry_errors=args.retry_errors, overwrite=args.overwrite, progress=not args.no_progress,
+                         ray=args.ray, actors=args.actors)
+    rate = f" ({summary.pairs / summary.seconds:.2f} pairs/s)" if summary.pairs else ""
+    print(f"{summary.items} clip(s): {summary.done} done now, {summary.skipped} finished earlier, {summary.errors} "
+          f"with errors; {summary.pairs} pair(s) in {summary.seconds:.1f} s{rate}")
+    for row in summary.error_rows[:5]:
+        print(f"  error: {row['path']}: {row['error']}")
+    if len(summary.error_rows) > 5:
+        print(f"  ... {len(summary.error_rows) - 5} more (column 'error' of the table)")
+    print("table: " + ", ".join(str(p) for p in summary.tables))
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -319,6 +345,31 @@ def build_parser() -> argparse.ArgumentParser:
                         "CPU); the checkpoint is not changed")
     common(p)
     p.set_defaults(func=cmd_infer)
+
+    p = sub.add_parser("corpus", help="flow and motion statistics over many videos: one table, resumable, "
+                                      "optionally on Ray")
+    p.add_argument("corpus", help="a folder of videos (and frame folders), a glob ('clips/**/*.mp4', quoted) or a "
+                                  "manifest (.txt: one path per line; .csv: a 'path' column, optionally 'id')")
+    p.add_argument("--out", required=True, help="output folder: results.csv/.parquet, items/<id>/ (rerun to resume)")
+    p.add_argument("--format", action="append", type=_choices_list(FORMATS + ("none",)), metavar="F[,F...]",
+                   help=f"per-pair outputs among {', '.join(FORMATS)}, or none (default: none, the table only)")
+    p.add_argument("--occlusion", action="store_true", help="also write forward-backward visibility masks")
+    p.add_argument("--no-label-free", action="store_true",
+                   help="skip the label-free figures (census, photo, fb, occluded, ...): forward flow only, about "
+                        "half the time")
+    p.add_argument("--stride", type=_positive, default=1, help="pair frame t with t + STRIDE")
+    p.add_argument("--max-frames", type=_positive, help="read at most this many frames of each clip")
+    p.add_argument("--max-side", type=_positive, help="downsize frames whose longer side exceeds it (flows are "
+                                                      "returned at the frames' size)")
+    p.add_argument("--batch-size", type=_positive, default=4)
+    p.add_argument("--verify", action="store_true", help="on resume, check every output's sha256, not only its size")
+    p.add_argument("--retry-errors", action="store_true", help="redo clips that failed on an earlier run")
+    p.add_argument("--ray", nargs="?", const=True, default=None, metavar="ADDRESS",
+                   help="run on Ray Data (pip install 'nccflow[ray]'): a local instance, or the cluster at ADDRESS "
+                        "(the output folder must be on storage every node sees)")
+    p.add_argument("--actors", type=_positive, help="Ray actors (default: one per GPU, else one per CPU)")
+    common(p, overwrite="redo an output folder that holds a corpus run with other settings")
+    p.set_defaults(func=cmd_corpus)
 
     p = sub.add_parser("demo", help="train on built-in synthetic data and report (a few minutes on a CPU)")
     p.add_argument("--out", default="nccflow-demo")

@@ -1,0 +1,726 @@
+"""Flow and motion statistics over a corpus of videos: one model load, one results table, resumable.
+
+A corpus is a glob, a folder of videos (and of frame folders), or a manifest (one path per line, or a CSV
+with a ``path`` column and optionally an ``id`` column); :func:`corpus_items` lists it. For every clip,
+:class:`FlowStatistics` decodes the frames as a stream, predicts the flow of each consecutive pair (and the
+backward flow when the label-free figures or occlusion masks are asked for), and returns one row: frames, pairs,
+size, mean and 95th-percentile motion magnitude, the label-free figures of :mod:`nccflow.labelfree` (per-pair
+means), time and status. :func:`run_corpus` runs it over the corpus, in this process or on Ray
+(:mod:`nccflow.corpus_ray`), and writes ``results.csv`` (and ``results.parquet`` when pyarrow is installed).
+
+The output folder::
+
+    OUT/corpus.json                 the run's settings (model, its sha256, precision, formats, stride, ...)
+    OUT/results.csv, results.parquet one row per clip, in corpus order
+    OUT/items/<id>/000000.flo ...   per-pair outputs (``--format``; none by default)
+    OUT/items/<id>/done.json        the item's marker, written last
+
+Resuming and faults: every file is written atomically (:func:`nccflow.outputs.atomic_write`: temporary name,
+fsync, rename), and an item's marker (its row, its source's size and modification time, the settings' digest, and
+each output's size and sha256) is written after its outputs. A rerun skips an item only when its marker is
+readable, was made with the same settings from the same source, and every file it lists is there with its size
+(and, with ``verify``, its sha256); anything else is redone from an emptied item folder. A kill at any moment
+therefore costs at most the item in flight. A clip that cannot be read is a row with ``status`` ``error`` and the
+error; it is not retried by a rerun unless its source changed or ``retry_errors`` is set. The table is rebuilt
+from the rows (every 30 s and at the end), so it never disagrees with the markers for long.
+
+Motion magnitude is |flow| in pixels per frame pair at the frames' own size; the 95th percentile is read from a
+histogram of 1/64 px bins (exact to 1/64 px; magnitudes beyond 2048 px fall in the last bin), so memory does not
+grow with a clip's length.
+"""
+
+from __future__ import annotations
+
+import csv
+import glob
+import hashlib
+import io
+import json
+import logging
+import math
+import os
+import re
+import shutil
+import socket
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .data.base import natural_key
+from .data.spec import DatasetSpecError
+from .outputs import TEMP_SUFFIX, DiskFullError, write_atomic
+
+__all__ = ["CorpusError", "CorpusItem", "FlowStatistics", "CorpusSummary", "corpus_items", "run_corpus",
+           "read_table", "COLUMNS", "VIDEO_SUFFIXES", "CORPUS_FORMATS"]
+
+log = logging.getLogger("nccflow.corpus")
+
+VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".mkv", ".avi", ".webm", ".mpg", ".mpeg", ".ts", ".wmv", ".flv", ".gif")
+MANIFEST_SUFFIXES = (".txt", ".csv", ".lst", ".list")
+CORPUS_FORMATS = ("flo", "kitti", "color")
+_SUFFIXES = {"flo": ".flo", "kitti": "_kitti.png", "color": "_flow.png", "visible": "_visible.png"}
+MARKER = "done.json"
+LOCK = ".nccflow-corpus.lock"
+_MARKER_FORMAT = "nccflow-corpus-item/1"
+_BINS_PER_PX, _MAX_PX = 64, 2048
+_TABLE_EVERY_S = 30.0
+
+# The table's columns and their types (str, int, float); missing numbers are NaN (empty in the CSV).
+COLUMNS = {"id": str, "path": str, "status": str, "error": str, "frames": int, "pairs": int, "height": int,
+           "width": int, "motion_mean": float, "motion_p95": float, "census": float, "photo": float, "fb": float,
+           "occluded": float, "crossings": float, "blocked": float, "seconds": float, "outputs": int}
+_LABEL_FREE = ("census", "photo", "fb", "occluded", "crossings", "blocked")
+
+
+class CorpusError(DatasetSpecError):
+    """A corpus that cannot be listed (no such folder, manifest or glob match; an empty or malformed manifest) or
+    an output folder that holds something else; the message names the path or line."""
+
+
+@dataclass(frozen=True)
+class CorpusItem:
+    """One clip of a corpus: ``id`` names its output folder (unique in the corpus), ``path`` is a video file or a
+    folder of frames (absolute)."""
+
+    id: str
+    path: str
+
+
+# ------------------------------------------------------------------------------------------ listing
+def _is_glob(text: str) -> bool:
+    return any(c in text for c in "*?[")
+
+
+def _folder_entries(folder: Path) -> list[Path]:
+    """The videos (by suffix) and the frame folders (folders holding images) directly in ``folder``."""
+    from .data.footage import IMAGE_SUFFIXES
+
+    found = []
+    for p in sorted(folder.iterdir(), key=natural_key):
+        if p.name.startswith("."):
+            continue
+        if p.is_file() and p.suffix.lower() in VIDEO_SUFFIXES:
+            found.append(p)
+        elif p.is_dir() and any(q.suffix.lower() in IMAGE_SUFFIXES for q in p.iterdir()):
+            found.append(p)
+    return found
+
+
+def _manifest_entries(manifest: Path) -> list[tuple[Path, str | None]]:
+    """(path, id or None) per entry; relative paths are relative to the manifest's folder."""
+    try:
+        text = manifest.read_text()
+    except UnicodeDecodeError:
+        raise CorpusError(f"{manifest}: not a text manifest (one path per line, or CSV with a 'path' column)") from None
+    lines = [(n, line.strip()) for n, line in enumerate(text.splitlines(), 1)]
+    lines = [(n, line) for n, line in lines if line and not line.startswith("#")]
+    entries: list[tuple[Path, str | None]] = []
+    if manifest.suffix.lower() == ".csv":
+        rows = list(csv.reader(line for _, line in lines))
+        header = [h.strip().lower() for h in rows[0]] if rows else []
+        if "path" not in header:
+            raise CorpusError(f"{manifest}: a CSV manifest needs a header row with a 'path' column (and optionally "
+                              f"'id'), got {rows[0] if rows else 'nothing'}")
+        col, id_col = header.index("path"), header.index("id") if "id" in header else None
+        for (n, _), row in zip(lines[1:], rows[1:]):
+            if len(row) <= col or not row[col].strip():
+                raise CorpusError(f"{manifest}, line {n}: no path in column 'path'")
+            ident = row[id_col].strip() if id_col is not None and len(row) > id_col and row[id_col].strip() else None
+            entries.append((Path(row[col].strip()), ident))
+    else:
+        entries = [(Path(line), None) for _, line in lines]
+    return [(p if p.is_absolute() else manifest.parent / p, ident) for p, ident in entries]
+
+
+def _safe_id(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("._") or "clip"
+
+
+def corpus_items(spec: str | os.PathLike) -> list[CorpusItem]:
+    """List a corpus, in a stable order.
+
+    Args:
+        spec: a folder (its videos, by suffix among :data:`VIDEO_SUFFIXES`, and its sub-folders holding images,
+            each a clip; sorted naturally), a manifest file (``.txt`` / ``.lst``: one path per line, ``#``
+            comments; ``.csv``: a header with ``path`` and optionally ``id``; relative paths are relative to the
+            manifest), a glob (``clips/**/*.mp4``; every match is a clip) or one video file.
+
+    Returns:
+        The items, duplicates (the same resolved path) listed once. Ids are the file stems or folder names
+        (characters other than letters, digits, ``.``, ``_``, ``-`` replaced), made unique by a hash of the path
+        where names repeat (``a.mp4`` and ``a.mov``); a manifest's ``id`` column wins.
+
+    Raises:
+        CorpusError: nothing matches, the manifest is malformed, or it lists nothing.
+    """
+    text = os.fspath(spec)
+    path = Path(text)
+    entries: list[tuple[Path, str | None]]
+    if path.is_dir():
+        entries = [(p, None) for p in _folder_entries(path)]
+        what = f"{path}: no videos ({', '.join(VIDEO_SUFFIXES[:5])}, ...) or folders of frames in this folder"
+    elif path.is_file() and path.suffix.lower() in MANIFEST_SUFFIXES:
+        entries = _manifest_entries(path)
+        what = f"{path}: the manifest lists no clips"
+    elif path.is_file():
+        entries, what = [(path, None)], ""
+    elif _is_glob(text):
+        entries = [(Path(p), None) for p in sorted(glob.glob(text, recursive=True), key=natural_key)]
+        what = f"{text}: the pattern matches no file or folder"
+    else:
+        raise CorpusError(f"{text}: no such folder, manifest or video (and not a glob pattern)")
+    if not entries:
+        raise CorpusError(what)
+    seen: dict[str, tuple[Path, str | None]] = {}
+    for p, ident in entries:
+        seen.setdefault(str(p.absolute().resolve()), (p, ident))
+    names = {key: _safe_id(ident or (p.name if p.is_dir() else p.stem)) for key, (p, ident) in seen.items()}
+    given = {key for key, (_, ident) in seen.items() if ident}
+    counts: dict[str, int] = {}
+    for name in names.values():
+        counts[name] = counts.get(name, 0) + 1
+    items = []
+    for key, name in names.items():
+        if counts[name] > 1:
+            if key in given:
+                raise CorpusError(f"{text}: the id {name!r} is given to {counts[name]} entries; ids must be unique")
+            name = f"{name}-{hashlib.sha1(key.encode()).hexdigest()[:8]}"
+        items.append(CorpusItem(name, key))
+    return items
+
+
+# ------------------------------------------------------------------------------------------ encoding
+def _flo_bytes(flow: np.ndarray) -> bytes:
+    """Middlebury ``.flo`` of an (H, W, 2) float flow in px; non-finite vectors stored as unknown (1e10), as
+    :func:`nccflow.io.write_flow` does."""
+    from .io import FLO_MAGIC
+
+    out = flow.astype("<f4", copy=True)
+    out[~np.isfinite(out).all(-1)] = 1e10
+    h, w = flow.shape[:2]
+    return np.array([FLO_MAGIC], "<f4").tobytes() + np.array([w, h], "<i4").tobytes() + out.tobytes()
+
+
+def _kitti_bytes(flow: np.ndarray) -> bytes:
+    """KITTI 16-bit PNG of an (H, W, 2) flow (1/64 px, clipped to [-512, 511.98] px, non-finite invalid)."""
+    import png
+
+    from .io import KITTI_OFFSET, KITTI_SCALE
+
+    h, w = flow.shape[:2]
+    valid = np.isfinite(flow).all(-1)
+    raw = np.empty((h, w, 3), np.uint16)
+    scaled = np.clip(np.round(np.nan_to_num(flow.astype(np.float64)) * KITTI_SCALE + KITTI_OFFSET), 0, 2**16 - 1)
+    raw[..., :2] = np.where(valid[..., None], scaled, 0)
+    raw[..., 2] = valid
+    buf = io.BytesIO()
+    png.Writer(w, h, bitdepth=16, greyscale=False).write(buf, raw.reshape(h, w * 3))
+    return buf.getvalue()
+
+
+def _png_bytes(image: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def _encode(kind: str, flow: np.ndarray, visible: np.ndarray | None) -> bytes:
+    if kind == "flo":
+        return _flo_bytes(flow)
+    if kind == "kitti":
+        return _kitti_bytes(flow)
+    if kind == "color":
+        from .viz import flow_to_rgb
+
+        return _png_bytes(flow_to_rgb(flow))
+    return _png_bytes((visible > 0.5).astype(np.uint8) * 255)
+
+
+# ------------------------------------------------------------------------------------------ items
+def source_signature(path: str | os.PathLike) -> dict | None:
+    """What identifies a clip's content cheaply: a file's size and modification time (ns); for a folder of frames
+    the number, total size and latest modification time of its images. None when the path does not exist."""
+    from .data.footage import IMAGE_SUFFIXES
+
+    p = Path(path)
+    try:
+        if p.is_dir():
+            stats = [q.stat() for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES]
+            return {"images": len(stats), "size": sum(s.st_size for s in stats),
+                    "mtime_ns": max((s.st_mtime_ns for s in stats), default=0)}
+        s = p.stat()
+        return {"size": s.st_size, "mtime_ns": s.st_mtime_ns}
+    except FileNotFoundError:
+        return None
+
+
+def _empty_row(item: CorpusItem) -> dict:
+    row = {k: (math.nan if t is float else 0 if t is int else "") for k, t in COLUMNS.items()}
+    row.update(id=item.id, path=item.path)
+    return row
+
+
+def _clear(folder: Path) -> None:
+    """Empty an item's folder: its marker first, so that no half-emptied folder is ever trusted."""
+    (folder / MARKER).unlink(missing_ok=True)
+    if folder.is_symlink():
+        folder.unlink()
+    elif folder.is_dir():
+        for p in folder.iterdir():
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+
+
+def _pairs(path: Path, stride: int, max_frames: int | None) -> tuple[Iterator[dict], object]:
+    """Pair samples ({"images": (2, 3, H, W) float in [0, 1]}) of a video (streamed) or a frame folder."""
+    from .data import FrameFolder, Video
+
+    if not path.exists():
+        raise FileNotFoundError(2, "no such video or folder of frames", str(path))
+    if path.is_dir():
+        ds = FrameFolder(path, stride)
+        n = len(ds) if not max_frames else max(0, min(len(ds), max_frames - stride))
+        if n < 1:
+            from .data import DatasetLayoutError
+
+            raise DatasetLayoutError(f"{path}: --max-frames {max_frames} leaves no pair at stride {stride}")
+        return (ds[i] for i in range(n)), ds
+    ds = Video(path, stride, max_frames=max_frames)
+    return ds.stream(), ds
+
+
+class FlowStatistics:
+    """Flow and motion statistics of clips, one row each: the callable class of the corpus run, in one process
+    or as Ray Data's ``map_batches(FlowStatistics, fn_constructor_kwargs=..., batch_size=1, compute=...)``.
+
+    Each instance loads the estimator once. Called on a batch ``{"id": (N,) str, "path": (N,) str}`` (what
+    ``ray.data.from_items([{"id": ..., "path": ...}])`` gives), it processes each clip with :meth:`process` and
+    returns the rows as columns: ``{column: (N,) array}`` for every column of :data:`COLUMNS`. Outputs go under
+    ``out_dir/items/<id>/`` (a shared filesystem on a cluster); a clip whose marker says it is finished (see
+    :meth:`finished`) is not recomputed, so a user's own pipeline resumes as the command does.
+
+    Args:
+        out_dir: the corpus output folder (created).
+        checkpoint: a checkpoint file or shipped model name (:func:`nccflow.load_estimator`).
+        formats: per-pair outputs among :data:`CORPUS_FORMATS` (``.flo``, KITTI ``_kitti.png``, colour
+            ``_flow.png``); empty for none (statistics only).
+        occlusion: also write ``_visible.png`` forward-backward visibility masks (255 = visible).
+        label_free: compute the label-free figures (needs the backward flow: about twice the inference).
+        stride: pair frame t with t + stride.
+        max_frames: read at most this many frames of each clip (None: all).
+        batch_size: pairs per network call.
+        device, precision, max_side: the estimator's (:class:`nccflow.Estimator`); ``max_side`` None keeps the
+            checkpoint's recommendation.
+        num_threads: torch CPU threads of this process (None: leave as is; Ray sets one per CPU of the actor).
+        verify: a marker counts only if every listed file's sha256 matches (reads every output).
+        retry_errors: redo clips whose marker records an error.
+        estimator: an already loaded estimator to use instead of ``checkpoint`` (one process only).
+    """
+
+    def __init__(self, out_dir: str | os.PathLike, checkpoint: str | os.PathLike = "footage-cpu",
+                 formats: Iterable[str] = (), occlusion: bool = False, label_free: bool = True, stride: int = 1,
+                 max_frames: int | None = None, batch_size: int = 4, device=None, precision: str = "float32",
+                 max_side: int | None = None, num_threads: int | None = None, verify: bool = False,
+                 retry_errors: bool = False, estimator=None) -> None:
+        import torch
+
+        formats = list(dict.fromkeys(formats))
+        bad = [f for f in formats if f not in CORPUS_FORMATS]
+        if bad:
+            raise ValueError(f"unknown output format(s) {bad}; choose from {CORPUS_FORMATS}")
+        if stride < 1 or batch_size < 1 or (max_frames is not None and max_frames < 2):
+            raise ValueError(f"stride and batch_size must be >= 1 and max_frames >= 2, got {stride}, {batch_size}, "
+                             f"{max_frames}")
+        if num_threads:
+            torch.set_num_threads(int(num_threads))
+        if estimator is None:
+            from .estimator import load_estimator
+
+            options = {"precision": precision} | ({"max_side": max_side} if max_side else {})
+            estimator = load_estimator(checkpoint, device=device, **options)
+        self.estimator = estimator
+        self.out = Path(out_dir)
+        self.kinds = [f for f in CORPUS_FORMATS if f in formats] + (["visible"] if occlusion else [])
+        self.label_free, self.stride, self.max_frames, self.batch_size = label_free, stride, max_frames, batch_size
+        self.verify, self.retry_errors = verify, retry_errors
+        self.settings = self._settings(formats, occlusion)
+        self.digest = hashlib.sha256(json.dumps(self.settings, sort_keys=True).encode()).hexdigest()[:16]
+
+    def _settings(self, formats: list[str], occlusion: bool) -> dict:
+        est = self.estimator
+        ckpt = est.checkpoint.get("path")
+        sha = hashlib.sha256(Path(ckpt).read_bytes()).hexdigest() if ckpt and Path(ckpt).is_file() else None
+        return {"checkpoint": ckpt, "checkpoint_sha256": sha, "step": est.checkpoint.get("step"),
+                "precision": est.precision, "mode": est.mode, "max_side": est.max_side,
+                "size": list(est.size) if est.size else None, "formats": [f for f in CORPUS_FORMATS if f in formats],
+                "occlusion": occlusion, "label_free": self.label_free, "stride": self.stride,
+                "max_frames": self.max_frames}
+
+    # ---------------------------------------------------------------- markers
+    def folder(self, item: CorpusItem) -> Path:
+        return self.out / "items" / item.id
+
+    def finished(self, item: CorpusItem) -> dict | None:
+        """The row of ``item`` when its marker proves it finished under these settings from the same source
+        with every listed output intact (sizes; sha256 with ``verify``); None when it must be (re)done."""
+        try:
+            marker = json.loads((self.folder(item) / MARKER).read_text())
+        except (OSError, ValueError):
+            return None
+        if not isinstance(marker, dict) or marker.get("format") != _MARKER_FORMAT or \
+                marker.get("settings") != self.digest or marker.get("path") != item.path or \
+                marker.get("source") != source_signature(item.path):
+            return None
+        row = marker.get("row") or {}
+        if row.get("status") != "ok":
+            return None if self.retry_errors else row
+        for name, meta in (marker.get("files") or {}).items():
+            p = self.folder(item) / name
+            try:
+                if p.is_symlink() or p.stat().st_size != meta["size"]:
+                    return None
+                if self.verify and hashlib.sha256(p.read_bytes()).hexdigest() != meta["sha256"]:
+                    return None
+            except OSError:
+                return None
+        return row
+
+    def _mark(self, item: CorpusItem, row: dict, source: dict | None, files: dict) -> None:
+        marker = {"format": _MARKER_FORMAT, "settings": self.digest, "path": item.path, "source": source,
+                  "row": row, "files": files}
+        folder = self.folder(item)
+        write_atomic(folder / MARKER, json.dumps(marker, indent=1, default=_json_default), root=self.out)
+
+    # ---------------------------------------------------------------- work
+    def __call__(self, batch: dict) -> dict:
+        ids, paths = list(batch["id"]), list(batch["path"])
+        rows = [self.process(CorpusItem(str(i), str(p))) for i, p in zip(ids, paths)]
+        return {k: np.array([r[k] for r in rows], dtype=object if t is str else t) for k, t in COLUMNS.items()}
+
+    def process(self, item: CorpusItem) -> dict:
+        """Compute (or, when :meth:`finished`, read back) the row of one clip; a clip that cannot be read is a row
+        with ``status`` ``"error"`` and the error, never an exception (a full disk still raises
+        :class:`~nccflow.outputs.DiskFullError`: every later item would fail the same way)."""
+        done = self.finished(item)
+        if done is not None:
+            return done
+        start = time.perf_counter()
+        folder = self.folder(item)
+        _clear(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        source = source_signature(item.path)
+        row = _empty_row(item)
+        files: dict[str, dict] = {}
+        try:
+            row.update(self._clip(item, files))
+            row["status"] = "ok"
+        except DiskFullError:
+            raise
+        except Exception as e:  # the clip's fault (unreadable, too small, ...): a row, and the corpus goes on
+            log.debug("%s failed", item.path, exc_info=True)
+            return self.record_error(item, f"{type(e).__name__}: {e}", source, time.perf_counter() - start)
+        row["outputs"] = len(files)
+        row["seconds"] = time.perf_counter() - start
+        self._mark(item, row, source, files)
+        return row
+
+    def record_error(self, item: CorpusItem, message: str, source: dict | None = None, seconds: float = 0.0) -> dict:
+        """Empty the item's folder and mark it failed with ``message`` (one line); returns the error row.
+        ``source`` defaults to the clip's current :func:`source_signature`."""
+        folder = self.folder(item)
+        _clear(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        row = _empty_row(item)
+        row.update(status="error", error=" ".join(message.split()), seconds=seconds)
+        self._mark(item, row, source_signature(item.path) if source is None else source, {})
+        return row
+
+    def _clip(self, item: CorpusItem, files: dict) -> dict:
+        import torch
+
+        from .labelfree import label_free_metrics
+        from .losses.occlusion import brox_visibility
+
+        samples, _ = _pairs(Path(item.path), self.stride, self.max_frames)
+        est = self.estimator
+        both = self.label_free or "visible" in self.kinds
+        hist = None
+        total, count, pairs = 0.0, 0, 0
+        sums = dict.fromkeys(_LABEL_FREE, 0.0)
+        height = width = 0
+        chunk: list = []
+
+        def run(chunk: list) -> None:
+            nonlocal hist, total, count, pairs
+            x1 = torch.stack([s["images"][0] for s in chunk])
+            x2 = torch.stack([s["images"][1] for s in chunk])
+            b = x1.shape[0]
+            if both:
+                flows = est.predict_batch(torch.cat([x1, x2]), torch.cat([x2, x1]))
+                fw, bw = flows[:b], flows[b:]
+            else:
+                fw, bw = est.predict_batch(x1, x2), None
+            mag = fw.float().norm(dim=1)
+            idx = (mag * _BINS_PER_PX).clamp_(0, _BINS_PER_PX * _MAX_PX - 1).nan_to_num_(_BINS_PER_PX * _MAX_PX - 1)
+            h = torch.bincount(idx.long().flatten(), minlength=_BINS_PER_PX * _MAX_PX).cpu()
+            hist = h if hist is None else hist + h
+            total += float(mag.double().sum())
+            count += mag.numel()
+            if self.label_free:
+                for r in label_free_metrics(x1, x2, fw, bw):
+                    for k in _LABEL_FREE:
+                        sums[k] += r[k]
+            visible = brox_visibility(fw, bw) if "visible" in self.kinds else None
+            for k in range(b):
+                flow = fw[k].permute(1, 2, 0).cpu().numpy()
+                vis = None if visible is None else visible[k, 0].cpu().numpy()
+                for kind in self.kinds:
+                    name = f"{pairs + k:06d}{_SUFFIXES[kind]}"
+                    data = _encode(kind, flow, vis)
+                    write_atomic(self.folder(item) / name, data, root=self.out)
+                    files[name] = {"size": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+            pairs += b
+
+        for sample in samples:
+            if chunk and (len(chunk) == self.batch_size or sample["images"].shape != chunk[0]["images"].shape):
+                run(chunk)
+                chunk = []
+            chunk.append(sample)
+            height, width = sample["images"].shape[-2:]
+        if chunk:
+            run(chunk)
+        row = {"frames": pairs + self.stride, "pairs": pairs, "height": int(height), "width": int(width),
+               "motion_mean": total / max(count, 1), "motion_p95": _quantile(hist.numpy(), count, 0.95)}
+        if self.label_free:
+            row.update({k: v / pairs for k, v in sums.items()})
+        return row
+
+
+def _quantile(hist: np.ndarray, count: int, q: float) -> float:
+    """The q-quantile (numpy's linear definition, rank q (n - 1)) of values binned at 1/64 px, assuming the
+    values of a bin spread evenly over it."""
+    if count == 0:
+        return math.nan
+    rank = q * (count - 1)
+    cum = np.cumsum(hist)
+    k = int(np.searchsorted(cum, rank, side="right"))
+    before = cum[k - 1] if k else 0
+    return float((k + (rank - before + 0.5) / hist[k]) / _BINS_PER_PX)
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"not JSON: {type(value).__name__}")
+
+
+# ------------------------------------------------------------------------------------------ the table
+def _cell(value, kind) -> str:
+    if kind is float:
+        return "" if value is None or (isinstance(value, float) and math.isnan(value)) else repr(float(value))
+    return str(value)
+
+
+def write_table(rows: list[dict], out: Path) -> list[Path]:
+    """Write ``rows`` (dicts with the keys of :data:`COLUMNS`) to ``out/results.csv`` and, when pyarrow is
+    installed, ``out/results.parquet``, each atomically; returns the paths written."""
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(list(COLUMNS))
+    for row in rows:
+        writer.writerow([_cell(row.get(k), t) for k, t in COLUMNS.items()])
+    written = [write_atomic(out / "results.csv", buf.getvalue(), root=out)]
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:
+        return written
+    types = {str: pa.string(), int: pa.int64(), float: pa.float64()}
+    schema = pa.schema([(k, types[t]) for k, t in COLUMNS.items()])
+    table = pa.Table.from_pylist([{k: (t(r[k]) if r.get(k) is not None else None) for k, t in COLUMNS.items()}
+                                  for r in rows], schema=schema)
+    sink = io.BytesIO()
+    pq.write_table(table, sink)
+    written.append(write_atomic(out / "results.parquet", sink.getvalue(), root=out))
+    return written
+
+
+def read_table(path: str | os.PathLike) -> list[dict]:
+    """Rows of a ``results.csv`` with the types of :data:`COLUMNS` (NaN for an empty number)."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    out = []
+    for r in rows:
+        out.append({k: (float(r[k]) if r[k] else math.nan) if t is float else t(r[k] or 0) if t is int else r[k]
+                    for k, t in COLUMNS.items()})
+    return out
+
+
+# ------------------------------------------------------------------------------------------ the run
+@dataclass
+class CorpusSummary:
+    """What a run did: ``items`` in the corpus, ``skipped`` (finished earlier), ``done`` now (ok), ``errors``
+    (rows with status error, earlier ones included), ``pairs`` computed now, wall ``seconds``, and the table's
+    paths."""
+
+    items: int
+    skipped: int
+    done: int
+    errors: int
+    pairs: int
+    seconds: float
+    tables: list[Path]
+    error_rows: list[dict]
+
+
+class _Lock:
+    """``OUT/.nccflow-corpus.lock``: one corpus run per output folder (a dead owner's lock is taken over)."""
+
+    def __init__(self, out: Path) -> None:
+        self.path, self.held = out / LOCK, False
+
+    def __enter__(self):
+        me = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.strftime("%Y-%m-%d %H:%M:%S")}
+        for _ in range(2):
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY | getattr(os, "O_NOFOLLOW", 0), 0o644)
+            except FileExistsError:
+                try:
+                    owner = json.loads(self.path.read_text())
+                except (OSError, ValueError):
+                    owner = {}
+                if owner.get("host") == me["host"] and isinstance(owner.get("pid"), int) and not _alive(owner["pid"]):
+                    log.warning("%s: removed the lock of pid %s, which no longer runs", self.path, owner["pid"])
+                    self.path.unlink(missing_ok=True)
+                    continue
+                raise CorpusError(f"{self.path.parent}: in use by another corpus run (pid {owner.get('pid', '?')} on "
+                                  f"{owner.get('host', '?')}, since {owner.get('started', '?')}); wait for it or use "
+                                  "another --out") from None
+            with os.fdopen(fd, "w") as f:
+                json.dump(me, f)
+            self.held = True
+            return self
+        raise CorpusError(f"{self.path}: could not take the lock")
+
+    def __exit__(self, *exc) -> None:
+        if self.held:
+            self.path.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _prepare(out: Path, settings: dict, overwrite: bool) -> None:
+    """Refuse a folder that holds another run (other settings) or other files, unless ``overwrite``; write
+    ``corpus.json``; remove temporary files of killed writes."""
+    meta = out / "corpus.json"
+    if meta.is_file():
+        try:
+            earlier = json.loads(meta.read_text()).get("settings")
+        except (OSError, ValueError, AttributeError):
+            earlier = None
+        if earlier != settings and not overwrite:
+            changed = sorted(k for k in set(settings) | set(earlier or {}) if (earlier or {}).get(k) != settings.get(k))
+            raise CorpusError(f"{out}: holds a corpus run with other settings ({', '.join(changed) or 'unreadable'}); "
+                              "pass --overwrite to redo it with these, or use another --out")
+    elif any(p.name != LOCK for p in out.iterdir()) and not overwrite:
+        raise CorpusError(f"{out}: not empty and not a corpus run's folder (no corpus.json); use an empty or new "
+                          "--out, or pass --overwrite to write into it")
+    write_atomic(meta, json.dumps({"settings": settings}, indent=1), root=out)
+    items = out / "items"
+    if items.is_dir():
+        for p in items.glob(f"*/.*{TEMP_SUFFIX}"):
+            p.unlink(missing_ok=True)
+
+
+def run_corpus(spec, out_dir: str | os.PathLike, *, checkpoint: str | os.PathLike = "footage-cpu",
+               formats: Iterable[str] = (), occlusion: bool = False, label_free: bool = True, stride: int = 1,
+               max_frames: int | None = None, batch_size: int = 4, device=None, precision: str = "float32",
+               max_side: int | None = None, verify: bool = False, retry_errors: bool = False,
+               overwrite: bool = False, progress: bool = True, ray: str | bool | None = None,
+               actors: int | None = None, estimator=None, fn: type[FlowStatistics] | None = None) -> CorpusSummary:
+    """Run :class:`FlowStatistics` over a corpus and write its table; see the module docstring.
+
+    Args:
+        spec: what :func:`corpus_items` takes, or a list of :class:`CorpusItem`.
+        out_dir: the output folder (one corpus run; resumed when it holds this run's settings).
+        ray: None / False for this process; True for Ray (``ray.init()``: the cluster of ``RAY_ADDRESS``, or a
+            local one); a string for that cluster's address (:func:`nccflow.corpus_ray.run_on_ray`).
+        actors: Ray actors (default: one per GPU, else one per CPU of the cluster).
+        estimator: an already loaded estimator for the one-process run (instead of loading ``checkpoint``).
+        fn: the callable class that computes the rows (default :class:`FlowStatistics`; a subclass must keep its
+            columns).
+        overwrite: redo a folder that holds a run with other settings; with it, item folders of clips no longer in
+            the corpus are removed.
+        other arguments: those of :class:`FlowStatistics`.
+
+    Returns:
+        A :class:`CorpusSummary`.
+    """
+    from tqdm import tqdm
+
+    started = time.perf_counter()
+    items = list(spec) if isinstance(spec, (list, tuple)) else corpus_items(spec)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    options = dict(formats=list(formats), occlusion=occlusion, label_free=label_free, stride=stride,
+                   max_frames=max_frames, batch_size=batch_size, precision=precision, max_side=max_side,
+                   verify=verify, retry_errors=retry_errors)
+    with _Lock(out):
+        # On Ray the actors load their own copies on their devices; this one only checks the markers.
+        fn = fn or FlowStatistics
+        local = fn(out, checkpoint, device=device if not ray else "cpu", estimator=estimator if not ray else None,
+                   **options)
+        _prepare(out, local.settings, overwrite)
+        if overwrite and (out / "items").is_dir():
+            wanted = {i.id for i in items}
+            for p in (out / "items").iterdir():
+                if p.name not in wanted and p.is_dir() and not p.is_symlink():
+                    shutil.rmtree(p)
+        rows: dict[str, dict] = {}
+        for item in items:
+            row = local.finished(item)
+            if row is not None:
+                rows[item.id] = row
+        todo = [i for i in items if i.id not in rows]
+        skipped = len(rows)
+        bar = tqdm(total=len(items), initial=skipped, unit="clip", desc="corpus", disable=not progress,
+                   dynamic_ncols=True)
+        pairs, errors_now, last_table = 0, 0, time.monotonic()
+        if ray:
+            from .corpus_ray import run_on_ray
+
+            source = run_on_ray(todo, out, dict(checkpoint=str(checkpoint), device=device, **options),
+                                address=None if ray is True else str(ray), actors=actors, fn=fn,
+                                lost=local.record_error)
+        else:
+            source = (local.process(item) for item in todo)
+        for row in source:
+            rows[row["id"]] = row
+            pairs += int(row["pairs"])
+            errors_now += row["status"] != "ok"
+            bar.set_postfix(pairs=pairs, errors=errors_now, refresh=False)
+            bar.update(1)
+            if time.monotonic() - last_table > _TABLE_EVERY_S:
+                write_table([rows[i.id] for i in items if i.id in rows], out)
+                last_table = time.monotonic()
+        bar.close()
+        table = [rows[i.id] for i in items if i.id in rows]
+        tables = write_table(table, out)
+    errors = [r for r in table if r["status"] != "ok"]
+    return CorpusSummary(items=len(items), skipped=skipped, done=len(todo) - errors_now, errors=len(errors),
+                         pairs=pairs, seconds=time.perf_counter() - started, tables=tables, error_rows=errors)
