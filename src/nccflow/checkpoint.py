@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import os
 import pickle
-import tempfile
 from pathlib import Path
 
 import torch
@@ -19,6 +18,7 @@ from torch import nn
 
 from . import __version__
 from .models import build_model, upgrade_options
+from .outputs import atomic_write
 
 __all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "model_from_checkpoint", "check_weights",
            "plain_data", "FORMAT"]
@@ -32,23 +32,18 @@ class CheckpointError(ValueError):
 
 
 def save_checkpoint(path: str | os.PathLike, model_name: str, model_options: dict, state_dict: dict,
-                    **extra) -> Path:
-    """Atomically write a checkpoint (temporary file + rename). ``extra`` entries must be plain data."""
+                    folder=None, **extra) -> Path:
+    """Atomically write a checkpoint (temporary file + fsync + rename, :func:`nccflow.outputs.atomic_write`;
+    through ``folder``, an :class:`~nccflow.outputs.OutputFolder`, when given, which records it in the folder's
+    manifest). ``extra`` entries must be plain data."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {"format": FORMAT, "format_version": FORMAT_VERSION, "nccflow_version": __version__,
                "model": {"name": model_name, "options": plain_data(model_options)}, "state_dict": state_dict,
                **extra}
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    # A full disk is one DiskFullError naming the file (torch.save itself wraps it in a RuntimeError).
+    with (folder.atomic(path) if folder is not None else atomic_write(path)) as f:
+        torch.save(payload, f)
     return path
 
 

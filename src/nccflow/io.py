@@ -14,6 +14,9 @@ Every malformed input raises :class:`FlowFormatError` naming the file and what i
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+import io
 import os
 import re
 import warnings
@@ -22,6 +25,8 @@ from pathlib import Path
 import numpy as np
 import png
 from PIL import Image, UnidentifiedImageError
+
+from .outputs import OutputFolder, atomic_write
 
 __all__ = [
     "FlowFormatError",
@@ -39,9 +44,35 @@ KITTI_OFFSET = 2**15
 KITTI_MAX = (2**16 - 1 - KITTI_OFFSET) / KITTI_SCALE  # 511.98 px
 KITTI_MIN = -KITTI_OFFSET / KITTI_SCALE  # -512 px
 MAX_SIDE = 1 << 15  # no optical-flow benchmark comes near 32768 px; larger means a corrupt header
-# Decoded images larger than this many pixels are refused before their pixels are decoded (an 8K frame is
-# 33 Mpx; a 10000x10000 PNG of 27 KB would otherwise take gigabytes). Set NCCFLOW_MAX_PIXELS to change it.
-MAX_PIXELS = int(os.environ.get("NCCFLOW_MAX_PIXELS", "50000000"))
+# Decoded images (and video frames) larger than this many pixels are refused before their pixels are decoded
+# (an 8K frame is 33 Mpx; a 10000x10000 PNG of 27 KB would otherwise take gigabytes). Set NCCFLOW_MAX_PIXELS to
+# change it; a value that is not a positive whole number is refused when an image is read (max_pixels()).
+DEFAULT_MAX_PIXELS = 50_000_000
+_FOLDER: contextvars.ContextVar = contextvars.ContextVar("nccflow_output_folder", default=None)
+
+
+def _env_max_pixels() -> int | None:
+    text = os.environ.get("NCCFLOW_MAX_PIXELS")
+    if text is None:
+        return DEFAULT_MAX_PIXELS
+    try:
+        value = int(text.strip().replace("_", ""))
+    except ValueError:
+        return None
+    return value if value > 0 else None
+
+
+MAX_PIXELS = _env_max_pixels() or DEFAULT_MAX_PIXELS  # the value at import (max_pixels() reads it at each use)
+
+
+def max_pixels() -> int:
+    """The pixel limit per image or video frame: ``NCCFLOW_MAX_PIXELS`` (default 50 Mpx), read now; raises
+    :class:`FlowFormatError` naming the variable when it is not a positive whole number."""
+    value = _env_max_pixels()
+    if value is None:
+        raise FlowFormatError(f"NCCFLOW_MAX_PIXELS={os.environ.get('NCCFLOW_MAX_PIXELS')!r}: expected a positive whole "
+                              "number of pixels per image (default 50000000)")
+    return value
 
 
 class FlowFormatError(ValueError):
@@ -88,7 +119,7 @@ def _write_flo(path: Path, flow: np.ndarray, valid: np.ndarray | None) -> None:
     if valid is not None:
         out[~valid] = 1e10  # Middlebury's UNKNOWN_FLOW value
     height, width = flow.shape[:2]
-    with open(path, "wb") as f:
+    with _open_output(path) as f:
         f.write(np.array([FLO_MAGIC], "<f4").tobytes())
         f.write(np.array([width, height], "<i4").tobytes())
         f.write(out.tobytes())
@@ -130,7 +161,7 @@ def _write_kitti_png(path: Path, flow: np.ndarray, valid: np.ndarray | None) -> 
     scaled = np.clip(np.round(flow.astype(np.float64) * KITTI_SCALE + KITTI_OFFSET), 0, 2**16 - 1)
     raw[..., :2] = np.where(valid[..., None], scaled, 0)
     raw[..., 2] = valid.astype(np.uint16)
-    with open(path, "wb") as f:
+    with _open_output(path) as f:
         png.Writer(width, height, bitdepth=16, greyscale=False).write(f, raw.reshape(height, width * 3))
 
 
@@ -175,7 +206,7 @@ def _write_pfm(path: Path, flow: np.ndarray, valid: np.ndarray | None) -> None:
     out[..., :2] = flow
     if valid is not None:
         out[~valid, :2] = np.nan
-    with open(path, "wb") as f:
+    with _open_output(path) as f:
         f.write(b"PF\n%d %d\n-1.0\n" % (width, height))
         f.write(np.ascontiguousarray(out[::-1]).tobytes())
 
@@ -205,7 +236,24 @@ def read_flow(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     return reader(path)
 
 
-def write_flow(path: str | os.PathLike, flow: np.ndarray, valid: np.ndarray | None = None) -> None:
+def _open_output(path: Path):
+    """The atomic writer of an output (:mod:`nccflow.outputs`): through the :class:`OutputFolder` of the call
+    when :func:`write_flow` / :func:`write_image` got one, else :func:`nccflow.outputs.atomic_write`."""
+    folder = _FOLDER.get()
+    return folder.atomic(path) if folder is not None else atomic_write(path)
+
+
+@contextlib.contextmanager
+def _writing_into(folder):
+    token = _FOLDER.set(folder)
+    try:
+        yield
+    finally:
+        _FOLDER.reset(token)
+
+
+def write_flow(path: str | os.PathLike, flow: np.ndarray, valid: np.ndarray | None = None, *,
+               folder: OutputFolder | None = None) -> None:
     """Write a flow field, choosing the format by extension (``.flo``, KITTI ``.png``, ``.pfm``).
 
     Args:
@@ -219,6 +267,9 @@ def write_flow(path: str | os.PathLike, flow: np.ndarray, valid: np.ndarray | No
 
     ``.flo`` and ``.pfm`` round-trip exactly (float32); KITTI PNG quantises to 1/64 px and clips to
     [-512, 511.98] px, warning with the number of clipped pixels.
+
+    The file is written atomically (temporary name, fsync, rename; never through a link): through ``folder``
+    (an :class:`~nccflow.outputs.OutputFolder`, which records it in its manifest) when given.
     """
     path = Path(path)
     writer = _WRITERS.get(path.suffix.lower())
@@ -239,7 +290,8 @@ def write_flow(path: str | os.PathLike, flow: np.ndarray, valid: np.ndarray | No
     if not finite.all():
         valid = finite if valid is None else valid & finite
         flow = np.where(finite[..., None], flow, 0.0)
-    writer(path, flow.astype(np.float32), valid)
+    with _writing_into(folder):
+        writer(path, flow.astype(np.float32), valid)
 
 
 def _too_large(path: Path, what: str, limit: int) -> FlowFormatError:
@@ -251,7 +303,7 @@ def _open_image(path: Path, max_pixels: int | None = None) -> Image.Image:
     """Open and decode an image, refusing one of more than ``max_pixels`` (default :data:`MAX_PIXELS`)
     pixels before decoding it."""
     _check_exists(path)
-    limit = MAX_PIXELS if max_pixels is None else max_pixels
+    limit = _limit() if max_pixels is None else max_pixels
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
@@ -265,6 +317,10 @@ def _open_image(path: Path, max_pixels: int | None = None) -> Image.Image:
     except (UnidentifiedImageError, OSError, SyntaxError) as e:
         raise FlowFormatError(f"{path}: not a readable image ({e})") from e
     return img
+
+
+def _limit() -> int:
+    return max_pixels()
 
 
 def read_image(path: str | os.PathLike, max_pixels: int | None = None) -> np.ndarray:
@@ -283,12 +339,22 @@ def read_image(path: str | os.PathLike, max_pixels: int | None = None) -> np.nda
     return np.asarray(img.convert("RGB"), dtype=np.uint8).copy()
 
 
-def write_image(path: str | os.PathLike, image: np.ndarray) -> None:
-    """Write a uint8 (H, W, 3) RGB or (H, W) grey image; the format follows the extension."""
+def write_image(path: str | os.PathLike, image: np.ndarray, *, folder: OutputFolder | None = None) -> None:
+    """Write a uint8 (H, W, 3) RGB or (H, W) grey image; the format follows the extension. Written atomically,
+    through ``folder`` when given, as :func:`write_flow`."""
     image = np.asarray(image)
+    path = Path(path)
     if image.dtype != np.uint8 or image.ndim not in (2, 3):
         raise ValueError(f"write_image({path}): expected uint8 (H, W[, 3]), got {image.dtype} {image.shape}")
-    Image.fromarray(image).save(path)
+    fmt = Image.registered_extensions().get(path.suffix.lower())
+    if fmt is None:
+        raise FlowFormatError(f"{path}: unknown image extension {path.suffix!r}")
+    # Encoded in memory first: Pillow writes a real file's descriptor directly and ignores short writes, so a
+    # full disk would leave a truncated image; Python's file object raises on them.
+    data = io.BytesIO()
+    Image.fromarray(image).save(data, format=fmt)
+    with _writing_into(folder), _open_output(path) as f:
+        f.write(data.getbuffer())
 
 
 def read_sintel_mask(path: str | os.PathLike) -> np.ndarray:

@@ -20,13 +20,22 @@ from __future__ import annotations
 import contextlib
 import errno
 import io
+import json
+import logging
 import os
+import re
 import secrets
+import shutil
+import socket
+import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import IO
 
-__all__ = ["OutputFolder", "DiskFullError", "atomic_write", "write_atomic", "TEMP_SUFFIX"]
+__all__ = ["OutputFolder", "OutputFolderError", "FolderLock", "DiskFullError", "atomic_write", "write_atomic",
+           "read_manifest", "TEMP_SUFFIX", "LOCK", "MANIFEST"]
+
+log = logging.getLogger("nccflow.outputs")
 
 TEMP_SUFFIX = ".tmp"  # temporary names are ``.<final name>.<random>.tmp`` in the final folder
 _FULL = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
@@ -40,9 +49,31 @@ class DiskFullError(OSError):
     temporary one (an earlier file of that name is intact)."""
 
     def __init__(self, path: str | os.PathLike, cause: OSError) -> None:
-        what = {errno.EFBIG: "file too large for the file-size limit (ulimit -f)",
-                errno.EDQUOT: "disk quota exceeded"}.get(cause.errno, "no space left on the device")
-        super().__init__(cause.errno, f"not written: {what}; earlier outputs are intact", str(path))
+        what = os.strerror(cause.errno) + (" (the file-size limit, ulimit -f)" if cause.errno == errno.EFBIG else "")
+        super().__init__(cause.errno, f"{what}; not written (a file of that name from before is intact)", str(path))
+
+
+def _walk(fd: int, parts, shown: Path, root: Path) -> int:
+    """A new descriptor of the folder ``parts`` below the folder open as ``fd``, every component opened with
+    ``O_NOFOLLOW`` (a link there is refused, never followed). ``fd`` itself stays open."""
+    fd = os.dup(fd)
+    try:
+        for part in parts:
+            if part in ("..", "."):
+                raise PermissionError(errno.EACCES, f"leads outside the output folder {root}", str(shown))
+            try:
+                nxt = os.open(part, os.O_RDONLY | _DIRECTORY | _NOFOLLOW, dir_fd=fd)
+            except OSError as e:
+                if e.errno in (errno.ELOOP, errno.ENOTDIR):
+                    raise PermissionError(errno.EACCES, "is a symbolic link (or not a folder) inside the output "
+                                          f"folder {root}; nccflow does not write through links", str(shown)) from None
+                raise
+            os.close(fd)
+            fd = nxt
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
 
 
 def _open_folder(folder: Path, root: Path | None) -> int:
@@ -56,22 +87,73 @@ def _open_folder(folder: Path, root: Path | None) -> int:
                               str(folder)) from None
     fd = os.open(root, os.O_RDONLY | _DIRECTORY)
     try:
-        for part in rel.parts:
-            if part in ("..", "."):
-                raise PermissionError(errno.EACCES, f"leads outside the output folder {root}", str(folder))
-            try:
-                nxt = os.open(part, os.O_RDONLY | _DIRECTORY | _NOFOLLOW, dir_fd=fd)
-            except OSError as e:
-                if e.errno in (errno.ELOOP, errno.ENOTDIR):
-                    raise PermissionError(errno.EACCES, "is a symbolic link (or not a folder) inside the output "
-                                          "folder; nccflow does not write through links", str(folder)) from None
-                raise
-            os.close(fd)
-            fd = nxt
-    except BaseException:
+        return _walk(fd, rel.parts, folder, root)
+    finally:
         os.close(fd)
+
+
+def _full(e: BaseException) -> OSError | None:
+    """The ENOSPC / EFBIG / EDQUOT error behind ``e``, if any (torch.save wraps it in a RuntimeError)."""
+    seen = 0
+    while e is not None and seen < 8:
+        if isinstance(e, OSError) and e.errno in _FULL:
+            return e
+        e, seen = e.__cause__ or e.__context__, seen + 1
+    return None
+
+
+def _link_unsupported(e: OSError) -> bool:
+    return e.errno in (errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EXDEV, errno.EMLINK, errno.ENOSYS)
+
+
+@contextlib.contextmanager
+def _atomic_in(dir_fd: int, path: Path, mode: str, overwrite: bool, encoding: str) -> Iterator[IO]:
+    """:func:`atomic_write` into the folder open as ``dir_fd`` (not closed here); ``path`` names the result."""
+    if mode not in ("wb", "w"):
+        raise ValueError(f"atomic_write: mode must be 'wb' or 'w', got {mode!r}")
+    name = path.name
+    if not name or name in (".", ".."):
+        raise IsADirectoryError(errno.EISDIR, "not a file name", str(path))
+    temp = f".{name}.{secrets.token_hex(4)}{TEMP_SUFFIX}"
+    done = False
+    try:
+        fd = os.open(temp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | _NOFOLLOW | getattr(os, "O_CLOEXEC", 0), 0o644,
+                     dir_fd=dir_fd)
+        with open(fd, "wb", closefd=True) as raw:
+            f = io.TextIOWrapper(raw, encoding=encoding, newline="") if mode == "w" else raw
+            yield f
+            f.flush()
+            os.fsync(raw.fileno())
+            if mode == "w":
+                f.detach()
+        if overwrite:
+            os.replace(temp, name, src_dir_fd=dir_fd, dst_dir_fd=dir_fd)
+        else:
+            try:  # a hard link never replaces what is there, even what appeared a moment ago
+                os.link(temp, name, src_dir_fd=dir_fd, dst_dir_fd=dir_fd, follow_symlinks=False)
+            except FileExistsError:
+                raise FileExistsError(errno.EEXIST, "exists and was not written by nccflow (or appeared while it "
+                                      "ran); not replaced (--overwrite replaces it)", str(path)) from None
+            except OSError as e:
+                if not _link_unsupported(e):
+                    raise
+                if os.path.lexists(os.path.join(f"/proc/self/fd/{dir_fd}", name)):
+                    raise FileExistsError(errno.EEXIST, "exists (pass --overwrite to replace it)", str(path)) from None
+                os.replace(temp, name, src_dir_fd=dir_fd, dst_dir_fd=dir_fd)
+            else:
+                os.unlink(temp, dir_fd=dir_fd)
+        done = True
+        with contextlib.suppress(OSError):
+            os.fsync(dir_fd)
+    except BaseException as e:
+        full = _full(e)
+        if full is not None:
+            raise DiskFullError(path, full) from e
         raise
-    return fd
+    finally:
+        if not done:
+            with contextlib.suppress(OSError):
+                os.unlink(temp, dir_fd=dir_fd)
 
 
 @contextlib.contextmanager
@@ -91,53 +173,22 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb", *, root: str | os.Pa
             when it appeared while writing (the final step is a hard link, which cannot clobber).
 
     Raises:
-        DiskFullError: no room (ENOSPC, EFBIG, EDQUOT), naming ``path``.
+        DiskFullError: no room (ENOSPC, EFBIG, EDQUOT), naming ``path``; also when the body's writer wrapped
+            that error in another exception (``torch.save`` raises a RuntimeError).
         PermissionError: ``path`` leads through a link below ``root`` or outside it.
+
+    A link at ``path`` itself is replaced (renaming onto a link replaces the link, never its target).
 
     Example::
 
         with atomic_write(out / "results.json", "w", root=out) as f:
             json.dump(results, f)
     """
-    if mode not in ("wb", "w"):
-        raise ValueError(f"atomic_write: mode must be 'wb' or 'w', got {mode!r}")
     path = Path(path)
-    if not path.name or path.name in (".", ".."):
-        raise IsADirectoryError(errno.EISDIR, "not a file name", str(path))
-    root = None if root is None else Path(root)
-    dir_fd = _open_folder(path.parent, root)
-    temp = f".{path.name}.{secrets.token_hex(4)}{TEMP_SUFFIX}"
-    done = False
+    dir_fd = _open_folder(path.parent, None if root is None else Path(root))
     try:
-        fd = os.open(temp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | _NOFOLLOW | getattr(os, "O_CLOEXEC", 0), 0o644,
-                     dir_fd=dir_fd)
-        try:
-            with open(fd, "wb", closefd=True) as raw:
-                f = io.TextIOWrapper(raw, encoding=encoding, newline="") if mode == "w" else raw
-                yield f
-                f.flush()
-                os.fsync(raw.fileno())
-                if mode == "w":
-                    f.detach()
-            if overwrite:
-                os.replace(temp, path.name, src_dir_fd=dir_fd, dst_dir_fd=dir_fd)
-            else:
-                try:
-                    os.link(temp, path.name, src_dir_fd=dir_fd, dst_dir_fd=dir_fd, follow_symlinks=False)
-                except FileExistsError:
-                    raise FileExistsError(errno.EEXIST, "exists (pass --overwrite to replace it)", str(path)) from None
-                os.unlink(temp, dir_fd=dir_fd)
-            done = True
-            with contextlib.suppress(OSError):
-                os.fsync(dir_fd)
-        except OSError as e:
-            if e.errno in _FULL:
-                raise DiskFullError(path, e) from e
-            raise
-        finally:
-            if not done:
-                with contextlib.suppress(OSError):
-                    os.unlink(temp, dir_fd=dir_fd)
+        with _atomic_in(dir_fd, path, mode, overwrite, encoding) as f:
+            yield f
     finally:
         os.close(dir_fd)
 
@@ -150,17 +201,242 @@ def write_atomic(path: str | os.PathLike, data: bytes | str, *, root: str | os.P
     return Path(path)
 
 
+# ------------------------------------------------------------------------------------------------ the lock
+LOCK = ".nccflow.lock"
+MANIFEST = ".nccflow-outputs.jsonl"
+_TEMP_NAME = re.compile(r"^\..+\.[0-9a-f]{8}" + re.escape(TEMP_SUFFIX) + "$")
+
+
+class OutputFolderError(RuntimeError):
+    """An output folder is in use by another nccflow command, or holds what this command must not touch; the
+    message says by whom or what, and what to do."""
+
+
+def _process_start(pid: int) -> str | None:
+    """The start time of process ``pid`` (clock ticks since boot, from /proc), or None where unknown: with
+    the pid it identifies a process, so a lock whose pid was reused by an unrelated process is seen as stale."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            return f.read().rsplit(b")", 1)[1].split()[19].decode()
+    except (OSError, IndexError):
+        return None
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, owned by someone else
+        return True
+    return True
+
+
+class FolderLock:
+    """``FOLDER/.nccflow.lock``: the pid, host, process start time and command of the nccflow process that owns
+    the folder, created exclusively. A lock whose process has ended (or whose pid now belongs to another
+    process, told by its start time) is reported and taken over."""
+
+    def __init__(self, folder: str | os.PathLike, command: str = "nccflow") -> None:
+        self.folder = Path(folder)
+        self.path = self.folder / LOCK
+        self.command = command
+        self.owned = False
+
+    def _owner(self) -> tuple[dict, bytes]:
+        try:
+            raw = self.path.read_bytes()
+            return json.loads(raw), raw
+        except (OSError, ValueError):
+            return {}, b""
+
+    def acquire(self) -> None:
+        """Take the lock, or raise :class:`OutputFolderError` naming its owner."""
+        me = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+              "process_start": _process_start(os.getpid()), "command": self.command}
+        for _ in range(3):
+            try:
+                self._create(json.dumps(me).encode())
+            except FileExistsError:
+                owner, raw = self._owner()
+                pid, same_host = owner.get("pid"), owner.get("host") == me["host"]
+                why = None
+                if same_host and isinstance(pid, int):
+                    if not _alive(pid):
+                        why = "which no longer runs"
+                    elif owner.get("process_start") and _process_start(pid) not in (None, owner["process_start"]):
+                        why = "whose pid now belongs to an unrelated process"
+                if why is None:
+                    hint = (f"if that process is gone, delete {self.path}" if not same_host else
+                            f"if pid {pid} is not an nccflow process (check: ps -p {pid}), delete {self.path}"
+                            if not owner.get("process_start") else "wait for it to finish")
+                    command = owner.get("command", "train" if "pid" in owner else "command")  # no command: train
+                    what = "training run" if command == "train" else f"nccflow {command}"
+                    raise OutputFolderError(
+                        f"{self.folder}: in use by another {what} (pid "
+                        f"{pid if pid is not None else '?'} on {owner.get('host', '?')}, since "
+                        f"{owner.get('started', '?')}); use another folder, or {hint}") from None
+                log.warning("%s: removed the stale lock of pid %s (started %s), %s", self.path, pid,
+                            owner.get("started", "?"), why)
+                if self._owner()[1] == raw:  # not taken over meanwhile by another process
+                    self.path.unlink(missing_ok=True)
+                continue
+            self.owned = True
+            return
+        raise OutputFolderError(f"{self.path}: could not take the lock")
+
+    def _create(self, content: bytes) -> None:
+        """Create the lock file with its content in one step (a hard link of a complete temporary file), so that
+        no other process ever reads a half-written lock; FileExistsError when it exists."""
+        temp = self.folder / f".{LOCK}.{secrets.token_hex(4)}{TEMP_SUFFIX}"
+        fd = os.open(temp, os.O_CREAT | os.O_EXCL | os.O_WRONLY | _NOFOLLOW, 0o644)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(content)
+            try:
+                os.link(temp, self.path, follow_symlinks=False)
+            except OSError as e:
+                if isinstance(e, FileExistsError) or not _link_unsupported(e):
+                    raise
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY | _NOFOLLOW, 0o644)
+                with os.fdopen(fd, "wb") as f:
+                    f.write(content)
+        finally:
+            temp.unlink(missing_ok=True)
+
+    def release(self) -> None:
+        if self.owned:
+            self.path.unlink(missing_ok=True)
+            self.owned = False
+
+
+# ------------------------------------------------------------------------------------------------ the folder
 class OutputFolder:
-    """An output folder and the files a command will write into it.
+    """An output folder a command owns while it writes into it, and the files it writes there.
+
+    Used as a context manager (the full policy)::
+
+        with OutputFolder(out, overwrite, command="infer", source="clip.mp4") as folder:
+            paths = folder.claim(["a.flo", "b.flo"])   # refuses before any work
+            write_flow(paths[0], flow, folder=folder)  # atomic, no link followed, recorded
+            with folder.atomic(paths[1]) as f: ...
+
+    Entering takes ``.nccflow.lock`` (a second command into the same folder is refused naming the first),
+    reads the folder's manifest ``.nccflow-outputs.jsonl`` (every file nccflow wrote there, with the command
+    and the source it came from) and removes the temporary files of killed writes. Every write is atomic and
+    recorded in the manifest. Leaving without an error, with ``overwrite``, removes the files that an earlier
+    run of the same command on the same ``source`` wrote and this one did not write again (the results of an
+    earlier, larger run: ``infer --stride 20`` over a stride-1 run). Nothing the manifest does not list (a
+    user's file) is ever removed, nor the outputs of other sources (another clip inferred into the folder).
+
+    Without ``with``, :meth:`claim` and the writes still check and write atomically, without lock or manifest.
 
     Args:
-        root: the folder (created by :meth:`claim` if missing).
+        root: the folder (created if missing).
         overwrite: whether existing outputs (and links at output names) may be replaced.
+        command: the command's name, for the lock and the manifest.
+        source: what the outputs are of (an input path, a dataset spec, an export's name), the scope of stale
+            removal; by default the whole folder's outputs of ``command``.
     """
 
-    def __init__(self, root: str | os.PathLike, overwrite: bool = False) -> None:
+    def __init__(self, root: str | os.PathLike, overwrite: bool = False, command: str = "nccflow",
+                 source: str | None = None) -> None:
+        if str(root) == "":
+            raise OutputFolderError("the output folder is an empty path; name a folder")
         self.root = Path(root)
         self.overwrite = overwrite
+        self.command = command
+        self.source = source
+        self.lock = FolderLock(self.root, command)
+        self.earlier: dict[str, dict] = {}  # the manifest's entries (of files that exist), by relative path
+        self.written: set[str] = set()  # what this command wrote (relative, posix)
+        self._fd: int | None = None
+        self._journal = None
+
+    # ---- the session
+    def __enter__(self) -> OutputFolder:
+        self.acquire()
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.release(completed=exc_type is None)
+
+    def acquire(self) -> None:
+        """Create the folder, take its lock, read its manifest and remove temporary files of killed writes."""
+        if self.root.is_symlink() and not self.root.is_dir():
+            raise PermissionError(errno.EACCES, "is a dangling symbolic link; not written", str(self.root))
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.lock.acquire()
+        try:
+            self._fd = os.open(self.root, os.O_RDONLY | _DIRECTORY)
+            self.earlier = {rel: e for rel, e in _manifest_entries(self.root).items() if self._is_file(rel)}
+            self._remove_temps()
+            self._start_manifest()
+        except BaseException:
+            self.release(completed=False)
+            raise
+
+    def _start_manifest(self) -> None:
+        if self._journal is not None:
+            self._journal.close()
+        entries = {**self.earlier, **{rel: self._entry(rel) for rel in self.written}}
+        text = "".join(json.dumps(entries[rel]) + "\n" for rel in sorted(entries))
+        with _atomic_in(self._fd, self.root / MANIFEST, "w", True, "utf-8") as f:
+            f.write(text)
+        fd = os.open(MANIFEST, os.O_WRONLY | os.O_APPEND | os.O_CREAT | _NOFOLLOW, 0o644, dir_fd=self._fd)
+        self._journal = open(fd, "a", encoding="utf-8")
+
+    def _entry(self, rel: str) -> dict:
+        entry = {"file": rel, "command": self.command}
+        if self.source is not None:
+            entry["source"] = self.source
+        return entry
+
+    def forget_earlier(self) -> None:
+        """The earlier outputs were moved away or deleted (a training run's ``--overwrite``): start the manifest
+        afresh with what this command wrote, keeping the lock."""
+        self.earlier = {}
+        if self._fd is not None:
+            self._start_manifest()
+
+    def release(self, completed: bool = True) -> list[Path]:
+        """Remove stale outputs (with ``overwrite``, after a completed command), flush the manifest and
+        release the lock. Returns the stale files removed."""
+        removed = []
+        try:
+            if completed and self.overwrite and self._fd is not None:
+                removed = self.remove_stale()
+            if self._journal is not None:
+                with contextlib.suppress(OSError):
+                    self._journal.flush()
+                    os.fsync(self._journal.fileno())
+                if removed:
+                    self._start_manifest()
+                self._journal.close()
+                self._journal = None
+        finally:
+            if self._fd is not None:
+                os.close(self._fd)
+                self._fd = None
+            self.lock.release()
+        return removed
+
+    # ---- paths
+    def _rel(self, path: str | os.PathLike) -> str:
+        path = Path(path)
+        if path.is_absolute():
+            try:
+                path = Path(os.path.abspath(path)).relative_to(os.path.abspath(self.root))
+            except ValueError:
+                raise PermissionError(errno.EACCES, f"outside the output folder {self.root}; nccflow writes only "
+                                      "inside it", str(path)) from None
+        elif self.root.parts and path.parts[:len(self.root.parts)] == self.root.parts:
+            path = path.relative_to(self.root)
+        return path.as_posix()
+
+    def _is_file(self, rel: str) -> bool:
+        p = self.root / rel
+        return p.is_file() and not p.is_symlink() and self._inside(p)
 
     def _inside(self, path: Path) -> bool:
         root = self.root.resolve()
@@ -170,13 +446,13 @@ class OutputFolder:
     def claim(self, relative: Iterable[str | os.PathLike]) -> list[Path]:
         """Check every output ``root / rel`` before anything is written, create the folders, and return the
         paths. Raises FileExistsError (an output exists, without ``overwrite``) or PermissionError (a link or
-        a path outside the folder), naming the file."""
+        a path outside the folder), naming the file. Files this command already wrote are not clashes."""
         paths = [self.root / rel for rel in relative]
         clash, links = [], []
         for path in paths:
             if path.is_symlink():
                 links.append(path)
-            elif path.exists():
+            elif path.exists() and self._rel(path) not in self.written:
                 clash.append(path)
         outside = [p for p in paths if not self._inside(p)]
         if outside:
@@ -196,13 +472,142 @@ class OutputFolder:
                 raise PermissionError(f"{folder}: leads outside the output folder {self.root}; not written")
         return paths
 
-    def remove_stale(self, pattern: str, keep: Iterable[Path]) -> list[Path]:
-        """With ``overwrite``, delete the files matching ``pattern`` (a glob relative to the root) that are not
-        in ``keep`` (what this run writes): results of an earlier, larger run. Returns what was removed."""
+    # ---- writing
+    @contextlib.contextmanager
+    def atomic(self, path: str | os.PathLike, mode: str = "wb", encoding: str = "utf-8") -> Iterator[IO]:
+        """:func:`atomic_write` of ``path`` (inside the folder; absolute, or relative to it) through the folder
+        descriptor taken on entering, every folder below it opened without following links; the file is
+        recorded in the manifest. An existing file is replaced only with ``overwrite`` or when nccflow wrote
+        it (this command, or an earlier one by the manifest); FileExistsError otherwise, also for one that
+        appeared during the run."""
+        rel = self._rel(path)
+        shown = self.root / rel
+        # claim() is the gate where the user is asked; here only what nccflow wrote (or was allowed to replace)
+        # is replaced, never a file that appeared meanwhile or that the manifest does not list.
+        replace = self.overwrite or rel in self.written or rel in self.earlier
+        if self._fd is None:
+            with atomic_write(shown, mode, root=self.root, overwrite=replace, encoding=encoding) as f:
+                yield f
+        else:
+            dir_fd = _walk(self._fd, Path(rel).parent.parts, shown.parent, self.root)
+            try:
+                with _atomic_in(dir_fd, shown, mode, replace, encoding) as f:
+                    yield f
+            finally:
+                os.close(dir_fd)
+        self.record(rel)
+
+    def write_bytes(self, path: str | os.PathLike, data: bytes | str) -> Path:
+        """Write ``data`` (bytes, or text as UTF-8) to ``path`` with :meth:`atomic`; returns the path."""
+        with self.atomic(path, "w" if isinstance(data, str) else "wb") as f:
+            f.write(data)
+        return self.root / self._rel(path)
+
+    def record(self, path: str | os.PathLike) -> None:
+        """Add a file this command wrote (by other means than :meth:`atomic`) to the manifest."""
+        rel = self._rel(path)
+        if rel in self.written:
+            return
+        self.written.add(rel)
+        if self._journal is not None:
+            self._journal.write(json.dumps(self._entry(rel)) + "\n")
+            self._journal.flush()
+
+    # ---- removing
+    def _same_run(self, entry: dict) -> bool:
+        return entry.get("command") == self.command and entry.get("source") == self.source
+
+    def remove_stale(self, pattern: str | None = None, keep: Iterable[str | os.PathLike] = ()) -> list[Path]:
+        """With ``overwrite``, delete the files an earlier run of this command on this source wrote (by the
+        manifest) that match ``pattern`` (a glob relative to the root; all when None) and are neither in
+        ``keep`` nor written by this command. A file the manifest does not list is never deleted. Returns what
+        was removed."""
         if not self.overwrite:
             return []
-        keep = {Path(p).resolve() for p in keep}
-        stale = [p for p in self.root.glob(pattern) if p.is_file() and not p.is_symlink() and p.resolve() not in keep]
-        for path in stale:
-            path.unlink()
-        return stale
+        keep = {self._rel(p) for p in keep} | self.written
+        listed = self.earlier if self._fd is not None else _manifest_entries(self.root)
+        stale = [rel for rel, entry in sorted(listed.items()) if rel not in keep and self._same_run(entry)
+                 and (pattern is None or Path(rel).match(pattern)) and self._is_file(rel)]
+        for rel in stale:
+            (self.root / rel).unlink(missing_ok=True)
+            self.earlier.pop(rel, None)
+        _remove_empty_folders(self.root, stale)
+        return [self.root / rel for rel in stale]
+
+    def _remove_temps(self) -> None:
+        folders = {Path(rel).parent for rel in self.earlier} | {Path(".")}
+        for folder in folders:
+            target = self.root / folder
+            if target.is_symlink() or not target.is_dir():
+                continue
+            for p in target.iterdir():
+                if not _TEMP_NAME.match(p.name) or p.is_symlink():
+                    continue
+                if p.is_file():
+                    p.unlink(missing_ok=True)
+                elif p.is_dir():
+                    shutil.rmtree(p, ignore_errors=True)
+                log.warning("%s: removed the temporary file of an interrupted write", p)
+
+    def staging(self, name: str) -> Path:
+        """A new temporary folder in the output folder (removed on the next entry if left behind), for tools
+        that write several files at once (ONNX and its external data); see :meth:`commit`."""
+        path = self.root / f".{Path(name).name}.{secrets.token_hex(4)}{TEMP_SUFFIX}"
+        path.mkdir(mode=0o700)
+        return path
+
+    def commit(self, staged: Path, last: str | None = None) -> list[Path]:
+        """Move every file of the :meth:`staging` folder ``staged`` into the output folder under its own name
+        (fsynced, renamed; ``last`` moved last, so that it never appears without its companions), record them
+        and remove ``staged``. Replacing follows :meth:`atomic`'s rule."""
+        files = sorted((p for p in staged.iterdir() if p.is_file() and not p.is_symlink()),
+                       key=lambda p: (p.name == last, p.name))
+        moved = []
+        try:
+            for p in files:
+                with open(p, "rb") as f:
+                    os.fsync(f.fileno())
+                rel = self._rel(self.root / p.name)
+                target = self.root / rel
+                if os.path.lexists(target) and not (self.overwrite or rel in self.written or rel in self.earlier):
+                    raise FileExistsError(errno.EEXIST, "exists and was not written by nccflow (or appeared while "
+                                          "it ran); not replaced (--overwrite replaces it)", str(target))
+                os.replace(p, target)
+                self.record(rel)
+                moved.append(target)
+        finally:
+            shutil.rmtree(staged, ignore_errors=True)
+        return moved
+
+
+def _manifest_entries(folder: str | os.PathLike) -> dict[str, dict]:
+    path = Path(folder) / MANIFEST
+    if path.is_symlink() or not path.is_file():
+        return {}
+    entries = {}
+    for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
+        try:
+            entry = json.loads(line)
+            rel = entry["file"]
+        except (ValueError, KeyError, TypeError):
+            continue  # a torn last line
+        if isinstance(rel, str) and rel and not Path(rel).is_absolute() and ".." not in Path(rel).parts:
+            entries[rel] = entry
+    return entries
+
+
+def read_manifest(folder: str | os.PathLike) -> list[str]:
+    """The files (relative paths) nccflow recorded as written into ``folder`` (its ``.nccflow-outputs.jsonl``;
+    a torn last line is ignored). Empty when there is no manifest."""
+    return list(_manifest_entries(folder))
+
+
+def _remove_empty_folders(root: Path, removed: Iterable[str]) -> None:
+    for rel in sorted({Path(r).parent for r in removed}, key=lambda p: -len(p.parts)):
+        folder = root / rel
+        while folder != root and folder.is_dir() and not folder.is_symlink():
+            try:
+                folder.rmdir()
+            except OSError:
+                break
+            folder = folder.parent

@@ -1,52 +1,54 @@
-"""A training run's folder belongs to one run.
+"""A training run's folder belongs to one run (the training side of the policy of :mod:`nccflow.outputs`).
 
-* :meth:`RunFolder.acquire` takes ``.nccflow.lock`` (the owner's pid, host and start time, created
-  exclusively); a second run into the same folder is refused naming the owner, and a lock left by a process
-  that no longer exists on this host is reported and taken over.
+* :meth:`RunFolder.acquire` takes ``.nccflow.lock`` (the owner's pid, host, process start time, created
+  exclusively; the lock every nccflow command takes on its output folder); a second run into the same folder
+  is refused naming the owner, and a lock left by a process that no longer exists on this host (or whose pid
+  now belongs to an unrelated process) is reported and taken over.
+* Every file the run writes (checkpoints, ``config.json``, ``metrics.jsonl``, TensorBoard events) is recorded in
+  the folder's manifest ``.nccflow-outputs.jsonl``; :meth:`RunFolder.own_checkpoints` are the checkpoints it
+  lists, the only ones rotation may delete.
 * A folder that already holds a run (checkpoints or metrics) is refused for a new run unless the user resumes
-  it, or asked to overwrite it: :meth:`RunFolder.clear` then moves the old run aside into
-  ``<folder>.old-<time>`` (``move``) or deletes it (``delete``), before anything new is written.
+  it, or asked to overwrite it: :meth:`RunFolder.clear` then moves the old run's files aside into
+  ``<folder>.old-<time>`` (``move``) or deletes them (``delete``), before anything new is written. Only what the
+  manifest lists is moved or deleted: a file of the user's in the folder stays where it is.
 * :meth:`RunFolder.remove_stale_temps` deletes the temporary files of a checkpoint save that was killed.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import os
-import shutil
-import socket
 import time
 from pathlib import Path
+
+from .outputs import LOCK, MANIFEST, OutputFolder, OutputFolderError, read_manifest
 
 __all__ = ["RunFolder", "RunFolderError", "OVERWRITE_MODES"]
 
 log = logging.getLogger("nccflow.runfolder")
 OVERWRITE_MODES = ("move", "delete")
-LOCK = ".nccflow.lock"
+# What a run folder written before manifests existed holds of nccflow's own (moved or deleted with its run).
+_LEGACY = ("checkpoints/step_*.pt", "checkpoints/best.pt", "checkpoints/best-*.pt", "checkpoints/*.pt.unreadable",
+           "metrics.jsonl", "config.json", "tensorboard/events.out.tfevents.*")
 
 
-class RunFolderError(RuntimeError):
+class RunFolderError(OutputFolderError):
     """The run folder is in use or holds another run; the message says by whom and what to do."""
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # exists, owned by someone else
-        return True
-    return True
 
 
 class RunFolder:
     """The folder ``out`` of a training run (``checkpoints/``, ``metrics.jsonl``, ``config.json``, ...)."""
 
     def __init__(self, out: str | os.PathLike) -> None:
+        if str(out) == "":
+            raise RunFolderError("out_dir: an empty path; name the run folder")
         self.out = Path(out)
         self.lock = self.out / LOCK
-        self.owned = False
+        self.outputs = OutputFolder(self.out, overwrite=False, command="train")
+
+    @property
+    def owned(self) -> bool:
+        return self.outputs.lock.owned
 
     def holds_run(self) -> str | None:
         """What of an earlier run the folder holds (for messages), or None when it holds none."""
@@ -60,63 +62,76 @@ class RunFolder:
         return None
 
     def acquire(self) -> None:
-        """Take the folder's lock, or raise :class:`RunFolderError` naming its owner."""
-        self.out.mkdir(parents=True, exist_ok=True)
-        me = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.strftime("%Y-%m-%d %H:%M:%S")}
-        for _ in range(2):
-            try:
-                fd = os.open(self.lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-            except FileExistsError:
-                owner = self._owner()
-                same_host = owner.get("host") == me["host"]
-                if same_host and isinstance(owner.get("pid"), int) and not _alive(owner["pid"]):
-                    log.warning("%s: removed the stale lock of pid %s (started %s), which no longer runs", self.lock,
-                                owner.get("pid"), owner.get("started", "?"))
-                    self.lock.unlink(missing_ok=True)
-                    continue
-                raise RunFolderError(
-                    f"{self.out}: in use by another training run (pid {owner.get('pid', '?')} on "
-                    f"{owner.get('host', '?')}, since {owner.get('started', '?')}); use another --out, or wait for "
-                    f"it to finish{'' if same_host else f' (if that process is gone, delete {self.lock})'}") from None
-            with os.fdopen(fd, "w") as f:
-                json.dump(me, f)
-            self.owned = True
-            return
-        raise RunFolderError(f"{self.lock}: could not take the lock")
-
-    def _owner(self) -> dict:
+        """Take the folder's lock and read its manifest, or raise :class:`RunFolderError` naming the owner."""
+        legacy = not (self.out / MANIFEST).is_file()
         try:
-            return json.loads(self.lock.read_text())
-        except (OSError, ValueError):
-            return {}
+            self.outputs.acquire()
+        except OutputFolderError as e:
+            raise RunFolderError(str(e)) from None
+        if legacy:  # a run folder from before manifests: nccflow's own names are its run's files
+            for p in sorted({p for pattern in _LEGACY for p in self.out.glob(pattern)}):
+                if p.is_file() and not p.is_symlink():
+                    self.outputs.record(p)
 
     def release(self) -> None:
-        if self.owned:
-            self.lock.unlink(missing_ok=True)
-            self.owned = False
+        self.outputs.release(completed=False)
+
+    def has_manifest(self) -> bool:
+        return (self.out / MANIFEST).is_file()
+
+    def own_files(self) -> list[Path]:
+        """The files of the folder's run: what its manifest lists, or for a folder written before manifests
+        existed, the files of nccflow's own names (checkpoints, metrics, config, TensorBoard events)."""
+        if not (self.out / MANIFEST).is_file():
+            found = {p for pattern in _LEGACY for p in self.out.glob(pattern)}
+            return sorted(p for p in found if p.is_file() and not p.is_symlink())
+        listed = sorted(set(read_manifest(self.out)) | self.outputs.written)
+        return [self.out / rel for rel in listed if (self.out / rel).is_file() and not (self.out / rel).is_symlink()]
+
+    def own_checkpoints(self, up_to: int | None = None) -> set[Path]:
+        """The ``step_*.pt`` checkpoints this folder's run wrote (by its manifest; all of them in a folder from
+        before manifests), at most ``up_to``."""
+        files = self.own_files()
+        steps = {p for p in files if p.parent.name == "checkpoints" and p.name.startswith("step_")
+                 and p.suffix == ".pt" and p.stem[5:].isdigit()}
+        return {p for p in steps if up_to is None or int(p.stem[5:]) <= up_to}
 
     def clear(self, mode: str) -> Path | None:
         """Move the folder's earlier run aside (``move``; returns where) or delete it (``delete``), keeping
-        the lock. Only nccflow's own entries are touched when deleting; moving takes everything."""
+        the lock. Only the run's own files (:meth:`own_files`) and its manifest are touched."""
         if mode not in OVERWRITE_MODES:
             raise ValueError(f"overwrite must be one of {OVERWRITE_MODES}, got {mode!r}")
-        entries = [p for p in self.out.iterdir() if p.name != LOCK]
+        files = self.own_files()
+        if self.has_manifest():
+            files.append(self.out / MANIFEST)
+        root = self.out.resolve()
         if mode == "delete":
-            for p in entries:
-                if p.name in ("checkpoints", "tensorboard") and p.is_dir() and not p.is_symlink():
-                    shutil.rmtree(p)
-                elif p.name in ("metrics.jsonl", "config.json"):
-                    p.unlink()
+            for p in files:
+                p.unlink(missing_ok=True)
+            self._remove_empty(files)
+            self._forget()
             return None
-        target = self.out.with_name(f"{self.out.name}.old-{time.strftime('%Y%m%d-%H%M%S')}")
+        target = root.with_name(f"{root.name}.old-{time.strftime('%Y%m%d-%H%M%S')}")
         n = 1
         while target.exists():
             n += 1
-            target = self.out.with_name(f"{self.out.name}.old-{time.strftime('%Y%m%d-%H%M%S')}-{n}")
+            target = root.with_name(f"{root.name}.old-{time.strftime('%Y%m%d-%H%M%S')}-{n}")
         target.mkdir()
-        for p in entries:
-            p.rename(target / p.name)
+        for p in files:
+            dest = target / p.relative_to(self.out)
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            p.rename(dest)
+        self._remove_empty(files)
+        self._forget()
         return target
+
+    def _forget(self) -> None:
+        self.outputs.forget_earlier()
+
+    def _remove_empty(self, files: list[Path]) -> None:
+        for folder in sorted({p.parent for p in files}, key=lambda p: -len(p.parts)):
+            if folder != self.out and folder.is_dir() and not folder.is_symlink() and not any(folder.iterdir()):
+                folder.rmdir()
 
     def remove_stale_temps(self) -> list[Path]:
         """Delete the ``.*.tmp`` files of checkpoint saves that were killed (only while holding the lock)."""

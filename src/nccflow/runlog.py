@@ -9,6 +9,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from .outputs import write_atomic
+
 __all__ = ["RunLog", "flat_record"]
 
 log = logging.getLogger("nccflow.train")
@@ -48,7 +50,7 @@ class RunLog:
                 continue
             if record.get("step", 0) <= step:
                 kept.append(line)
-        self.path.write_text("".join(k + "\n" for k in kept))
+        write_atomic(self.path, "".join(k + "\n" for k in kept))  # never a half-rewritten log
 
     def record(self, record: dict) -> None:
         if not self.active:
