@@ -66,7 +66,8 @@ def test_infer_pair_folder_video_and_no_overwrite(trained, tmp_path, capsys):
                  "--format", "flo,kitti", "--format", "color", "--occlusion", "--no-progress"]) == 0
     flow, _ = read_flow(out / "f_0.flo")
     assert flow.shape == (40, 50, 2)
-    assert {p.name for p in out.iterdir()} == {"f_0.flo", "f_0_kitti.png", "f_0_flow.png", "f_0_visible.png"}
+    assert {p.name for p in out.iterdir() if p.name != ".nccflow-outputs.jsonl"} == {
+        "f_0.flo", "f_0_kitti.png", "f_0_flow.png", "f_0_visible.png"}
     before = (out / "f_0.flo").read_bytes()
     assert main(["infer", str(frames / "f_0.png"), str(frames / "f_1.png"), "--checkpoint", ckpt, "--out", str(out),
                  "--format", "flo", "--no-progress"]) == 2

@@ -93,7 +93,7 @@ def test_a_torn_last_metrics_line_is_dropped_on_resume(tmp_path, caplog):
     assert "is not JSON" in caplog.text and "metrics.jsonl" in caplog.text
 
 
-def test_unreadable_latest_checkpoint_stale_temp_files_and_a_full_disk(tmp_path, monkeypatch, capsys, caplog):
+def test_unreadable_latest_checkpoint_and_stale_temp_files(tmp_path, caplog):
     out = tmp_path / "run"
     assert _train(out, "--steps", "4", "--set", "checkpoint_every=2") == 0
     ckpts = out / "checkpoints"
@@ -105,16 +105,7 @@ def test_unreadable_latest_checkpoint_stale_temp_files_and_a_full_disk(tmp_path,
     assert (ckpts / "step_00000004.pt.unreadable").is_file()  # kept, not deleted
     assert not list(ckpts.glob(".*.tmp"))
     assert load_checkpoint(ckpts / "step_00000005.pt")["step"] == 5
-    good = (ckpts / "step_00000005.pt").read_bytes()
-
-    def disk_full(*args, **kwargs):
-        raise OSError(28, "No space left on device")
-
-    monkeypatch.setattr(torch, "save", disk_full)
-    capsys.readouterr()
-    assert _train(out, "--steps", "6", "--resume") == 2
-    _one_line_error(capsys, "No space left on device", str(ckpts), "step_00000005.pt", "is intact")
-    assert (ckpts / "step_00000005.pt").read_bytes() == good and not list(ckpts.glob(".*.tmp"))
+    # A full disk: tests/test_outputs_cases.py::test_full_disk_during_infer_eval_synth_and_train_... (a real ulimit -f).
 
 
 def test_resume_reports_only_requested_changes_and_a_reached_budget(tmp_path, capsys, caplog):
@@ -291,7 +282,7 @@ def test_infer_format_and_default_model(tmp_path, capsys):
     pair = _pair(tmp_path)
     # --format no longer swallows the images, and without --checkpoint the shipped model is used.
     assert main(["infer", "--format", "flo", *pair, "--out", str(tmp_path / "o"), "--no-progress"]) == 0
-    assert [p.name for p in (tmp_path / "o").iterdir()] == ["a.flo"]
+    assert [p.name for p in (tmp_path / "o").iterdir() if p.name != ".nccflow-outputs.jsonl"] == ["a.flo"]
     assert main(["eval", "--dataset", "synthetic:1:2", "--out", str(tmp_path / "e"), "--no-progress"]) == 0
     assert "footage-cpu.pt" in json.loads((tmp_path / "e" / "results.json").read_text())["synthetic:1:2"][
         "checkpoint"]["path"]

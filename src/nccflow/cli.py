@@ -46,6 +46,16 @@ def _positive(text: str) -> int:
     return value
 
 
+def _non_negative(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {value}")
+    return value
+
+
 def _choices_list(allowed: tuple[str, ...]):
     """``a,b`` (or the flag repeated) -> a list of names from ``allowed``."""
 
@@ -118,6 +128,7 @@ def cmd_eval(args) -> int:
 
     out = Path(args.out)
     OutputFolder(out, args.overwrite).claim(["results.json", "results.csv"])  # refuse before any work
+    flow_dirs = _flow_folders(args.dataset)
     estimator = _estimator(args)
     results = {}
     for spec in args.dataset:
@@ -127,7 +138,7 @@ def cmd_eval(args) -> int:
             print(f"{spec}: {len(dataset)} of {r['pairs']} pairs ({r['across_cut']} across {r['cuts']} scene cut(s), "
                   f"{r['static']} static dropped); picture rows {r['box'][0]}-{r['box'][1]}, columns "
                   f"{r['box'][2]}-{r['box'][3]}")
-        flow_dir = Path(args.write_flow) / spec.split(":")[0] if args.write_flow else None
+        flow_dir = Path(args.write_flow) / flow_dirs[spec] if args.write_flow else None
         results[spec] = evaluate(estimator, dataset, max_samples=args.max_samples, write_flow_dir=flow_dir,
                                  progress=not args.no_progress, overwrite=args.overwrite)
         if getattr(dataset, "gt_folders", "") and "+" not in dataset.gt_folders:
@@ -136,6 +147,25 @@ def cmd_eval(args) -> int:
     write_results(results, out / "results.json", out / "results.csv", overwrite=True)
     print(f"wrote {out / 'results.json'} and {out / 'results.csv'}")
     return 0
+
+
+def _flow_folders(specs: list[str]) -> dict[str, str]:
+    """One ``--write-flow`` subfolder per dataset spec: its kind (``sintel``), with the last part of its path
+    when the kind repeats (``frames-clipA``), numbered when that repeats too; never two specs in one folder."""
+    kinds = [s.split(":")[0] for s in specs]
+    names = {}
+    for spec, kind in zip(specs, kinds):
+        name = kind
+        if kinds.count(kind) > 1:
+            parts = [p for p in spec.split(":")[1:] if p]
+            tail = Path(parts[0]).name if parts else ""
+            name = f"{kind}-{tail}" if tail else kind
+        base, n = name, 1
+        while name in names.values():
+            n += 1
+            name = f"{base}-{n}"
+        names[spec] = name
+    return names
 
 
 def cmd_submit(args) -> int:
@@ -173,17 +203,25 @@ def _infer_dataset(inputs: list[Path], stride: int):
 
 
 def cmd_infer(args) -> int:
-    from .infer import infer_dataset
+    from .infer import check_outputs, infer_dataset
 
     dataset = _infer_dataset([Path(p) for p in args.inputs], args.stride)
+    formats = _flatten(args.format) or ["flo", "color"]
+    try:  # existing outputs are refused before the model is loaded or adapted
+        check_outputs(dataset, args.out, formats, args.occlusion, args.overwrite)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
     estimator = _estimator(args)
     if args.adapt:
         steps = None if args.adapt is True else args.adapt
         estimator = estimator.adapt(dataset, steps=steps, progress=not args.no_progress)
         a = estimator.adapted
+        verdict = ("kept: it" if a["kept"] else "not kept (the unadapted model is used): it did not") + \
+            f" lower the census error on {a['held_out']} held-out pair(s), {a['before']['census']:.3f} -> " \
+            f"{a['after']['census']:.3f}"
         print(f"adapted on {a['pairs']} pair(s) for {a['steps']} steps at {a['network_size'][0]}x"
-              f"{a['network_size'][1]}: objective {a['objective_first']:.3f} -> {a['objective_last']:.3f}")
-    written = infer_dataset(estimator, dataset, args.out, formats=_flatten(args.format) or ["flo", "color"],
+              f"{a['network_size'][1]}: objective {a['objective_first']:.3f} -> {a['objective_last']:.3f}; {verdict}")
+    written = infer_dataset(estimator, dataset, args.out, formats=formats,
                             occlusion=args.occlusion, batch_size=args.batch_size, overwrite=args.overwrite,
                             progress=not args.no_progress)
     print(f"wrote {len(written)} files to {args.out}")
@@ -231,7 +269,7 @@ def cmd_export(args) -> int:
 
     from .checkpoint import load_checkpoint, model_from_checkpoint
     from .estimator import resolve_checkpoint
-    from .export import export_onnx, export_program, export_torchscript
+    from .export import export_onnx, export_program, export_torchscript, onnx_opsets
     from .outputs import OutputFolder
 
     size = tuple(args.size)
@@ -243,19 +281,30 @@ def cmd_export(args) -> int:
     if "onnx" in formats and importlib.util.find_spec("onnx") is None:
         formats.remove("onnx")
         skipped.append("onnx: skipped (the onnx package is not installed: pip install 'nccflow[export]')")
+    if "onnx" in formats and args.opset not in onnx_opsets():
+        opsets = onnx_opsets()
+        raise UsageError(f"argument --opset: expected {opsets.start} (grid_sample) to {opsets.stop - 1} (the newest "
+                         f"this torch exports), got {args.opset}")
+    if not args.out.strip():
+        raise UsageError("argument --out: an empty path; give the output path without extension (e.g. out/model)")
     out = Path(args.out)
-    targets = OutputFolder(out.parent, args.overwrite).claim([out.name + suffixes[f] for f in formats])
-    path = resolve_checkpoint(args.checkpoint)
-    model = model_from_checkpoint(load_checkpoint(path), path).to(_device(args))
-    writers = {"onnx": lambda p: export_onnx(model, p, size, args.opset),
-               "program": lambda p: export_program(model, p, size),
-               "torchscript": lambda p: export_torchscript(model, p, size)}
-    for fmt, target in zip(formats, targets):
-        res = writers[fmt](target)
-        diff = res["max_abs_diff"]
-        via = f", {res['exporter']}" if "exporter" in res else ""
-        print(f"{fmt}: {res['path']} (max abs difference to PyTorch on {res['device']}, random pair: "
-              f"{'onnxruntime not installed' if diff is None else f'{diff:.3g} px'}{via})")
+    if args.out.endswith(("/", os.sep)) or out.is_dir():  # a folder: the files go inside it, named model.*
+        out = out / "model"
+    sidecars = [".onnx.data"] if "onnx" in formats else []  # external weights the ONNX exporter may write
+    folder = OutputFolder(out.parent, args.overwrite, command="export", source=out.name)
+    with folder:
+        targets = folder.claim([out.name + suffixes[f] for f in formats] + [out.name + s for s in sidecars])
+        path = resolve_checkpoint(args.checkpoint)
+        model = model_from_checkpoint(load_checkpoint(path), path).to(_device(args))
+        writers = {"onnx": lambda p: export_onnx(model, p, size, args.opset, folder=folder),
+                   "program": lambda p: export_program(model, p, size, folder=folder),
+                   "torchscript": lambda p: export_torchscript(model, p, size, folder=folder)}
+        for fmt, target in zip(formats, targets):
+            res = writers[fmt](target)
+            diff = res["max_abs_diff"]
+            via = f", {res['exporter']}" if "exporter" in res else ""
+            print(f"{fmt}: {res['path']} (max abs difference to PyTorch on {res['device']}, random pair: "
+                  f"{'onnxruntime not installed' if diff is None else f'{diff:.3g} px'}{via})")
     for line in skipped:
         print(line)
     return 0
@@ -301,7 +350,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--train-data", help="dataset spec, e.g. chairs:/data/FlyingChairs_release:train")
     p.add_argument("--val-data", help="dataset spec with ground truth ('' for none)")
     p.add_argument("--device")
-    p.add_argument("--seed", type=int)
+    p.add_argument("--seed", type=_non_negative)
     p.add_argument("--resume", nargs="?", const=True, default=False,
                    help="resume from the latest readable checkpoint of the run folder, or from the given file; "
                         "the run continues with the configuration stored in the checkpoint (only --steps may change)")
@@ -393,7 +442,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("synth", help="write synthetic pairs to disk in the FlyingChairs layout")
     p.add_argument("--out", required=True)
     p.add_argument("--num", type=_positive, default=100)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_non_negative, default=0)
     p.add_argument("--size", type=_positive, nargs=2, default=[384, 512], metavar=("H", "W"))
     common(p, checkpoint=False, overwrite="replace an earlier export (pairs it no longer has are removed)")
     p.set_defaults(func=cmd_synth)
@@ -405,12 +454,14 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from .checkpoint import CheckpointError
     from .config import ConfigError
     from .data import DatasetLayoutError, DatasetSpecError, MissingDependencyError
+    from .infer import MemoryLimitError
     from .io import FlowFormatError
+    from .outputs import OutputFolderError
     from .runfolder import RunFolderError
     from .train import TrainingError
 
     return (UsageError, CheckpointError, ConfigError, DatasetLayoutError, DatasetSpecError, MissingDependencyError,
-            FlowFormatError, RunFolderError, TrainingError, OSError)
+            FlowFormatError, RunFolderError, TrainingError, OSError, OutputFolderError, MemoryLimitError)
 
 
 def _describe(e: BaseException) -> str:

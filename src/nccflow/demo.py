@@ -16,9 +16,10 @@ from .config import load_config
 from .data import SyntheticFlow
 from .estimator import Estimator
 from .evaluate import evaluate, format_table, zero_flow_estimator
+from .io import write_image
 from .outputs import OutputFolder
 from .train import train
-from .viz import write_panel
+from .viz import make_panel
 
 __all__ = ["run_demo"]
 
@@ -30,9 +31,17 @@ def run_demo(out_dir: str | Path = "nccflow-demo", steps: int = 1200, test_pairs
     """Train and evaluate the demo model; returns the path of the report (``out_dir/report.md``).
 
     An earlier demo in ``out_dir`` is refused unless ``overwrite`` (its run is then moved aside to
-    ``out_dir/run.old-<time>``, its report and panels replaced)."""
+    ``out_dir/run.old-<time>``, its report and panels replaced, and its panels this demo does not write again
+    removed). The folder is locked while the demo runs; its files are written atomically and recorded in its
+    manifest."""
     out_dir = Path(out_dir)
-    report_path, *panel_paths = OutputFolder(out_dir, overwrite).claim(
+    with OutputFolder(out_dir, overwrite, command="demo") as folder:
+        return _run_demo(folder, out_dir, steps, test_pairs, seed, progress, overwrite)
+
+
+def _run_demo(folder: OutputFolder, out_dir: Path, steps: int, test_pairs: int, seed: int, progress: bool,
+              overwrite: bool) -> Path:
+    report_path, *panel_paths = folder.claim(
         ["report.md", *(f"panels/pair_{i:02d}.png" for i in range(min(4, test_pairs)))])
     config = load_config("synthetic", overrides=[
         f"out_dir={out_dir / 'run'}", f"optim.steps={steps}", f"seed={seed}", "val_every=0",
@@ -54,12 +63,11 @@ def run_demo(out_dir: str | Path = "nccflow-demo", steps: int = 1200, test_pairs
     for i, panel in enumerate(panel_paths):
         sample = test[i]
         flow = estimator.predict_batch(sample["images"][0:1], sample["images"][1:2])[0]
-        write_panel(panel, sample["images"][0].permute(1, 2, 0).numpy(),
-                    flow.permute(1, 2, 0).numpy(), sample["flow"].permute(1, 2, 0).numpy())
+        write_image(panel, make_panel(sample["images"][0].permute(1, 2, 0).numpy(), flow.permute(1, 2, 0).numpy(),
+                                      sample["flow"].permute(1, 2, 0).numpy()), folder=folder)
     trained, zero = results["nccflow (trained)"]["image"]["epe"], results["zero flow"]["image"]["epe"]
     verdict = ("below" if trained < zero else "NOT below")
-    report = report_path
-    report.write_text(f"""# nccflow demo report
+    report = folder.write_bytes(report_path, f"""# nccflow demo report
 
 Trained a small PWC-Net ({config.model.options}) without ground truth for {result.step} steps
 (batch {config.optim.batch_size}, {size[0]}x{size[1]}, Adam lr {config.optim.lr}) on the built-in synthetic

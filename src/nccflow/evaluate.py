@@ -28,7 +28,7 @@ __all__ = ["evaluate", "evaluate_shard", "evaluate_label_free",
            "write_kitti_submission",
            "zero_flow_estimator"]
 
-TABLE_KEYS = ("epe", "epe_noc", "epe_occ", "flall", "px1", "px3", "px5", "s0-10", "s10-40", "s40+")
+TABLE_KEYS = ("epe", "epe_noc", "epe_occ", "epe_valid", "flall", "px1", "px3", "px5", "s0-10", "s10-40", "s40+")
 LABEL_FREE_NOTE = ("label-free (no ground truth): census = census loss of eq. (1) and photo = mean |grey "
                    "difference| (0-255) between frame 1 and frame 2 warped back, over visible in-frame pixels; fb = "
                    "mean forward-backward inconsistency (px); occluded = fraction not visible or out of frame; "
@@ -66,7 +66,8 @@ def evaluate_shard(estimator, dataset, indices, write_flow_dir: str | Path | Non
         flow = estimator.predict_batch(images[0:1], images[1:2])
         flow = flow.detach().cpu()
         noc = None if "occ" not in sample else ~sample["occ"][None]
-        metrics = agg.update(flow, sample["flow"][None], sample["valid"][None], noc)[0]
+        invalid = sample["invalid"][None] if "invalid" in sample else None  # Sintel: epe_valid beside epe
+        metrics = agg.update(flow, sample["flow"][None], sample["valid"][None], noc, invalid)[0]
         name = sample.get("meta", {}).get("name", str(i))
         per_sample.append({"name": name, **metrics})
         if out_dir is not None:
@@ -190,7 +191,9 @@ def format_table(results: dict[str, dict]) -> str:
             lines.append(f"{name}: " + "; ".join(notes))
     if truth:
         lines.append("EPE in px; flall = % of pixels with EPE > 3 px and > 5 % of |gt|; px1/px3/px5 = % of pixels "
-                     "with EPE below 1/3/5 px; s0-10 etc. = EPE over pixels of that ground-truth speed.")
+                     "with EPE below 1/3/5 px; s0-10 etc. = EPE over pixels of that ground-truth speed; "
+                     "epe_valid (Sintel) = EPE without the pixels of its invalid/ masks (epe is over all pixels, the "
+                     "official figure).")
     if free:
         lines.append(LABEL_FREE_NOTE)
     return "\n".join(lines)

@@ -303,6 +303,10 @@ class Trainer:
     def _load_init(self, path: str) -> None:
         from .estimator import resolve_checkpoint
 
+        if not resolve_checkpoint(path).is_file():  # e.g. the paper's stage 2 before its stage 1
+            raise ConfigError(f"init_from: no checkpoint at {path}; the sintel and kitti presets continue the chairs "
+                              "pre-training (`nccflow train --preset chairs` writes runs/chairs/checkpoints/best.pt): "
+                              "train it first, or set --set init_from=PATH (init_from= trains from scratch)")
         init = load_checkpoint(resolve_checkpoint(path))
         if init["model"]["name"] != self.config.model.name:
             raise TrainingError(f"init_from {path}: holds a {init['model']['name']!r} network, the run trains "
