@@ -77,8 +77,10 @@ def test_adapt_returns_a_fine_tuned_copy_and_leaves_the_model_alone(tmp_path):
     _, frames = _clip(tmp_path / "clip")
     est = load_estimator("synthetic-cpu", device="cpu")
     before = {k: v.clone() for k, v in est.model.state_dict().items()}
-    adapted = est.adapt(frames, steps=12, lr=1e-3, progress=False)
+    adapted = est.adapt(frames, steps=12, lr=1e-4, progress=False)
     assert all(torch.equal(before[k], v) for k, v in est.model.state_dict().items())
+    assert adapted.adapted["kept"], adapted.adapted
+    assert adapted.adapted["after"]["census"] < adapted.adapted["before"]["census"]
     assert adapted.model is not est.model and adapted.max_side == est.max_side
     moved = [k for k, v in adapted.model.state_dict().items() if not torch.equal(before[k], v)]
     assert moved, "adaptation changed no weight"
@@ -97,13 +99,13 @@ def test_infer_adapt_on_a_folder_writes_flows_and_keeps_the_checkpoint(tmp_path,
     from nccflow.estimator import SHIPPED_MODELS
 
     root, _ = _clip(tmp_path / "clip")
-    digest = hashlib.sha256(SHIPPED_MODELS["synthetic-cpu"].read_bytes()).hexdigest()
+    digest = hashlib.sha256(SHIPPED_MODELS["synthetic-cpu"].file.read_bytes()).hexdigest()
     out = tmp_path / "out"
     assert main(["infer", str(root), "--adapt", "4", "--out", str(out), "--checkpoint", "synthetic-cpu",
                  "--format", "flo", "--no-progress"]) == 0
     assert "adapted on 2 pair(s) for 4 steps" in capsys.readouterr().out
     assert read_flow(out / "f_0.flo")[0].shape == (H, W, 2) and (out / "f_1.flo").is_file()
-    assert hashlib.sha256(SHIPPED_MODELS["synthetic-cpu"].read_bytes()).hexdigest() == digest
+    assert hashlib.sha256(SHIPPED_MODELS["synthetic-cpu"].file.read_bytes()).hexdigest() == digest
 
 
 def test_eval_on_footage_reports_label_free_figures(tmp_path, capsys):

@@ -15,7 +15,7 @@ from nccflow.losses import (
     smoothness_loss,
     wang_visibility,
 )
-from nccflow.models import build_model, cost_volume, cost_volume_naive, register_model
+from nccflow.models import FlowNetwork, build_model, cost_volume, cost_volume_naive, register_model
 from nccflow.warping import backward_warp, in_frame_mask, resize_flow
 
 TINY = dict(channels=8, decoder_widths=(16, 16, 8, 8, 8), refine_widths=(16, 16, 8, 8, 8, 8))
@@ -139,11 +139,9 @@ def test_registry_is_pluggable(monkeypatch):
     monkeypatch.setattr(models, "MODELS", dict(models.MODELS))
 
     @register_model("tiny-test-net")
-    class Tiny(torch.nn.Module):
-        multiple = 32
-
+    class Tiny(FlowNetwork):
         def __init__(self, scale: float = 1.0) -> None:
-            super().__init__()
+            super().__init__(multiple=32)
             self.scale = torch.nn.Parameter(torch.tensor(scale))
 
         def forward(self, a, b):
@@ -159,6 +157,12 @@ def test_registry_is_pluggable(monkeypatch):
         build_model("nope")
     with pytest.raises(ValueError, match="already registered"):
         register_model("pwc")(object)
+    # the contract is enforced where networks are built: a plain module, or one without a valid multiple
+    register_model("no-contract")(lambda: torch.nn.Conv2d(3, 2, 1))
+    with pytest.raises(TypeError, match="not a nccflow.models.FlowNetwork"):
+        build_model("no-contract")
+    with pytest.raises(TypeError, match="multiple must be a positive int"):
+        FlowNetwork(multiple=0)
 
 
 def _objective_terms(cfg, steps=0):

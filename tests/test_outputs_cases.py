@@ -8,7 +8,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
@@ -203,16 +202,19 @@ def test_a_link_made_in_the_output_folder_while_infer_runs_is_not_followed(tmp_p
         deadline = time.time() + 120
         while not list(out.glob("*.flo")) and proc.poll() is None and time.time() < deadline:
             time.sleep(0.002)
-        for t in range(6, 11):  # the outputs of the later pairs, not written yet: links to files outside
+        for t in range(10, 5, -1):  # the outputs of the later pairs, not written yet: links to files outside
             victim = outside / f"victim_{t}"
             victim.write_text(f"precious {t}")
+            try:
+                (out / f"f_{t:03d}_flow.png").symlink_to(victim)
+            except FileExistsError:  # already written (a fast machine): no link there
+                break
             victims[victim] = victim.read_text()
-            (out / f"f_{t:03d}_flow.png").symlink_to(victim)
         code = proc.wait(timeout=300)
     finally:
         proc.kill()
     _, err = proc.communicate()
-    assert {v: v.read_text() for v in victims} == victims  # nothing outside the folder was written
+    assert victims and {v: v.read_text() for v in victims} == victims  # nothing outside the folder was written
     assert code == 2 and "Traceback" not in err and "f_00" in err and "not replaced" in err, err
     assert not _temps(out) and not (out / LOCK).exists()
 
@@ -467,16 +469,15 @@ def test_video_with_existing_outputs_is_refused_before_adaptation(tmp_path, caps
     assert {p: p.stat().st_mtime_ns for p in out.glob("clip_*")} == stamp
 
 
-def test_lock_is_shared_with_a_concurrent_thread_free_api_user(tmp_path):
-    """The lock and manifest of one folder are one API: a second OutputFolder session is refused."""
+def test_a_second_session_into_an_output_folder_is_refused(tmp_path):
+    """The lock and the manifest are one API for every command (corpus included)."""
     from nccflow.outputs import OutputFolder, OutputFolderError
 
     with OutputFolder(tmp_path / "o", command="corpus") as first:
         first.write_bytes("a.txt", "x")
         with pytest.raises(OutputFolderError, match="in use by another nccflow corpus"):
             OutputFolder(tmp_path / "o", command="infer").acquire()
-    assert read_manifest(tmp_path / "o") == ["a.txt"]
-    assert threading.active_count() >= 1
+    assert read_manifest(tmp_path / "o") == ["a.txt"] and not (tmp_path / "o" / LOCK).exists()
 
 
 def test_eval_of_frames_of_mixed_sizes_is_one_line(tmp_path, capsys):

@@ -221,7 +221,7 @@ def test_video_inference_streams(tmp_path):
 
 
 def test_checkpoint_options_are_checked_before_allocating(tmp_path):
-    data = load_checkpoint(SHIPPED_MODELS["synthetic-cpu"])
+    data = load_checkpoint(SHIPPED_MODELS["synthetic-cpu"].file)
     data["model"]["options"]["channels"] = 30000  # 32 GB of weights if built
     t = time.perf_counter()
     with pytest.raises(CheckpointError, match=r"is \[16, 3, 3, 3\] in the file but \[30000, 3, 3, 3\]"):

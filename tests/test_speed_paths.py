@@ -85,8 +85,11 @@ def test_bfloat16_inference_follows_float32_at_sintel_size():
 @pytest.mark.parametrize("amp", [False, True])
 def test_channels_last_training_step_equals_the_plain_layout(amp):
     """The network with its weights and inputs in channels-last (what the trainer does under ``amp``) against
-    the contiguous layout: all flow levels and the weight gradients of a smooth function of them to float32
-    rounding (bfloat16: to its precision), and the full objective's value."""
+    the contiguous layout: all flow levels and the weight gradients of a smooth function of them, and the full
+    objective's value, to float32 rounding. Under bfloat16 autocast the two layouts round differently (by how
+    much depends on the CPU: oneDNN's native bfloat16 kernels or their emulation), so there each layout is held
+    to the float32 reference instead: channels-last may not stray from it more than 1.5x as far as the plain
+    layout does."""
     torch.manual_seed(0)
     plain = build_model("pwc", **TINY, level_dropout=0.0).train()
     fast = channels_last(build_model("pwc", **TINY, level_dropout=0.0).train())
@@ -95,19 +98,25 @@ def test_channels_last_training_step_equals_the_plain_layout(amp):
     probes = [torch.randn(2, 2, 64 // s, 96 // s) for s in (4, 8, 16, 32)]
     objective = UnsupervisedObjective(LossConfig(selfsup=0.6, selfsup_crop=16))
     results = []
-    for model, (a, b) in ((plain, (x1, x2)), (fast, (network_input(x1, fast), network_input(x2, fast)))):
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp):
+    runs = [(plain, (x1, x2), False), (plain, (x1, x2), amp), (fast, (network_input(x1, fast), network_input(x2, fast)), amp)]
+    for model, (a, b), autocast in runs:
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
             flows = model(a, b)
             total, _ = objective(model, a, b, step=10)
         smooth = sum((f * p).sum() for f, p in zip(flows, probes))
         grads = torch.autograd.grad(smooth, list(model.parameters()))
         results.append((total.detach(), torch.cat([f.flatten() for f in flows]).detach(),
                         torch.cat([g.flatten() for g in grads])))
-    (t0, f0, g0), (t1, f1, g1) = results
-    tol = 3e-2 if amp else 1e-5
-    assert (f0 - f1).norm() <= tol * f0.norm()
-    assert (g0 - g1).norm() <= tol * g0.norm()
-    assert torch.allclose(t0, t1, rtol=tol)
+    (t_ref, f_ref, g_ref), (t0, f0, g0), (t1, f1, g1) = results
+    if not amp:
+        assert (f0 - f1).norm() <= 1e-5 * f0.norm()
+        assert (g0 - g1).norm() <= 1e-5 * g0.norm()
+        assert torch.allclose(t0, t1, rtol=1e-5)
+        return
+    for ref, a, b in ((f_ref, f0, f1), (g_ref, g0, g1)):
+        assert (b - ref).norm() <= 1.5 * (a - ref).norm() + 1e-3 * ref.norm()
+        assert (b - ref).norm() <= 0.3 * ref.norm()  # and bfloat16 is still an approximation of float32
+    assert abs(float(t1 - t_ref)) <= 1.5 * abs(float(t0 - t_ref)) + 3e-2 * abs(float(t_ref))
 
 
 def test_amp_step_of_the_chairs_preset_at_its_real_size_follows_float32(tmp_path):

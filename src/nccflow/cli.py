@@ -22,7 +22,7 @@ log = logging.getLogger("nccflow")
 DEFAULT_MODEL = "footage-cpu"  # the shipped model infer / eval / submit use without --checkpoint
 FORMATS = ("flo", "kitti", "color")
 EXPORT_FORMATS = ("onnx", "program", "torchscript")
-PRECISIONS = ("float32", "bfloat16")  # nccflow.precision.PRECISIONS, repeated to keep torch out of --help
+PRECISIONS = ("auto", "float32", "bfloat16")  # nccflow.precision.PRECISION_CHOICES, repeated to keep torch out of --help
 
 
 class UsageError(Exception):

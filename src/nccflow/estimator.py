@@ -2,41 +2,42 @@
 
 from __future__ import annotations
 
+import copy
 import logging
 import os
 from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .labelfree import fuse_flows
 from .losses.occlusion import brox_visibility
-from .precision import check_precision, fast_bfloat16, inference_network, network_input
-from .warping import resize_flow
+from .models.fitting import FIT_MODES, Fit, fit_to_network
+from .precision import fast_bfloat16, inference_network, network_input, resolve_precision
+from .shipped import SHIPPED_MODELS
+from .warping import backward_warp
 
-__all__ = ["Estimator", "load_estimator", "training_size", "resolve_checkpoint", "SHIPPED_MODELS"]
+__all__ = ["Estimator", "load_estimator", "training_size", "resolve_checkpoint", "image_tensor", "SHIPPED_MODELS"]
 
-_WEIGHTS = Path(__file__).parent / "weights"
-# footage-cpu: fine-tuned on real footage (the default of the command line); synthetic-cpu: its starting point,
-# trained on the built-in synthetic data only. Model cards: docs/model_card_footage.md, docs/model_card.md.
-SHIPPED_MODELS = {"footage-cpu": _WEIGHTS / "footage-cpu.pt", "synthetic-cpu": _WEIGHTS / "synthetic-cpu.pt"}
+# The Estimator settings a checkpoint may recommend (its "estimator" entry); the caller's options win.
+INFERENCE_KEYS = ("mode", "max_side", "coarse_to_fine", "fuse")
 
 
 def resolve_checkpoint(checkpoint: str | os.PathLike) -> Path:
-    """The file of a checkpoint given as a path or as a shipped model's name (:data:`SHIPPED_MODELS`)."""
+    """The file of a checkpoint given as a path or as a shipped model's name (:data:`nccflow.shipped.SHIPPED_MODELS`)."""
     from .checkpoint import CheckpointError
 
     if str(checkpoint) in SHIPPED_MODELS:
-        path = SHIPPED_MODELS[str(checkpoint)]
+        path = SHIPPED_MODELS[str(checkpoint)].file
         if not path.is_file():
             raise CheckpointError(f"shipped model {checkpoint!r} is not installed ({path} missing)")
         return path
     return Path(checkpoint)
 
 
-def _to_tensor(image, name: str) -> Tensor:
-    """uint8 / float (H, W), (H, W, 1) or (H, W, 3) array -> float (1, 3, H, W) in [0, 1]."""
+def image_tensor(image, name: str) -> Tensor:
+    """An image array as the network's input: uint8 / float (H, W), (H, W, 1) or (H, W, 3) array -> float (1, 3, H, W) in [0, 1]."""
     arr = np.asarray(image)
     if arr.ndim == 3 and arr.shape[2] == 1:
         arr = arr[..., 0]
@@ -55,95 +56,151 @@ def _to_tensor(image, name: str) -> Tensor:
     return torch.from_numpy(np.ascontiguousarray(arr)).permute(2, 0, 1).unsqueeze(0)
 
 
-class Estimator:
-    """Wraps a flow network (trained or not) for inference on arbitrary image sizes.
+def _device_of(module: nn.Module) -> torch.device | None:
+    tensor = next(module.parameters(), None)
+    if tensor is None:
+        tensor = next(module.buffers(), None)
+    return None if tensor is None else tensor.device
 
-    Images are padded (replicate) to the network's multiple, or, with ``mode="resize"``, resized to the
-    nearest multiple (flow values scaled back). ``max_side`` optionally downsizes large inputs first. With
-    ``size`` = (H, W), every pair is resized to exactly that size (UFlow's evaluation at the training size:
-    ``uflow_model.infer`` resizes to the training height and width and rescales the flow back).
+
+class Estimator:
+    """Runs a flow network on image pairs of any size and returns flow at the input resolution.
+
+    Every pass fits the pair to the network with :func:`nccflow.models.fitting.fit_to_network` (the one
+    definition of the sizes: ``size``, else ``max_side``, then padding or resizing to the network's multiple) and
+    brings the flow back to the input's pixels. With ``coarse_to_fine`` = (s1, s2, ...), the pair is first run
+    with its longer side scaled to s1, then s2, ..., and last at the working size: each later pass sees the
+    second image warped by the flow so far and adds the residual it finds (f = r + f_prev(p + r)), so motions
+    far beyond the network's search range at full size are found at the coarse size and refined at the fine
+    one. Sides not below the working size's longer side are skipped. With ``fuse``, a plain single pass at the
+    working size is run as well and the two answers are fused per pixel by their local census error
+    (:func:`nccflow.labelfree.fuse_flows`, 21x21 windows at the input resolution): the chain wins where the
+    motion is large, the single pass where fine detail matters.
 
     Args:
-        model: a network following the nccflow model contract (see :mod:`nccflow.models`).
+        model: a :class:`~nccflow.models.FlowNetwork`. It is not changed: it is run in eval mode for each call
+            (its mode restored after), and copied when it is on another device or another precision is asked.
         device: torch device; CUDA when available by default.
-        mode: ``"pad"`` or ``"resize"``.
+        mode: ``"pad"`` or ``"resize"`` (see :mod:`nccflow.models.fitting`).
         max_side: downsize inputs whose longer side exceeds it (ignored with ``size``).
-        size: (H, W), multiples of the network's multiple, to run the network at; None for the input size.
-        precision: ``"float32"`` (the reference) or ``"bfloat16"`` (a bfloat16 channels-last copy of the
-            network runs: on an AMX CPU 2.6x faster for the shipped size, 4.6x for UFlow's, ``benchmarks/speed.txt``;
-            flows still float32; see :mod:`nccflow.precision`).
-            ``model`` itself stays float32 (``adapt`` fine-tunes it).
+        size: (H, W) to run the final pass at; None for the input size.
+        precision: ``"auto"`` (bfloat16 where the device has it in hardware, :func:`~nccflow.precision.fast_bfloat16`,
+            else float32), ``"float32"`` (the reference) or ``"bfloat16"`` (a bfloat16 channels-last copy of
+            the network, made at construction; flows stay float32; see :mod:`nccflow.precision`).
+        coarse_to_fine: longer sides of the coarse passes before the final one, coarsest first; () for one pass.
+        fuse: also run the single pass and fuse it with the coarse-to-fine answer (no effect without coarse
+            passes).
     """
 
     def __init__(self, model: nn.Module, device=None, mode: str = "pad", max_side: int | None = None,
-                 size: tuple[int, int] | None = None, precision: str = "float32") -> None:
-        if mode not in ("pad", "resize"):
-            raise ValueError(f"mode must be 'pad' or 'resize', got {mode!r}")
+                 size: tuple[int, int] | None = None, precision: str = "auto",
+                 coarse_to_fine: tuple[int, ...] | list[int] = (), fuse: bool = False) -> None:
         from .distributed import device_from_name
 
+        if mode not in FIT_MODES:
+            raise ValueError(f"mode must be one of {FIT_MODES}, got {mode!r}")
+        multiple = getattr(model, "multiple", None)
+        if not isinstance(model, nn.Module) or not isinstance(multiple, int) or multiple < 1:
+            raise TypeError(f"Estimator needs a flow network with a positive int `multiple` (nccflow.models."
+                            f"FlowNetwork), got {type(model).__name__}")
         self.device = device_from_name(str(device or "auto"))
-        self.model = model.to(self.device).eval()
-        self.precision = check_precision(precision)
-        if precision == "bfloat16" and not fast_bfloat16(self.device):
+        self.precision = resolve_precision(precision, self.device)
+        if self.precision == "bfloat16" and not fast_bfloat16(self.device):
             logging.getLogger("nccflow").warning("precision bfloat16: %s has no bfloat16 arithmetic in hardware; "
                                                  "expect it to be slower than float32", self.device)
-        self.network = inference_network(self.model, precision)
-        self.mode, self.max_side = mode, max_side
-        self.multiple = int(getattr(model, "multiple", 32))
+        self._model = model
+        master = model if _device_of(model) in (None, self.device) else copy.deepcopy(model).to(self.device)
+        self.network = inference_network(master, self.precision)
+        self.mode, self.max_side, self.multiple = mode, max_side, multiple
         if size is not None:
             size = (int(size[0]), int(size[1]))
-            if min(size) < 1 or size[0] % self.multiple or size[1] % self.multiple:
-                raise ValueError(f"size must be two positive multiples of {self.multiple} (H, W), got {size}")
+            if min(size) < 1:
+                raise ValueError(f"size must be two positive integers (H, W), got {size}")
         self.size = size
+        sides = tuple(int(s) for s in coarse_to_fine)
+        if any(s < multiple for s in sides) or list(sides) != sorted(set(sides)):
+            raise ValueError(f"coarse_to_fine must be increasing sides of at least {multiple} px, got {list(sides)}")
+        self.coarse_to_fine, self.fuse = sides, bool(fuse)
         self.recommended: dict = {}
         self.checkpoint: dict = {}
 
+    @property
+    def model(self) -> nn.Module:
+        """The float32 network on the estimator's device (the caller's own module when it was there already):
+        what :meth:`adapt` fine-tunes a copy of."""
+        return self.network if self.precision == "float32" else self._model_on_device()
+
+    def _model_on_device(self) -> nn.Module:
+        if _device_of(self._model) not in (None, self.device):
+            self._model = copy.deepcopy(self._model).to(self.device)
+        return self._model
+
+    @property
+    def settings(self) -> dict:
+        """The inference settings, as recorded with results (the keyword arguments of the constructor but the
+        device): mode, max_side, size, precision, coarse_to_fine, fuse."""
+        return {"mode": self.mode, "max_side": self.max_side, "size": list(self.size) if self.size else None,
+                "precision": self.precision, "coarse_to_fine": list(self.coarse_to_fine), "fuse": self.fuse}
+
+    def fit(self, h: int, w: int) -> Fit:
+        """How the final pass fits an (h, w) input to the network (:func:`~nccflow.models.fitting.fit_to_network`
+        with this estimator's ``size``, ``max_side`` and ``mode``); adaptation trains at exactly this fit."""
+        return fit_to_network(h, w, self.multiple, size=self.size, max_side=self.max_side, mode=self.mode)
+
+    def passes(self, h: int, w: int) -> list[Fit]:
+        """The fits of every pass for an (h, w) input, coarsest first, the final :meth:`fit` last."""
+        final = self.fit(h, w)
+        longest = max(final.working_size)
+        coarse = [fit_to_network(h, w, self.multiple, max_side=s, mode=self.mode)
+                  for s in self.coarse_to_fine if s < longest]
+        return [*coarse, final]
+
     def working_size(self, h: int, w: int) -> tuple[int, int]:
-        """The (H, W) an (h, w) input is resized to before padding: ``size``, else downsized to ``max_side``."""
-        if self.size is not None:
-            return self.size
-        if self.max_side and max(h, w) > self.max_side:
-            s = self.max_side / max(h, w)
-            return max(1, round(h * s)), max(1, round(w * s))
-        return h, w
+        """The (H, W) the final pass resizes an (h, w) input to before padding."""
+        return self.fit(h, w).working_size
 
     def adapt(self, frames, steps: int | None = None, progress: bool = True, **options) -> Estimator:
         """A copy fine-tuned without ground truth on ``frames`` (a sequence of consecutive (H, W, 3) frames, or
-        a dataset of pairs); this estimator is not modified. ``steps`` and ``options`` (lr, batch_size, loss,
-        seed) are the fields of :class:`nccflow.adapt.AdaptConfig`; see :func:`nccflow.adapt.adapt`."""
+        a dataset of pairs), kept only when it explains held-out pairs of the clip better; this estimator is
+        not modified. ``steps`` and ``options`` are the fields of :class:`nccflow.adapt.AdaptConfig`; see
+        :func:`nccflow.adapt.adapt`."""
         from .adapt import AdaptConfig, adapt
 
         config = AdaptConfig(**options) if steps is None else AdaptConfig(steps=steps, **options)
         return adapt(self, frames, config, progress=progress)
 
+    def _pass(self, x1: Tensor, x2: Tensor, fit: Fit, flow: Tensor | None) -> Tensor:
+        """One pass: the flow of (x1, x2) (x2 warped by ``flow`` when given, the residual composed onto it)."""
+        target = x2 if flow is None else backward_warp(x2, flow)
+        net = self.network
+        out = net(network_input(fit.images(x1), net), network_input(fit.images(target), net))[0].float()
+        residual = fit.flow(out)
+        return residual if flow is None else residual + backward_warp(flow, residual)
+
     @torch.no_grad()
     def predict_batch(self, image1: Tensor, image2: Tensor, occlusion: bool = False):
-        """Flow of (B, 3, H, W) float pairs in [0, 1]: (B, 2, H, W) tensor, plus (B, 1, H, W) visibility
-        (forward-backward check, 1 = visible) when ``occlusion``."""
+        """Flow of (B, 3, H, W) float pairs in [0, 1]: (B, 2, H, W) tensor in pixels, plus (B, 1, H, W)
+        visibility (forward-backward check, 1 = visible) when ``occlusion``."""
         if image1.shape != image2.shape or image1.ndim != 4 or image1.shape[1] != 3:
             raise ValueError(f"image pairs must both be (B, 3, H, W) of the same size, got "
                              f"{tuple(image1.shape)} and {tuple(image2.shape)}")
-        h, w = image1.shape[-2:]
         x1, x2 = image1.to(self.device, torch.float32), image2.to(self.device, torch.float32)
-        th, tw = self.working_size(h, w)
-        m = self.multiple
-        if self.mode == "resize" or (th, tw) != (h, w):
-            if self.mode == "resize" and self.size is None:
-                th, tw = max(m, round(th / m) * m), max(m, round(tw / m) * m)
-            x1 = F.interpolate(x1, size=(th, tw), mode="bilinear", align_corners=False)
-            x2 = F.interpolate(x2, size=(th, tw), mode="bilinear", align_corners=False)
-        ph, pw = -th % m, -tw % m
-        if ph or pw:
-            x1 = F.pad(x1, (0, pw, 0, ph), mode="replicate")
-            x2 = F.pad(x2, (0, pw, 0, ph), mode="replicate")
+        b = x1.shape[0]
         if occlusion:
-            b = x1.shape[0]
             x1, x2 = torch.cat([x1, x2]), torch.cat([x2, x1])
-        flows = self.network(network_input(x1, self.network), network_input(x2, self.network))[0].float()
-        full = resize_flow(flows, x1.shape[-2:])[..., :th, :tw]
-        flow = resize_flow(full, (h, w))
+        was_training = self.network.training
+        self.network.eval()
+        try:
+            passes = self.passes(*x1.shape[-2:])
+            flow = None
+            for fit in passes:
+                flow = self._pass(x1, x2, fit, flow)
+            if self.fuse and len(passes) > 1:
+                flow = fuse_flows(x1, x2, [self._pass(x1, x2, passes[-1], None), flow])
+        finally:
+            self.network.train(was_training)
         if not occlusion:
-            return flow[: image1.shape[0]]
+            return flow
         fw, bw = flow[:b], flow[b:]
         return fw, brox_visibility(fw, bw)
 
@@ -158,7 +215,7 @@ class Estimator:
             float32 (H, W, 2) numpy flow in pixels (x right, y down); with ``occlusion``, also a bool
             (H, W) mask, True where the pixel is visible in the second frame.
         """
-        t1, t2 = _to_tensor(image1, "image1"), _to_tensor(image2, "image2")
+        t1, t2 = image_tensor(image1, "image1"), image_tensor(image2, "image2")
         if t1.shape != t2.shape:
             raise ValueError(f"image1 and image2 must have the same size, got {tuple(t1.shape[-2:])} and "
                              f"{tuple(t2.shape[-2:])}")
@@ -192,9 +249,13 @@ def load_estimator(checkpoint: str | os.PathLike, device=None, resolution: str =
         raise ValueError(f"resolution must be 'train' or 'native', got {resolution!r}")
     path = resolve_checkpoint(checkpoint)
     data = load_checkpoint(path)
-    # A checkpoint may recommend inference options (e.g. the shipped model's max_side); the caller's win.
+    # A shipped model runs with its entry's settings; another checkpoint with those it recommends (its
+    # "estimator" entry); the caller's options win over both.
     recommended = dict(data.get("estimator", {}))
-    kwargs = {k: v for k, v in recommended.items() if k in ("mode", "max_side")}
+    if str(checkpoint) in SHIPPED_MODELS:
+        recommended = {k: v for k, v in recommended.items() if k not in INFERENCE_KEYS}
+        recommended.update(SHIPPED_MODELS[str(checkpoint)].inference)
+    kwargs = {k: v for k, v in recommended.items() if k in INFERENCE_KEYS}
     if resolution == "train" and training_size(data) is not None:
         kwargs["size"] = training_size(data)
     kwargs.update(options)

@@ -22,6 +22,7 @@ between models and adaptations of this package, and a biased one against classic
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from .losses.geometric import geometry_violations
@@ -29,7 +30,7 @@ from .losses.occlusion import brox_visibility
 from .losses.photometric import census_loss
 from .warping import backward_warp, in_frame_mask
 
-__all__ = ["LABEL_FREE_KEYS", "label_free_metrics"]
+__all__ = ["LABEL_FREE_KEYS", "label_free_metrics", "compare_label_free", "local_census_error", "fuse_flows"]
 
 LABEL_FREE_KEYS = ("census", "photo", "fb", "occluded", "crossings", "blocked")
 _GREY = torch.tensor([0.2989, 0.5870, 0.1140]).view(1, 3, 1, 1)
@@ -67,3 +68,114 @@ def label_free_metrics(image1: Tensor, image2: Tensor, forward_flow: Tensor, bac
             "blocked": 1000.0 * float(violations["blocked"][i]) / max(n, 1.0),
         })
     return rows
+
+
+@torch.no_grad()
+def compare_label_free(image1: Tensor, image2: Tensor, flows_a: tuple[Tensor, Tensor],
+                       flows_b: tuple[Tensor, Tensor]) -> tuple[dict, dict]:
+    """Census, photometric and forward-backward figures of two methods on one batch, over the pixels that
+    **both** find visible and in frame, so that neither wins by declaring pixels occluded (the figures of
+    :func:`label_free_metrics` are each over the method's own visible pixels, which is not a fair judge between
+    an estimator and its adapted copy).
+
+    Args:
+        image1, image2: (B, 3, H, W) RGB in [0, 1].
+        flows_a, flows_b: (forward, backward) flows of each method, (B, 2, H, W) px.
+
+    Returns:
+        Two dicts (method a, method b), each with ``census`` (eq. (1) over the common visible pixels), ``photo``
+        (mean |grey difference|, 0-255, same pixels), ``fb`` (mean forward-backward inconsistency in px over the
+        pixels in frame for that method) and ``occluded`` (the method's own fraction), batch means.
+    """
+    image1, image2 = image1.float(), image2.float()
+    grey = _GREY.to(image1.device)
+    parts, masks = [], []
+    for fw, bw in (flows_a, flows_b):
+        fw, bw = fw.float().to(image1.device), bw.float().to(image1.device)
+        inside = in_frame_mask(fw)
+        masks.append(brox_visibility(fw, bw) * inside)
+        warped = backward_warp(image2, fw)
+        inconsistency = (fw + backward_warp(bw, fw)).norm(dim=1, keepdim=True)
+        parts.append((warped, float((inconsistency * inside).sum() / inside.sum().clamp(min=1.0))))
+    common = masks[0] * masks[1]
+    n = float(common.sum().clamp(min=1.0))
+    rows = []
+    for (warped, fb), own in zip(parts, masks):
+        photo = ((image1 - warped) * grey).sum(1, keepdim=True).abs() * 255.0
+        rows.append({"census": float(census_loss(image1, warped, common)), "photo": float((photo * common).sum()) / n,
+                     "fb": fb, "occluded": 1.0 - float(own.mean())})
+    return rows[0], rows[1]
+
+
+# Cost of a pixel whose flow leaves the frame in the per-pixel comparison of flows: a fifth of the largest soft
+# Hamming distance of 7x7 descriptors (49), so that a candidate keeps in-frame answers unless they match badly.
+OUT_OF_FRAME_COST = 10.0
+
+
+def _soft_census_distance(grey1: Tensor, grey2: Tensor, patch: int = 7) -> Tensor:
+    """(B, 1, H, W) soft Hamming distance of the soft census descriptors of two (B, 1, H, W) grey images (0-255),
+    the values of ``soft_hamming(census_transform(I1), census_transform(I2))``, computed one patch offset at a time
+    (49 shifted differences instead of a 49-channel convolution: ten times faster on a CPU, and no 49-channel
+    tensor in memory). Zero padding outside the frame, as :func:`~nccflow.losses.photometric.census_transform`."""
+    r = patch // 2
+    h, w = grey1.shape[-2:]
+    p1, p2 = F.pad(grey1, (r, r, r, r)), F.pad(grey2, (r, r, r, r))
+    total = torch.zeros_like(grey1)
+    for dy in range(patch):
+        for dx in range(patch):
+            d1 = p1[..., dy:dy + h, dx:dx + w] - grey1
+            d2 = p2[..., dy:dy + h, dx:dx + w] - grey2
+            diff = d1 * torch.rsqrt(0.81 + d1 * d1) - d2 * torch.rsqrt(0.81 + d2 * d2)
+            diff = diff * diff
+            total += diff / (0.1 + diff)
+    return total
+
+
+def _box_mean(x: Tensor, window: int) -> Tensor:
+    """Mean over a window x window box (separable), over the pixels inside the frame at the edges."""
+    r = window // 2
+    rows = F.avg_pool2d(x, (window, 1), 1, (r, 0), count_include_pad=False)
+    return F.avg_pool2d(rows, (1, window), 1, (0, r), count_include_pad=False)
+
+
+@torch.no_grad()
+def local_census_error(image1: Tensor, image2: Tensor, flow: Tensor, window: int = 21) -> Tensor:
+    """Per-pixel census error of a flow: the soft Hamming distance of eq. (1) between the 7x7 census
+    descriptors of I1 and of I2 warped back by ``flow`` (the values of
+    :func:`~nccflow.losses.photometric.soft_hamming` of two :func:`~nccflow.losses.photometric.census_transform`,
+    before the robust penalty), :data:`OUT_OF_FRAME_COST` where p + flow(p) leaves the frame, averaged over a
+    ``window`` x ``window`` box (edges: over the pixels inside).
+
+    Args:
+        image1, image2: (B, 3, H, W) RGB in [0, 1]. flow: (B, 2, H, W) px from image1 to image2.
+        window: odd side of the averaging box, px.
+
+    Returns:
+        (B, 1, H, W) float32, lower is better.
+    """
+    grey = _GREY.to(image1.device)
+    g1 = (image1.float() * grey).sum(1, keepdim=True) * 255.0
+    g2 = (backward_warp(image2.float(), flow.float()) * grey).sum(1, keepdim=True) * 255.0
+    cost = _soft_census_distance(g1, g2)
+    cost = torch.where(in_frame_mask(flow.float()) > 0, cost, torch.full_like(cost, OUT_OF_FRAME_COST))
+    return _box_mean(cost, window)
+
+
+@torch.no_grad()
+def fuse_flows(image1: Tensor, image2: Tensor, flows: list[Tensor], window: int = 21) -> Tensor:
+    """Per pixel, the candidate flow with the lowest :func:`local_census_error` (a label-free choice made at one
+    resolution, so candidates found at different scales are judged alike).
+
+    Args:
+        image1, image2: (B, 3, H, W) RGB in [0, 1]. flows: candidate (B, 2, H, W) flows in px, same size.
+        window: side of the box the census error is averaged over (px).
+
+    Returns:
+        (B, 2, H, W) float32 flow; with one candidate, that candidate.
+    """
+    if len(flows) == 1:
+        return flows[0].float()
+    costs = torch.cat([local_census_error(image1, image2, f, window) for f in flows], 1)
+    pick = costs.argmin(1, keepdim=True)  # (B, 1, H, W)
+    stack = torch.stack([f.float() for f in flows], 1)  # (B, K, 2, H, W)
+    return torch.gather(stack, 1, pick[:, :, None].expand(-1, -1, 2, -1, -1))[:, 0]

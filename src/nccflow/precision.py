@@ -16,10 +16,12 @@ import copy
 import torch
 from torch import Tensor, nn
 
-__all__ = ["PRECISIONS", "check_precision", "inference_network", "network_input", "channels_last",
-           "fast_bfloat16"]
+__all__ = ["PRECISIONS", "PRECISION_CHOICES", "check_precision", "resolve_precision", "inference_network",
+           "network_input", "channels_last", "fast_bfloat16"]
 
 PRECISIONS = ("float32", "bfloat16")
+# What a user may ask for: a precision, or "auto" (bfloat16 where the device runs it in hardware, else float32).
+PRECISION_CHOICES = ("auto", *PRECISIONS)
 
 
 def check_precision(precision: str) -> str:
@@ -27,6 +29,15 @@ def check_precision(precision: str) -> str:
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     return precision
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """The precision to run at on ``device``: ``precision`` itself, or for ``"auto"`` bfloat16 where
+    :func:`fast_bfloat16` holds (its effect on the shipped models' errors is at most 0.002 px of EPE on the real
+    samples, ``benchmarks/precision_accuracy.txt``) and float32 elsewhere."""
+    if precision == "auto":
+        return "bfloat16" if fast_bfloat16(device) else "float32"
+    return check_precision(precision)
 
 
 def fast_bfloat16(device: torch.device) -> bool:
@@ -58,7 +69,9 @@ def inference_network(model: nn.Module, precision: str) -> nn.Module:
 def network_input(x: Tensor, network: nn.Module) -> Tensor:
     """(B, C, H, W) images in the dtype and memory format of ``network``'s first weight (a no-op for a
     float32 contiguous network)."""
-    weight = next(network.parameters())
+    weight = next(network.parameters(), None)
+    if weight is None:  # a network without weights (a test double, a classical method) takes float32 as given
+        return x
     if weight.dim() == 4 and weight.is_contiguous(memory_format=torch.channels_last) and not weight.is_contiguous():
         x = x.contiguous(memory_format=torch.channels_last)
     return x.to(weight.dtype)

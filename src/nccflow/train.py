@@ -427,7 +427,8 @@ class Trainer:
             return None
         d, cfg = self.dist, self.config
         # The size a checkpoint of this run will be evaluated at by `nccflow eval` (one definition for both).
-        estimator = Estimator(self.model, device=d.device, size=training_size({"config": cfg.to_dict()}))
+        estimator = Estimator(self.model, device=d.device, size=training_size({"config": cfg.to_dict()}),
+                              precision="float32")  # validation figures are float32, the reference
         results = {}
         try:
             for label, dataset in self.val_sets:

@@ -1,8 +1,10 @@
 """Flow networks and their registry.
 
-Every registered network maps two (B, 3, H, W) RGB images in [0, 1] to a list of flows, finest first, and
-exposes ``multiple`` (input sides must be divisible by it). The objective only relies on that contract, so a
-second architecture is added with :func:`register_model` and nothing else changes.
+Every registered network is a :class:`FlowNetwork` (:mod:`nccflow.models.base`): it maps two (B, 3, H, W) RGB
+images in [0, 1] to a list of flows, finest first, and has a required ``multiple`` (input sides must be divisible
+by it). :func:`build_model` refuses a factory whose network breaks that contract. Inputs of any size reach a
+network through :func:`fit_to_network` only. A second architecture is added with :func:`register_model` and
+nothing else changes.
 """
 
 from __future__ import annotations
@@ -11,11 +13,13 @@ from collections.abc import Callable
 
 from torch import nn
 
+from .base import FlowNetwork
 from .cost_volume import cost_volume, cost_volume_naive
+from .fitting import Fit, fit_to_network
 from .pwc import PWCFlow
 
-__all__ = ["build_model", "register_model", "upgrade_options", "MODELS", "PWCFlow", "cost_volume",
-           "cost_volume_naive"]
+__all__ = ["build_model", "register_model", "upgrade_options", "MODELS", "FlowNetwork", "Fit", "fit_to_network",
+           "PWCFlow", "cost_volume", "cost_volume_naive"]
 
 MODELS: dict[str, Callable[..., nn.Module]] = {}
 
@@ -39,7 +43,10 @@ def build_model(name: str = "pwc", **options) -> nn.Module:
     """Build a registered network by name (``"pwc"``: UFlow's PWC-Net) with its keyword options."""
     if name not in MODELS:
         raise ValueError(f"unknown model {name!r}; registered: {sorted(MODELS)}")
-    return MODELS[name](**options)
+    model = MODELS[name](**options)
+    if not isinstance(model, FlowNetwork):
+        raise TypeError(f"model {name!r} built a {type(model).__name__}, not a nccflow.models.FlowNetwork")
+    return model
 
 
 # Options that did not exist in nccflow 0.1, with the behaviour its networks had: a network stored by 0.1

@@ -15,6 +15,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..warping import backward_warp
+from .base import FlowNetwork
 from .cost_volume import cost_volume
 
 __all__ = ["FeaturePyramid", "FlowDecoder", "RefinementNetwork", "PWCFlow", "normalize_features", "level_keep"]
@@ -117,7 +118,7 @@ class RefinementNetwork(nn.Module):
         return self.body(torch.cat([context, flow.to(context.dtype)], 1)).float()
 
 
-class PWCFlow(nn.Module):
+class PWCFlow(FlowNetwork):
     """UFlow's PWC-Net: estimates the flow from ``image1`` to ``image2``.
 
     Args:
@@ -190,11 +191,8 @@ class PWCFlow(nn.Module):
                 nn.init.zeros_(head.weight)
                 nn.init.zeros_(head.bias)
 
-    def forward(self, image1: Tensor, image2: Tensor) -> list[Tensor]:
-        h, w = image1.shape[-2:]
-        if h % self.multiple or w % self.multiple:
-            raise ValueError(f"PWCFlow input of {h}x{w} must be divisible by {self.multiple}; "
-                             "use nccflow.Estimator, which pads or resizes")
+    def forward(self, image1: Tensor, image2: Tensor, groups: int = 1) -> list[Tensor]:
+        self.check_input(image1, image2)
         feats1 = self.pyramid(image1 * 2 - 1)
         feats2 = self.pyramid(image2 * 2 - 1)
         flows: list[Tensor] = []

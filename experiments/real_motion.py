@@ -1,0 +1,212 @@
+"""Real motion (issue 20): every candidate model and inference setting on small and large motion, against DIS.
+
+    python experiments/real_motion.py [--part samples|synthetic|warped|strided|speed|all] [--models ...]
+
+Each part writes ``docs/real-motion/PART.json``; ``docs/real-motion.md`` is then rewritten from all of them.
+
+- ``samples``: per-image EPE on the real benchmark pairs of ``../shared/data/samples`` (FlyingChairs, Sintel
+  alley_1 clean / final, KITTI 2015 000000) at native resolution.
+- ``synthetic``: the ``synthetic-large`` part of :mod:`large_motion` (436x1024, motions up to ~200 px): EPE, also
+  per speed band (s0-10, s10-40, s40+).
+- ``warped``: ``footage-warped`` (real held-out frames under known homographies, 20-200 px): EPE.
+- ``strided``: ``footage-strided`` (held-out clips at strides 4 and 8, no ground truth): label-free figures;
+  compare methods by ``photo`` and ``fb`` (``census`` favours the networks, trained on it).
+- ``speed``: seconds per 448x1024 pair of every setting (median of 3 after a warm-up), in one run.
+- ``adapt``: each real sample pair adapted on itself (the default :class:`nccflow.adapt.AdaptConfig`, guarded)
+  with the shipped default model and its default settings: EPE before / after, whether the guard kept the copy,
+  seconds; DIS medium beside it.
+
+The candidates: the shipped models, the run folders of recipes in progress (``runs/*/checkpoints``, when present),
+each under the inference settings of :data:`SETTINGS`; OpenCV DIS (fast, medium) as the classical reference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from large_motion import WarpedFootage, footage_strided, synthetic_large  # noqa: E402
+from model_card import OpenCVFlow  # noqa: E402
+from paths import ROOT, SAMPLE_GROUPS, SAMPLES  # noqa: E402
+
+from nccflow import Estimator, load_estimator  # noqa: E402
+from nccflow.data import from_spec  # noqa: E402
+from nccflow.evaluate import evaluate  # noqa: E402
+from nccflow.train import find_latest_checkpoint  # noqa: E402
+
+OUT = ROOT / "docs" / "real-motion"
+TABLES = ROOT / "docs" / "real-motion.md"
+PARTS = ("samples", "synthetic", "warped", "strided", "speed", "adapt")
+# Inference settings compared (Estimator keyword arguments); "native" is one pass at the input size.
+SETTINGS = {
+    "native": {},
+    "max_side 384": {"max_side": 384},
+    "c2f 384": {"coarse_to_fine": (384,)},
+    "c2f 192-384": {"coarse_to_fine": (192, 384)},
+    "c2f 256-512": {"coarse_to_fine": (256, 512)},
+    "c2f 384 + fuse": {"coarse_to_fine": (384,), "fuse": True},
+    "c2f 192-384 + fuse": {"coarse_to_fine": (192, 384), "fuse": True},
+    "c2f 256-512 + fuse": {"coarse_to_fine": (256, 512), "fuse": True},
+}
+RUNS = {"footage-motion-cpu (run)": ROOT / "runs" / "footage-motion-cpu"}
+
+
+def candidates(models: list[str]) -> dict:
+    """{name: estimator-like}: every model under every setting (float32, the reference), then DIS."""
+    found = {}
+    sources = {m: m for m in models}
+    for name, run in RUNS.items():
+        latest = find_latest_checkpoint(run) if run.is_dir() else None
+        if latest is not None and name.split(" ")[0] in models:
+            sources[name] = latest
+    for name, source in sources.items():
+        base = load_estimator(source, device="cpu", precision="float32")
+        for label, options in SETTINGS.items():
+            found[f"{name} | {label}"] = Estimator(base.model, device="cpu", precision="float32", **options)
+    found["synthetic-cpu | max_side 256 (its old default)"] = load_estimator("synthetic-cpu", device="cpu",
+                                                                           precision="float32", max_side=256)
+    found["DIS medium"] = OpenCVFlow("dis-medium")
+    found["DIS fast"] = OpenCVFlow("dis-fast")
+    return found
+
+
+def _row(result: dict) -> dict:
+    if "label_free" in result:
+        return {**result["label_free"], "pairs": result["count"]}
+    image = result["image"]
+    return {k: image[k] for k in ("epe", "flall", "s0-10", "s10-40", "s40+") if k in image} | {"pairs": result["count"]}
+
+
+def _evaluate_all(methods: dict, datasets: dict) -> dict:
+    table = {}
+    for name, method in methods.items():
+        t0 = time.perf_counter()
+        table[name] = {g: _row(evaluate(method, ds, progress=False)) for g, ds in datasets.items()}
+        brief = {g: round(v.get("epe", v.get("photo", float("nan"))), 3) for g, v in table[name].items()}
+        print(f"{name}: {brief} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    return table
+
+
+def part_samples(methods: dict) -> dict:
+    return _evaluate_all(methods, {g: from_spec(s.format(SAMPLES)) for g, s in SAMPLE_GROUPS.items()})
+
+
+def part_synthetic(methods: dict) -> dict:
+    return _evaluate_all(methods, {"synthetic-large (12 pairs, 436x1024)": synthetic_large(12)})
+
+
+def part_warped(methods: dict) -> dict:
+    return _evaluate_all(methods, {"footage-warped (12 pairs)": WarpedFootage(per_clip=2)})
+
+
+def part_strided(methods: dict) -> dict:
+    return _evaluate_all(methods, footage_strided(pairs_per_clip=1))
+
+
+def part_speed(methods: dict) -> dict:
+    x1, x2 = torch.rand(1, 3, 448, 1024), torch.rand(1, 3, 448, 1024)
+    nets = {k: m for k, m in methods.items() if isinstance(m, Estimator)}
+    times = {k: [] for k in nets}
+    for m in nets.values():
+        m.predict_batch(x1, x2)  # warm-up
+    for _ in range(3):  # alternate the settings within each round: the machine's speed drifts
+        for k, m in nets.items():
+            t0 = time.perf_counter()
+            m.predict_batch(x1, x2)
+            times[k].append(time.perf_counter() - t0)
+    return {k: {"seconds": statistics.median(v), "all": v} for k, v in times.items()}
+
+
+def part_adapt(methods: dict) -> dict:
+    from torch.utils.data import Subset
+
+    est = load_estimator("footage-cpu", device="cpu", precision="float32")
+    dis = OpenCVFlow("dis-medium")
+    table = {"settings": est.settings}
+    for g, spec in SAMPLE_GROUPS.items():
+        ds = from_spec(spec.format(SAMPLES))
+        rows = []
+        for i in range(len(ds)):
+            pair = Subset(ds, [i])
+            t0 = time.perf_counter()
+            adapted = est.adapt(pair, progress=False)
+            seconds = time.perf_counter() - t0
+            rows.append({"before": evaluate(est, pair, progress=False)["image"]["epe"],
+                         "after": evaluate(adapted, pair, progress=False)["image"]["epe"],
+                         "dis medium": evaluate(dis, pair, progress=False)["image"]["epe"],
+                         "kept": adapted.adapted["kept"], "seconds": seconds,
+                         "held_out_census": [adapted.adapted["before"]["census"], adapted.adapted["after"]["census"]]})
+            print(g, i, rows[-1], flush=True)
+        table[g] = {k: float(np.mean([r[k] for r in rows])) for k in ("before", "after", "dis medium", "seconds")}
+        table[g]["kept"] = sum(r["kept"] for r in rows)
+        table[g]["pairs"] = rows
+    return table
+
+
+def machine() -> str:
+    return (f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}, "
+            f"python {platform.python_version()}")
+
+
+def write_tables() -> None:
+    lines = ["# Real motion: models and inference settings on small and large motion", "",
+             "Written by `experiments/real_motion.py` from `docs/real-motion/*.json` (per-image mean EPE in px; "
+             "label-free figures where there is no ground truth). Lower is better everywhere.", ""]
+    for part in PARTS:
+        path = OUT / f"{part}.json"
+        if not path.is_file():
+            continue
+        data = json.loads(path.read_text())
+        lines += [f"## {part}", "", f"Machine: {data['machine']}; {data['date']}.", ""]
+        table = data["table"]
+        if part == "adapt":
+            lines += [f"Settings: `{table['settings']}`.", "", "| group | before | after | DIS medium | kept | s per pair |",
+                      "|---|---|---|---|---|---|"]
+            lines += [f"| {g} | {r['before']:.3f} | {r['after']:.3f} | {r['dis medium']:.3f} | {r['kept']} of "
+                      f"{len(r['pairs'])} | {r['seconds']:.0f} |" for g, r in table.items() if g != "settings"]
+        elif part == "speed":
+            lines += ["| method | s per 448x1024 pair |", "|---|---|"]
+            lines += [f"| {k} | {v['seconds']:.3f} |" for k, v in table.items()]
+        else:
+            groups = list(next(iter(table.values())))
+            key = "photo" if part == "strided" else "epe"
+            lines += [f"| method | {' | '.join(groups)} | mean |", "|---|" + "---|" * (len(groups) + 1)]
+            for name, row in table.items():
+                values = [row[g][key] for g in groups]
+                lines.append(f"| {name} | {' | '.join(f'{v:.3f}' for v in values)} | {np.mean(values):.3f} |")
+            if part == "strided":
+                lines += ["", "Figures: `photo` (mean |grey difference| 0-255 after warping, over visible pixels). "
+                              "The JSON also holds census, fb and occluded."]
+        lines.append("")
+    TABLES.write_text("\n".join(lines))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--part", default="all", choices=(*PARTS, "all", "tables"))
+    parser.add_argument("--models", nargs="+", default=["footage-cpu"])
+    args = parser.parse_args()
+    OUT.mkdir(parents=True, exist_ok=True)
+    if args.part != "tables":
+        methods = candidates(args.models) if args.part != "adapt" else {}
+        for part in PARTS if args.part == "all" else (args.part,):
+            table = globals()[f"part_{part}"](methods)
+            record = {"machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M"), "table": table}
+            tmp = OUT / f".{part}.json.tmp"
+            tmp.write_text(json.dumps(record, indent=1))
+            tmp.replace(OUT / f"{part}.json")
+    write_tables()
+    print(f"wrote {TABLES}")
+
+
+if __name__ == "__main__":
+    main()

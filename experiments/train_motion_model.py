@@ -1,0 +1,69 @@
+"""The recipe of the ``footage-motion-cpu`` model: ``footage-cpu`` fine-tuned over the whole motion range.
+
+    python experiments/train_motion_model.py [--resume]
+
+``footage-cpu`` learnt from footage moving 3-17 px per frame and synthetic objects moving up to 48 px, and fails
+where real pairs move 20-200 px (KITTI, fast pans; ``docs/real-motion.md``). This recipe continues it with the
+``footage`` preset on the same permissive clips (the same two held out) at frame strides 1, 2, 4 and 8 (the
+trailer, the dashcam and the tennis pan at stride 8 move 30-140 px), mixed with built-in synthetic scenes whose
+objects move up to 0.3 and whose camera moves up to 0.12 of the frame width (up to 115 / 46 px at 256x384),
+random crops at scales 0.5-1.25 (a smaller scale shows the crop more of the scene and of its motion), bfloat16
+mixed precision (``amp``), self-supervision in the last 20 %. No ground truth is read. ``--resume`` continues an
+interrupted run exactly; on a finished run it only writes the weights again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+from paths import FOOTAGE
+from train_footage_model import TRAIN_CLIPS
+
+from nccflow.checkpoint import load_checkpoint, save_checkpoint
+from nccflow.config import load_config
+from nccflow.train import find_latest_checkpoint, train
+
+WEIGHTS = Path(__file__).resolve().parents[1] / "src" / "nccflow" / "weights"
+STRIDES = (1, 2, 4, 8)
+SYNTHETIC = "synthetic:4000:0"
+OVERRIDES = ["init_from=footage-cpu", "selfsup_start_fraction=0.85", "optim.steps=2400",
+             "data.synthetic.max_motion=0.3", "data.synthetic.background_motion=0.12",
+             "augment.geometric.scale_range=[0.5,1.25]", "tensorboard=false", "data.workers=1"]
+
+
+def train_spec(root: Path = FOOTAGE / "permissive") -> str:
+    parts = []
+    for clip, _ in TRAIN_CLIPS:
+        spec = clip.format(root)
+        parts += [spec if k == 1 else f"{spec}:{k}" for k in STRIDES]
+    return "+".join(parts + [SYNTHETIC])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", default="runs/footage-motion-cpu", help="run folder")
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    parser.add_argument("--target", default=str(WEIGHTS / "footage-motion-cpu.pt"), help="weights written at the end")
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    cfg = load_config("footage", overrides=[f"data.train={train_spec()}", f"out_dir={args.out}", *OVERRIDES])
+    latest = find_latest_checkpoint(args.out) if args.resume else None
+    if latest is not None and load_checkpoint(latest)["step"] >= cfg.optim.steps:
+        print(f"{args.out} finished at step {cfg.optim.steps}: writing the weights from {latest}")
+    else:
+        latest = train(cfg, resume=args.resume, progress=False).last_checkpoint
+    data = load_checkpoint(latest)
+    target = Path(args.target)
+    save_checkpoint(target, data["model"]["name"], data["model"]["options"], data["state_dict"],
+                    step=data["step"], config=data["config"],
+                    estimator={"train_size": list(cfg.augment.geometric.crop_size)},
+                    card="nccflow footage-motion-cpu: footage-cpu fine-tuned without ground truth over the whole "
+                         "motion range (permissive footage at strides 1-8, large-motion synthetic scenes); see "
+                         "docs/model_card_footage.md")
+    print(f"wrote {target} ({target.stat().st_size / 2**20:.1f} MiB) from step {data['step']}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,105 @@
+"""The one way an image pair of any size is fitted to a flow network, and its flow brought back.
+
+A network of :mod:`nccflow.models` takes sides divisible by its ``multiple`` (its output stride, 32 for a
+5-level PWC-Net) and returns flows at 1/4 of its input. :func:`fit_to_network` decides, once, how an (H, W)
+input reaches such a size, and the :class:`Fit` it returns applies that decision to images and undoes it on
+flows. Inference (:class:`nccflow.Estimator`), adaptation, export and the command line all use it, so what is
+adapted is what inference runs, and no caller rounds sizes by itself (ptlflow's ``BaseModel`` does the same for
+its ``output_stride``).
+
+Two steps, in this order:
+
+1. **Working size** (H', W'): ``size`` when given (UFlow's evaluation at the training size); else the input
+   scaled down so that its longer side is at most ``max_side``; else the input size.
+2. **Network size**: ``mode="pad"`` pads the working frame at the bottom and right (edge pixels repeated) up to
+   the next multiples; ``mode="resize"`` resizes it to the nearest multiples instead (at least one multiple).
+
+Flows coming back are cropped to the working frame (padding) and resized to (H, W) with their components scaled
+by the size ratios (:func:`nccflow.warping.resize_flow`), so they are in pixels of the input.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch.nn.functional as F
+from torch import Tensor
+
+from ..warping import resize_flow
+
+__all__ = ["FIT_MODES", "Fit", "fit_to_network", "scaled_size"]
+
+FIT_MODES = ("pad", "resize")
+
+
+def scaled_size(h: int, w: int, max_side: int | None) -> tuple[int, int]:
+    """(h, w) scaled down (aspect kept, rounded) so that the longer side is at most ``max_side``; unchanged
+    when it already is or ``max_side`` is None."""
+    if not max_side or max(h, w) <= max_side:
+        return h, w
+    s = max_side / max(h, w)
+    return max(1, round(h * s)), max(1, round(w * s))
+
+
+@dataclass(frozen=True)
+class Fit:
+    """An input of ``input_size`` fitted to a network: resized to ``working_size``, then padded (bottom, right;
+    edges repeated) to ``network_size``, whose sides are multiples of the network's ``multiple``. All sizes
+    are (H, W)."""
+
+    input_size: tuple[int, int]
+    working_size: tuple[int, int]
+    network_size: tuple[int, int]
+
+    def images(self, images: Tensor) -> Tensor:
+        """(B, C, H, W) images of ``input_size`` -> (B, C, *network_size) network input."""
+        if tuple(images.shape[-2:]) != self.input_size:
+            raise ValueError(f"Fit for {self.input_size} inputs given images of {tuple(images.shape[-2:])}")
+        x = images
+        if self.working_size != self.input_size:
+            x = F.interpolate(x, size=self.working_size, mode="bilinear", align_corners=False)
+        ph, pw = self.network_size[0] - self.working_size[0], self.network_size[1] - self.working_size[1]
+        if ph or pw:
+            x = F.pad(x, (0, pw, 0, ph), mode="replicate")
+        return x
+
+    def flow(self, flow: Tensor) -> Tensor:
+        """A (B, 2, h, w) flow over the network input (any resolution of it, e.g. the network's 1/4 output, in
+        pixels of that resolution) -> (B, 2, *input_size) in pixels of the input."""
+        full = resize_flow(flow, self.network_size)
+        full = full[..., : self.working_size[0], : self.working_size[1]]
+        return resize_flow(full, self.input_size)
+
+
+def fit_to_network(h: int, w: int, multiple: int, size: tuple[int, int] | None = None,
+                   max_side: int | None = None, mode: str = "pad") -> Fit:
+    """How an (h, w) input is fitted to a network whose sides must be divisible by ``multiple`` (see the module
+    docstring for the two steps).
+
+    Args:
+        h, w: input size in pixels.
+        multiple: the network's ``multiple`` (output stride), >= 1.
+        size: (H, W) working size to resize every input to; None to keep the input's (downsized by ``max_side``).
+        max_side: longest working side; larger inputs are scaled down to it (ignored with ``size``).
+        mode: ``"pad"`` (replicate-pad up to the next multiples) or ``"resize"`` (resize to the nearest ones).
+
+    Returns:
+        The :class:`Fit`.
+    """
+    if mode not in FIT_MODES:
+        raise ValueError(f"mode must be one of {FIT_MODES}, got {mode!r}")
+    if multiple < 1:
+        raise ValueError(f"multiple must be a positive integer, got {multiple}")
+    if min(h, w) < 1:
+        raise ValueError(f"input size must be positive, got {h}x{w}")
+    if size is not None:
+        working = (int(size[0]), int(size[1]))
+        if min(working) < 1:
+            raise ValueError(f"size must be two positive integers (H, W), got {size}")
+    else:
+        working = scaled_size(h, w, max_side)
+    m = multiple
+    if mode == "resize":
+        working = (max(m, round(working[0] / m) * m), max(m, round(working[1] / m) * m))
+    network = (-(-working[0] // m) * m, -(-working[1] // m) * m)
+    return Fit((h, w), working, network)

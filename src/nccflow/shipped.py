@@ -1,0 +1,86 @@
+"""The models that ship with the package, each an entry that describes itself (as torchvision's weights enums do):
+its file, how it was trained and on what, at which size, the inference settings it is meant to run with, its
+parameter count and the errors measured with those settings.
+
+:func:`nccflow.load_estimator` runs a shipped model with its entry's ``inference`` settings (the caller's options
+win); the command line lists the entries in its help; ``tests/test_shipped.py`` checks every entry against its
+file (parameter count, training size) and against the committed outputs its metrics come from.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+__all__ = ["ShippedModel", "SHIPPED_MODELS", "DEFAULT_MODEL", "describe_settings"]
+
+_WEIGHTS = Path(__file__).parent / "weights"
+
+
+@dataclass(frozen=True)
+class ShippedModel:
+    """One shipped model.
+
+    Attributes:
+        name: what ``--checkpoint`` and :func:`nccflow.load_estimator` take.
+        file: the checkpoint in the package.
+        summary: one line on what it is.
+        recipe: the committed script that trained it (repository path).
+        data: what it trained on; licence: the terms of that data.
+        train_size: (H, W) of its training crops.
+        inference: :class:`nccflow.Estimator` settings it runs with by default, chosen on the evidence in
+            ``evidence`` (repository path of the committed output).
+        parameters: number of network parameters.
+        metrics: per-image mean EPE (px) on the real samples with ``inference`` (float32), from ``evidence``.
+        card: the model card (repository path).
+    """
+
+    name: str
+    file: Path
+    summary: str
+    recipe: str
+    data: str
+    licence: str
+    train_size: tuple[int, int]
+    inference: dict = field(default_factory=dict)
+    parameters: int = 0
+    metrics: dict = field(default_factory=dict)
+    evidence: str = ""
+    card: str = ""
+
+
+def describe_settings(settings: dict) -> str:
+    """The inference settings in words, as the model cards state them (``"coarse-to-fine 256, 512 px, fused"``)."""
+    parts = []
+    if settings.get("coarse_to_fine"):
+        parts.append("coarse-to-fine passes at " + ", ".join(str(s) for s in settings["coarse_to_fine"]) +
+                     " px then the input size")
+        if settings.get("fuse"):
+            parts.append("fused per pixel with a single pass by local census error")
+    if settings.get("max_side"):
+        parts.append(f"longer side at most {settings['max_side']} px")
+    return "; ".join(parts) or "one pass at the input size"
+
+
+DEFAULT_MODEL = "footage-cpu"
+
+SHIPPED_MODELS: dict[str, ShippedModel] = {
+    "footage-cpu": ShippedModel(
+        name="footage-cpu", file=_WEIGHTS / "footage-cpu.pt",
+        summary="small PWC-Net fine-tuned from synthetic-cpu on real footage without ground truth (the default)",
+        recipe="experiments/train_footage_model.py",
+        data="5 clips of ../shared/data/footage/permissive (strides 1 and 2-3) + 2000 built-in synthetic pairs",
+        licence="footage MIT / Apache-2.0 / CC BY 3.0; synthetic textures from scikit-image's bundled photographs",
+        train_size=(256, 384),
+        inference={"coarse_to_fine": [256, 512], "fuse": True},
+        parameters=0,
+        metrics={},
+        evidence="docs/real-motion/samples.json", card="docs/model_card_footage.md"),
+    "synthetic-cpu": ShippedModel(
+        name="synthetic-cpu", file=_WEIGHTS / "synthetic-cpu.pt",
+        summary="small PWC-Net trained on the built-in synthetic data only (footage-cpu's starting point)",
+        recipe="experiments/train_shipped_model.py", data="4000 built-in synthetic pairs at 96x128",
+        licence="synthetic textures from scikit-image's bundled photographs",
+        train_size=(96, 128), inference={"max_side": 256}, parameters=0, metrics={},
+        evidence="docs/real-motion/samples.json", card="docs/model_card.md"),
+}

@@ -1,0 +1,228 @@
+"""The model contract and the inference path: fitting inputs to a network (known sizes and values), the
+coarse-to-fine passes and their fusion, adaptation at the size inference runs, and the guard on adaptation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+import nccflow
+from nccflow.models import FlowNetwork, fit_to_network
+from nccflow.models.fitting import scaled_size
+
+
+class ConstantFlow(FlowNetwork):
+    """Returns the flow (u, v) px at 1/4 of its input, everywhere: the flow it reports is known exactly."""
+
+    def __init__(self, u: float = 1.0, v: float = -0.5) -> None:
+        super().__init__(multiple=32)
+        self.register_buffer("uv", torch.tensor([u, v]).view(1, 2, 1, 1))
+        self.seen: list[tuple[int, int]] = []
+
+    def forward(self, image1, image2):
+        self.check_input(image1, image2)
+        self.seen.append(tuple(image1.shape[-2:]))
+        b, _, h, w = image1.shape
+        return [self.uv.expand(b, 2, h // 4, w // 4).clone()]
+
+
+class ShortSightedShift(FlowNetwork):
+    """Finds a global horizontal shift by brute force, but only within +-4 px at 1/4 of its input (+-16 px at its
+    input): a network whose search range is too short for large motion at full size."""
+
+    def __init__(self) -> None:
+        super().__init__(multiple=32)
+        self.dummy = torch.nn.Parameter(torch.zeros(()))
+
+    def forward(self, image1, image2):
+        self.check_input(image1, image2)
+        a, b = F.avg_pool2d(image1.mean(1, keepdim=True), 4), F.avg_pool2d(image2.mean(1, keepdim=True), 4)
+        w = a.shape[-1]
+        errors = [(a[..., 8:w - 8] - torch.roll(b, -d, -1)[..., 8:w - 8]).abs().mean() for d in range(-4, 5)]
+        d = float(torch.stack(errors).argmin()) - 4
+        flow = torch.zeros(a.shape[0], 2, *a.shape[-2:])
+        flow[:, 0] = d
+        return [flow + 0 * self.dummy]
+
+
+def _texture(h, w, seed=0):
+    rng = np.random.default_rng(seed)
+    small = torch.from_numpy(rng.random((1, 3, h // 8, w // 8))).float()
+    return F.interpolate(small, size=(h, w), mode="bicubic", align_corners=False).clamp(0, 1)
+
+
+@pytest.mark.parametrize("size, options, working, network", [
+    ((436, 1024), {}, (436, 1024), (448, 1024)),
+    ((436, 1024), {"mode": "resize"}, (448, 1024), (448, 1024)),
+    ((400, 600), {}, (400, 600), (416, 608)),
+    ((400, 600), {"mode": "resize"}, (384, 608), (384, 608)),
+    ((436, 1024), {"max_side": 512}, (218, 512), (224, 512)),
+    ((375, 1242), {"size": (384, 512)}, (384, 512), (384, 512)),
+    ((20, 30), {"mode": "resize"}, (32, 32), (32, 32)),
+])
+def test_fit_sizes(size, options, working, network):
+    fit = fit_to_network(*size, 32, **options)
+    assert (fit.input_size, fit.working_size, fit.network_size) == (size, working, network)
+    assert fit.network_size[0] % 32 == 0 and fit.network_size[1] % 32 == 0
+
+
+def test_fit_pads_by_repeating_edges_and_brings_flow_back_in_input_pixels():
+    x = torch.rand(1, 3, 436, 1024)
+    fit = fit_to_network(436, 1024, 32)
+    padded = fit.images(x)
+    assert padded.shape[-2:] == (448, 1024)
+    assert torch.equal(padded[..., :436, :], x) and torch.equal(padded[..., 447, :], x[..., 435, :])
+    quarter = torch.ones(1, 2, 112, 256)  # 1 px at 1/4 of the network input
+    assert torch.allclose(fit.flow(quarter), torch.full((1, 2, 436, 1024), 4.0))
+    half = fit_to_network(436, 1024, 32, max_side=512)  # working 218x512: flows scale back by 2 in x and y
+    assert torch.allclose(half.flow(torch.ones(1, 2, 56, 128)), torch.full((1, 2, 436, 1024), 8.0))
+    with pytest.raises(ValueError, match="mode must be one of"):
+        fit_to_network(10, 10, 32, mode="crop")
+
+
+@pytest.mark.parametrize("mode, size, expect", [
+    ("pad", (100, 71), (4.0, -2.0)),                               # padded to 128x96: 1/4 px -> x4
+    ("resize", (100, 71), (4.0 * 71 / 64, -2.0 * 100 / 96)),       # resized to 96x64, then back
+])
+def test_estimator_values_on_the_pad_and_resize_paths(mode, size, expect):
+    net = ConstantFlow(1.0, -0.5)
+    est = nccflow.Estimator(net, device="cpu", mode=mode, precision="float32")
+    flow = est.predict(np.zeros((*size, 3), np.uint8), np.zeros((*size, 3), np.uint8))
+    assert flow.shape == (*size, 2)
+    np.testing.assert_allclose(flow[..., 0], expect[0], rtol=1e-5)
+    np.testing.assert_allclose(flow[..., 1], expect[1], rtol=1e-5)
+    assert net.seen == [est.fit(*size).network_size]
+
+
+def test_max_side_values():
+    est = nccflow.Estimator(ConstantFlow(1.0, 1.0), device="cpu", max_side=512, precision="float32")
+    flow = est.predict_batch(torch.zeros(1, 3, 436, 1024), torch.zeros(1, 3, 436, 1024))
+    assert torch.allclose(flow, torch.full_like(flow, 8.0))  # 218x512 working size: x4 then x2
+
+
+def test_estimator_leaves_the_callers_model_alone():
+    net = ConstantFlow().train()
+    est = nccflow.Estimator(net, device="cpu", precision="float32")
+    est.predict_batch(torch.zeros(1, 3, 64, 64), torch.zeros(1, 3, 64, 64))
+    assert net.training and est.model is net
+    with pytest.raises(TypeError, match="multiple"):
+        nccflow.Estimator(torch.nn.Conv2d(3, 2, 1), device="cpu")
+
+
+def test_coarse_to_fine_finds_motion_beyond_the_search_range_of_one_pass():
+    h, w, shift = 128, 512, 40  # 40 px: beyond the +-16 px the network can see at full size
+    x1 = _texture(h, w)
+    x2 = torch.roll(x1, -shift, -1)  # frame 2 at x - 40 shows frame 1 at x: flow u = -40
+    one = nccflow.Estimator(ShortSightedShift(), device="cpu", precision="float32")
+    chain = nccflow.Estimator(ShortSightedShift(), device="cpu", precision="float32", coarse_to_fine=(128,))
+    u_one = float(one.predict_batch(x1, x2)[0, 0, :, 64:-64].mean())
+    u_chain = float(chain.predict_batch(x1, x2)[0, 0, :, 64:-64].mean())
+    assert abs(u_one + shift) >= 20  # one pass cannot reach it
+    assert abs(u_chain + shift) < 1.5, u_chain
+    assert [f.working_size for f in chain.passes(h, w)] == [(32, 128), (128, 512)]
+    assert len(nccflow.Estimator(ShortSightedShift(), coarse_to_fine=(128, 1024)).passes(h, w)) == 2  # 1024 skipped
+    with pytest.raises(ValueError, match="increasing"):
+        nccflow.Estimator(ShortSightedShift(), coarse_to_fine=(384, 256))
+
+
+def test_local_census_error_is_eq1s_distance_box_averaged():
+    from nccflow.labelfree import OUT_OF_FRAME_COST, local_census_error
+    from nccflow.losses.photometric import census_transform, soft_hamming
+
+    g = torch.Generator().manual_seed(0)
+    x1, x2 = torch.rand(1, 3, 40, 56, generator=g), torch.rand(1, 3, 40, 56, generator=g)
+    zero = torch.zeros(1, 2, 40, 56)
+    reference = F.avg_pool2d(soft_hamming(census_transform(x1), census_transform(x2)), 5, 1, 2,
+                             count_include_pad=False)
+    assert torch.allclose(local_census_error(x1, x2, zero, window=5), reference, atol=1e-4)
+    away = torch.full((1, 2, 40, 56), 100.0)  # every pixel leaves the frame
+    assert torch.allclose(local_census_error(x1, x2, away, window=5), torch.full((1, 1, 40, 56), OUT_OF_FRAME_COST))
+
+
+def test_fusion_takes_the_better_candidate_per_region():
+    from nccflow.labelfree import fuse_flows
+
+    h, w = 96, 192
+    x1 = _texture(h, w, seed=3)
+    x2 = torch.roll(x1, -6, -1)  # true flow u = -6 everywhere
+    good, bad = torch.zeros(1, 2, h, w), torch.zeros(1, 2, h, w)
+    good[:, 0], bad[:, 0] = -6.0, 3.0
+    left = torch.zeros(1, 2, h, w)
+    left[..., : w // 2], left[..., w // 2:] = good[..., : w // 2], bad[..., w // 2:]
+    right = torch.zeros(1, 2, h, w)
+    right[..., : w // 2], right[..., w // 2:] = bad[..., : w // 2], good[..., w // 2:]
+    fused = fuse_flows(x1, x2, [left, right], window=9)
+    u = fused[0, 0, 12:-12]
+    away = torch.cat([u[:, 24: w // 2 - 8], u[:, w // 2 + 8: -24]], 1)  # away from the frame edges and the seam
+    assert torch.equal(away, torch.full_like(away, -6.0))  # the good half of each candidate
+    assert float((u[:, 24:-24] + 6).abs().mean()) < 0.5  # and mostly also at the seam
+
+
+def test_adapt_trains_at_the_size_and_on_the_fit_inference_uses():
+    net = nccflow.load_estimator("footage-cpu", device="cpu", precision="float32").model
+    seen = []
+    handle = net.pyramid.register_forward_pre_hook(lambda m, args: seen.append(tuple(args[0].shape[-2:])))
+    try:
+        est = nccflow.Estimator(net, device="cpu", precision="float32")
+        frames = [(_texture(400, 600, seed=t)[0].permute(1, 2, 0).numpy() * 255).astype(np.uint8) for t in range(2)]
+        adapted = est.adapt(frames, steps=1, progress=False)
+        training = set(seen)
+        seen.clear()
+        adapted.predict(*frames)
+        inference = set(seen)
+    finally:
+        handle.remove()
+    assert training == inference == {(416, 608)}  # padded, as inference runs it (the old adapt stretched to 384x608)
+    assert adapted.adapted["network_size"] == [416, 608]
+
+
+def _guard_clip():
+    from nccflow.data.synthetic import SyntheticConfig, render_pair
+
+    sample = render_pair(4, SyntheticConfig(size=(96, 128)))
+    a, b = (sample["images"].permute(0, 2, 3, 1).numpy() * 255).round().astype(np.uint8)
+    return [a, b, a], sample
+
+
+def test_guarded_adaptation_refuses_a_copy_that_explains_the_clip_worse():
+    frames, _ = _guard_clip()
+    est = nccflow.load_estimator("synthetic-cpu", device="cpu", precision="float32")
+    ruined = est.adapt(frames, steps=12, lr=1e-2, progress=False)  # far too high a learning rate
+    assert not ruined.adapted["kept"]
+    assert ruined.adapted["after"]["census"] >= ruined.adapted["before"]["census"] or \
+        ruined.adapted["after"]["occluded"] > ruined.adapted["before"]["occluded"] + 0.1
+    np.testing.assert_array_equal(ruined.predict(frames[0], frames[1]), est.predict(frames[0], frames[1]))
+    forced = est.adapt(frames, steps=12, lr=1e-2, guard=False, progress=False)
+    assert forced.adapted["kept"] and not np.array_equal(forced.predict(frames[0], frames[1]),
+                                                         est.predict(frames[0], frames[1]))
+
+
+def test_held_out_split():
+    from nccflow.adapt import held_out_split
+
+    assert held_out_split(3) == ([0, 1, 2], [0, 1, 2])
+    assert held_out_split(9) == ([0, 1, 2, 4, 5, 6, 8], [3, 7])
+
+
+@pytest.mark.parametrize("options, message", [({"steps": -5}, "steps must be a positive integer"),
+                                              ({"batch_size": 0}, "batch_size must be a positive integer"),
+                                              ({"lr": float("nan")}, "lr must be a positive number")])
+def test_adapt_refuses_bad_settings(options, message):
+    est = nccflow.Estimator(ConstantFlow(), device="cpu", precision="float32")
+    with pytest.raises(ValueError, match=message):
+        est.adapt([np.zeros((64, 64, 3), np.uint8)] * 2, progress=False, **options)
+
+
+def test_adapt_refuses_frames_of_two_sizes_and_nan_frames():
+    est = nccflow.Estimator(ConstantFlow(), device="cpu", precision="float32")
+    with pytest.raises(ValueError, match="frame 1 is"):
+        est.adapt([np.zeros((64, 64, 3), np.uint8), np.zeros((64, 96, 3), np.uint8)], steps=1, progress=False)
+    nan = np.full((64, 64, 3), np.nan, np.float32)
+    with pytest.raises(ValueError, match="non-finite|must lie in"):
+        est.adapt([nan, nan], steps=1, progress=False)
+
+
+def test_scaled_size():
+    assert scaled_size(436, 1024, 256) == (109, 256) and scaled_size(100, 50, 256) == (100, 50)
