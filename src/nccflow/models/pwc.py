@@ -136,19 +136,22 @@ class PWCFlow(FlowNetwork):
         zero_heads: start every flow head at zero weights and bias, so the untrained network predicts zero
             flow (not UFlow; the CPU presets use it, see ``docs/recipes.md``).
         feature_norm: ``"sample"`` (moments per sample) or ``"batch"`` (pooled over the batch, UFlow); the
-            same at batch 1. Note that the objective runs both directions as one batch, so ``"batch"`` pools
-            the forward and backward pairs together, where UFlow pools each direction's batch on its own.
+            same at batch 1 (see :func:`normalize_features` for the variance). Note that the objective runs
+            both directions as one batch, so ``"batch"`` pools the forward and backward pairs together, where
+            UFlow pools each direction's batch on its own.
 
-    ``forward(image1, image2)`` takes (B, 3, H, W) RGB in [0, 1] with H, W divisible by 2**num_levels
-    (:attr:`multiple`) and returns the list of flows, finest (1/4) first, each (B, 2, H/s, W/s) in pixels
-    of its own level, float32.
+    ``forward(image1, image2, groups=1)`` takes (B, 3, H, W) RGB in [0, 1] with H, W divisible by
+    2**num_levels (:attr:`multiple`) and returns the list of flows, finest (1/4) first, each (B, 2, H/s, W/s)
+    in pixels of its own level, float32. ``groups`` says how many independent calls the batch stacks (the
+    objective runs the forward and the backward flow as one batch: 2): level dropout draws once per group and
+    level, so the two directions get independent draws, as UFlow's two calls do.
     """
 
     def __init__(self, num_levels: int = 5, output_level: int = 2, channels: int = 32,
                  decoder_widths=(128, 128, 96, 64, 32), max_displacement: int = 4, level_dropout: float = 0.1,
                  refine: bool = True, refine_widths=(128, 128, 128, 96, 64, 32), flow_head: str = "context",
                  init: str = "glorot", zero_heads: bool = False, feature_norm: str = "sample") -> None:
-        super().__init__()
+        super().__init__(multiple=2**num_levels)
         if not 1 <= output_level <= num_levels:
             raise ValueError(f"output_level must be in [1, {num_levels}], got {output_level}")
         for name, value, allowed in (("flow_head", flow_head, FLOW_HEADS), ("init", init, INITS),
@@ -160,7 +163,6 @@ class PWCFlow(FlowNetwork):
         self.num_levels, self.output_level = num_levels, output_level
         self.max_displacement, self.level_dropout = max_displacement, level_dropout
         self.pool_batch = feature_norm == "batch"
-        self.multiple = 2**num_levels
         self.pyramid = FeaturePyramid(num_levels, channels)
         ctx = decoder_widths[-1]
         cv = (2 * max_displacement + 1) ** 2
