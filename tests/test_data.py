@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -16,7 +18,7 @@ from nccflow.data import (
     from_spec,
 )
 from nccflow.data.synthetic import SyntheticConfig, render_pair
-from nccflow.io import write_flow, write_image
+from nccflow.io import read_flow, read_image, write_flow, write_image
 from nccflow.warping import backward_warp
 
 from .helpers import write_moving_bar_video
@@ -41,37 +43,131 @@ def make_sintel(root, scenes=("alley_1", "bamboo_2"), frames=3):
     return write_sintel(root, RNG, scenes, frames)
 
 
-def make_kitti(root, folder="image_2", n=2, multiview=False):
-    return write_kitti(root, RNG, folder, n, multiview)
-
-
-def test_flyingchairs_layout_and_split(tmp_path):
-    root = make_chairs(tmp_path)
+def test_flyingchairs_reads_back_what_was_written(tmp_path):
+    """Every image and flow the stand-in wrote, read back exactly, for the pairs of each split."""
+    root = make_chairs(tmp_path, n=3, labels="1 2 1")
+    rng = np.random.default_rng(7)
+    written = {}
+    for i in range(1, 4):  # overwrite the stand-in's files with arrays this test keeps
+        a, b, f = image(rng, (8, 12)), image(rng, (8, 12)), flow(rng, (8, 12))
+        write_image(root / "data" / f"{i:05d}_img1.ppm", a)
+        write_image(root / "data" / f"{i:05d}_img2.ppm", b)
+        write_flow(root / "data" / f"{i:05d}_flow.flo", f)
+        written[f"{i:05d}"] = (a, b, f)
     train, val = FlyingChairs(root, "train"), FlyingChairs(root, "val")
-    assert len(train) == 2 and len(val) == 1 and len(FlyingChairs(root, "all")) == 3
-    s = train[1]
-    assert s["images"].shape == (2, 3, 8, 12) and s["flow"].shape == (2, 8, 12) and s["valid"].all()
-    assert s["meta"]["name"] == "00002" and 0 <= s["images"].min() and s["images"].max() <= 1
+    assert [s["meta"]["name"] for s in train] == ["00001", "00003"] and [s["meta"]["name"] for s in val] == ["00002"]
+    assert len(FlyingChairs(root, "all")) == 3
+    for s in [*train, *val]:
+        a, b, f = written[s["meta"]["name"]]
+        assert s["images"].dtype == torch.float32 and s["images"].shape == (2, 3, 8, 12)
+        assert torch.equal(_bytes(s["images"]), torch.from_numpy(np.stack([a, b])).permute(0, 3, 1, 2))
+        assert torch.equal(s["flow"], torch.from_numpy(f).permute(2, 0, 1)) and s["valid"].all()
 
 
-def test_sintel_pairs_passes_and_masks(tmp_path):
-    root = make_sintel(tmp_path)
-    clean = Sintel(root, "training", "clean")
-    assert len(clean) == 4  # 2 scenes x (3 frames -> 2 pairs)
-    assert len(Sintel(root, "training", "both")) == 8
-    s = clean[0]
-    assert s["occ"].dtype == torch.bool and s["occ"].shape == (8, 12) and "valid" in s
-    assert clean.items[0]["name"] == "clean/alley_1/frame_0001"
+def _bytes(images):
+    return (images * 255).round().to(torch.uint8)
 
 
-def test_kitti_2015_2012_and_multiview(tmp_path):
-    k15 = KITTI2015(make_kitti(tmp_path / "k15"), "training")
-    assert len(k15) == 2 and 0 < k15[0]["valid"].float().mean() < 1
-    k12 = KITTI2012(make_kitti(tmp_path / "k12", folder="colored_0"))
-    assert len(k12) == 2
-    mv = KITTIMultiview(make_kitti(tmp_path / "mv", multiview=True))
-    assert len(mv) == 2 * 19  # 20 consecutive pairs per sequence, minus the evaluation pair 10 -> 11
-    assert "flow" not in mv[0]
+def _write_sintel_pair(root, scene, t, size, rng, invalid_pixels):
+    h, w = size
+    frames = {p: (image(rng, size), image(rng, size)) for p in ("clean", "final")}
+    for p, (a, b) in frames.items():
+        (root / "training" / p / scene).mkdir(parents=True, exist_ok=True)
+        write_image(root / "training" / p / scene / f"frame_{t:04d}.png", a)
+        write_image(root / "training" / p / scene / f"frame_{t + 1:04d}.png", b)
+    f = flow(rng, size)
+    occ = rng.random(size) > 0.7
+    invalid = np.zeros(size, bool)
+    invalid.flat[rng.choice(h * w, invalid_pixels, replace=False)] = True
+    for folder in ("flow", "occlusions", "invalid"):
+        (root / "training" / folder / scene).mkdir(parents=True, exist_ok=True)
+    write_flow(root / "training" / "flow" / scene / f"frame_{t:04d}.flo", f)
+    for folder, mask in (("occlusions", occ), ("invalid", invalid)):
+        write_image(root / "training" / folder / scene / f"frame_{t:04d}.png", np.where(mask, 255, 0).astype(np.uint8))
+    return frames, f, occ, invalid
+
+
+def test_sintel_reads_back_what_was_written_and_keeps_every_pixel_valid(tmp_path):
+    """Images, flow, occlusion and invalid masks read back exactly; ``valid`` is every pixel (Sintel's official
+    EPE averages over all pixels) and the invalid mask travels beside it."""
+    rng = np.random.default_rng(3)
+    written = {scene: _write_sintel_pair(tmp_path, scene, 1, (8, 12), rng, 10) for scene in ("alley_1", "bamboo_2")}
+    clean, both = Sintel(tmp_path, "training", "clean"), Sintel(tmp_path, "training", "both")
+    assert len(clean) == 2 and len(both) == 4
+    assert [i["name"] for i in both.items] == ["clean/alley_1/frame_0001", "clean/bamboo_2/frame_0001",
+                                               "final/alley_1/frame_0001", "final/bamboo_2/frame_0001"]
+    for s in both:
+        pass_name, scene, _ = s["meta"]["name"].split("/")
+        frames, f, occ, invalid = written[scene]
+        assert torch.equal(_bytes(s["images"]), torch.from_numpy(np.stack(frames[pass_name])).permute(0, 3, 1, 2))
+        assert torch.equal(s["flow"], torch.from_numpy(f).permute(2, 0, 1))
+        assert torch.equal(s["occ"], torch.from_numpy(occ)) and torch.equal(s["invalid"], torch.from_numpy(invalid))
+        assert s["valid"].all() and s["invalid"].sum() == 10
+
+
+def test_sintel_epe_is_over_all_pixels_with_the_valid_only_figure_beside_it(tmp_path):
+    """Zero flow against a ground truth of 1 px everywhere and 11 px on the 10 invalid pixels of 96: the
+    official EPE is (86 + 110) / 96, the valid-only one 1."""
+    from nccflow.evaluate import evaluate, zero_flow_estimator
+
+    rng = np.random.default_rng(4)
+    _, _, _, invalid = _write_sintel_pair(tmp_path, "alley_1", 1, (8, 12), rng, 10)
+    f = np.zeros((8, 12, 2), np.float32)
+    f[..., 0] = np.where(invalid, 11.0, 1.0)
+    write_flow(tmp_path / "training" / "flow" / "alley_1" / "frame_0001.flo", f)
+    result = evaluate(zero_flow_estimator(), Sintel(tmp_path, "training", "clean"), progress=False)
+    for agg in ("image", "pixel"):
+        assert result[agg]["epe"] == pytest.approx((86 + 110) / 96) and result[agg]["epe_valid"] == pytest.approx(1.0)
+
+
+def test_kitti_2015_and_2012_read_back_what_was_written(tmp_path):
+    rng = np.random.default_rng(5)
+    for reader, folder in ((KITTI2015, "image_2"), (KITTI2012, "colored_0")):
+        root = write_kitti(tmp_path / folder, rng, folder=folder, n=2)
+        ds = reader(root, "training")
+        assert len(ds) == 2 and ds.gt_folders == "flow_occ+flow_noc"
+        for i, s in enumerate(ds):
+            a = read_image(root / "training" / folder / f"{i:06d}_10.png")
+            f, valid = read_flow(root / "training" / "flow_occ" / f"{i:06d}_10.png")
+            _, valid_noc = read_flow(root / "training" / "flow_noc" / f"{i:06d}_10.png")
+            assert torch.equal(_bytes(s["images"][0]), torch.from_numpy(a).permute(2, 0, 1))
+            assert torch.equal(s["valid"], torch.from_numpy(valid)) and 0 < s["valid"].float().mean() < 1
+            assert torch.equal(s["flow"][:, s["valid"]], torch.from_numpy(f).permute(2, 0, 1)[:, s["valid"]])
+            assert torch.equal(s["occ"], torch.from_numpy(~valid_noc))
+
+
+def _write_multiview(root, rng, sequences=2, size=(8, 12)):
+    for sub in ("training", "testing"):
+        for folder in ("image_2", "image_3"):
+            (root / sub / folder).mkdir(parents=True)
+            for i in range(sequences):
+                for t in range(21):
+                    write_image(root / sub / folder / f"{i:06d}_{t:02d}.png", image(rng, size))
+    return root
+
+
+def test_kitti_multiview_reads_image_2_of_training_and_testing_without_frames_9_to_12(tmp_path):
+    """UFlow's convert_KITTI_multiview_to_tfrecords.py: image_2 only, training and testing, frames 0-8 and
+    13-20 (15 pairs per sequence); no pair of the default touches the evaluation frames 10 and 11 or their
+    neighbours 9 and 12."""
+    root = _write_multiview(tmp_path, np.random.default_rng(6))
+    expected = [(t, t + 1) for t in range(20) if t + 1 <= 8 or t >= 13]
+    assert len(expected) == 15
+    train, test, both = (KITTIMultiview(root, split) for split in ("training", "testing", "all"))
+    assert len(train) == len(test) == 2 * 15 and len(both) == 4 * 15
+    for ds, subs in ((train, {"training"}), (test, {"testing"}), (both, {"training", "testing"})):
+        pairs = [(Path(i["img1"]), Path(i["img2"])) for i in ds.items]
+        assert {a.parent.name for a, _ in pairs} == {"image_2"} and {a.parent.parent.name for a, _ in pairs} == subs
+        assert sorted({(int(a.stem[-2:]), int(b.stem[-2:])) for a, b in pairs}) == expected
+        assert all(a.stem[:6] == b.stem[:6] for a, b in pairs)
+    first = train[0]
+    written = np.stack([read_image(train.items[0]["img1"]), read_image(train.items[0]["img2"])])
+    assert torch.equal(_bytes(first["images"]), torch.from_numpy(written).permute(0, 3, 1, 2))
+    assert "flow" not in first
+    assert len(KITTIMultiview(root, "all", include_eval_frames=True)) == 4 * 20
+    assert len(from_spec(f"kitti-multiview:{root}:all")) == 4 * 15
+    with pytest.raises(ValueError, match="split"):
+        KITTIMultiview(root, "train")
 
 
 def test_real_samples(samples):

@@ -4,6 +4,9 @@
 * ``flall``: KITTI outlier rate in percent, a pixel being an outlier when EPE > 3 px and EPE > 5 % of |gt|.
 * ``px1``, ``px3``, ``px5``: fraction (0..1) of pixels with EPE below 1, 3, 5 px.
 * suffixes ``_noc`` / ``_occ``: the same over non-occluded / occluded pixels when a visibility mask is given.
+* ``epe_valid``: EPE over the pixels an ``invalid`` mask does not mark, when one is given (Sintel's
+  ``training/invalid/``). Sintel's official EPE (``epe``) averages over *all* pixels, the invalid ones
+  included; ``epe_valid`` is the figure that leaves them out, reported beside it.
 * ``s0-10``, ``s10-40``, ``s40+``: Sintel speed bands, EPE over pixels whose |gt| lies in [0, 10), [10, 40)
   and [40, inf) px.
 
@@ -55,7 +58,8 @@ def _to_numpy_batch(x, name: str, channels: int | None) -> np.ndarray:
     return x.astype(np.float64)
 
 
-def _pixel_sums(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray, noc: np.ndarray | None) -> dict:
+def _pixel_sums(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray, noc: np.ndarray | None,
+                invalid: np.ndarray | None = None) -> dict:
     """Sums and counts of one image (H, W, 2) over each subset, the common ground of both aggregations."""
     err = np.sqrt(((pred - gt) ** 2).sum(-1))
     mag = np.sqrt((gt**2).sum(-1))
@@ -74,6 +78,10 @@ def _pixel_sums(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray, noc: np.nda
         sums["flall" + suffix] = 100.0 * float(outlier[sel].sum())
         for t in (1, 3, 5):
             sums[f"px{t}{suffix}"] = float((err[sel] < t).sum())
+    if invalid is not None:
+        sel = valid & ~invalid
+        sums["n_valid"] = float(sel.sum())
+        sums["epe_valid"] = float(err[sel].sum())
     for band, lo, hi in _SPEED_BANDS:
         sel = valid & (mag >= lo) & (mag < hi)
         sums["n" + band] = float(sel.sum())
@@ -86,7 +94,7 @@ def _ratios(sums: dict) -> dict:
     for key, value in sums.items():
         if key.startswith("n"):
             continue
-        count_key = "n" + next((s for s in ("_noc", "_occ") if key.endswith(s)), "")
+        count_key = "n" + next((s for s in ("_noc", "_occ", "_valid") if key.endswith(s)), "")
         if key.startswith("s"):
             count_key = "n" + key
         n = sums[count_key]
@@ -94,7 +102,7 @@ def _ratios(sums: dict) -> dict:
     return out
 
 
-def flow_metrics(pred, gt, valid=None, noc=None) -> dict:
+def flow_metrics(pred, gt, valid=None, noc=None, invalid=None) -> dict:
     """Flow metrics pooled over all valid pixels of the input (over the whole batch for B > 1).
 
     Args:
@@ -102,13 +110,16 @@ def flow_metrics(pred, gt, valid=None, noc=None) -> dict:
         valid: optional bool (H, W) / (B, H, W) / (B, 1, H, W); all pixels with finite gt when None.
         noc: optional bool mask of the same shapes, True where the pixel is visible in both frames;
             adds the ``_noc`` and ``_occ`` figures.
+        invalid: optional bool mask of the same shapes, True where a benchmark marks the pixel as not to be
+            trusted (Sintel's ``invalid/``); adds ``epe_valid``, the EPE over the other valid pixels. It never
+            changes ``epe``, which stays over every ``valid`` pixel (Sintel's official figure).
 
     Returns:
         dict of floats: epe (px), flall (%), px1/px3/px5 (fractions), s0-10/s10-40/s40+ (px), and the
         masked variants. Use :class:`MetricAggregator` for per-image averages over a dataset.
     """
     agg = MetricAggregator()
-    agg.update(pred, gt, valid, noc)
+    agg.update(pred, gt, valid, noc, invalid)
     return agg.compute("pixel")
 
 
@@ -127,7 +138,7 @@ class MetricAggregator:
     def __len__(self) -> int:
         return len(self._images)
 
-    def update(self, pred, gt, valid=None, noc=None) -> list[dict]:
+    def update(self, pred, gt, valid=None, noc=None, invalid=None) -> list[dict]:
         """Add a batch of images; returns the per-image metrics of this batch."""
         p = _to_numpy_batch(pred, "pred", 2)
         g = _to_numpy_batch(gt, "gt", 2)
@@ -135,12 +146,13 @@ class MetricAggregator:
             raise ValueError(f"pred and gt must have the same shape, got {p.shape} and {g.shape}")
         v = np.ones(g.shape[:3], bool) if valid is None else _to_numpy_batch(valid, "valid", None)
         o = None if noc is None else _to_numpy_batch(noc, "noc", None)
-        for name, m in (("valid", v), ("noc", o)):
+        inv = None if invalid is None else _to_numpy_batch(invalid, "invalid", None)
+        for name, m in (("valid", v), ("noc", o), ("invalid", inv)):
             if m is not None and m.shape != g.shape[:3]:
                 raise ValueError(f"{name} must have shape {g.shape[:3]} to match the flow, got {m.shape}")
         new = []
         for b in range(g.shape[0]):
-            sums = _pixel_sums(p[b], g[b], v[b], None if o is None else o[b])
+            sums = _pixel_sums(p[b], g[b], v[b], None if o is None else o[b], None if inv is None else inv[b])
             for k, val in sums.items():
                 self._total[k] = self._total.get(k, 0.0) + val
             metrics = _ratios(sums)

@@ -6,7 +6,8 @@
   ``training/flow``, ``training/occlusions`` and ``training/invalid``.
 * KITTI 2015 / 2012 (Menze & Geiger 2015, Geiger et al. 2012): ``training|testing/image_2`` (2012:
   ``colored_0``) ``NNNNNN_10.png`` / ``_11.png``, with ``flow_occ`` / ``flow_noc``; and the multi-view
-  extension frames ``NNNNNN_00.png`` ... ``_20.png`` for unsupervised training.
+  extension frames ``NNNNNN_00.png`` ... ``_20.png`` for unsupervised training (``image_2`` only, frames 9-12
+  left out).
 * FlyingThings3D (Mayer et al. 2016): ``frames_cleanpass/TRAIN|TEST/A|B|C/NNNN/left/NNNN.png`` with
   ``optical_flow/.../into_future/left/OpticalFlowIntoFuture_NNNN_L.pfm``.
 """
@@ -16,6 +17,9 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import torch
+
+from ..io import read_sintel_mask
 from .base import DatasetLayoutError, PairDataset, describe, natural_key, require_dir
 
 __all__ = ["FlyingChairs", "Sintel", "KITTI2015", "KITTI2012", "KITTIMultiview", "FlyingThings3D"]
@@ -71,6 +75,9 @@ class Sintel(PairDataset):
     Args:
         root: the folder holding ``training`` and/or ``test``.
         split: ``"training"`` (with flow, occlusions and invalid masks) or ``"test"``.
+
+    Samples of ``training`` carry ``flow``, ``valid`` (every pixel: Sintel's official EPE includes the pixels
+    its ``invalid/`` masks mark), ``occ`` and ``invalid``.
         passes: ``"clean"``, ``"final"`` or ``"both"``.
     """
 
@@ -98,12 +105,24 @@ class Sintel(PairDataset):
                                                      f"{base / 'flow'}/<scene>/frame_NNNN.flo; "
                                                      f"{describe(flow.parent)}")
                         item["flow"] = flow
-                        for key, folder in (("occ", "occlusions"), ("invalid", "invalid")):
+                        # "invalid_mask", not "invalid": load_pair would drop those pixels from "valid",
+                        # and Sintel's official EPE counts them.
+                        for key, folder in (("occ", "occlusions"), ("invalid_mask", "invalid")):
                             mask = base / folder / scene.name / f"{a.stem}.png"
                             if mask.is_file():
                                 item[key] = mask
                     self.items.append(item)
         self._check_nonempty(base, f"{base}/{{clean,final}}/<scene>/frame_NNNN.png (two or more per scene)")
+
+    def __getitem__(self, index: int) -> dict:
+        """The sample of :class:`PairDataset`, with ``valid`` True on every pixel of finite flow (Sintel's
+        official EPE is over all pixels) and, where ``training/invalid/`` has the frame, ``invalid`` (H, W)
+        bool, True where Sintel marks the pixel invalid (the ``epe_valid`` figure leaves those out)."""
+        sample = super().__getitem__(index)
+        mask = self.items[index].get("invalid_mask")
+        if mask is not None:
+            sample["invalid"] = torch.from_numpy(read_sintel_mask(mask))
+        return sample
 
 
 class _KITTI(PairDataset):
@@ -172,22 +191,37 @@ class KITTI2012(_KITTI):
 
 class KITTIMultiview(PairDataset):
     """Consecutive frames ``NNNNNN_00.png`` ... ``_20.png`` of the KITTI multi-view extension (no ground
-    truth), for unsupervised training. ``root`` holds ``training``/``testing`` with ``image_2`` (2015) or
-    ``colored_0`` (2012); the evaluation frames 10 and 11 are skipped unless ``include_eval_frames``."""
+    truth), for unsupervised training, as UFlow and the NccFlow authors read them
+    (``convert_KITTI_multiview_to_tfrecords.py``): the left colour camera only (``image_2``; KITTI 2012:
+    ``colored_0``), and no pair that touches frames 9-12, so that the evaluation pair 10 -> 11 and its
+    neighbours are never trained on. That leaves 15 pairs of a full 21-frame sequence (0 -> 1 ... 7 -> 8 and
+    13 -> 14 ... 19 -> 20).
+
+    Args:
+        root: the folder holding ``training`` and ``testing``.
+        split: ``"training"``, ``"testing"`` or ``"all"`` (both, UFlow's and the authors' training set).
+        include_eval_frames: also pair frames 8 -> 9 ... 12 -> 13 (every consecutive pair of the sequence,
+            UFlow's ``entire_sequence``); never the default.
+    """
 
     name = "kitti-multiview"
+    SPLITS = ("training", "testing", "all")
+    EVAL_FRAMES = range(9, 13)
 
     def __init__(self, root: str | Path, split: str = "training", include_eval_frames: bool = False) -> None:
         super().__init__()
+        if split not in self.SPLITS:
+            raise ValueError(f"KITTI multi-view split must be one of {self.SPLITS}, got {split!r}")
         root = Path(root)
-        base = require_dir(root / split, "image_2/ or colored_0/ with NNNNNN_XX.png frames")
-        folders = [f for f in (base / "image_2", base / "image_3", base / "colored_0", base / "colored_1")
-                   if f.is_dir()]
-        if not folders:
-            raise DatasetLayoutError(f"{base}: expected image_2/ (KITTI 2015) or colored_0/ (KITTI 2012); "
-                                     f"{describe(base)}")
         pattern = re.compile(r"^(\d{6})_(\d{2})\.png$")
-        for folder in folders:
+        for sub in ("training", "testing") if split == "all" else (split,):
+            base = require_dir(root / sub, "image_2/ (KITTI 2015) or colored_0/ (KITTI 2012) with NNNNNN_XX.png "
+                                           "frames" + ("; split 'all' reads training/ and testing/" if split == "all"
+                                                       else ""))
+            folder = next((f for f in (base / "image_2", base / "colored_0") if f.is_dir()), None)
+            if folder is None:
+                raise DatasetLayoutError(f"{base}: expected image_2/ (KITTI 2015) or colored_0/ (KITTI 2012); "
+                                         f"{describe(base)}")
             by_seq: dict[str, dict[int, Path]] = {}
             for p in folder.iterdir():
                 m = pattern.match(p.name)
@@ -196,10 +230,11 @@ class KITTIMultiview(PairDataset):
             for seq in sorted(by_seq):
                 frames = by_seq[seq]
                 for t in sorted(frames):
-                    if t + 1 in frames and (include_eval_frames or t != 10):
+                    touches_eval = t in self.EVAL_FRAMES or t + 1 in self.EVAL_FRAMES
+                    if t + 1 in frames and (include_eval_frames or not touches_eval):
                         self.items.append({"img1": frames[t], "img2": frames[t + 1],
-                                           "name": f"{folder.name}/{seq}_{t:02d}"})
-        self._check_nonempty(base, "consecutive NNNNNN_XX.png frames in image_2/ or colored_0/")
+                                           "name": f"{sub}/{seq}_{t:02d}"})
+        self._check_nonempty(root, "consecutive NNNNNN_XX.png frames in training|testing/image_2/")
 
 
 class FlyingThings3D(PairDataset):
