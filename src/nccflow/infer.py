@@ -147,6 +147,24 @@ def fitting_batch(estimator, height: int, width: int, batch: int, what: str) -> 
     return max(1, min(batch, int(free // one)))
 
 
+def _first_size(dataset) -> tuple[tuple[int, int], str] | None:
+    """The (H, W) of the first pair from the file headers (a video's stream, an image's header; nothing is
+    decoded) and what to name in a message; None where unknown."""
+    size = getattr(dataset, "frame_size", None)
+    if size:
+        return tuple(size), str(getattr(dataset, "path", "the video"))
+    items = getattr(dataset, "items", None)
+    if items:
+        try:
+            from PIL import Image
+
+            with Image.open(items[0]["img1"]) as img:
+                return (img.size[1], img.size[0]), str(items[0]["img1"])
+        except (OSError, KeyError, ValueError):
+            return None
+    return None
+
+
 def _same_folder(a: Path, b: Path) -> bool:
     try:
         return a.resolve() == b.resolve()
@@ -226,6 +244,9 @@ def infer_dataset(estimator, dataset: Dataset, out_dir: str | Path, formats=("fl
     streamed = hasattr(dataset, "stream")
     with OutputFolder(out_dir, overwrite, command="infer", source=_source(dataset)) as folder:
         names = _claim_outputs(folder, dataset, formats, occlusion)
+        first = _first_size(dataset)
+        if first is not None:  # refused from the headers, before two huge frames are decoded
+            fitting_batch(estimator, *first[0], batch_size, str(first[1]))
         written: list[Path] = []
         total = getattr(dataset, "frame_count", None)
         total = (total - dataset.stride) if streamed and total else (None if streamed else len(dataset))

@@ -163,6 +163,7 @@ class Video(Dataset):
                                   f"limit of {limit / 1e6:g} Mpx per image (set NCCFLOW_MAX_PIXELS to allow larger "
                                   "frames)")
         self.path, self.stride, self.max_frames = path, stride, max_frames
+        self.frame_size = (height, width) if width and height else None  # (H, W) from the stream's header
         self._frames: list[np.ndarray] | None = None
         self._cursor, self._decoded = None, None
         self.box, self.report, self.keep = None, None, None
