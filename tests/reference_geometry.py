@@ -72,6 +72,47 @@ def point_segment_distance(p, a, b):
     return float(np.linalg.norm(p - (a + t * ab)))
 
 
+def point_line_distance(p, a, b):
+    """Distance from p to the infinite line through a and b, by projecting onto it (t unclamped)."""
+    p, a, b = (np.asarray(v, float) for v in (p, a, b))
+    ab = b - a
+    if ab @ ab == 0:
+        return 0.0
+    t = float((p - a) @ ab / (ab @ ab))
+    return float(np.linalg.norm(p - (a + t * ab)))
+
+
+def non_blocking_released(flow, mask):
+    """The authors' form (utils.not_flow_block_loss) on the paper's blocked test: for each of the 12 positions
+    of P in the unit, sum rho(exp(-1/d)) m_P over its blocked P and divide by the sum of m_P there (0 if none);
+    the 12 summed and divided by 12; d the distance to the nearest of the four lines through the edges."""
+    b_, _, h, w = flow.shape
+    out = []
+    for b in range(b_):
+        def moved(x, y):
+            return (x + flow[b, 0, y, x], y + flow[b, 1, y, x])
+
+        num, den = {}, {}
+        for y0 in range(h - 3):
+            for x0 in range(w - 3):
+                A, B, C, D = moved(x0 + 1, y0 + 1), moved(x0 + 2, y0 + 1), moved(x0 + 2, y0 + 2), moved(x0 + 1, y0 + 2)
+                for yy in range(y0, y0 + 4):
+                    for xx in range(x0, x0 + 4):
+                        if xx in (x0 + 1, x0 + 2) and yy in (y0 + 1, y0 + 2):
+                            continue
+                        P = moved(xx, yy)
+                        first = in_triangle(P, A, B, C) or in_triangle(P, A, C, D)
+                        second = in_triangle(P, A, B, D) or in_triangle(P, B, C, D)
+                        if first and second:
+                            d = min(point_line_distance(P, s, e) for s, e in ((A, B), (B, C), (C, D), (D, A)))
+                            position = (xx - x0, yy - y0)
+                            m = mask[b, 0, yy, xx]
+                            num[position] = num.get(position, 0.0) + rho(math.exp(-1 / max(d, 1e-6))) * m
+                            den[position] = den.get(position, 0.0) + m
+        out.append(sum(num[k] / den[k] for k in num if den[k] > 0) / 12)
+    return float(np.mean(out))
+
+
 def non_blocking(flow, mask):
     b_, _, h, w = flow.shape
     out = []

@@ -55,10 +55,46 @@ def test_free_form_sections_are_updated_not_replaced():
     (["train", "--set", "optim.batch_size=0"], "optim.batch_size"),
     (["train", "--set", "device=tpu"], "device"),
     (["train", "--set", "model.options.foo=1"], "model.options.foo"),
-    (["train", "--device", "cuda:3"] if not __import__("torch").cuda.is_available() else ["train", "--set", "x=1"],
-     "cuda"),
+    # a CUDA device this machine does not have, with or without a GPU: the line names it
+    (["train", "--device", f"cuda:{__import__('torch').cuda.device_count() + 3}"], "cuda:"),
 ])
 def test_cli_config_mistakes_are_one_line_exit_2(argv, names, capsys, tmp_path):
     assert main([*argv, "--out", str(tmp_path / "r"), "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert names in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_stage_2_presets_start_from_the_chairs_checkpoint_and_say_so_when_it_is_missing(tmp_path, capsys,
+                                                                                       monkeypatch):
+    """The protocol's chain (Section V-A): sintel and kitti start from where the chairs preset writes its best
+    checkpoint. Without it, training stops before anything runs, with one line naming init_from and the way out;
+    with it, the network starts from exactly those weights."""
+    import torch
+
+    from nccflow.checkpoint import save_checkpoint
+    from nccflow.config import preset
+    from nccflow.models import build_model
+    from nccflow.train import Trainer
+
+    monkeypatch.chdir(tmp_path)  # no runs/chairs/ here
+    chairs_best = f"{preset('chairs').out_dir}/checkpoints/best.pt"
+    for name in ("sintel", "kitti"):
+        assert preset(name).init_from == chairs_best == "runs/chairs/checkpoints/best.pt"
+    assert preset("chairs").init_from == ""
+    argv = ["train", "--preset", "sintel", "--train-data", "synthetic:8:0", "--set", "data.val=", "--out",
+            str(tmp_path / "sintel"), "--no-progress"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "init_from: no checkpoint at runs/chairs/checkpoints/best.pt" in err
+    assert "--preset chairs" in err and "init_from=PATH" in err
+    # The chairs stage has run: the same command starts from its weights.
+    cfg = load_config("kitti", overrides=["data.train=synthetic:8:0", "data.val=", f"out_dir={tmp_path / 'kitti'}"])
+    torch.manual_seed(5)
+    chairs = build_model(cfg.model.name, **cfg.model.options)
+    save_checkpoint(tmp_path / chairs_best, cfg.model.name, cfg.model.options, chairs.state_dict())
+    trainer = Trainer(cfg, progress=False)
+    try:
+        started = trainer.model.state_dict()
+        assert all(torch.equal(started[k], v) for k, v in chairs.state_dict().items())
+    finally:
+        trainer.close()

@@ -31,7 +31,7 @@ def test_level_dropout_passes_the_coarse_flow_through(monkeypatch):
     model = build_model("pwc", level_dropout=0.1, **TINY).train()
     calls = []
 
-    def keep_only_the_coarsest(p, training, like):
+    def keep_only_the_coarsest(p, training, like, groups=1):
         calls.append(1)
         return like.new_ones(()) if len(calls) == 1 else like.new_zeros(())
 
@@ -54,8 +54,52 @@ def test_level_dropout_draws_per_level_only_in_training():
     assert torch.equal(model(a, b)[0], model(a, b)[0])
     model.train()
     torch.manual_seed(1)
-    outs = {float(model(a, b)[0].abs().sum()) for _ in range(8)}
+    outs = {float(model(a, b)[0].detach().abs().sum()) for _ in range(8)}
     assert len(outs) > 1
+
+
+def test_level_dropout_draws_once_per_direction():
+    """The objective stacks the forward and backward pass into one batch (groups=2): each half gets its own draw
+    per level, as UFlow's two calls do. The same input in both halves therefore gives different flows in some
+    steps (all five levels would have to agree by chance, 1 in 2^5 at p = 0.5 per step), and with groups=1 (one
+    shared draw) always the same."""
+    from nccflow.models.pwc import level_keep
+
+    like = torch.zeros(6, 2, 3, 3)
+    torch.manual_seed(3)
+    expected = (torch.rand(2) > 0.5).float()
+    torch.manual_seed(3)
+    keep = level_keep(0.5, True, like, groups=2)
+    assert keep.shape == (6, 1, 1, 1) and torch.equal(keep.view(-1), expected.repeat_interleave(3))
+    with pytest.raises(ValueError, match="groups"):
+        level_keep(0.5, True, torch.zeros(3, 2, 3, 3), groups=2)
+    model = build_model("pwc", level_dropout=0.5, **TINY).train()
+    a, b = torch.rand(1, 3, 64, 64), torch.rand(1, 3, 64, 64)
+    x1, x2 = torch.cat([a, a]), torch.cat([b, b])
+    torch.manual_seed(0)
+    shared = [model(x1, x2)[0] for _ in range(6)]
+    assert all(torch.equal(f[0], f[1]) for f in shared)
+    split = [model(x1, x2, groups=2)[0] for _ in range(6)]
+    assert sum(not torch.equal(f[0], f[1]) for f in split) >= 3
+
+
+def test_the_objective_runs_both_directions_as_two_groups():
+    """UnsupervisedObjective passes groups=2 with the stacked forward and backward batch, to the student too."""
+    calls = []
+
+    class Spy(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.net = build_model("pwc", **TINY)
+
+        def forward(self, image1, image2, groups=1):
+            calls.append((image1.shape[0], groups))
+            return self.net(image1, image2, groups)
+
+    a, b = _translated_pair(64, 64, 2)
+    objective = UnsupervisedObjective(LossConfig(selfsup_start_step=0, selfsup_crop=8))
+    objective(Spy().train(), a, b, 10)
+    assert calls == [(2, 2)] * 3  # the pass with the losses, the teacher and the student
 
 
 def test_self_supervision_ramp_matches_uflow():

@@ -17,6 +17,8 @@ SPAN = re.compile(r"`(?:([a-z,]+): )?([a-z_][\w.]*)=([^`]*)`")
 
 
 def _value(text):
+    if text == "":  # `key=` is the empty string (as on the command line), not YAML's null
+        return ""
     value = yaml.safe_load(text)
     if isinstance(value, str) and re.fullmatch(r"[-+]?\d*\.?\d+[eE][-+]?\d+", value):  # YAML 1.1 reads 1e-08 as text
         return float(value)
@@ -56,7 +58,8 @@ def test_the_table_covers_every_component():
     components = {c for c, *_ in CLAIMS}
     assert len(CLAIMS) > 60 and len(components) >= 15
     assert {"training length, learning rate", "level dropout", "self-supervision schedule", "smoothness",
-            "geometric losses", "initialisation", "flow head", "training pairs"} <= components
+            "geometric losses", "initialisation", "flow head", "training pairs", "KITTI training frames",
+            "stage chaining", "occlusion"} <= components
 
 
 @pytest.mark.parametrize("component, name, key, value", CLAIMS, ids=[f"{n}:{k}" for _, n, k, _ in CLAIMS])

@@ -47,6 +47,33 @@ def test_non_blocking_matches_reference(scale, masked):
     assert got == pytest.approx(expected, rel=1e-6)
 
 
+@pytest.mark.parametrize("scale", [1.5, 4.0])
+@pytest.mark.parametrize("masked", [False, True])
+def test_released_non_blocking_matches_reference(scale, masked):
+    """The authors' normalisation and point-to-line distance against the independent loop of
+    reference_geometry.non_blocking_released; the random flows include concave units where the two distances
+    differ, so a point-to-segment distance under ``released`` fails this test."""
+    flow, _, mask = _random(40 + int(scale * 10) + masked, 2, 9, 10, scale, masked)
+    expected = ref.non_blocking_released(flow.numpy(), mask.numpy())
+    got = non_blocking_loss(flow, mask, penalty="released").item()
+    assert expected > 0
+    assert got == pytest.approx(expected, rel=1e-9)
+
+
+def test_released_non_blocking_measures_to_the_lines_through_the_edges():
+    """A concave unit (D' pulled in to (1.6, 1.4)) and P' = (1.9, 1.5) inside it: the nearest edge segment is
+    B'C' at 0.1, but the line through D'A' passes at |0.6 * 0.5 - 0.4 * 0.9| / |(0.6, 0.4)| = 0.06 / sqrt(0.52):
+    the authors' code (released) uses the line, the paper's d_i the segment."""
+    flow = torch.zeros(1, 2, 4, 4, dtype=torch.float64)
+    flow[0, :, 2, 1] = torch.tensor([0.6, -0.6], dtype=torch.float64)  # D = (1, 2) -> (1.6, 1.4)
+    flow[0, :, 0, 0] = torch.tensor([1.9, 1.5], dtype=torch.float64)  # P = (0, 0) -> (1.9, 1.5)
+    line = 0.06 / math.sqrt(0.52)
+    released = (math.exp(-1 / line) + 0.01) ** 0.4 / 12
+    assert non_blocking_loss(flow, penalty="released").item() == pytest.approx(released, rel=1e-9)
+    assert non_blocking_loss(flow).item() == pytest.approx(math.exp(-1 / 0.1) / 12, rel=1e-9)
+    assert ref.non_blocking_released(flow.numpy(), np.ones((1, 1, 4, 4))) == pytest.approx(released, rel=1e-12)
+
+
 def test_float32_agrees_with_float64():
     flow, image, mask = _random(3, 3, 16, 20, 3.0, True)
     for fn, args in ((non_intersection_loss, (image, mask)), (non_blocking_loss, (mask,))):

@@ -11,7 +11,7 @@ the key. The resolved configuration is stored, as plain data, in every checkpoin
 The three presets of the paper's protocol (``chairs``, ``sintel``, ``kitti``), the CPU preset for the built-in
 data (``synthetic``) and the CPU preset for a user's own clips (``footage``) are defined here;
 ``docs/recipes.md`` documents them against UFlow's and the NccFlow authors' settings in a fidelity table that
-``tests/test_fidelity.py`` checks against these values.
+``tests/test_fidelity_table.py`` checks against these values.
 """
 
 from __future__ import annotations
@@ -149,6 +149,12 @@ UFLOW_PHOTOMETRIC = PhotometricConfig(prob_channel_swap=1.0, max_hue_delta=0.5, 
                                       contrast_range=(1.0, 1.0), saturation_range=(1.0, 1.0), max_noise_std=0.0)
 
 
+# UFlow's epoch (uflow_flags.epoch_length): uflow_main decides once per epoch, from the step at its start, which
+# occlusion estimates are active (step > occ_after_num_steps = 0), so masking is off for the first 1000 steps of
+# every stage (the step restarts at 0 with init_checkpoint_dir, reset_global_step).
+UFLOW_EPOCH = 1000
+
+
 def _paper(train: str, val: str, size: tuple[int, int], flip_ud: float, out: str) -> TrainConfig:
     """What the three paper presets share: UFlow's network and constants, the paper's loss weights, the
     authors' ('released') normalisation of the geometric losses, resize to the training size, UFlow's
@@ -171,9 +177,13 @@ def _chairs() -> TrainConfig:
                  0.0, "runs/chairs")
     cfg.optim = OptimConfig(lr=1e-4, schedule="constant", steps=1_000_000, batch_size=1)
     cfg.loss = LossConfig(smooth=4.0, smooth_order=1, occlusion="wang", penalty="released",
-                          selfsup_ramp_steps=100_000)
+                          occlusion_after_steps=UFLOW_EPOCH, selfsup_ramp_steps=100_000)
     cfg.selfsup_start_fraction = 0.5
     return cfg
+
+
+# Where the chairs preset writes its best checkpoint: the start of both stage-2 presets (Section V-A).
+CHAIRS_CHECKPOINT = "runs/chairs/checkpoints/best.pt"
 
 
 def _training_stage(train: str, val: str, size: tuple[int, int], flip_ud: float, out: str, smooth: float,
@@ -181,13 +191,16 @@ def _training_stage(train: str, val: str, size: tuple[int, int], flip_ud: float,
     """Stage 2 of Section V-A, from the paper and the authors' code where they differ from UFlow: "the
     learning rate decays 0.5 times per 200 epochs from 1e-4 to 1e-8" (epochs of 1000 steps; the authors' code:
     constant for 3e5 steps, then halving every 2e5, 4e6 steps in all), self-supervision from step 1e5 with a
-    1e5-step ramp (authors' code); UFlow's per-dataset smoothness and occlusion."""
+    1e5-step ramp (authors' code); UFlow's per-dataset smoothness and occlusion; initialised from the chairs
+    preset's best checkpoint (``init_from``), as UFlow and the authors chain the stages."""
     cfg = _paper(train, val, size, flip_ud, out)
+    cfg.init_from = CHAIRS_CHECKPOINT  # the protocol's chain; training says so in one line when it is missing
     cfg.optim = OptimConfig(lr=1e-4, schedule="exponential", decay_after=300_000, decay_every=200_000,
                             min_lr=1e-8, steps=4_000_000, batch_size=1)
     cfg.selfsup_start_fraction = None
     cfg.loss = LossConfig(smooth=smooth, smooth_order=order, occlusion=occlusion, penalty="released",
-                          selfsup_start_step=100_000, selfsup_ramp_steps=100_000)
+                          occlusion_after_steps=UFLOW_EPOCH, selfsup_start_step=100_000,
+                          selfsup_ramp_steps=100_000)
     cfg.val_metrics = val_metrics
     return cfg
 
@@ -199,14 +212,15 @@ def _sintel() -> TrainConfig:
 
 
 def _kitti() -> TrainConfig:
-    return _training_stage("kitti-multiview:data/KITTI2015_multiview:training", "kitti2015:data/KITTI2015:training",
+    # UFlow and the authors train on image_2 of the multi-view training *and* testing sequences, frames 9-12 left out.
+    return _training_stage("kitti-multiview:data/KITTI2015_multiview:all", "kitti2015:data/KITTI2015:training",
                            (640, 640), 0.0, "runs/kitti", 2.0, 2, "brox", ("kitti2015/epe", "kitti2015/flall"))
 
 
 def _synthetic() -> TrainConfig:
-    """The built-in data at a size where a CPU run is useful (its own short schedule, not the paper's).
-    Measured on a 2-core CPU with one thread per run and two runs side by side: 0.37 s per step before
-    self-supervision starts (half of training), 0.67 s after."""
+    """The built-in data at a size where a CPU run is useful (its own short schedule, not the paper's). One
+    step's time before and after self-supervision starts (half of training) is measured by
+    ``experiments/synthetic_cpu_facts.py`` (output beside it)."""
     cfg = TrainConfig()
     cfg.model = ModelConfig("pwc", dict(SMALL_PWC))
     cfg.data = DataConfig(train="synthetic:4000:0", val="synthetic:64:1000", synthetic={"size": [96, 128]},
@@ -221,22 +235,30 @@ def _synthetic() -> TrainConfig:
     return cfg
 
 
+# The motion range of the footage preset's synthetic scenes (fractions of the width; at 256x384 objects move up to
+# 115 px, the camera up to 46 px): real video moves 20-200 px per pair at large strides and in fast pans
+# (docs/real-motion.md), far beyond SyntheticConfig's defaults (1/8 and 1/40).
+FOOTAGE_SYNTHETIC_MOTION = {"max_motion": 0.3, "background_motion": 0.12}
+
+
 def _footage() -> TrainConfig:
     """A user's own clips on a CPU, starting from the shipped ``synthetic-cpu`` network: the full NccFlow
-    objective (authors' normalisation of the geometric losses) on random 256x384 crops at the footage's native
-    resolution (left-right flips, scale 0.8-1.25), cleaned of cuts, letterbox bars and static pairs.
+    objective (authors' normalisation of the geometric losses) on random 256x384 crops of the footage (left-right
+    flips, scale 0.5-1.25: a smaller scale shows a crop more of the scene and of its motion), cleaned of cuts,
+    letterbox bars and static pairs.
     ``data.train`` is a placeholder: name the clips with ``--train`` (``video:a.mp4+frames:b/``; a part with
     ``:K`` pairs frame t with frame t + K, for larger motions), optionally mixed with ``synthetic`` data, which is
-    rendered at the crop size (object motions up to 48 px). Validation: synthetic pairs with ground truth at
+    rendered at the crop size with motions over the real range (:data:`FOOTAGE_SYNTHETIC_MOTION`). Validation: synthetic pairs with ground truth at
     96x128 would need another size, so the preset validates on 256x384 synthetic pairs; the label-free figures of
     ``nccflow eval`` on held-out clips are the measure for real footage."""
     cfg = TrainConfig()
     cfg.model = ModelConfig("pwc", dict(SMALL_PWC))
     cfg.init_from = "synthetic-cpu"
-    cfg.data = DataConfig(train="frames:data/footage", val="synthetic:32:1000", synthetic={"size": [256, 384]},
+    cfg.data = DataConfig(train="frames:data/footage", val="synthetic:32:1000",
+                          synthetic={"size": [256, 384], **FOOTAGE_SYNTHETIC_MOTION},
                           footage=CleaningConfig(skip_static=True), workers=2, val_max_samples=32)
     cfg.augment.photometric = True
-    cfg.augment.geometric = GeometricConfig(crop_size=(256, 384), prob_flip_lr=0.5, scale_range=(0.8, 1.25))
+    cfg.augment.geometric = GeometricConfig(crop_size=(256, 384), prob_flip_lr=0.5, scale_range=(0.5, 1.25))
     cfg.optim = OptimConfig(lr=1e-4, schedule="constant", steps=3000, batch_size=2)
     cfg.loss = LossConfig(occlusion="wang", penalty="released", selfsup_crop=16, selfsup_ramp_steps=200)
     cfg.selfsup_start_fraction = 0.7

@@ -203,6 +203,17 @@ def _segment_distance(px, py, sx, sy, ex, ey) -> Tensor:
     return (qx * qx + qy * qy).clamp_min(DIST_EPS**2).sqrt()
 
 
+def _line_distance(px, py, sx, sy, ex, ey) -> Tensor:
+    """Euclidean distance from points P to the infinite lines through S and E (the authors' ``d_ab`` ...:
+    |(E - S) x (P - S)| / |E - S|), clamped below at 1e-6; 1e-6 where S = E (no line; the authors' code divides
+    by |E - S| + 1e-8 and gets 0 there, which their clamp also turns into a vanishing penalty)."""
+    dx, dy = ex - sx, ey - sy
+    len2 = dx * dx + dy * dy
+    nonzero = len2 > 0
+    d = _cross(dx, dy, px - sx, py - sy).abs() / torch.where(nonzero, len2, torch.ones_like(len2)).sqrt()
+    return torch.where(nonzero, d, torch.zeros_like(d)).clamp_min(DIST_EPS)
+
+
 def _blocked(P, A, B, C, D) -> Tensor:
     """Eq. (9)-(10): P in (A'B'C' or A'C'D') and in (A'B'D' or B'C'D'); boundaries count as inside.
 
@@ -276,19 +287,22 @@ def non_blocking_loss(flow: Tensor, mask: Tensor | None = None, *, penalty: str 
     pixels P_i to P_i'. P_i is blocked iff P_i' lies in (A'B'C' or A'C'D') and in (A'B'D' or B'C'D')
     (eq. (10)), a point being in triangle (T1, T2, T3) iff (T1 - T2) x (P - T2), (T3 - T1) x (P - T1),
     (T2 - T3) x (P - T3) are all >= 0 or all <= 0 (eq. (9)). With d_i the smallest distance from P_i' to the
-    segments A'B', B'C', C'D', D'A':
+    segments A'B', B'C', C'D', D'A' (``paper``; to the lines through them for ``released``):
 
         term_i = exp(-1 / max(d_i, 1e-6)) m_{P_i} m_A m_B m_C m_D   for blocked P_i, else 0,
         E_k = (1/12) sum_i term_i   (eq. (11)),   per image sum_k E_k / ((H-3)(W-3)).
 
     * ``penalty="paper"``: the definition above (eq. (11)).
-    * ``penalty="released"`` (the normalisation and penalty of the authors' TensorFlow code): term_i =
+    * ``penalty="released"`` (the normalisation, penalty and distance of the authors' TensorFlow code,
+      ``not_flow_block_loss``): d_i is the distance from P_i' to the nearest of the four *lines* through the
+      edges (the same as to the segments wherever A'B'C'D' is convex, smaller in a concave one); term_i =
       rho(exp(-1 / max(d_i, 1e-6))) m_{P_i}, rho(x) = (|x| + 0.01)^0.4; for each of the 12 positions of P_i
       in the unit, the terms are summed over the image and divided by the sum of m_{P_i} over its blocked
       pixels (a position with none contributes 0); the 12 are summed and divided by 12.
 
-    The geometry (blocked test, distance to the segments) is the paper's in both forms: the released code's
-    inside-test has a typo and an axis mix-up, which are not reproduced.
+    The blocked test is the paper's eq. (10) in both forms: the released code's inside-test has a typo
+    (``Ydp = Xap + Yda``) and an axis mix-up, which are not reproduced, so ``released`` is the authors'
+    normalisation and distance on the paper's geometry, not a bit-for-bit copy of their loss.
 
     Args:
         flow: (B, 2, H, W) flow in pixels, channel 0 = x (right), 1 = y (down); float32 or float64.
@@ -313,11 +327,14 @@ def non_blocking_loss(flow: Tensor, mask: Tensor | None = None, *, penalty: str 
     xs, ys = u + grid_x, v + grid_y
     (masks,) = _gather(mask, bi, pix)
     (ppx, ax, bx, qx, dx), (ppy, ay, by, qy, dy) = xs, ys
+    # The paper's d_i is the distance to the edges (segments); the authors' code measures it to the lines
+    # through them, which is smaller where a concave A'B'C'D' puts the extension of an edge near P_i'.
+    distance = _segment_distance if penalty == "paper" else _line_distance
     dist = torch.stack([
-        _segment_distance(ppx, ppy, ax, ay, bx, by),
-        _segment_distance(ppx, ppy, bx, by, qx, qy),
-        _segment_distance(ppx, ppy, qx, qy, dx, dy),
-        _segment_distance(ppx, ppy, dx, dy, ax, ay),
+        distance(ppx, ppy, ax, ay, bx, by),
+        distance(ppx, ppy, bx, by, qx, qy),
+        distance(ppx, ppy, qx, qy, dx, dy),
+        distance(ppx, ppy, dx, dy, ax, ay),
     ]).amin(0)
     if penalty == "paper":
         term = torch.exp(-1.0 / dist) * masks.prod(0)

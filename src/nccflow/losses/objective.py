@@ -9,6 +9,7 @@ constant (UFlow: 0.6 after a linear ramp). A weight of 0 skips the computation o
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import asdict, dataclass
 
 import torch
@@ -21,7 +22,7 @@ from .photometric import census_loss
 from .selfsup import crop_and_resize, selfsup_loss
 from .smoothness import smoothness_loss
 
-__all__ = ["LossConfig", "UnsupervisedObjective", "TERMS"]
+__all__ = ["LossConfig", "UnsupervisedObjective", "TERMS", "upsample_to"]
 
 TERMS = ("census", "smooth", "non_intersection", "non_blocking", "selfsup")
 
@@ -34,11 +35,12 @@ class LossConfig:
         census, smooth, non_intersection, non_blocking, selfsup: the weights a1..a5 of eq. (3).
         smooth_order: 1 or 2 (order k of eq. (2)); edge_constant: mu of eq. (2).
         occlusion: 'wang', 'brox' or 'none'; occlusion_after_steps: masking starts at this step (before,
-            every in-frame pixel counts), guarding against the all-occluded degenerate solution.
+            every in-frame pixel counts), guarding against the all-occluded degenerate solution (the paper
+            presets: 1000, UFlow's first epoch of each stage).
         penalty: form of both geometric losses: 'paper' (eqs. (4)-(11), normalised by the number of units)
             or 'released' (the authors' code: each direction / position normalised by its number of hits,
-            the form that produced the paper's numbers); see :func:`non_intersection_loss`,
-            :func:`non_blocking_loss`.
+            and the non-blocking distance to the edges' lines, on the paper's blocked test); see
+            :func:`non_intersection_loss`, :func:`non_blocking_loss`.
         selfsup_start_step / selfsup_ramp_steps: a5 is 0 before the start step, then ramps linearly to its
             value over the ramp (the trainer sets the start to half of training by default).
         selfsup_crop: pixels cropped on each side for the student; sigma_teacher / sigma_student: UFlow's
@@ -84,11 +86,35 @@ class LossConfig:
         return asdict(self)
 
 
+def _takes_groups(model: nn.Module) -> bool:
+    """Whether the network's ``forward`` takes ``groups`` (:class:`~nccflow.models.PWCFlow` does); looks through
+    DistributedDataParallel to the module it wraps."""
+    net = getattr(model, "module", model)
+    return "groups" in inspect.signature(net.forward).parameters
+
+
 def _flows_both_ways(model: nn.Module, image1: Tensor, image2: Tensor) -> tuple[list[Tensor], list[Tensor]]:
-    """Forward and backward flows of a pair in one batched pass: (fw levels, bw levels)."""
+    """Forward and backward flows of a pair in one batched pass: (fw levels, bw levels). A network that takes
+    ``groups`` gets ``groups=2``, so that its random choices (level dropout) are drawn for each direction on its
+    own, as in UFlow's two calls; the registry's contract (two images in) stays enough for any other network."""
     b = image1.shape[0]
-    flows = model(torch.cat([image1, image2]), torch.cat([image2, image1]))
+    pair = torch.cat([image1, image2]), torch.cat([image2, image1])
+    flows = model(*pair, groups=2) if _takes_groups(model) else model(*pair)
     return [f[:b] for f in flows], [f[b:] for f in flows]
+
+
+def upsample_to(flow: Tensor, size: tuple[int, int]) -> Tensor:
+    """The (B, 2, h, w) flow at the image size ``size`` = (H, W), in pixels of that size: by doublings of
+    bilinear resizing (half-pixel centres) while the size is a power-of-two multiple, as UFlow's loss brings the
+    1/4 flow up with ``upsample`` twice; by one resize otherwise. The single x4 resize differs by 0.023 px on
+    average and up to 0.39 px at motion boundaries (``experiments/protocol_gaps.txt``)."""
+    h, w = flow.shape[-2:]
+    factor, rest = divmod(size[0], h)
+    if rest == 0 and factor >= 2 and factor & (factor - 1) == 0 and size[1] == factor * w:
+        while h < size[0]:
+            h, w = 2 * h, 2 * w
+            flow = resize_flow(flow, (h, w))
+    return resize_flow(flow, size)
 
 
 class UnsupervisedObjective:
@@ -113,7 +139,7 @@ class UnsupervisedObjective:
         fw_levels, bw_levels = _flows_both_ways(model, n1, n2)
         h, w = image1.shape[-2:]
         fw, bw = fw_levels[0].float(), bw_levels[0].float()  # finest level (1/4); losses in float32
-        fw_full, bw_full = resize_flow(fw, (h, w)), resize_flow(bw, (h, w))
+        fw_full, bw_full = upsample_to(fw, (h, w)), upsample_to(bw, (h, w))
         terms: dict[str, Tensor] = {}
         total = fw.new_zeros(())
         masks = {}

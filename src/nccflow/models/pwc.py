@@ -60,6 +60,11 @@ def normalize_features(f1: Tensor, f2: Tensor, pool_batch: bool = False) -> tupl
     """Centre and scale both feature maps by moments over channels, space and both images (UFlow's
     ``normalize_features`` with ``moments_across_channels`` and ``moments_across_images``).
 
+    The mean is the mean of the two images' means, as UFlow's. The variance is taken about that joint mean,
+    where UFlow averages each image's variance about its own mean: larger by ((m1 - m2) / 2)^2, at most 1.3e-5
+    of the scale on the shipped models' features (``experiments/protocol_gaps.txt``); the shipped weights were
+    trained with this form, so it is kept.
+
     Args:
         f1, f2: (B, C, H, W) features of the two images.
         pool_batch: also pool the moments over the batch (UFlow); False keeps them per sample, which is the
@@ -72,11 +77,25 @@ def normalize_features(f1: Tensor, f2: Tensor, pool_batch: bool = False) -> tupl
     return (f1 - mean) / std, (f2 - mean) / std
 
 
-def level_keep(p: float, training: bool, like: Tensor) -> Tensor | None:
-    """UFlow's level dropout: a scalar 0/1 factor (0 with probability ``p``) during training, else None."""
+def level_keep(p: float, training: bool, like: Tensor, groups: int = 1) -> Tensor | None:
+    """UFlow's level dropout: 0/1 factors (0 with probability ``p``) during training, else None.
+
+    Args:
+        p: dropout probability; training: whether the network is in training mode.
+        like: (B, ...) the tensor the factors multiply (device, dtype, batch size).
+        groups: how many independent calls are stacked along the batch (B divisible by it); one factor is
+            drawn per group, as UFlow draws one per call for its whole batch.
+
+    Returns:
+        (B, 1, 1, 1) factors, equal within each of the ``groups`` consecutive slices of the batch, or None.
+    """
     if not training or p <= 0:
         return None
-    return (torch.rand((), device=like.device) > p).to(like.dtype)
+    b = like.shape[0]
+    if b % groups:
+        raise ValueError(f"level dropout: a batch of {b} does not split into {groups} groups")
+    keep = (torch.rand(groups, device=like.device) > p).to(like.dtype)
+    return keep.repeat_interleave(b // groups).view(b, 1, 1, 1)
 
 
 class FlowDecoder(nn.Module):
@@ -127,8 +146,9 @@ class PWCFlow(FlowNetwork):
         channels: feature channels per pyramid level (32 in UFlow).
         decoder_widths: dense decoder widths ([128, 128, 96, 64, 32] in UFlow); scale them down for CPU.
         max_displacement: cost-volume radius (4: 81 channels).
-        level_dropout: probability, per level and training step, of zeroing that level's residual flow and
-            context (UFlow: 0.1, every decoded level and the refinement); the coarser estimate passes through.
+        level_dropout: probability, per level, training step and call (``groups``), of zeroing that level's
+            residual flow and context (UFlow: 0.1, every decoded level and the refinement); the coarser
+            estimate passes through.
         refine: whether to apply the dilated refinement network at the output level.
         flow_head: ``"context"`` (UFlow) or ``"dense"`` (see :class:`FlowDecoder`).
         init: ``"glorot"`` (UFlow, Keras' default: Glorot-uniform weights, zero biases) or ``"torch"``
@@ -211,13 +231,13 @@ class PWCFlow(FlowNetwork):
             cost = F.leaky_relu(cost_volume(n1, n2, self.max_displacement), 0.1)
             delta, context = self.decoders[str(level)](torch.cat([*inputs, cost, f1], 1))
             delta = delta.float()  # accumulate the flow in float32 under mixed precision (bf16 has 8 mantissa bits)
-            keep = level_keep(self.level_dropout, self.training, delta)
+            keep = level_keep(self.level_dropout, self.training, delta, groups)
             if keep is not None:  # level dropout: this level's residual and context only
                 delta, context = delta * keep, context * keep.to(context.dtype)
             flow = delta if flow is None else flow_up + delta
             flows.append(flow)
         if self.refinement is not None:
             residual = self.refinement(context, flow)
-            keep = level_keep(self.level_dropout, self.training, residual)
+            keep = level_keep(self.level_dropout, self.training, residual, groups)
             flows[-1] = flow + (residual if keep is None else residual * keep)
         return flows[::-1]
