@@ -162,9 +162,21 @@ def test_checkpoint_is_data_only(tmp_path):
 
 
 def test_version_and_help(capsys):
-    with pytest.raises(SystemExit):
+    """``--version`` prints exactly "nccflow X.Y.Z" (exit 0), X.Y.Z being the version of pyproject.toml, of the
+    installed distribution's metadata and of ``nccflow.__version__``."""
+    import importlib.metadata
+    import re
+    from pathlib import Path
+
+    import nccflow
+
+    with pytest.raises(SystemExit) as done:
         main(["--version"])
-    assert "nccflow" in capsys.readouterr().out
+    assert done.value.code == 0
+    pyproject = (Path(__file__).resolve().parents[1] / "pyproject.toml").read_text()
+    declared = re.search(r'^version = "(\d+\.\d+\.\d+)"$', pyproject, re.M).group(1)
+    assert capsys.readouterr().out == f"nccflow {declared}\n"
+    assert nccflow.__version__ == declared == importlib.metadata.version("nccflow")
 
 
 def test_save_checkpoint_is_atomic(tmp_path, monkeypatch):

@@ -71,21 +71,32 @@ def test_geometric_losses_on_cuda_equal_cpu(penalty):
 
 
 def test_mixed_precision_step_on_cuda():
+    """One objective under CUDA autocast against float32 on the same network and draws: the loss within 2 %,
+    and a gradient for *every* parameter (none missing), finite, and along the float32 gradient (the unscaled
+    mixed-precision gradient within 10 % of it in norm, cosine > 0.99)."""
     device = torch.device("cuda")
     dtype = amp_dtype(device, True)
     assert dtype in (torch.bfloat16, torch.float16)
-    model = build_model("pwc", **TINY).to(device).train()
-    a, b = torch.rand(1, 3, 128, 128, device=device), torch.rand(1, 3, 128, 128, device=device)
+    model = build_model("pwc", level_dropout=0.0, **TINY).to(device).train()
+    g = torch.Generator(device=device).manual_seed(0)
+    a = torch.rand(1, 3, 128, 128, device=device, generator=g)
+    b = torch.roll(a, shifts=(2, 3), dims=(2, 3))
     objective = UnsupervisedObjective(LossConfig(selfsup_start_step=0, selfsup_crop=16))
-    scaler = torch.amp.GradScaler("cuda", enabled=dtype == torch.float16)
-    torch.manual_seed(0)
+    params = list(model.parameters())
     ref, _ = objective(model, a, b, 10)
-    torch.manual_seed(0)
+    reference = torch.autograd.grad(ref, params)
+    scaler = torch.amp.GradScaler("cuda", enabled=dtype == torch.float16)
     with torch.autocast("cuda", dtype=dtype):
         total, _ = objective(model, a, b, 10)
     assert total.dtype == torch.float32 and total.item() == pytest.approx(ref.item(), rel=0.02)
     scaler.scale(total).backward()
-    assert all(p.grad is None or torch.isfinite(p.grad).all() for p in model.parameters())
+    assert all(p.grad is not None for p in params)
+    grads = [p.grad / scaler.get_scale() for p in params]
+    assert all(torch.isfinite(gr).all() for gr in grads)
+    flat, flat_ref = torch.cat([gr.flatten() for gr in grads]), torch.cat([gr.flatten() for gr in reference])
+    assert flat_ref.norm() > 0
+    assert (flat - flat_ref).norm() < 0.1 * flat_ref.norm()
+    assert torch.nn.functional.cosine_similarity(flat, flat_ref, dim=0) > 0.99
 
 
 def test_export_of_a_cuda_model(tmp_path):

@@ -117,18 +117,61 @@ def test_model_shapes(size):
         model(torch.rand(1, 3, 50, 64), torch.rand(1, 3, 50, 64))
 
 
-@pytest.mark.parametrize("size", [(37, 53), (64, 64), (100, 71)])
-def test_estimator_any_size(size):
-    est = nccflow.Estimator(build_model("pwc", **TINY), device="cpu")
-    a = (np.random.default_rng(0).random((*size, 3)) * 255).astype(np.uint8)
-    flow = est.predict(a, a)
-    assert flow.shape == (*size, 2) and flow.dtype == np.float32
-    flow, visible = est.predict(a[..., 0], a[..., 0], occlusion=True)  # grey images
+def _by_hand(model, a, b, working, network):
+    """The estimator's flow computed here without nccflow's fitting code: images (uint8 HxWx3) resized to
+    ``working`` (bilinear, half-pixel), padded bottom/right by repeating edge pixels to ``network``, the 1/4
+    flow upsampled to ``network`` and scaled, cropped to ``working``, resized to the input size and scaled."""
+    import torch.nn.functional as F
+
+    h, w = a.shape[:2]
+    x1, x2 = (torch.from_numpy(x).permute(2, 0, 1)[None].float() / 255 for x in (a, b))
+
+    def resize(t, size, flow=False):
+        out = F.interpolate(t, size=size, mode="bilinear", align_corners=False)
+        if flow:
+            out = torch.cat([out[:, :1] * size[1] / t.shape[-1], out[:, 1:] * size[0] / t.shape[-2]], 1)
+        return out
+
+    if working != (h, w):
+        x1, x2 = resize(x1, working), resize(x2, working)
+    pad = (0, network[1] - working[1], 0, network[0] - working[0])
+    x1, x2 = F.pad(x1, pad, mode="replicate"), F.pad(x2, pad, mode="replicate")
+    with torch.no_grad():
+        quarter = model.eval()(x1, x2)[0]
+    flow = resize(quarter, network, flow=True)[..., :working[0], :working[1]]
+    if working != (h, w):
+        flow = resize(flow, (h, w), flow=True)
+    return flow[0].permute(1, 2, 0).numpy()
+
+
+@pytest.mark.parametrize("size, mode, max_side, working, network", [
+    ((37, 53), "pad", None, (37, 53), (64, 64)),       # padded to the next multiples of 32
+    ((64, 64), "pad", None, (64, 64), (64, 64)),       # nothing to fit
+    ((100, 71), "resize", None, (96, 64), (96, 64)),   # resized to the nearest multiples
+    ((100, 71), "pad", 64, (64, 45), (64, 64)),        # max_side: downsized (64 x 45.44 -> 45), then padded
+])
+def test_estimator_gives_the_network_flow_brought_back_to_the_input(size, mode, max_side, working, network):
+    """Values, not only shapes: a random (Glorot) network's flow through the estimator equals the flow computed
+    by hand from the same network (identical and different pairs, grey input too)."""
+    torch.manual_seed(0)
+    model = build_model("pwc", **TINY)
+    est = nccflow.Estimator(model, device="cpu", mode=mode, max_side=max_side)
+    rng = np.random.default_rng(0)
+    a = (rng.random((*size, 3)) * 255).astype(np.uint8)
+    b = np.roll(a, 2, axis=1)
+    for x, y in ((a, a), (a, b)):
+        flow = est.predict(x, y)
+        assert flow.shape == (*size, 2) and flow.dtype == np.float32
+        expected = _by_hand(model, x, y, working, network)
+        assert np.abs(expected).max() > 0.5  # a random network: flows of several pixels, not zeros
+        np.testing.assert_allclose(flow, expected, atol=1e-4, rtol=1e-4)
+    grey = a[..., 0]
+    flow, visible = est.predict(grey, grey, occlusion=True)
+    np.testing.assert_allclose(flow, _by_hand(model, np.repeat(grey[..., None], 3, 2), np.repeat(grey[..., None], 3, 2),
+                                              working, network), atol=1e-4, rtol=1e-4)
     assert visible.shape == size and visible.dtype == bool
     with pytest.raises(ValueError, match="same size"):
         est.predict(a, a[:-1])
-    resized = nccflow.Estimator(build_model("pwc", **TINY), device="cpu", mode="resize")
-    assert resized.predict(a, a).shape == (*size, 2)
 
 
 def test_registry_is_pluggable(monkeypatch):
@@ -183,24 +226,94 @@ def test_zero_weight_skips_term(monkeypatch):
     assert "non_blocking" in terms and called
 
 
-def test_objective_terms_and_selfsup_schedule():
-    cfg = LossConfig(selfsup=0.6, selfsup_start_step=10, selfsup_ramp_steps=10, selfsup_crop=16)
+def _hand_objective(model, a, b, cfg, step):
+    """Eq. (3) assembled here from the loss building blocks (each tested on its own), without the objective:
+    the flows of both directions, UFlow's 1/4 -> 1/2 -> 1 upsampling, the visibility x in-frame masks, every
+    term averaged over the two directions, and self-supervision from the teacher / student passes."""
+    import torch.nn.functional as F
+
+    from nccflow.losses import non_blocking_loss, non_intersection_loss
+    from nccflow.losses.occlusion import visibility
+    from nccflow.losses.selfsup import crop_and_resize, selfsup_loss
+
+    def double(f):
+        up = F.interpolate(f, scale_factor=2, mode="bilinear", align_corners=False)
+        return 2 * up
+
+    def both(x1, x2, train):
+        model.train(train)
+        flows = model(torch.cat([x1, x2]), torch.cat([x2, x1]))
+        return flows[0][:1], flows[0][1:]
+
+    fw, bw = both(a, b, True)
+    full = {"fw": double(double(fw)), "bw": double(double(bw))}
+    method = cfg.occlusion if step >= cfg.occlusion_after_steps else "none"
+    masks = {k: visibility(full[k], full[o], method) * in_frame_mask(full[k]) for k, o in (("fw", "bw"), ("bw", "fw"))}
+    low = {"fw": fw, "bw": bw}
+    img = {"fw": (a, b), "bw": (b, a)}
+    terms = {}
+    for name, fn in (
+        ("census", lambda k: census_loss(img[k][0], backward_warp(img[k][1], full[k]), masks[k])),
+        ("smooth", lambda k: smoothness_loss(low[k], img[k][0], cfg.smooth_order, cfg.edge_constant)),
+        ("non_intersection", lambda k: non_intersection_loss(full[k], img[k][0], masks[k], penalty=cfg.penalty)),
+        ("non_blocking", lambda k: non_blocking_loss(full[k], masks[k], penalty=cfg.penalty)),
+    ):
+        terms[name] = 0.5 * (fn("fw") + fn("bw"))
+    total = sum(getattr(cfg, k) * v for k, v in terms.items())
+    weight = cfg.selfsup_weight(step)
+    if weight > 0:
+        with torch.no_grad():
+            t_fw, t_bw = both(a, b, False)
+        c = cfg.selfsup_crop
+        s_fw, s_bw = both(crop_and_resize(a, c), crop_and_resize(b, c), True)
+        frac = (c / a.shape[-2], c / a.shape[-1])
+        terms["selfsup"] = 0.5 * (selfsup_loss(t_fw, t_bw, s_fw, s_bw, frac, cfg.sigma_teacher, cfg.sigma_student)
+                                  + selfsup_loss(t_bw, t_fw, s_bw, s_fw, frac, cfg.sigma_teacher, cfg.sigma_student))
+        total = total + weight * terms["selfsup"]
+    return total, terms, masks
+
+
+def test_objective_equals_eq3_assembled_by_hand():
+    """The total and every term against :func:`_hand_objective`, for the paper's weights with the authors'
+    ('released') normalisation, before and after self-supervision starts (step 14: half-way up the ramp, 0.3)."""
+    cfg = LossConfig(smooth=4.0, non_intersection=0.01, non_blocking=0.01, penalty="released", selfsup=0.6,
+                     selfsup_start_step=10, selfsup_ramp_steps=10, selfsup_crop=16, occlusion="wang")
     assert cfg.selfsup_weight(9) == 0.0 and cfg.selfsup_weight(14) == pytest.approx(0.3)
     assert cfg.selfsup_weight(100) == 0.6
-    total, terms = _objective_terms(cfg, steps=0)
-    assert {"census", "smooth", "non_intersection", "non_blocking", "visible_fraction"} <= set(terms)
-    assert "selfsup" not in terms
-    total, terms = _objective_terms(cfg, steps=50)
-    assert "selfsup" in terms and torch.isfinite(total)
-    expected = terms["census"] + 4 * terms["smooth"] + 0.01 * (terms["non_intersection"] + terms["non_blocking"])
-    assert total.item() == pytest.approx((expected + 0.6 * terms["selfsup"]).item(), rel=1e-5)
-    assert 0 <= terms["visible_fraction"] <= 1
+    torch.manual_seed(0)
+    model = build_model("pwc", level_dropout=0.0, **TINY)  # deterministic; Glorot: flows that fold and cross
+    a, b = _translated_pair(128, 128, 2, 1)
+    for step in (0, 14):
+        total, terms = UnsupervisedObjective(cfg)(model, a, b, step)
+        expected, parts, masks = _hand_objective(model, a, b, cfg, step)
+        assert ("selfsup" in terms) == (step == 14) and terms["selfsup_weight"].item() == pytest.approx(
+            cfg.selfsup_weight(step))
+        for key, value in parts.items():
+            assert value.item() > 0, key  # every term active, so a dropped or mis-weighted one shows
+            assert terms[key].item() == pytest.approx(value.item(), rel=1e-5, abs=1e-9), key
+        assert total.item() == pytest.approx(expected.item(), rel=1e-5)
+        assert terms["visible_fraction"].item() == pytest.approx(masks["fw"].mean().item(), rel=1e-6)
 
 
-def test_occlusion_after_steps():
+def test_occlusion_masking_is_off_before_its_start_and_on_after():
+    """Before ``occlusion_after_steps`` only the in-frame mask counts; from that step the brox mask multiplies
+    it: a random network's forward and backward flows disagree, so fewer pixels stay visible."""
     cfg = LossConfig(occlusion="brox", occlusion_after_steps=5, selfsup=0)
-    _, early = _objective_terms(cfg, steps=0)
-    assert early["visible_fraction"] == 1.0  # no masking yet: only in-frame validity, everything is in frame
+    torch.manual_seed(1)
+    model = build_model("pwc", level_dropout=0.0, **TINY)
+    a, b = _translated_pair(128, 128, 2, 1)
+    fractions = {}
+    for step in (4, 5):
+        total, terms = UnsupervisedObjective(cfg)(model, a, b, step)
+        expected, parts, masks = _hand_objective(model, a, b, cfg, step)
+        fractions[step] = terms["visible_fraction"].item()
+        assert fractions[step] == pytest.approx(masks["fw"].mean().item(), rel=1e-6)
+        assert terms["census"].item() == pytest.approx(parts["census"].item(), rel=1e-5)
+    with torch.no_grad():
+        fw = model.eval()(a, b)[0]
+    in_frame = in_frame_mask(resize_flow(fw, (128, 128))).mean().item()
+    assert fractions[4] == pytest.approx(in_frame, abs=0.02)  # in-frame only (the x4 resize vs two doublings)
+    assert fractions[5] < fractions[4] - 0.05
 
 
 def test_bad_config():
