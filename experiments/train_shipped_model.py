@@ -1,4 +1,5 @@
-"""The recipe of the shipped ``synthetic-cpu`` model, in one command (about 45 minutes on a 2-core CPU):
+"""The recipe of the shipped ``synthetic-cpu`` model, in one command (its cost per step on a 2-core CPU:
+``experiments/synthetic_cpu_facts.txt``):
 
     python experiments/train_shipped_model.py [--steps 5000] [--out runs/synthetic-cpu]
 
