@@ -3,16 +3,21 @@
 * Every output is written atomically (:func:`atomic_write`): into a temporary name in the target folder,
   opened with ``O_CREAT | O_EXCL | O_NOFOLLOW`` (never through a link, never onto an existing file), fsynced,
   then renamed onto its final name. A killed command or a full disk leaves the previous file (or none), never
-  a truncated one; the temporary file is removed on any error.
+  a truncated one; the temporary file is removed on any error, and a killed command's by the next one.
 * A full disk, a quota or the file-size limit (``ulimit -f``) is one :class:`DiskFullError` naming the file.
+* A command owns its output folder while it writes (:class:`OutputFolder` as a context manager): it takes the
+  folder's lock ``.nccflow.lock`` (:class:`FolderLock`; a second command is refused naming the first) and
+  records every file it writes in the folder's manifest ``.nccflow-outputs.jsonl`` (:func:`read_manifest`).
 * An existing file is never replaced unless the user asked for it (``--overwrite``); the refusal comes
-  before any work and names the first file and how many would be replaced.
-* With ``--overwrite`` a command replaces exactly the files it writes, and removes the files it wrote on an
-  earlier run that this run would not write again (:meth:`OutputFolder.remove_stale`), so no stale result is
-  left beside the new ones.
+  before any work and names the first file and how many would be replaced. Nor is a file that appears while
+  the command runs, or one nccflow did not write.
+* With ``--overwrite`` a command replaces exactly the files it writes, and removes the files an earlier run of
+  the same command on the same source wrote (by the manifest) that this run did not write again
+  (:meth:`OutputFolder.remove_stale`), so no stale result is left beside the new ones; a file the manifest does
+  not list is never removed.
 * Writes never follow a symbolic link: a link at an output name (dangling or not) is refused, or with
-  ``--overwrite`` replaced by a regular file; an output whose folder resolves outside the output folder is
-  refused.
+  ``--overwrite`` replaced by a regular file; folders below the output folder are opened one component at a
+  time without following links, so a link made while the command runs is refused, never followed.
 """
 
 from __future__ import annotations
