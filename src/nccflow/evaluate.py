@@ -10,6 +10,7 @@ specs, a user's own clips) it reports the label-free figures of :mod:`nccflow.la
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
@@ -56,24 +57,29 @@ def evaluate_shard(estimator, dataset, indices, write_flow_dir: str | Path | Non
     ``write_flow_dir`` follow the output policy of :mod:`nccflow.outputs`."""
     agg = MetricAggregator()
     per_sample = []
-    out_dir = OutputFolder(write_flow_dir, overwrite) if write_flow_dir else None
-    for i in tqdm(list(indices), desc="eval", disable=not progress):
-        sample = dataset[i]
-        if "flow" not in sample:
-            raise DatasetLayoutError(f"evaluate: sample {i} of {type(dataset).__name__} has no ground-truth flow "
-                                     "(evaluation needs a dataset with ground truth)")
-        images = sample["images"]
-        flow = estimator.predict_batch(images[0:1], images[1:2])
-        flow = flow.detach().cpu()
-        noc = None if "occ" not in sample else ~sample["occ"][None]
-        invalid = sample["invalid"][None] if "invalid" in sample else None  # Sintel: epe_valid beside epe
-        metrics = agg.update(flow, sample["flow"][None], sample["valid"][None], noc, invalid)[0]
-        name = sample.get("meta", {}).get("name", str(i))
-        per_sample.append({"name": name, **metrics})
-        if out_dir is not None:
-            (target,) = out_dir.claim([f"{name}{flow_format}"])
-            write_flow(target, flow[0].permute(1, 2, 0).numpy())
+    with _flow_folder(write_flow_dir, overwrite) as out_dir:
+        for i in tqdm(list(indices), desc="eval", disable=not progress):
+            sample = dataset[i]
+            if "flow" not in sample:
+                raise DatasetLayoutError(f"evaluate: sample {i} of {type(dataset).__name__} has no ground-truth flow "
+                                         "(evaluation needs a dataset with ground truth)")
+            images = sample["images"]
+            flow = estimator.predict_batch(images[0:1], images[1:2])
+            flow = flow.detach().cpu()
+            noc = None if "occ" not in sample else ~sample["occ"][None]
+            invalid = sample["invalid"][None] if "invalid" in sample else None  # Sintel: epe_valid beside epe
+            metrics = agg.update(flow, sample["flow"][None], sample["valid"][None], noc, invalid)[0]
+            name = sample.get("meta", {}).get("name", str(i))
+            per_sample.append({"name": name, **metrics})
+            if out_dir is not None:
+                (target,) = out_dir.claim([f"{name}{flow_format}"])
+                write_flow(target, flow[0].permute(1, 2, 0).numpy(), folder=out_dir)
     return agg, per_sample
+
+
+def _flow_folder(write_flow_dir, overwrite: bool):
+    """The ``--write-flow`` folder of one dataset, owned while it is written (or nothing to write)."""
+    return OutputFolder(write_flow_dir, overwrite, command="eval") if write_flow_dir else contextlib.nullcontext()
 
 
 def evaluate_label_free(estimator, dataset, indices, write_flow_dir: str | Path | None = None,
@@ -87,17 +93,17 @@ def evaluate_label_free(estimator, dataset, indices, write_flow_dir: str | Path 
     from .labelfree import LABEL_FREE_KEYS, label_free_metrics
 
     per_sample = []
-    out_dir = OutputFolder(write_flow_dir, overwrite) if write_flow_dir else None
-    for i in tqdm(list(indices), desc="eval (label-free)", disable=not progress):
-        sample = dataset[i]
-        x1, x2 = sample["images"][0:1], sample["images"][1:2]
-        flows = estimator.predict_batch(torch.cat([x1, x2]), torch.cat([x2, x1])).detach().cpu()
-        row = label_free_metrics(x1, x2, flows[0:1], flows[1:2])[0]
-        name = sample.get("meta", {}).get("name", str(i))
-        per_sample.append({"name": name, **row})
-        if out_dir is not None:
-            (target,) = out_dir.claim([f"{name}{flow_format}"])
-            write_flow(target, flows[0].permute(1, 2, 0).numpy())
+    with _flow_folder(write_flow_dir, overwrite) as out_dir:
+        for i in tqdm(list(indices), desc="eval (label-free)", disable=not progress):
+            sample = dataset[i]
+            x1, x2 = sample["images"][0:1], sample["images"][1:2]
+            flows = estimator.predict_batch(torch.cat([x1, x2]), torch.cat([x2, x1])).detach().cpu()
+            row = label_free_metrics(x1, x2, flows[0:1], flows[1:2])[0]
+            name = sample.get("meta", {}).get("name", str(i))
+            per_sample.append({"name": name, **row})
+            if out_dir is not None:
+                (target,) = out_dir.claim([f"{name}{flow_format}"])
+                write_flow(target, flows[0].permute(1, 2, 0).numpy(), folder=out_dir)
     means = {k: float(np.mean([r[k] for r in per_sample])) if per_sample else math.nan for k in LABEL_FREE_KEYS}
     return {"label_free": means, "count": len(per_sample), "per_sample": per_sample}
 
@@ -203,26 +209,30 @@ def write_results(results: dict[str, dict], json_path: str | Path, csv_path: str
                   overwrite: bool = True) -> None:
     """Write results as JSON (everything, per-sample included) and CSV (one row per dataset x aggregation,
     with the resolution and the checkpoint that produced it; label-free results get the aggregation
-    ``label-free`` and their own columns)."""
+    ``label-free`` and their own columns), each atomically."""
+    with OutputFolder(Path(json_path).parent, overwrite, command="eval") as folder:
+        json_path, csv_path = folder.claim([Path(json_path).name, Path(csv_path).name])
+        folder.write_bytes(json_path, json.dumps(results, indent=2, default=float))
+        with folder.atomic(csv_path, "w") as f:
+            _write_csv(f, results)
+
+
+def _write_csv(f, results: dict[str, dict]) -> None:
     from .labelfree import LABEL_FREE_KEYS
 
-    folder = OutputFolder(Path(json_path).parent, overwrite)
-    json_path, csv_path = folder.claim([Path(json_path).name, Path(csv_path).name])
-    Path(json_path).write_text(json.dumps(results, indent=2, default=float))
-    with open(csv_path, "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(["dataset", "aggregation", "pairs", *TABLE_KEYS, *LABEL_FREE_KEYS, "resolution", "checkpoint",
-                         "step"])
-        for name, res in results.items():
-            ckpt = res.get("checkpoint") or {}
-            tail = [res.get("resolution", ""), ckpt.get("path", ""), ckpt.get("step", "")]
-            if "label_free" in res:
-                writer.writerow([name, "label-free", res["count"], *([""] * len(TABLE_KEYS)),
-                                 *(res["label_free"][k] for k in LABEL_FREE_KEYS), *tail])
-                continue
-            for agg in ("image", "pixel"):
-                writer.writerow([name, agg, res["count"], *(res[agg].get(k, math.nan) for k in TABLE_KEYS),
-                                 *([""] * len(LABEL_FREE_KEYS)), *tail])
+    writer = csv.writer(f)
+    writer.writerow(["dataset", "aggregation", "pairs", *TABLE_KEYS, *LABEL_FREE_KEYS, "resolution", "checkpoint",
+                     "step"])
+    for name, res in results.items():
+        ckpt = res.get("checkpoint") or {}
+        tail = [res.get("resolution", ""), ckpt.get("path", ""), ckpt.get("step", "")]
+        if "label_free" in res:
+            writer.writerow([name, "label-free", res["count"], *([""] * len(TABLE_KEYS)),
+                             *(res["label_free"][k] for k in LABEL_FREE_KEYS), *tail])
+            continue
+        for agg in ("image", "pixel"):
+            writer.writerow([name, agg, res["count"], *(res[agg].get(k, math.nan) for k in TABLE_KEYS),
+                             *([""] * len(LABEL_FREE_KEYS)), *tail])
 
 
 def write_sintel_submission(estimator, root: str | Path, out_dir: str | Path, progress: bool = True,
@@ -232,13 +242,13 @@ def write_sintel_submission(estimator, root: str | Path, out_dir: str | Path, pr
     from .data import Sintel
 
     sets = [Sintel(root, "test", pass_name) for pass_name in ("clean", "final")]
-    folder = OutputFolder(out_dir, overwrite)
-    targets = iter(folder.claim(f"{item['name']}.flo" for ds in sets for item in ds.items))
-    for ds in sets:
-        for i in tqdm(range(len(ds)), desc=f"sintel {ds.items[0]['name'].split('/')[0]}", disable=not progress):
-            sample = ds[i]
-            flow = estimator.predict_batch(sample["images"][0:1], sample["images"][1:2])[0]
-            write_flow(next(targets), flow.permute(1, 2, 0).cpu().numpy())
+    with OutputFolder(out_dir, overwrite, command="submit") as folder:
+        targets = iter(folder.claim(f"{item['name']}.flo" for ds in sets for item in ds.items))
+        for ds in sets:
+            for i in tqdm(range(len(ds)), desc=f"sintel {ds.items[0]['name'].split('/')[0]}", disable=not progress):
+                sample = ds[i]
+                flow = estimator.predict_batch(sample["images"][0:1], sample["images"][1:2])[0]
+                write_flow(next(targets), flow.permute(1, 2, 0).cpu().numpy(), folder=folder)
     return Path(out_dir)
 
 
@@ -249,9 +259,10 @@ def write_kitti_submission(estimator, root: str | Path, out_dir: str | Path, yea
     from .data import KITTI2012, KITTI2015
 
     ds = (KITTI2015 if year == 2015 else KITTI2012)(root, "testing")
-    targets = OutputFolder(out_dir, overwrite).claim(f"flow/{item['name']}_10.png" for item in ds.items)
-    for i in tqdm(range(len(ds)), desc=f"kitti {year}", disable=not progress):
-        sample = ds[i]
-        flow = estimator.predict_batch(sample["images"][0:1], sample["images"][1:2])[0]
-        write_flow(targets[i], flow.permute(1, 2, 0).cpu().numpy(), np.ones(flow.shape[-2:], bool))
+    with OutputFolder(out_dir, overwrite, command="submit") as folder:
+        targets = folder.claim(f"flow/{item['name']}_10.png" for item in ds.items)
+        for i in tqdm(range(len(ds)), desc=f"kitti {year}", disable=not progress):
+            sample = ds[i]
+            flow = estimator.predict_batch(sample["images"][0:1], sample["images"][1:2])[0]
+            write_flow(targets[i], flow.permute(1, 2, 0).cpu().numpy(), np.ones(flow.shape[-2:], bool), folder=folder)
     return Path(out_dir)

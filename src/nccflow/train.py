@@ -20,10 +20,13 @@ calls them (:meth:`Trainer.run`). :func:`train` runs a whole configuration in on
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
 import os
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -154,7 +157,7 @@ class Trainer:
             raise ConfigError(f"device: {e}") from None
         self.folder = RunFolder(config.out_dir)
         try:
-            problem = self._claim_folder(bool(resume), overwrite) if self.dist.is_main else None
+            problem = self._claim_folder(resume, overwrite) if self.dist.is_main else None
             problem = self.dist.broadcast(problem)
             if problem:
                 raise RunFolderError(problem)
@@ -165,18 +168,27 @@ class Trainer:
                               self.config.optim.steps)
             if state is not None:
                 self.log.truncate(self.step)
+            if self.dist.is_main:
+                self.folder.outputs.record(self.log.path)
         except BaseException:
             self.close()
             raise
 
     # ---- set-up and resume
-    def _claim_folder(self, resume: bool, overwrite: str | None) -> str | None:
+    def _claim_folder(self, resume, overwrite: str | None) -> str | None:
         """Rank 0: take the run folder's lock; refuse a new run into a folder that holds another run unless
-        ``overwrite`` (``move`` or ``delete``) says what to do with it. Returns the refusal, or None."""
+        ``overwrite`` (``move`` or ``delete``) says what to do with it; resuming another folder's checkpoint
+        counts as a new run here (the two runs would mix). Returns the refusal, or None."""
         try:
             self.folder.acquire()
             held = self.folder.holds_run()
-            if held and not resume:
+            foreign = resume not in (False, True) and not _inside(Path(resume), self.folder.out)
+            if held and foreign and overwrite is None:
+                self.folder.release()
+                return (f"{self.folder.out}: holds another run ({held}); resuming {resume} there would mix two "
+                        "runs (and rotation would delete the other's checkpoints): use another --out, or pass "
+                        f"--overwrite move|delete to set the folder's run aside first")
+            if held and (not resume or foreign):
                 if overwrite is None:
                     self.folder.release()
                     return (f"{self.folder.out}: holds another run ({held}); pass --resume to continue it, or "
@@ -232,8 +244,9 @@ class Trainer:
                 raise TrainingError(f"--resume: the run in {self.out} is already at step {self.step} and optim.steps "
                                     f"is {config.optim.steps}: nothing to train (pass --steps N with N > {self.step} "
                                     "to train further)")
-            # The resumed run's own checkpoints (rotation deletes only those and the ones this run writes).
-            self.own_checkpoints = {p for p in self.ckpt_dir.glob("step_*.pt") if int(p.stem[5:]) <= self.step}
+            # The run's own checkpoints, by the folder's manifest (rotation deletes only those and the ones this run
+            # writes): never a checkpoint copied in by hand or the resumed checkpoint of another run.
+            self.own_checkpoints = self.folder.own_checkpoints(self.step) if self.dist.is_main else set()
             log.info("resuming from %s at step %d", path, self.step)
         if config.selfsup_start_fraction is not None:
             config.loss.selfsup_start_step = int(round(config.selfsup_start_fraction * config.optim.steps))
@@ -248,6 +261,8 @@ class Trainer:
         data["model"] = model
         saved = config_from_dict(data)
         saved.out_dir = requested.out_dir
+        if keys is not None and "optim.steps" not in keys:  # no --steps: the run keeps its own length
+            requested.optim.steps = saved.optim.steps
         want, stored = flat_record(requested.to_dict()), flat_record(saved.to_dict())
         # Only what the caller asked for (``keys``, from the command line) can be "ignored"; without keys,
         # every difference from the stored configuration is reported.
@@ -259,7 +274,8 @@ class Trainer:
             log.warning("resume: continuing with the configuration stored in %s; requested changes to %s are "
                         "ignored (only optim.steps may change on resume)", path, ", ".join(ignored))
         if saved.optim.steps != requested.optim.steps and self.dist.is_main:
-            log.info("resume: training length changed from %d to %d steps", saved.optim.steps, requested.optim.steps)
+            log.warning("resume: training length changed from %d to %d steps (--steps)", saved.optim.steps,
+                        requested.optim.steps)
         saved.optim.steps = requested.optim.steps
         return saved
 
@@ -267,6 +283,7 @@ class Trainer:
         """Network, optimiser, schedule and gradient scaler; weights from the checkpoint or ``init_from``."""
         cfg, device = self.config, self.dist.device
         torch.manual_seed(cfg.seed + self.dist.rank)
+        _check_model_memory(cfg, device)
         self.model = build_model(cfg.model.name, **cfg.model.options).to(device)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas))
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda s: lr_factor(cfg.optim, s))
@@ -332,6 +349,8 @@ class Trainer:
         for spec, part in zip(_split_spec(cfg.data.train), _parts(train_set)):
             if isinstance(part, SyntheticFlow):
                 part.ground_truth = "none"  # unsupervised training reads only the frames
+            if hasattr(part, "preload"):  # a video: decoded once here, shared by the loader's forked workers
+                part.preload()
             self._check_fits(spec, part)
         specs = _split_spec(cfg.data.val) if cfg.data.val else []
         self.val_sets = [(label, from_spec(spec, cfg.data.footage, **self._synthetic_options()))
@@ -470,7 +489,7 @@ class Trainer:
                            scheduler=self.scheduler.state_dict(), scaler=self.scaler.state_dict(),
                            rng={str(r): s for r, s in enumerate(states)}, best=self.best)
         self.own_checkpoints.add(path)
-        # Rotation deletes only this run's own checkpoints (the folder holds no other run's).
+        # Rotation deletes only this run's own checkpoints (by the manifest; the folder holds no other run's).
         for old in sorted(self.own_checkpoints)[:-cfg.keep_last]:
             old.unlink(missing_ok=True)
             self.own_checkpoints.discard(old)
@@ -481,8 +500,8 @@ class Trainer:
         naming the folder, and leaves the previous checkpoints as they were."""
         cfg = self.config
         try:
-            return save_checkpoint(path, cfg.model.name, cfg.model.options, self.model.state_dict(), step=self.step,
-                                   config=cfg.to_dict(), **extra)
+            return save_checkpoint(path, cfg.model.name, cfg.model.options, self.model.state_dict(),
+                                   folder=self.folder.outputs, step=self.step, config=cfg.to_dict(), **extra)
         except OSError as e:
             last = max(self.own_checkpoints, default=None)
             raise TrainingError(f"could not write {path.name} in {path.parent}: {e.strerror or e}; "
@@ -522,7 +541,10 @@ class Trainer:
                  d.world, cfg.optim.batch_size, cfg.optim.batch_size * d.world, cfg.optim.lr,
                  f"; mixed precision {self.amp_dtype}" if self.amp_dtype else "")
         self.out.mkdir(parents=True, exist_ok=True)
-        (self.out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+        try:
+            self.folder.outputs.write_bytes(self.out / "config.json", json.dumps(cfg.to_dict(), indent=2))
+        except OSError as e:
+            raise TrainingError(f"could not write config.json in {self.out}: {e.strerror or e}") from e
         log.debug("resolved configuration:\n%s", json.dumps(cfg.to_dict(), indent=2))
 
     def run(self, max_steps: int | None = None) -> TrainResult:
@@ -551,12 +573,14 @@ class Trainer:
                     self._after_validation(self.validate())
                 if cfg.checkpoint_every > 0 and self.step % cfg.checkpoint_every == 0 and self.step != stop:
                     last = self.save() or last
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as e:
             interrupted = True
             if d.is_main:
-                self.log.bar.write(f"interrupted: saving a checkpoint of step {self.step}")
+                self.log.bar.write(f"interrupted{' by ' + str(e) if str(e) else ''}: saving a checkpoint of step "
+                                   f"{self.step}")
         finally:
             self.log.close()
+            self._record_tensorboard()
         # After Ctrl-C the ranks may stand at different points: no collective then.
         last = self.save(gather_rng=not interrupted or d.world == 1) or last
         first = self._metric_keys()[0] if self._metric_keys() else None
@@ -571,6 +595,14 @@ class Trainer:
         self._record(record)
         text = "; ".join(f"{k} EPE {v['epe']:.3f}" for k, v in record["val"].items())
         self.log.bar.write(f"step {self.step}: validation {text}")
+
+    def _record_tensorboard(self) -> None:
+        """The TensorBoard event files this process wrote (their names hold the host and pid) join the manifest."""
+        if self.dist.is_main and self.config.tensorboard:
+            pid = f".{os.getpid()}."
+            for p in (self.out / "tensorboard").glob("events.out.tfevents.*"):
+                if pid in p.name and p.is_file() and not p.is_symlink():
+                    self.folder.outputs.record(p)
 
     def close(self) -> None:
         """Release the run folder and leave the process group (if this trainer joined it)."""
@@ -593,8 +625,51 @@ def train(config: TrainConfig, resume: bool | str | os.PathLike = False, progres
             (otherwise such a run is refused).
         requested: the configuration keys the user set (dotted); on resume only those are reported as ignored.
     """
-    trainer = Trainer(config, resume, progress, overwrite, requested)
+    with _sigterm_as_interrupt():
+        trainer = Trainer(config, resume, progress, overwrite, requested)
+        try:
+            return trainer.run(max_steps_this_run)
+        finally:
+            trainer.close()
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM (what schedulers and ``kill`` send first) stops training as Ctrl-C does: a checkpoint of the last
+    completed step is saved and the folder's lock released. Only in the main thread (signals need it)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt("SIGTERM")
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
     try:
-        return trainer.run(max_steps_this_run)
+        yield
     finally:
-        trainer.close()
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    try:
+        return folder.resolve() in path.resolve().parents
+    except OSError:
+        return False
+
+
+def _check_model_memory(cfg: TrainConfig, device: torch.device) -> None:
+    """Refuse network options whose weights, gradients and Adam state alone (4 copies of float32 parameters)
+    exceed the device's available memory, counted on PyTorch's ``meta`` device (nothing is allocated)."""
+    try:
+        with torch.device("meta"):
+            params = sum(p.numel() for p in build_model(cfg.model.name, **cfg.model.options).parameters())
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"model.options: {e}") from None
+    from .infer import available_memory
+
+    need, free = 16 * params, available_memory(device)
+    if free is not None and need > free:
+        raise ConfigError(f"model.options: the network {cfg.model.options} has {params / 1e6:,.0f} M parameters; "
+                          f"their weights, gradients and Adam state alone take {need / 2**30:,.1f} GiB, more than the "
+                          f"{free / 2**30:,.1f} GiB available on {device}")
