@@ -240,7 +240,7 @@ def test_kill_9_loses_at_most_the_clip_in_flight(corpus, reference, tmp_path, on
     out = tmp_path / "out"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT / "src")}
     cmd = [sys.executable, "-m", "nccflow", "corpus", str(corpus), "--out", str(out), "--format", "flo",
-           "--no-progress"]
+           "--precision", "float32", "--no-progress"]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 120
     try:
@@ -293,7 +293,7 @@ def _killing_class(flags: Path, once: str, always: str):
 
 
 def test_ray_gives_the_one_process_table_and_retries_a_killed_worker_once(corpus, reference, tmp_path, one_thread,
-                                                                           estimator):
+                                                                           capsys):
     ray = pytest.importorskip("ray")
     pytest.importorskip("ray.data")
     ids = [r["id"] for r in reference[2].values() if r["status"] == "ok"]
@@ -305,23 +305,23 @@ def test_ray_gives_the_one_process_table_and_retries_a_killed_worker_once(corpus
     try:
         summary = run_corpus(corpus, out, formats=["flo"], progress=False, ray=True,
                              fn=_killing_class(flags, once, always))
+        first = read_table(out / "results.csv")
+        # the command on the running instance, retrying the lost clip: that clip is computed, nothing else
+        assert main(["corpus", str(corpus), "--out", str(out), "--format", "flo", "--precision", "float32",
+                     "--no-progress", "--retry-errors", "--ray"]) == 0
     finally:
         ray.shutdown()
+    said = capsys.readouterr().out
+    assert f"{len(first)} clip(s): 1 done now, {len(first) - 3} finished earlier, 2 with errors" in said
     assert (flags / once).read_text().split() == ["try", "try"]  # killed once, done on the retry
     assert (flags / always).read_text().split() == ["try", "try"]  # killed twice: given up, not tried forever
-    rows = {r["id"]: r for r in read_table(out / "results.csv")}
+    rows = {r["id"]: r for r in first}
     assert list(rows) == list(reference[2]) and summary.errors == 3
     assert rows[always]["status"] == "error" and "died twice" in rows[always]["error"]
-    for ident, row in rows.items():
-        if ident != always:
-            _same_rows(row, reference[2][ident])
-            if row["status"] == "ok":
-                _same_flows(out, reference[0], ident)
-    # a rerun with --retry-errors computes the lost clip (here in this process) and nothing else
-    rerun = run_corpus(corpus, out, formats=["flo"], progress=False, estimator=estimator, retry_errors=True)
-    assert rerun.done == 1 and rerun.skipped == rerun.items - 3
-    _same_rows({r["id"]: r for r in read_table(out / "results.csv")}[always], reference[2][always])
-    _same_flows(out, reference[0], always)
+    for ident, row in {**rows, always: {r["id"]: r for r in read_table(out / "results.csv")}[always]}.items():
+        _same_rows(row, reference[2][ident])
+        if row["status"] == "ok":
+            _same_flows(out, reference[0], ident)
 
 
 # ------------------------------------------------------------------------------------------ the command
@@ -412,8 +412,14 @@ def test_ids_are_unique_and_the_callable_class_takes_ray_batches(small, tmp_path
     assert stats.finished(CorpusItem("a", str(small / "clip1.mp4")))["pairs"] == FRAMES - 1
 
 
+def _binned(values: np.ndarray) -> np.ndarray:
+    return np.bincount(np.minimum((values * 64).astype(int), 64 * 2048 - 1), minlength=64 * 2048)
+
+
 def test_the_95th_percentile_from_the_histogram_is_within_a_bin():
     rng = np.random.default_rng(0)
-    for values in (rng.gamma(2.0, 3.0, 10000), rng.uniform(0, 0.01, 50), np.array([5.0]), rng.normal(40, 1, 999)):
-        hist = np.bincount(np.minimum((values * 64).astype(int), 64 * 2048 - 1), minlength=64 * 2048)
-        assert abs(_quantile(hist, len(values), 0.95) - np.percentile(values, 95)) <= 1 / 64
+    for values in (rng.uniform(0, 0.01, 50), np.array([5.0]), rng.normal(40, 1, 999), rng.uniform(3000, 4000, 9)):
+        assert abs(_quantile(_binned(values), len(values), 0.95) - min(np.percentile(values, 95), 2048)) <= 1 / 64
+    # a smooth distribution of many values: interpolation within the bin does much better than the bin's width
+    values = rng.gamma(2.0, 3.0, 10**6)
+    assert abs(_quantile(_binned(values), len(values), 0.95) - np.percentile(values, 95)) <= 1 / 256

@@ -239,7 +239,8 @@ def cmd_corpus(args) -> int:
         raise UsageError(f"argument --max-frames: {args.max_frames} frame(s) make no pair at --stride {args.stride}")
     summary = run_corpus(args.corpus, args.out, checkpoint=args.checkpoint, formats=[f for f in formats if f != "none"],
                          occlusion=args.occlusion, label_free=not args.no_label_free, stride=args.stride,
-                         max_frames=args.max_frames, batch_size=args.batch_size, device=_device(args),
+                         max_frames=args.max_frames, batch_size=args.batch_size,
+                         device=args.device if args.ray else _device(args),  # on Ray: the workers' devices
                          precision=args.precision, max_side=args.max_side, verify=args.verify,
                          retry_errors=args.retry_errors, overwrite=args.overwrite, progress=not args.no_progress,
                          ray=args.ray, actors=args.actors)
@@ -415,7 +416,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--retry-errors", action="store_true", help="redo clips that failed on an earlier run")
     p.add_argument("--ray", nargs="?", const=True, default=None, metavar="ADDRESS",
                    help="run on Ray Data (pip install 'nccflow[ray]'): a local instance, or the cluster at ADDRESS "
-                        "(the output folder must be on storage every node sees)")
+                        "(the output folder must be on storage every node sees; give --ray after CORPUS, or as "
+                        "--ray=ADDRESS)")
     p.add_argument("--actors", type=_positive, help="Ray actors (default: one per GPU, else one per CPU)")
     common(p, overwrite="redo an output folder that holds a corpus run with other settings")
     p.set_defaults(func=cmd_corpus)

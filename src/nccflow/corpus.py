@@ -357,14 +357,18 @@ class FlowStatistics:
         est = self.estimator
         ckpt = est.checkpoint.get("path")
         sha = hashlib.sha256(Path(ckpt).read_bytes()).hexdigest() if ckpt and Path(ckpt).is_file() else None
-        return {"checkpoint": ckpt, "checkpoint_sha256": sha, "step": est.checkpoint.get("step"),
-                "precision": est.precision, "mode": est.mode, "max_side": est.max_side,
-                "size": list(est.size) if est.size else None, "formats": [f for f in CORPUS_FORMATS if f in formats],
-                "occlusion": occlusion, "label_free": self.label_free, "stride": self.stride,
-                "max_frames": self.max_frames}
+        # The file's name and hash, not its path: the nodes of a cluster install the weights in different places.
+        from . import __version__
+
+        return {"nccflow": __version__, "checkpoint": Path(ckpt).name if ckpt else None, "checkpoint_sha256": sha,
+                "step": est.checkpoint.get("step"), "precision": est.precision, "mode": est.mode,
+                "max_side": est.max_side, "size": list(est.size) if est.size else None,
+                "formats": [f for f in CORPUS_FORMATS if f in formats], "occlusion": occlusion,
+                "label_free": self.label_free, "stride": self.stride, "max_frames": self.max_frames}
 
     # ---------------------------------------------------------------- markers
     def folder(self, item: CorpusItem) -> Path:
+        """``out_dir/items/<id>``: the item's outputs and marker."""
         return self.out / "items" / item.id
 
     def finished(self, item: CorpusItem) -> dict | None:
@@ -400,6 +404,8 @@ class FlowStatistics:
 
     # ---------------------------------------------------------------- work
     def __call__(self, batch: dict) -> dict:
+        """``{"id": (N,), "path": (N,)}`` -> the N rows as ``{column: (N,) array}`` (str columns as object arrays,
+        int64, float64 with NaN for a figure a failed clip lacks)."""
         ids, paths = list(batch["id"]), list(batch["path"])
         rows = [self.process(CorpusItem(str(i), str(p))) for i, p in zip(ids, paths)]
         return {k: np.array([r[k] for r in rows], dtype=object if t is str else t) for k, t in COLUMNS.items()}
@@ -467,18 +473,20 @@ class FlowStatistics:
                 fw, bw = flows[:b], flows[b:]
             else:
                 fw, bw = est.predict_batch(x1, x2), None
-            mag = fw.float().norm(dim=1)
-            idx = (mag * _BINS_PER_PX).clamp_(0, _BINS_PER_PX * _MAX_PX - 1).nan_to_num_(_BINS_PER_PX * _MAX_PX - 1)
-            h = torch.bincount(idx.long().flatten(), minlength=_BINS_PER_PX * _MAX_PX).cpu()
+            # One torch operation, the rest in numpy: on a busy CPU every small multi-threaded torch operation
+            # waits for its threads to be scheduled (measured: 1.45x the CPU time of a loop with torch histograms).
+            mag = fw.norm(dim=1).cpu().numpy().ravel()
+            idx = np.nan_to_num(mag * _BINS_PER_PX, nan=np.inf).clip(0, _BINS_PER_PX * _MAX_PX - 1).astype(np.int64)
+            h = np.bincount(idx, minlength=_BINS_PER_PX * _MAX_PX)
             hist = h if hist is None else hist + h
-            total += float(mag.double().sum())
-            count += mag.numel()
+            total += float(mag.sum(dtype=np.float64))
+            count += mag.size
             if self.label_free:
                 for r in label_free_metrics(x1, x2, fw, bw):
                     for k in _LABEL_FREE:
                         sums[k] += r[k]
             visible = brox_visibility(fw, bw) if "visible" in self.kinds else None
-            for k in range(b):
+            for k in range(b if self.kinds else 0):
                 flow = fw[k].permute(1, 2, 0).cpu().numpy()
                 vis = None if visible is None else visible[k, 0].cpu().numpy()
                 for kind in self.kinds:
@@ -497,15 +505,16 @@ class FlowStatistics:
         if chunk:
             run(chunk)
         row = {"frames": pairs + self.stride, "pairs": pairs, "height": int(height), "width": int(width),
-               "motion_mean": total / max(count, 1), "motion_p95": _quantile(hist.numpy(), count, 0.95)}
+               "motion_mean": total / max(count, 1), "motion_p95": _quantile(hist, count, 0.95)}
         if self.label_free:
             row.update({k: v / pairs for k, v in sums.items()})
         return row
 
 
 def _quantile(hist: np.ndarray, count: int, q: float) -> float:
-    """The q-quantile (numpy's linear definition, rank q (n - 1)) of values binned at 1/64 px, assuming the
-    values of a bin spread evenly over it."""
+    """The q-quantile of ``count`` values binned at 1/64 px (``hist``: (64 * 2048,) counts): the value at rank
+    q (n - 1) in sorted order, the values of its bin taken as spread evenly over it. Within a bin of numpy's
+    ``percentile`` wherever the neighbouring values lie in the same or the next bin, as a frame's pixels do."""
     if count == 0:
         return math.nan
     rank = q * (count - 1)
@@ -640,8 +649,10 @@ def _prepare(out: Path, settings: dict, overwrite: bool) -> None:
     elif any(p.name != LOCK for p in out.iterdir()) and not overwrite:
         raise CorpusError(f"{out}: not empty and not a corpus run's folder (no corpus.json); use an empty or new "
                           "--out, or pass --overwrite to write into it")
-    write_atomic(meta, json.dumps({"settings": settings}, indent=1), root=out)
     items = out / "items"
+    if items.is_symlink() or (items.exists() and not items.is_dir()):
+        raise CorpusError(f"{items}: is a link or a file; nccflow writes the items only into a folder of its own")
+    write_atomic(meta, json.dumps({"settings": settings}, indent=1), root=out)
     if items.is_dir():
         for p in items.glob(f"*/.*{TEMP_SUFFIX}"):
             p.unlink(missing_ok=True)
@@ -704,6 +715,8 @@ def run_corpus(spec, out_dir: str | os.PathLike, *, checkpoint: str | os.PathLik
         if ray:
             from .corpus_ray import run_on_ray
 
+            # "auto" precision is resolved here, once, so that every actor computes alike (and marks alike)
+            options["precision"] = local.estimator.precision
             source = run_on_ray(todo, out, dict(checkpoint=str(checkpoint), device=device, **options),
                                 address=None if ray is True else str(ray), actors=actors, fn=fn,
                                 lost=local.record_error)

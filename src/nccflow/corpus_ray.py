@@ -62,7 +62,8 @@ def run_on_ray(items: list[CorpusItem], out_dir, options: dict, address: str | N
     Args:
         items: the clips to compute.
         out_dir: the corpus output folder (shared by every node).
-        options: keyword arguments of :class:`~nccflow.corpus.FlowStatistics` (checkpoint, formats, ...).
+        options: keyword arguments of :class:`~nccflow.corpus.FlowStatistics` (checkpoint, formats, ...); a
+            ``device`` of None means a GPU per actor where the cluster has GPUs, else the CPU.
         address: a cluster's address (``ray://host:10001``, ``host:6379``, ``auto``); None: ``ray.init()``'s
             default (``RAY_ADDRESS``, else a local instance on this machine's CPUs and GPUs). An already
             initialised Ray is used as it is and left running.
@@ -75,23 +76,24 @@ def run_on_ray(items: list[CorpusItem], out_dir, options: dict, address: str | N
         return
     ray = _require_ray()
     started = not ray.is_initialized()
-    if started:
+    data_log = logging.getLogger("ray.data")
+    level = data_log.level
+    if started:  # the command's own instance: its progress bar says what Ray Data's INFO lines would
         ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING)
+        data_log.setLevel(logging.WARNING)
     context = ray.data.DataContext.get_current()
     saved = context.max_errored_blocks, context.enable_progress_bars
     try:
         resources = ray.cluster_resources()
         gpus, cpus = resources.get("GPU", 0.0), resources.get("CPU", 1.0)
         options = dict(options)
-        if gpus >= 1:
-            options["device"] = options.get("device") or "cuda"
-        else:
-            options["device"] = "cpu"
-        n = actors or int(gpus if gpus >= 1 else max(1, cpus))
+        use_gpu = gpus >= 1 and str(options.get("device") or "cuda").startswith("cuda")
+        options["device"] = (options.get("device") or "cuda") if use_gpu else "cpu"
+        n = actors or int(gpus if use_gpu else max(1, cpus))
         n = max(1, min(n, len(items)))
         context.max_errored_blocks = -1  # a clip that kills its worker twice is a row, not the end of the run
         context.enable_progress_bars = False  # the corpus bar counts clips
-        ds = corpus_dataset(items, out_dir, options, n, gpus_per_actor=1.0 if gpus >= 1 else 0.0,
+        ds = corpus_dataset(items, out_dir, options, n, gpus_per_actor=1.0 if use_gpu else 0.0,
                             cpus_per_actor=1.0, fn=fn)
         seen: set[str] = set()
         for row in ds.iter_rows():
@@ -108,6 +110,7 @@ def run_on_ray(items: list[CorpusItem], out_dir, options: dict, address: str | N
         context.max_errored_blocks, context.enable_progress_bars = saved
         if started:
             ray.shutdown()
+            data_log.setLevel(level)
 
 
 def _plain(value, kind):
