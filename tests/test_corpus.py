@@ -248,7 +248,7 @@ def test_kill_9_loses_at_most_the_clip_in_flight(corpus, reference, tmp_path, on
             if (out / "items").is_dir() and len(list((out / "items").glob("*/done.json"))) >= 4:
                 break
             time.sleep(0.01)
-        time.sleep(0.05)  # into the next clip
+        time.sleep(0.02)  # into the next clip
         assert proc.poll() is None, f"the run ended before it was killed: {proc.stderr.read().decode()[-2000:]}"
         proc.send_signal(signal.SIGKILL)
     finally:

@@ -54,7 +54,7 @@ from .data.spec import DatasetSpecError
 from .outputs import TEMP_SUFFIX, DiskFullError, write_atomic
 
 __all__ = ["CorpusError", "CorpusItem", "FlowStatistics", "CorpusSummary", "corpus_items", "run_corpus",
-           "read_table", "COLUMNS", "VIDEO_SUFFIXES", "CORPUS_FORMATS"]
+           "read_table", "write_table", "source_signature", "COLUMNS", "VIDEO_SUFFIXES", "CORPUS_FORMATS"]
 
 log = logging.getLogger("nccflow.corpus")
 
