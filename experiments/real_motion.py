@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import sys
@@ -49,8 +50,6 @@ PARTS = ("samples", "synthetic", "warped", "strided", "speed", "adapt")
 # Inference settings compared (Estimator keyword arguments); "native" is one pass at the input size.
 SETTINGS = {
     "native": {},
-    "max_side 384": {"max_side": 384},
-    "c2f 384": {"coarse_to_fine": (384,)},
     "c2f 192-384": {"coarse_to_fine": (192, 384)},
     "c2f 256-512": {"coarse_to_fine": (256, 512)},
     "c2f 384 + fuse": {"coarse_to_fine": (384,), "fuse": True},
@@ -60,8 +59,9 @@ SETTINGS = {
 RUNS = {"footage-motion-cpu (run)": ROOT / "runs" / "footage-motion-cpu"}
 
 
-def candidates(models: list[str]) -> dict:
-    """{name: estimator-like}: every model under every setting (float32, the reference), then DIS."""
+def candidates(models: list[str], settings: list[str] | None = None) -> dict:
+    """{name: estimator-like}: every model under every setting of ``settings`` (labels of :data:`SETTINGS`, all
+    by default; float32, the reference), synthetic-cpu at its old default, then DIS."""
     found = {}
     sources = {m: m for m in models}
     for name, run in RUNS.items():
@@ -71,6 +71,8 @@ def candidates(models: list[str]) -> dict:
     for name, source in sources.items():
         base = load_estimator(source, device="cpu", precision="float32")
         for label, options in SETTINGS.items():
+            if settings and label not in settings:
+                continue
             found[f"{name} | {label}"] = Estimator(base.model, device="cpu", precision="float32", **options)
     found["synthetic-cpu | max_side 256 (its old default)"] = load_estimator("synthetic-cpu", device="cpu",
                                                                            precision="float32", max_side=256)
@@ -101,11 +103,11 @@ def part_samples(methods: dict) -> dict:
 
 
 def part_synthetic(methods: dict) -> dict:
-    return _evaluate_all(methods, {"synthetic-large (12 pairs, 436x1024)": synthetic_large(12)})
+    return _evaluate_all(methods, {"synthetic-large (8 pairs, 436x1024)": synthetic_large(8)})
 
 
 def part_warped(methods: dict) -> dict:
-    return _evaluate_all(methods, {"footage-warped (12 pairs)": WarpedFootage(per_clip=2)})
+    return _evaluate_all(methods, {"footage-warped (12 pairs, 6 clips)": WarpedFootage(per_clip=2)})
 
 
 def part_strided(methods: dict) -> dict:
@@ -187,21 +189,24 @@ def write_tables() -> None:
                 lines += ["", "Figures: `photo` (mean |grey difference| 0-255 after warping, over visible pixels). "
                               "The JSON also holds census, fb and occluded."]
         lines.append("")
-    TABLES.write_text("\n".join(lines))
+    tmp = TABLES.with_name(f".{TABLES.name}.{os.getpid()}.tmp")
+    tmp.write_text("\n".join(lines))
+    tmp.replace(TABLES)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--part", default="all", choices=(*PARTS, "all", "tables"))
     parser.add_argument("--models", nargs="+", default=["footage-cpu"])
+    parser.add_argument("--settings", nargs="+", default=None, help="labels of SETTINGS to run (default: all)")
     args = parser.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
     if args.part != "tables":
-        methods = candidates(args.models) if args.part != "adapt" else {}
+        methods = candidates(args.models, args.settings) if args.part != "adapt" else {}
         for part in PARTS if args.part == "all" else (args.part,):
             table = globals()[f"part_{part}"](methods)
             record = {"machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M"), "table": table}
-            tmp = OUT / f".{part}.json.tmp"
+            tmp = OUT / f".{part}.json.{os.getpid()}.tmp"
             tmp.write_text(json.dumps(record, indent=1))
             tmp.replace(OUT / f"{part}.json")
     write_tables()

@@ -30,6 +30,9 @@ WEIGHTS = Path(__file__).resolve().parents[1] / "src" / "nccflow" / "weights"
 TRAIN_CLIPS = [("video:{}/sintel-trailer.mp4", 2), ("video:{}/udacity-highway.mp4", 3), ("frames:{}/sam2-bedroom", 2),
                ("video:{}/sam2-cups.mp4", 3), ("frames:{}/davis-tennis", 2)]
 HELD_OUT = {"udacity-city": "video:{}/udacity-city.mp4", "sam2-coffee": "video:{}/sam2-coffee.mp4"}
+# The footage preset's motion range when footage-cpu was trained (it has grown since: config.FOOTAGE_SYNTHETIC_MOTION).
+AS_TRAINED = ["data.synthetic.max_motion=0.125", "data.synthetic.background_motion=0.025",
+              "augment.geometric.scale_range=[0.8,1.25]"]
 # The inference option shipped: None runs the network at each input's own size. Chosen without labels on the
 # held-out permissive clips by `experiments/footage_results.py --part maxside` (docs/footage-results.md).
 MAX_SIDE = None
@@ -53,7 +56,7 @@ def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     name = "footage-uflow" if args.baseline else "footage-cpu"
     out = args.out or f"runs/{name}"
-    overrides = [f"data.train={train_spec()}", f"out_dir={out}", "tensorboard=false", "data.workers=1"]
+    overrides = [f"data.train={train_spec()}", f"out_dir={out}", "tensorboard=false", "data.workers=1", *AS_TRAINED]
     if args.baseline:
         overrides += ["loss.non_intersection=0", "loss.non_blocking=0"]
     cfg = load_config("footage", overrides=overrides)

@@ -5,11 +5,12 @@
 ``footage-cpu`` learnt from footage moving 3-17 px per frame and synthetic objects moving up to 48 px, and fails
 where real pairs move 20-200 px (KITTI, fast pans; ``docs/real-motion.md``). This recipe continues it with the
 ``footage`` preset on the same permissive clips (the same two held out) at frame strides 1, 2, 4 and 8 (the
-trailer, the dashcam and the tennis pan at stride 8 move 30-140 px), mixed with built-in synthetic scenes whose
-objects move up to 0.3 and whose camera moves up to 0.12 of the frame width (up to 115 / 46 px at 256x384),
-random crops at scales 0.5-1.25 (a smaller scale shows the crop more of the scene and of its motion), bfloat16
-mixed precision (``amp``), self-supervision in the last 20 %. No ground truth is read. ``--resume`` continues an
-interrupted run exactly; on a finished run it only writes the weights again.
+trailer, the dashcam and the tennis pan at stride 8 move 30-140 px), mixed with 4000 built-in synthetic scenes
+whose objects move up to 0.3 and whose camera moves up to 0.12 of the frame width (up to 115 / 46 px at 256x384;
+the preset's ``FOOTAGE_SYNTHETIC_MOTION``), random crops at scales 0.5-1.25, 2400 steps, self-supervision in the
+last 15 %, float32 (bfloat16 ``amp`` is emulated, ten times slower, on CPUs without AVX-512-BF16 / AMX). No ground
+truth is read. ``--resume`` continues an interrupted run exactly; on a finished run it only writes the weights
+again.
 """
 
 from __future__ import annotations
@@ -28,9 +29,9 @@ from nccflow.train import find_latest_checkpoint, train
 WEIGHTS = Path(__file__).resolve().parents[1] / "src" / "nccflow" / "weights"
 STRIDES = (1, 2, 4, 8)
 SYNTHETIC = "synthetic:4000:0"
-OVERRIDES = ["init_from=footage-cpu", "selfsup_start_fraction=0.85", "optim.steps=2400",
-             "data.synthetic.max_motion=0.3", "data.synthetic.background_motion=0.12",
-             "augment.geometric.scale_range=[0.5,1.25]", "tensorboard=false", "data.workers=1"]
+# The footage preset carries the motion range (synthetic motions, crop scales); the strides are in the spec.
+OVERRIDES = ["init_from=footage-cpu", "selfsup_start_fraction=0.85", "optim.steps=2400", "tensorboard=false",
+             "data.workers=1"]
 
 
 def train_spec(root: Path = FOOTAGE / "permissive") -> str:

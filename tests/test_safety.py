@@ -244,7 +244,8 @@ def _exit_code(argv) -> int:
     (["infer", "A", "B", "--out", "o", "--device", "cuda"] if not torch.cuda.is_available() else
      ["infer", "A", "B", "--out", "o", "--device", "cuda:99"], ["--device", "cuda"]),
     (["infer", "A", "B", "--out", "/proc/nccflow-test/out"], ["/proc/nccflow-test"]),
-    (["export", "--out", "m", "--size", "0", "-5"], ["--size", "multiples of 32"]),
+    (["export", "--out", "m", "--size", "0", "-5"], ["--size", "positive integers"]),
+    (["export", "--out", "m", "--size", "50", "64", "--format", "program"], ["--size", "multiples of 32"]),
     (["infer", "A", "--out", "o"], ["one image has no flow"]),
     (["infer", "A", "B", "--out", "o", "--format", "flo,jpeg"], ["--format", "flo,jpeg"]),
     (["eval", "--dataset", "nope:x", "--out", "o"], ["unknown name 'nope'"]),

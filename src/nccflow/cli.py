@@ -17,12 +17,12 @@ import sys
 from pathlib import Path
 
 from . import __version__
+from .shipped import DEFAULT_MODEL, SHIPPED_MODELS  # plain data: no torch import for --help
 
 log = logging.getLogger("nccflow")
-DEFAULT_MODEL = "footage-cpu"  # the shipped model infer / eval / submit use without --checkpoint
 FORMATS = ("flo", "kitti", "color")
 EXPORT_FORMATS = ("onnx", "program", "torchscript")
-PRECISIONS = ("auto", "float32", "bfloat16")  # nccflow.precision.PRECISION_CHOICES, repeated to keep torch out of --help
+PRECISIONS = ("auto", "float32", "bfloat16")  # nccflow.precision.PRECISION_CHOICES (no torch import for --help)
 
 
 class UsageError(Exception):
@@ -270,12 +270,12 @@ def cmd_export(args) -> int:
 
     from .checkpoint import load_checkpoint, model_from_checkpoint
     from .estimator import resolve_checkpoint
-    from .export import export_onnx, export_program, export_torchscript, onnx_opsets
+    from .export import check_export_size, export_onnx, export_program, export_torchscript, onnx_opsets
     from .outputs import OutputFolder
 
     size = tuple(args.size)
-    if min(size) < 1 or size[0] % 32 or size[1] % 32:
-        raise UsageError(f"argument --size: expected two positive multiples of 32 (H W), got {list(size)}")
+    if min(size) < 1:
+        raise UsageError(f"argument --size: expected two positive integers (H W), got {list(size)}")
     formats = _flatten(args.format) or ["onnx", "program"]
     suffixes = {"onnx": ".onnx", "program": ".pt2", "torchscript": ".ts"}
     skipped = []
@@ -297,6 +297,10 @@ def cmd_export(args) -> int:
         targets = folder.claim([out.name + suffixes[f] for f in formats] + [out.name + s for s in sidecars])
         path = resolve_checkpoint(args.checkpoint)
         model = model_from_checkpoint(load_checkpoint(path), path).to(_device(args))
+        try:
+            check_export_size(model, size)
+        except ValueError as e:
+            raise UsageError(f"argument --size: {e}") from None
         writers = {"onnx": lambda p: export_onnx(model, p, size, args.opset, folder=folder),
                    "program": lambda p: export_program(model, p, size, folder=folder),
                    "torchscript": lambda p: export_torchscript(model, p, size, folder=folder)}
@@ -330,11 +334,14 @@ def build_parser() -> argparse.ArgumentParser:
     def common(p, checkpoint=True, overwrite="replace existing outputs"):
         if checkpoint:
             p.add_argument("--checkpoint", default=DEFAULT_MODEL,
-                           help=f"nccflow checkpoint file, or a shipped model's name (default: {DEFAULT_MODEL})")
+                           help="nccflow checkpoint file, or a shipped model's name: " + "; ".join(
+                               f"{m.name}: {m.summary}" for m in SHIPPED_MODELS.values()) +
+                           f" (default: {DEFAULT_MODEL})")
             p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: CUDA when available)")
-            p.add_argument("--precision", choices=PRECISIONS, default="float32",
-                           help="float32 (the reference, default) or bfloat16: 2.6x faster for the shipped model on an "
-                                "AMX CPU, flows within hundredths of a pixel (README, Performance)")
+            p.add_argument("--precision", choices=PRECISIONS, default="auto",
+                           help="auto (default: bfloat16 where the device runs it in hardware, else float32), float32 "
+                                "(the reference) or bfloat16 (2.6x faster for the shipped model on an AMX CPU, EPE "
+                                "within 0.002 px: README, Performance)")
         if overwrite:
             p.add_argument("--overwrite", action="store_true", help=overwrite)
         p.add_argument("--no-progress", action="store_true", help="no progress bar")

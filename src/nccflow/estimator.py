@@ -25,7 +25,8 @@ INFERENCE_KEYS = ("mode", "max_side", "coarse_to_fine", "fuse")
 
 
 def resolve_checkpoint(checkpoint: str | os.PathLike) -> Path:
-    """The file of a checkpoint given as a path or as a shipped model's name (:data:`nccflow.shipped.SHIPPED_MODELS`)."""
+    """The file of a checkpoint given as a path or as a shipped model's name
+    (:data:`nccflow.shipped.SHIPPED_MODELS`)."""
     from .checkpoint import CheckpointError
 
     if str(checkpoint) in SHIPPED_MODELS:
@@ -37,7 +38,8 @@ def resolve_checkpoint(checkpoint: str | os.PathLike) -> Path:
 
 
 def image_tensor(image, name: str) -> Tensor:
-    """An image array as the network's input: uint8 / float (H, W), (H, W, 1) or (H, W, 3) array -> float (1, 3, H, W) in [0, 1]."""
+    """An image array as the network's input: a uint8 / float (H, W), (H, W, 1) or (H, W, 3) array -> float
+    (1, 3, H, W) in [0, 1]; ``name`` is what a ValueError calls it."""
     arr = np.asarray(image)
     if arr.ndim == 3 and arr.shape[2] == 1:
         arr = arr[..., 0]

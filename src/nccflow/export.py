@@ -26,9 +26,11 @@ import numpy as np
 import torch
 from torch import nn
 
+from .models.fitting import fit_to_network
 from .outputs import OutputFolder
 
-__all__ = ["FlowOnly", "export_program", "export_onnx", "export_torchscript", "onnx_opsets", "ONNX_MIN_OPSET"]
+__all__ = ["FlowOnly", "check_export_size", "export_program", "export_onnx", "export_torchscript", "onnx_opsets",
+           "ONNX_MIN_OPSET"]
 
 ONNX_MIN_OPSET = 16  # grid_sample
 
@@ -61,7 +63,9 @@ def _staged(path: Path, folder: OutputFolder | None):
 
 
 class FlowOnly(nn.Module):
-    """Wraps a network to return only its full-resolution flow, (B, 2, H, W) in pixels, for deployment."""
+    """Wraps a network to return only its full-resolution flow, (B, 2, H, W) in pixels, for deployment: the
+    network's finest flow brought back to the input by :class:`nccflow.models.fitting.Fit` (the export size is a
+    multiple of the network's, so nothing is padded or resized on the way in)."""
 
     def __init__(self, model: nn.Module) -> None:
         super().__init__()
@@ -69,12 +73,8 @@ class FlowOnly(nn.Module):
         self.eval()
 
     def forward(self, image1: torch.Tensor, image2: torch.Tensor) -> torch.Tensor:
-        flow = self.model(image1, image2)[0]
-        h, w = image1.shape[-2:]
-        up = nn.functional.interpolate(flow, size=(h, w), mode="bilinear", align_corners=False)
-        # The scale is built on the flow's device and dtype (a CPU constant would meet a CUDA output).
-        sx, sy = w / flow.shape[-1], h / flow.shape[-2]
-        return torch.cat([up[:, :1] * sx, up[:, 1:] * sy], 1)
+        fit = fit_to_network(*image1.shape[-2:], self.model.multiple)
+        return fit.flow(self.model(image1, image2)[0])
 
 
 def _inputs(model: nn.Module, size: tuple[int, int]):
@@ -84,8 +84,10 @@ def _inputs(model: nn.Module, size: tuple[int, int]):
     return device, x1.to(device), x2.to(device)
 
 
-def _check_size(model: nn.Module, size: tuple[int, int]) -> None:
-    m = int(getattr(model, "multiple", 1))
+def check_export_size(model: nn.Module, size: tuple[int, int]) -> None:
+    """ValueError unless ``size`` = (H, W) are two positive multiples of the network's ``multiple`` (the
+    :class:`~nccflow.models.FlowNetwork` contract; an exported program runs at one fixed size, unfitted)."""
+    m = model.multiple
     if len(size) != 2 or min(size) < 1 or size[0] % m or size[1] % m:
         raise ValueError(f"export size must be two positive multiples of {m} (H W), got {list(size)}")
 
@@ -94,7 +96,7 @@ def export_program(model: nn.Module, path: str | Path, size: tuple[int, int] = (
                    folder: OutputFolder | None = None) -> dict:
     """``torch.export`` the flow network at a fixed input size to ``path`` (``.pt2``), reload it and compare
     with eager PyTorch on the model's device. Returns ``{"path", "max_abs_diff", "device"}`` (px)."""
-    _check_size(model, size)
+    check_export_size(model, size)
     wrapper = FlowOnly(model)
     device, x1, x2 = _inputs(model, size)
     path = Path(path)
@@ -119,7 +121,7 @@ def export_onnx(model: nn.Module, path: str | Path, size: tuple[int, int] = (384
     if opset not in allowed:
         raise ValueError(f"ONNX opset must be between {allowed.start} (grid_sample) and {allowed.stop - 1} (the "
                          f"newest this torch's exporter writes), got {opset}")
-    _check_size(model, size)
+    check_export_size(model, size)
     wrapper = FlowOnly(model)
     device, x1, x2 = _inputs(model, size)
     path = Path(path)
@@ -165,7 +167,7 @@ def export_torchscript(model: nn.Module, path: str | Path, size: tuple[int, int]
                        folder: OutputFolder | None = None) -> dict:
     """Trace to TorchScript (deprecated in torch 2.13) and verify against eager PyTorch on the model's device;
     returns ``{"path", "max_abs_diff", "device"}``."""
-    _check_size(model, size)
+    check_export_size(model, size)
     wrapper = FlowOnly(model)
     device, x1, x2 = _inputs(model, size)
     path = Path(path)

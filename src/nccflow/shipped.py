@@ -31,7 +31,8 @@ class ShippedModel:
         inference: :class:`nccflow.Estimator` settings it runs with by default, chosen on the evidence in
             ``evidence`` (repository path of the committed output).
         parameters: number of network parameters.
-        metrics: per-image mean EPE (px) on the real samples with ``inference`` (float32), from ``evidence``.
+        metrics: per-image mean EPE (px) on the real samples with ``inference`` (float32): the row
+            ``evidence_row`` of the committed output ``evidence``.
         card: the model card (repository path).
     """
 
@@ -46,6 +47,7 @@ class ShippedModel:
     parameters: int = 0
     metrics: dict = field(default_factory=dict)
     evidence: str = ""
+    evidence_row: str = ""
     card: str = ""
 
 
@@ -73,7 +75,7 @@ SHIPPED_MODELS: dict[str, ShippedModel] = {
         licence="footage MIT / Apache-2.0 / CC BY 3.0; synthetic textures from scikit-image's bundled photographs",
         train_size=(256, 384),
         inference={"coarse_to_fine": [256, 512], "fuse": True},
-        parameters=0,
+        parameters=679_334,
         metrics={},
         evidence="docs/real-motion/samples.json", card="docs/model_card_footage.md"),
     "synthetic-cpu": ShippedModel(
@@ -81,6 +83,6 @@ SHIPPED_MODELS: dict[str, ShippedModel] = {
         summary="small PWC-Net trained on the built-in synthetic data only (footage-cpu's starting point)",
         recipe="experiments/train_shipped_model.py", data="4000 built-in synthetic pairs at 96x128",
         licence="synthetic textures from scikit-image's bundled photographs",
-        train_size=(96, 128), inference={"max_side": 256}, parameters=0, metrics={},
+        train_size=(96, 128), inference={"max_side": 256}, parameters=679_334, metrics={},
         evidence="docs/real-motion/samples.json", card="docs/model_card.md"),
 }
