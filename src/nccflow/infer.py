@@ -17,7 +17,7 @@ from torch.utils.data import Dataset
 from tqdm import tqdm
 
 from .data.base import PairDataset
-from .io import write_flow, write_image
+from .io import max_pixels, write_flow, write_image
 from .outputs import OutputFolder
 from .viz import flow_to_rgb
 
@@ -150,19 +150,23 @@ def fitting_batch(estimator, height: int, width: int, batch: int, what: str) -> 
 def _first_size(dataset) -> tuple[tuple[int, int], str] | None:
     """The (H, W) of the first pair from the file headers (a video's stream, an image's header; nothing is
     decoded) and what to name in a message; None where unknown."""
-    size = getattr(dataset, "frame_size", None)
-    if size:
-        return tuple(size), str(getattr(dataset, "path", "the video"))
+    size, what = getattr(dataset, "frame_size", None), str(getattr(dataset, "path", "the video"))
     items = getattr(dataset, "items", None)
-    if items:
-        try:
-            from PIL import Image
+    if not size and items:
+        import warnings
 
-            with Image.open(items[0]["img1"]) as img:
-                return (img.size[1], img.size[0]), str(items[0]["img1"])
-        except (OSError, KeyError, ValueError):
+        from PIL import Image
+
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+                with Image.open(items[0]["img1"]) as img:
+                    size, what = (img.size[1], img.size[0]), str(items[0]["img1"])
+        except Exception:  # unreadable, or a decompression bomb: the reader says so, naming the file
             return None
-    return None
+    if not size or size[0] * size[1] > max_pixels():  # beyond the pixel limit: the reader's refusal comes first
+        return None
+    return tuple(size), what
 
 
 def _same_folder(a: Path, b: Path) -> bool:
