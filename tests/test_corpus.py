@@ -312,7 +312,8 @@ def test_ray_gives_the_one_process_table_and_retries_a_killed_worker_once(corpus
     finally:
         ray.shutdown()
     said = capsys.readouterr().out
-    assert f"{len(first)} clip(s): 1 done now, {len(first) - 3} finished earlier, 2 with errors" in said
+    assert f"{len(first)} clip(s): 1 done now, {len(first) - 3} finished earlier, 2 with errors" in said, \
+        [line for line in said.splitlines() if "clip(s)" in line or "error" in line]
     assert (flags / once).read_text().split() == ["try", "try"]  # killed once, done on the retry
     assert (flags / always).read_text().split() == ["try", "try"]  # killed twice: given up, not tried forever
     rows = {r["id"]: r for r in first}

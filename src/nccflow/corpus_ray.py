@@ -8,7 +8,8 @@ one-process run and this one share every line that computes a row.
 
 Faults: a clip that cannot be read is a row (as in one process). A worker that dies (killed, out of memory) is
 restarted, and its clip is tried once more (``max_task_retries=1``); a clip whose second try also kills its worker
-is a row with status ``error`` and the run goes on (Ray Data's ``max_errored_blocks`` is lifted for the run).
+is a row with status ``error`` and the run goes on (Ray Data's ``max_errored_blocks`` is lifted for the run). Each
+actor holds one clip at a time, so a worker's death touches no other clip.
 """
 
 from __future__ import annotations
@@ -46,12 +47,15 @@ def corpus_dataset(items: list[CorpusItem], out_dir, options: dict, actors: int,
     ray = _require_ray()
     ds = ray.data.from_items([{"id": i.id, "path": i.path} for i in items], override_num_blocks=max(1, len(items)))
     threads = max(1, int(cpus_per_actor)) if not gpus_per_actor else None
+    # One clip in flight per actor: Ray Data queues several by default, and a worker's death fails every task queued
+    # on it, so a clip behind one that kills its worker twice would be lost with it (seen in this repository's test).
+    one_at_a_time = {"max_tasks_in_flight_per_actor": 1}
     with warnings.catch_warnings():
         # Ray 2.61 deprecates remote arguments such as the retry limits in map_batches, with no named replacement yet;
         # without them a clip that kills its worker every time would be retried forever.
         warnings.filterwarnings("ignore", message=".*ray_remote_args.* is deprecated")
         return ds.map_batches(fn, fn_constructor_kwargs={"out_dir": str(out_dir), "num_threads": threads, **options},
-                              batch_size=1, compute=ray.data.ActorPoolStrategy(size=actors),
+                              batch_size=1, compute=ray.data.ActorPoolStrategy(size=actors, **one_at_a_time),
                               num_cpus=cpus_per_actor, num_gpus=gpus_per_actor, max_restarts=-1, max_task_retries=1)
 
 
