@@ -12,7 +12,7 @@ Each part writes ``docs/real-motion/PART.json``; ``docs/real-motion.md`` is then
 - ``strided``: ``footage-strided`` (held-out clips at strides 4 and 8, no ground truth): label-free figures;
   compare methods by ``photo`` and ``fb`` (``census`` favours the networks, trained on it).
 - ``speed``: seconds per 448x1024 pair of every setting (median of 3 after a warm-up), in one run.
-- ``adapt``: each real sample pair adapted on itself (the default :class:`nccflow.adapt.AdaptConfig`, guarded)
+- ``adapt``: the first real sample pair of each group adapted on itself (the default :class:`nccflow.adapt.AdaptConfig`, guarded)
   with the shipped default model and its default settings: EPE before / after, whether the guard kept the copy,
   seconds; DIS medium beside it.
 
@@ -56,6 +56,7 @@ SETTINGS = {
     "c2f 192-384 + fuse": {"coarse_to_fine": (192, 384), "fuse": True},
     "c2f 256-512 + fuse": {"coarse_to_fine": (256, 512), "fuse": True},
 }
+ADAPT_PAIRS_PER_GROUP = 1  # the first pair of each group (an adaptation takes minutes on the 2-core CPU)
 RUNS = {"footage-motion-cpu (run)": ROOT / "runs" / "footage-motion-cpu"}
 
 
@@ -137,7 +138,7 @@ def part_adapt(methods: dict) -> dict:
     for g, spec in SAMPLE_GROUPS.items():
         ds = from_spec(spec.format(SAMPLES))
         rows = []
-        for i in range(len(ds)):
+        for i in range(min(len(ds), ADAPT_PAIRS_PER_GROUP)):
             pair = Subset(ds, [i])
             t0 = time.perf_counter()
             adapted = est.adapt(pair, progress=False)
@@ -159,6 +160,11 @@ def machine() -> str:
             f"python {platform.python_version()}")
 
 
+def _cell(name: str) -> str:
+    """A method's name as a Markdown table cell (the JSON keys are "MODEL | SETTING")."""
+    return name.replace(" | ", ", ")
+
+
 def write_tables() -> None:
     lines = ["# Real motion: models and inference settings on small and large motion", "",
              "Written by `experiments/real_motion.py` from `docs/real-motion/*.json` (per-image mean EPE in px; "
@@ -177,14 +183,14 @@ def write_tables() -> None:
                       f"{len(r['pairs'])} | {r['seconds']:.0f} |" for g, r in table.items() if g != "settings"]
         elif part == "speed":
             lines += ["| method | s per 448x1024 pair |", "|---|---|"]
-            lines += [f"| {k} | {v['seconds']:.3f} |" for k, v in table.items()]
+            lines += [f"| {_cell(k)} | {v['seconds']:.3f} |" for k, v in table.items()]
         else:
             groups = list(next(iter(table.values())))
             key = "photo" if part == "strided" else "epe"
             lines += [f"| method | {' | '.join(groups)} | mean |", "|---|" + "---|" * (len(groups) + 1)]
             for name, row in table.items():
                 values = [row[g][key] for g in groups]
-                lines.append(f"| {name} | {' | '.join(f'{v:.3f}' for v in values)} | {np.mean(values):.3f} |")
+                lines.append(f"| {_cell(name)} | {' | '.join(f'{v:.3f}' for v in values)} | {np.mean(values):.3f} |")
             if part == "strided":
                 lines += ["", "Figures: `photo` (mean |grey difference| 0-255 after warping, over visible pixels). "
                               "The JSON also holds census, fb and occluded."]

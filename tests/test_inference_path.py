@@ -226,3 +226,26 @@ def test_adapt_refuses_frames_of_two_sizes_and_nan_frames():
 
 def test_scaled_size():
     assert scaled_size(436, 1024, 256) == (109, 256) and scaled_size(100, 50, 256) == (100, 50)
+
+
+def test_adaptation_improves_a_pair_with_a_known_answer():
+    """A real photograph under a known homography (about 6 px of motion, exact flow): the default adaptation of
+    synthetic-cpu on the pair lowers its end-point error (1.24 -> 0.85 px when written) and the guard keeps it."""
+    from large_motion import warp_pair
+    from skimage import data
+    from skimage.transform import resize
+
+    photo = resize(data.astronaut(), (128, 192), anti_aliasing=True).astype(np.float32)
+    sample = warp_pair(torch.from_numpy(photo).permute(2, 0, 1),
+                       np.array([[1.02, 0.01, 5.0], [-0.01, 1.02, 3.0], [0, 0, 1.0]]))
+    a, b = ((x.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8) for x in sample["images"])
+    gt, valid = sample["flow"].permute(1, 2, 0).numpy(), sample["valid"].numpy()
+    est = nccflow.load_estimator("synthetic-cpu", device="cpu", precision="float32")
+    adapted = est.adapt([a, b], progress=False)
+
+    def epe(e):
+        return float(np.linalg.norm(e.predict(a, b) - gt, axis=2)[valid].mean())
+
+    before, after = epe(est), epe(adapted)
+    assert adapted.adapted["kept"]
+    assert after < 0.8 * before, (before, after)

@@ -14,7 +14,15 @@ from nccflow.data.synthetic import SyntheticConfig
 from nccflow.losses import LossConfig, UnsupervisedObjective
 from nccflow.models import build_model, cost_volume, cost_volume_naive
 from nccflow.models.cost_volume import TILE
-from nccflow.precision import PRECISIONS, channels_last, inference_network, network_input
+from nccflow.precision import (
+    PRECISION_CHOICES,
+    PRECISIONS,
+    channels_last,
+    fast_bfloat16,
+    inference_network,
+    network_input,
+    resolve_precision,
+)
 from nccflow.train import Trainer
 
 from .test_model_objective import TINY
@@ -53,7 +61,10 @@ def test_banded_cost_volume_in_bfloat16_is_close_to_float32():
 
 
 def test_precision_choices_agree_and_are_checked():
-    assert CLI_PRECISIONS == PRECISIONS
+    assert CLI_PRECISIONS == PRECISION_CHOICES and PRECISION_CHOICES == ("auto", *PRECISIONS)
+    cpu = torch.device("cpu")
+    assert resolve_precision("auto", cpu) == ("bfloat16" if fast_bfloat16(cpu) else "float32")
+    assert Estimator(build_model("pwc", **TINY), device="cpu").precision == resolve_precision("auto", cpu)
     model = build_model("pwc", **TINY)
     assert inference_network(model, "float32") is model
     with pytest.raises(ValueError, match="precision must be one of"):
@@ -66,8 +77,9 @@ def test_bfloat16_inference_follows_float32_at_sintel_size():
     and the estimator's master model stays float32 and untouched."""
     pair = SyntheticFlow(1, seed=5, config=SyntheticConfig(size=(436, 1024)))[0]
     x1, x2 = pair["images"][0:1], pair["images"][1:2]
-    reference = load_estimator("footage-cpu", device="cpu")
-    fast = load_estimator("footage-cpu", device="cpu", precision="bfloat16")
+    # one pass (the default's coarse passes and fusion are the same code in both precisions)
+    reference = load_estimator("footage-cpu", device="cpu", precision="float32", coarse_to_fine=())
+    fast = load_estimator("footage-cpu", device="cpu", precision="bfloat16", coarse_to_fine=())
     before = {k: v.clone() for k, v in fast.model.state_dict().items()}
     a, b = reference.predict_batch(x1, x2), fast.predict_batch(x1, x2)
     assert b.dtype == torch.float32 and b.shape == a.shape == (1, 2, 436, 1024)

@@ -13,7 +13,10 @@ from importlib import import_module
 __version__ = "0.2.0"
 
 _EXPORTS = {
-    "Estimator": "estimator", "load_estimator": "estimator",
+    "Estimator": "estimator", "load_estimator": "estimator", "SHIPPED_MODELS": "shipped",
+    "non_intersection_loss": "losses", "non_blocking_loss": "losses", "geometry_violations": "losses",
+    "census_loss": "losses", "UnsupervisedObjective": "losses", "LossConfig": "losses",
+    "build_model": "models", "FlowNetwork": "models", "fit_to_network": "models",
     "FlowFormatError": "io", "read_flow": "io", "read_image": "io", "read_sintel_mask": "io", "write_flow": "io",
     "write_image": "io",
     "MetricAggregator": "metrics", "flow_metrics": "metrics",

@@ -52,7 +52,7 @@ class ShippedModel:
 
 
 def describe_settings(settings: dict) -> str:
-    """The inference settings in words, as the model cards state them (``"coarse-to-fine 256, 512 px, fused"``)."""
+    """The inference settings in words, as the model cards state them."""
     parts = []
     if settings.get("coarse_to_fine"):
         parts.append("coarse-to-fine passes at " + ", ".join(str(s) for s in settings["coarse_to_fine"]) +
@@ -74,15 +74,20 @@ SHIPPED_MODELS: dict[str, ShippedModel] = {
         data="5 clips of ../shared/data/footage/permissive (strides 1 and 2-3) + 2000 built-in synthetic pairs",
         licence="footage MIT / Apache-2.0 / CC BY 3.0; synthetic textures from scikit-image's bundled photographs",
         train_size=(256, 384),
-        inference={"coarse_to_fine": [256, 512], "fuse": True},
+        inference={"coarse_to_fine": [192, 384], "fuse": True},
         parameters=679_334,
-        metrics={},
-        evidence="docs/real-motion/samples.json", card="docs/model_card_footage.md"),
+        metrics={"chairs 00001-00003": 3.635, "sintel clean alley_1": 0.519, "sintel final alley_1": 0.562,
+                 "kitti 2015 000000": 35.795},
+        evidence="docs/real-motion/samples.json", evidence_row="footage-cpu | c2f 192-384 + fuse",
+        card="docs/model_card_footage.md"),
     "synthetic-cpu": ShippedModel(
         name="synthetic-cpu", file=_WEIGHTS / "synthetic-cpu.pt",
         summary="small PWC-Net trained on the built-in synthetic data only (footage-cpu's starting point)",
         recipe="experiments/train_shipped_model.py", data="4000 built-in synthetic pairs at 96x128",
         licence="synthetic textures from scikit-image's bundled photographs",
-        train_size=(96, 128), inference={"max_side": 256}, parameters=679_334, metrics={},
-        evidence="docs/real-motion/samples.json", card="docs/model_card.md"),
+        train_size=(96, 128), inference={"max_side": 256}, parameters=679_334,
+        metrics={"chairs 00001-00003": 4.054, "sintel clean alley_1": 1.566, "sintel final alley_1": 1.458,
+                 "kitti 2015 000000": 40.652},
+        evidence="docs/real-motion/samples.json", evidence_row="synthetic-cpu | max_side 256 (its old default)",
+        card="docs/model_card.md"),
 }

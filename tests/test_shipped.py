@@ -1,0 +1,52 @@
+"""Every shipped model's entry (nccflow.shipped) against its file, its committed evidence and its model card."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+import nccflow
+from nccflow.checkpoint import load_checkpoint, model_from_checkpoint
+from nccflow.shipped import DEFAULT_MODEL, SHIPPED_MODELS, describe_settings
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("name", sorted(SHIPPED_MODELS))
+def test_entry_matches_its_file(name):
+    entry = SHIPPED_MODELS[name]
+    data = load_checkpoint(entry.file)
+    model = model_from_checkpoint(data, entry.file)
+    assert sum(p.numel() for p in model.parameters()) == entry.parameters
+    geometric = data["config"]["augment"]["geometric"]
+    trained = geometric.get("crop_size") or data["config"]["data"]["synthetic"]["size"]
+    assert tuple(trained) == entry.train_size
+    assert entry.file.stat().st_size <= 20 * 2**20
+    assert (ROOT / entry.recipe).is_file()
+
+
+@pytest.mark.parametrize("name", sorted(SHIPPED_MODELS))
+def test_default_inference_path_is_the_documented_setting(name):
+    """load_estimator runs a shipped model exactly with its entry's settings, and its model card states them."""
+    entry = SHIPPED_MODELS[name]
+    est = nccflow.load_estimator(name, device="cpu")
+    for key in ("coarse_to_fine", "fuse", "max_side"):
+        expected = entry.inference.get(key, {"coarse_to_fine": [], "fuse": False, "max_side": None}[key])
+        assert est.settings[key] == expected, (name, key)
+    assert describe_settings(entry.inference) in (ROOT / entry.card).read_text(), \
+        f"{entry.card} does not state {name}'s default inference ({describe_settings(entry.inference)})"
+    # the caller's options still win
+    assert nccflow.load_estimator(name, device="cpu", coarse_to_fine=()).settings["coarse_to_fine"] == []
+
+
+@pytest.mark.parametrize("name", sorted(SHIPPED_MODELS))
+def test_metrics_come_from_the_committed_evidence(name):
+    entry = SHIPPED_MODELS[name]
+    table = json.loads((ROOT / entry.evidence).read_text())["table"][entry.evidence_row]
+    assert entry.metrics and {g: round(table[g]["epe"], 3) for g in entry.metrics} == entry.metrics
+
+
+def test_default_model_is_shipped():
+    assert DEFAULT_MODEL in SHIPPED_MODELS
