@@ -360,9 +360,13 @@ class FlowStatistics:
         # The file's name and hash, not its path: the nodes of a cluster install the weights in different places.
         from . import __version__
 
+        # Every inference setting the estimator records with results (coarse-to-fine passes, fusion, ...), so that
+        # a change of a shipped model's default inference redoes the clips rather than mixing two.
+        inference = getattr(est, "settings", None) or {"precision": est.precision, "mode": est.mode,
+                                                        "max_side": est.max_side,
+                                                        "size": list(est.size) if est.size else None}
         return {"nccflow": __version__, "checkpoint": Path(ckpt).name if ckpt else None, "checkpoint_sha256": sha,
-                "step": est.checkpoint.get("step"), "precision": est.precision, "mode": est.mode,
-                "max_side": est.max_side, "size": list(est.size) if est.size else None,
+                "step": est.checkpoint.get("step"), **inference,
                 "formats": [f for f in CORPUS_FORMATS if f in formats], "occlusion": occlusion,
                 "label_free": self.label_free, "stride": self.stride, "max_frames": self.max_frames}
 
