@@ -248,9 +248,10 @@ def _footage() -> TrainConfig:
     letterbox bars and static pairs.
     ``data.train`` is a placeholder: name the clips with ``--train`` (``video:a.mp4+frames:b/``; a part with
     ``:K`` pairs frame t with frame t + K, for larger motions), optionally mixed with ``synthetic`` data, which is
-    rendered at the crop size with motions over the real range (:data:`FOOTAGE_SYNTHETIC_MOTION`). Validation: synthetic pairs with ground truth at
-    96x128 would need another size, so the preset validates on 256x384 synthetic pairs; the label-free figures of
-    ``nccflow eval`` on held-out clips are the measure for real footage."""
+    rendered at the crop size with motions over the real range (:data:`FOOTAGE_SYNTHETIC_MOTION`). Validation:
+    synthetic pairs with ground truth at 96x128 would need another size, so the preset validates on 256x384
+    synthetic pairs; the label-free figures of ``nccflow eval`` on held-out clips are the measure for real
+    footage."""
     cfg = TrainConfig()
     cfg.model = ModelConfig("pwc", dict(SMALL_PWC))
     cfg.init_from = "synthetic-cpu"
