@@ -176,6 +176,9 @@ def test_adapt_trains_at_the_size_and_on_the_fit_inference_uses():
         handle.remove()
     assert training == inference == {(416, 608)}  # padded, as inference runs it (the old adapt stretched to 384x608)
     assert adapted.adapted["network_size"] == [416, 608]
+    chained = nccflow.Estimator(net, device="cpu", precision="float32", coarse_to_fine=(192, 384), fuse=True)
+    for guard in (True, False):  # kept or not, the estimator returned runs with every setting of the original
+        assert chained.adapt(frames, steps=1, guard=guard, progress=False).settings == chained.settings
 
 
 def _guard_clip():

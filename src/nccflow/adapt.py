@@ -199,8 +199,7 @@ def adapt(estimator, frames, config: AdaptConfig | None = None, progress: bool =
         torch.manual_seed(config.seed)
         _optimise(model, objective, optimiser, [pairs[i] for i in train_ids], fit, config, rng, losses, progress,
                   amp)
-    settings = dict(device=estimator.device, mode=estimator.mode, max_side=estimator.max_side, size=estimator.size,
-                    precision=estimator.precision, coarse_to_fine=estimator.coarse_to_fine)
+    settings = {"device": estimator.device, **estimator.settings}  # every inference setting, fusion included
     candidate = Estimator(model.eval(), **settings)
     figures = _judge(estimator, candidate, [pairs[i] for i in held_ids])
     better = (figures["after"]["census"] < figures["before"]["census"]
