@@ -27,7 +27,7 @@ from torch import Tensor
 
 from .losses.geometric import geometry_violations
 from .losses.occlusion import brox_visibility
-from .losses.photometric import census_loss
+from .losses.photometric import census_distance, census_loss
 from .warping import backward_warp, in_frame_mask
 
 __all__ = ["LABEL_FREE_KEYS", "label_free_metrics", "compare_label_free", "local_census_error", "fuse_flows"]
@@ -112,25 +112,6 @@ def compare_label_free(image1: Tensor, image2: Tensor, flows_a: tuple[Tensor, Te
 OUT_OF_FRAME_COST = 10.0
 
 
-def _soft_census_distance(grey1: Tensor, grey2: Tensor, patch: int = 7) -> Tensor:
-    """(B, 1, H, W) soft Hamming distance of the soft census descriptors of two (B, 1, H, W) grey images (0-255),
-    the values of ``soft_hamming(census_transform(I1), census_transform(I2))``, computed one patch offset at a time
-    (49 shifted differences instead of a 49-channel convolution: ten times faster on a CPU, and no 49-channel
-    tensor in memory). Zero padding outside the frame, as :func:`~nccflow.losses.photometric.census_transform`."""
-    r = patch // 2
-    h, w = grey1.shape[-2:]
-    p1, p2 = F.pad(grey1, (r, r, r, r)), F.pad(grey2, (r, r, r, r))
-    total = torch.zeros_like(grey1)
-    for dy in range(patch):
-        for dx in range(patch):
-            d1 = p1[..., dy:dy + h, dx:dx + w] - grey1
-            d2 = p2[..., dy:dy + h, dx:dx + w] - grey2
-            diff = d1 * torch.rsqrt(0.81 + d1 * d1) - d2 * torch.rsqrt(0.81 + d2 * d2)
-            diff = diff * diff
-            total += diff / (0.1 + diff)
-    return total
-
-
 def _box_mean(x: Tensor, window: int) -> Tensor:
     """Mean over a window x window box (separable), over the pixels inside the frame at the edges."""
     r = window // 2
@@ -141,8 +122,7 @@ def _box_mean(x: Tensor, window: int) -> Tensor:
 @torch.no_grad()
 def local_census_error(image1: Tensor, image2: Tensor, flow: Tensor, window: int = 21) -> Tensor:
     """Per-pixel census error of a flow: the soft Hamming distance of eq. (1) between the 7x7 census
-    descriptors of I1 and of I2 warped back by ``flow`` (the values of
-    :func:`~nccflow.losses.photometric.soft_hamming` of two :func:`~nccflow.losses.photometric.census_transform`,
+    descriptors of I1 and of I2 warped back by ``flow`` (:func:`~nccflow.losses.photometric.census_distance`,
     before the robust penalty), :data:`OUT_OF_FRAME_COST` where p + flow(p) leaves the frame, averaged over a
     ``window`` x ``window`` box (edges: over the pixels inside).
 
@@ -156,7 +136,7 @@ def local_census_error(image1: Tensor, image2: Tensor, flow: Tensor, window: int
     grey = _GREY.to(image1.device)
     g1 = (image1.float() * grey).sum(1, keepdim=True) * 255.0
     g2 = (backward_warp(image2.float(), flow.float()) * grey).sum(1, keepdim=True) * 255.0
-    cost = _soft_census_distance(g1, g2)
+    cost = census_distance(g1, g2)
     cost = torch.where(in_frame_mask(flow.float()) > 0, cost, torch.full_like(cost, OUT_OF_FRAME_COST))
     return _box_mean(cost, window)
 

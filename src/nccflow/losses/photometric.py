@@ -66,6 +66,31 @@ def _grey255(image: Tensor) -> Tensor:
     return (image * w).sum(1, keepdim=True) * 255.0
 
 
+def census_distance(grey1: Tensor, grey2: Tensor, patch: int = 7) -> Tensor:
+    """Per-pixel soft Hamming distance of the soft census descriptors of two grey images, the inside of eq. (1)
+    before the robust penalty: equal to ``soft_hamming(census_transform(I1), census_transform(I2))`` for the RGB
+    images of these grey levels, computed one patch offset at a time (no (B, patch^2, H, W) tensor).
+
+    Args:
+        grey1, grey2: (B, 1, H, W) grey levels in 0-255 (zero padding outside the frame).
+        patch: side of the census patch.
+
+    Returns:
+        (B, 1, H, W) distances in [0, patch^2).
+    """
+    r = patch // 2
+    h, w = grey1.shape[-2:]
+    p1, p2 = F.pad(grey1, (r, r, r, r)), F.pad(grey2, (r, r, r, r))
+    ham = torch.zeros_like(grey1)
+    for dy in range(patch):
+        for dx in range(patch):
+            d1 = p1[..., dy:dy + h, dx:dx + w] - grey1
+            d2 = p2[..., dy:dy + h, dx:dx + w] - grey2
+            e = (d1 * torch.rsqrt(0.81 + d1 * d1) - d2 * torch.rsqrt(0.81 + d2 * d2)) ** 2
+            ham += e / (0.1 + e)
+    return ham
+
+
 class _CensusLoss(torch.autograd.Function):
     """sum(rho(soft Hamming(census(g1), census(g2))) * weight), fused over the patch offsets.
 
@@ -76,16 +101,7 @@ class _CensusLoss(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, g1: Tensor, g2: Tensor, weight: Tensor, patch: int) -> Tensor:
-        r = patch // 2
-        h, w = g1.shape[-2:]
-        p1, p2 = F.pad(g1, (r, r, r, r)), F.pad(g2, (r, r, r, r))
-        ham = torch.zeros_like(g1)
-        for dy in range(patch):
-            for dx in range(patch):
-                d1 = p1[..., dy:dy + h, dx:dx + w] - g1
-                d2 = p2[..., dy:dy + h, dx:dx + w] - g2
-                e = (d1 * torch.rsqrt(0.81 + d1 * d1) - d2 * torch.rsqrt(0.81 + d2 * d2)) ** 2
-                ham += e / (0.1 + e)
+        ham = census_distance(g1, g2, patch)
         ctx.save_for_backward(g1, g2, weight, ham)
         ctx.patch = patch
         return (robust_l1(ham) * weight).sum()
