@@ -19,7 +19,8 @@ __all__ = ["FlowNetwork"]
 
 
 class FlowNetwork(nn.Module):
-    """Base class of the networks of :mod:`nccflow.models` (see the module docstring).
+    """Base class of the networks of :mod:`nccflow.models` (see the module docstring). A subclass defines
+    ``forward(image1, image2) -> list[Tensor]`` (nn.Module refuses a call without one).
 
     Args:
         multiple: the output stride: input sides must be divisible by it (``2 ** num_levels`` for a pyramid).
@@ -40,9 +41,6 @@ class FlowNetwork(nn.Module):
         if h % self.multiple or w % self.multiple:
             raise ValueError(f"{type(self).__name__} input of {h}x{w} must be divisible by {self.multiple}; "
                              "use FlowNetwork.flow or nccflow.Estimator, which fit any size")
-
-    def forward(self, image1: Tensor, image2: Tensor) -> list[Tensor]:  # pragma: no cover - abstract
-        raise NotImplementedError
 
     def fit(self, h: int, w: int, **options) -> Fit:
         """:func:`~nccflow.models.fitting.fit_to_network` for this network (``size``, ``max_side``, ``mode``)."""
