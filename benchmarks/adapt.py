@@ -1,10 +1,10 @@
 """Wall time of the default adaptation (``Estimator.adapt`` / ``nccflow infer --adapt``) on a 1024x436 pair.
 
-Loads the shipped ``footage-cpu`` model and adapts it with the default :class:`nccflow.adapt.AdaptConfig` on
+Loads the shipped ``footage-cpu`` model and adapts it with the default :class:`nccflow.inference.adapt.AdaptConfig` on
 the Sintel alley_1 sample pair (1024x436) of ../shared/data/samples, or on a random pair of that size where the
 samples are absent; three runs, each from the shipped model, median reported, with the model load and the
 first inference, at each precision of the estimator (float32, and bfloat16: mixed-precision adaptation, see
-:mod:`nccflow.adapt`), with the EPE of the adapted model on that pair. Target: at most 60 s on the 2-core
+:mod:`nccflow.inference.adapt`), with the EPE of the adapted model on that pair. Target: at most 60 s on the 2-core
 development machine. Run as ``python benchmarks/adapt.py``.
 """
 
@@ -19,11 +19,11 @@ import numpy as np
 import torch
 
 from nccflow import load_estimator
-from nccflow.adapt import AdaptConfig
+from nccflow.core.io import read_image
+from nccflow.core.precision import PRECISIONS
 from nccflow.data import from_spec
-from nccflow.evaluate import evaluate
-from nccflow.io import read_image
-from nccflow.precision import PRECISIONS
+from nccflow.evaluation.evaluate import evaluate
+from nccflow.inference.adapt import AdaptConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 from paths import SAMPLES  # noqa: E402

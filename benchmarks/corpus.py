@@ -1,4 +1,4 @@
-"""Cost of the corpus run (``nccflow corpus``, :mod:`nccflow.corpus`): one machine against a loop, memory against
+"""Cost of the corpus run (``nccflow corpus``, :mod:`nccflow.inference.corpus`): one machine against a loop, memory against
 the number of clips, and Ray locally against one machine.
 
 The corpus: 22 clips of 5 frames at 144x256 (4 pairs each, 88 pairs), cut from the permissive footage of
@@ -9,8 +9,8 @@ computes the same figures: the flow both ways, the label-free figures and the mo
 
 1. **Loop**: what a user writes by hand in one process: load the estimator once, then for each clip read its pairs
    (:class:`~nccflow.data.Video` streamed, :class:`~nccflow.data.FrameFolder`), ``predict_batch`` both ways in
-   batches of 4 and :func:`~nccflow.labelfree.label_free_metrics`, the mean magnitude; no table, no markers.
-2. **Corpus, one machine**: :func:`nccflow.corpus.run_corpus` into a fresh folder (model load included, as in the
+   batches of 4 and :func:`~nccflow.evaluation.labelfree.label_free_metrics`, the mean magnitude; no table, no markers.
+2. **Corpus, one machine**: :func:`nccflow.inference.corpus_run.run_corpus` into a fresh folder (model load included, as in the
    loop). Loop and corpus alternate, ``--rounds`` times each, at torch's default thread count and at 1 thread;
    medians reported, in wall time and in CPU time of the process (the development machine is shared, so wall
    time carries the other jobs' noise; with 2 threads so does CPU time, as waiting threads spin). Target: pairs/s
@@ -73,7 +73,7 @@ def build_corpus(root: Path, size=SIZE, frames: int = 5, per_video: int = 4, per
     """Write the clips under ``root``; returns where they came from."""
     import av
 
-    from nccflow.io import read_image, write_image
+    from nccflow.core.io import read_image, write_image
 
     root.mkdir(parents=True, exist_ok=True)
     permissive = FOOTAGE / "permissive"
@@ -109,9 +109,9 @@ def build_corpus(root: Path, size=SIZE, frames: int = 5, per_video: int = 4, per
 def loop(clips: Path, batch_size: int = 4) -> tuple[int, float, float]:
     """The hand-written loop: (pairs, wall seconds, CPU seconds of this process)."""
     from nccflow import load_estimator
-    from nccflow.corpus import corpus_items
     from nccflow.data import FrameFolder, Video
-    from nccflow.labelfree import label_free_metrics
+    from nccflow.evaluation.labelfree import label_free_metrics
+    from nccflow.inference.corpus import corpus_items
 
     start, cpu = time.perf_counter(), time.process_time()
     est = load_estimator("footage-cpu", device="cpu")
@@ -129,7 +129,7 @@ def loop(clips: Path, batch_size: int = 4) -> tuple[int, float, float]:
                 chunk.append(sample["images"])
             if chunk and (sample is None or len(chunk) == batch_size):
                 x1, x2 = torch.stack([c[0] for c in chunk]), torch.stack([c[1] for c in chunk])
-                flows = est.predict_batch(torch.cat([x1, x2]), torch.cat([x2, x1]))
+                flows = est.predict_batch(torch.cat([x1, x2]), torch.cat([x2, x1])).flow
                 figures += label_free_metrics(x1, x2, flows[:len(chunk)], flows[len(chunk):])
                 means.append(float(flows[:len(chunk)].norm(dim=1).mean()))
                 pairs += len(chunk)
@@ -139,7 +139,7 @@ def loop(clips: Path, batch_size: int = 4) -> tuple[int, float, float]:
 
 def corpus(clips: Path, out: Path, **options) -> tuple[int, float, float]:
     """The corpus run into a fresh folder: (pairs, wall seconds, CPU seconds of this process)."""
-    from nccflow.corpus import run_corpus
+    from nccflow.inference.corpus_run import run_corpus
 
     shutil.rmtree(out, ignore_errors=True)
     start, cpu = time.perf_counter(), time.process_time()
@@ -207,7 +207,7 @@ def main() -> None:
         corpus_rates[threads] = corpus_rate
     torch.set_num_threads(default_threads)
     start = time.perf_counter()
-    from nccflow.corpus import run_corpus
+    from nccflow.inference.corpus_run import run_corpus
 
     again = run_corpus(clips, work / "out", progress=False)
     print(f"rerun with every clip finished: {again.skipped} skipped in {time.perf_counter() - start:.2f} s "

@@ -30,11 +30,11 @@ sys.path.insert(0, str(ROOT / "src"))
 
 from _timing import time_call  # noqa: E402
 
-from nccflow.config import load_config  # noqa: E402
+from nccflow.core.precision import channels_last, inference_network, network_input  # noqa: E402
 from nccflow.losses import UnsupervisedObjective  # noqa: E402
 from nccflow.models import build_model  # noqa: E402
-from nccflow.precision import channels_last, inference_network, network_input  # noqa: E402
-from nccflow.train import train  # noqa: E402
+from nccflow.training.config import load_config  # noqa: E402
+from nccflow.training.trainer import train  # noqa: E402
 
 
 def device_name(device: torch.device) -> str:

@@ -13,9 +13,9 @@ import math
 import torch
 from _timing import measure_in_subprocess, peak_rss_growth, time_call
 
+from nccflow.core.warping import backward_warp, pixel_grid
 from nccflow.losses import non_blocking_loss, non_intersection_loss
 from nccflow.losses.photometric import census_loss
-from nccflow.warping import backward_warp, pixel_grid
 
 NEIGHBOURS = [(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dx, dy) != (0, 0)]
 PERIPHERAL = [(a, b) for b in range(4) for a in range(4) if not (a in (1, 2) and b in (1, 2))]

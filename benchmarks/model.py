@@ -14,9 +14,9 @@ import argparse
 import torch
 from _timing import measure_in_subprocess, peak_rss_growth, time_call
 
+from nccflow.core.precision import channels_last, inference_network, network_input
 from nccflow.losses import LossConfig, UnsupervisedObjective
 from nccflow.models import build_model, cost_volume, cost_volume_naive
-from nccflow.precision import channels_last, inference_network, network_input
 
 
 def inference(h, w, precision="float32"):

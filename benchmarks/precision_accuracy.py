@@ -23,7 +23,7 @@ from paths import SAMPLE_GROUPS, SAMPLES  # noqa: E402
 
 from nccflow import load_estimator  # noqa: E402
 from nccflow.data import SyntheticFlow, from_spec  # noqa: E402
-from nccflow.evaluate import evaluate  # noqa: E402
+from nccflow.evaluation.evaluate import evaluate  # noqa: E402
 
 MODELS = ("footage-cpu", "synthetic-cpu")
 
@@ -33,8 +33,8 @@ def flow_distance(a, b, dataset) -> float:
     distances = []
     for i in range(len(dataset)):
         images = dataset[i]["images"]
-        fa = a.predict_batch(images[0:1], images[1:2])
-        fb = b.predict_batch(images[0:1], images[1:2])
+        fa = a.predict_batch(images[0:1], images[1:2]).flow
+        fb = b.predict_batch(images[0:1], images[1:2]).flow
         distances.append((fa - fb).norm(dim=1).mean().item())
     return float(np.mean(distances))
 

@@ -34,12 +34,12 @@ from torch.profiler import ProfilerActivity, profile, record_function
 
 import nccflow.losses.objective as objective_module
 import nccflow.models.pwc as pwc_module
-from nccflow.batches import AugmentedPairs
-from nccflow.config import load_config
+from nccflow.core.precision import channels_last, inference_network, network_input
 from nccflow.data import SyntheticFlow
 from nccflow.losses import LossConfig, UnsupervisedObjective
 from nccflow.models import build_model
-from nccflow.precision import channels_last, inference_network, network_input
+from nccflow.training.batches import AugmentedPairs
+from nccflow.training.config import load_config
 
 FUNCTIONS = {  # (module, attribute): scope
     (pwc_module, "cost_volume"): "network: cost volume",
@@ -208,7 +208,7 @@ def main() -> None:
     _print(f"training step {h}x{w} (batch 1, self-supervision on), amp (bfloat16 autocast, channels-last)",
            *profile_step(h, w, amp=True))
     _print("inference 448x1024 (batch 1), float32", *profile_inference(448, 1024, "float32"))
-    _print("inference 448x1024 (batch 1), bfloat16 (nccflow.precision)", *profile_inference(448, 1024, "bfloat16"))
+    _print("inference 448x1024 (batch 1), bfloat16 (nccflow.core.precision)", *profile_inference(448, 1024, "bfloat16"))
     print("\nconvolution throughput, GFLOP/s (one 3x3 convolution at 112x256, batch 1)")
     print("| convolution | float32 | bfloat16 autocast, NCHW | bfloat16 channels-last |\n|---|---|---|---|")
     print("\n".join(convolution_throughput()))

@@ -13,10 +13,10 @@ Cases (random inputs; the UFlow-size PWC-Net unless it says "small", the size of
 * inference at 448x1024, batch 1 and batch 8 (pairs per second), float32 and bfloat16; the small model (the
   shipped ones) at batch 1. The baseline's
   bfloat16 is the only way it had: ``torch.autocast`` around the float32 network; a tree with
-  ``nccflow.precision`` runs ``Estimator(precision="bfloat16")``'s network (bfloat16 weights, channels-last).
+  ``nccflow.core.precision`` runs ``Estimator(precision="bfloat16")``'s network (bfloat16 weights, channels-last).
 * one full training step at 384x512, batch 1 (both directions, census, smoothness, both geometric losses,
   self-supervision with teacher and student passes, backward, Adam), float32 with and without
-  self-supervision, and under ``train.amp`` (bfloat16 autocast; a tree with ``nccflow.precision`` also puts
+  self-supervision, and under ``train.amp`` (bfloat16 autocast; a tree with ``nccflow.core.precision`` also puts
   the network and its inputs in channels-last, as its trainer does).
 * the small model with the ``footage`` preset's objective at its training size (256x384 crops, batch 2):
   steps per second with self-supervision off (the first 70 % of that recipe) and on, float32 and amp.
@@ -70,24 +70,24 @@ def _sync(device):
 
 
 def _has_precision() -> bool:
-    """Whether the imported nccflow has :mod:`nccflow.precision` (the trees before issue 14 do not)."""
+    """Whether the imported nccflow has :mod:`nccflow.core.precision` (the trees before issue 14 do not)."""
     import importlib.util
 
-    return importlib.util.find_spec("nccflow.precision") is not None
+    return importlib.util.find_spec("nccflow.core.precision") is not None
 
 
 def _inference_case(device, batch: int, precision: str, small: bool = False):
     import torch
 
-    from nccflow.config import load_config
     from nccflow.models import build_model
+    from nccflow.training.config import load_config
 
     torch.manual_seed(0)
     options = load_config("footage").model.options if small else {}
     model = build_model("pwc", **options).to(device).eval()
     x1, x2 = (torch.rand(batch, 3, *INFER, device=device) for _ in range(2))
     if _has_precision():
-        from nccflow.precision import inference_network, network_input
+        from nccflow.core.precision import inference_network, network_input
 
         net = inference_network(model, precision)
         x1, x2 = network_input(x1, net), network_input(x2, net)
@@ -111,7 +111,7 @@ def _step_case(device, model, loss, h: int, w: int, batch: int, amp: bool):
     optimiser = torch.optim.Adam(model.parameters(), 1e-4)
     x1, x2 = (torch.rand(batch, 3, h, w, device=device) for _ in range(2))
     if _has_precision() and amp:
-        from nccflow.precision import channels_last, network_input
+        from nccflow.core.precision import channels_last, network_input
 
         channels_last(model)
         x1, x2 = network_input(x1, model), network_input(x2, model)
@@ -128,9 +128,9 @@ def _step_case(device, model, loss, h: int, w: int, batch: int, amp: bool):
 def build_case(name: str, device):
     import torch
 
-    from nccflow.config import load_config
     from nccflow.losses import LossConfig
     from nccflow.models import build_model
+    from nccflow.training.config import load_config
 
     kind, opt = CASES[name]
     torch.manual_seed(0)

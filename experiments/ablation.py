@@ -55,12 +55,12 @@ def real_sample_specs() -> dict[str, str]:
 
 
 def run_one(variant: str, seed: int, args) -> dict:
-    from nccflow.checkpoint import load_checkpoint, model_from_checkpoint
-    from nccflow.config import load_config
     from nccflow.data import SyntheticFlow, from_spec
-    from nccflow.estimator import Estimator
-    from nccflow.evaluate import evaluate
-    from nccflow.train import find_latest_checkpoint, train
+    from nccflow.evaluation.evaluate import evaluate
+    from nccflow.inference.estimator import Estimator
+    from nccflow.models.checkpoint import load_checkpoint, model_from_checkpoint
+    from nccflow.training.config import load_config
+    from nccflow.training.trainer import find_latest_checkpoint, train
     out = Path(args.out) / "runs" / variant / f"seed{seed}"
     overrides = [f"{k}={v}" for k, v in VARIANTS[variant].items()] + [
         f"optim.steps={args.steps}", f"seed={seed}", f"out_dir={out}", f"val_every={args.val_every}",
@@ -87,7 +87,7 @@ def run_one(variant: str, seed: int, args) -> dict:
 def zero_flow_metrics(size: tuple[int, int], test_pairs: int) -> dict[str, dict]:
     """EPE/Fl of zero flow on every evaluation set of the ablation (the floor any trained run must beat)."""
     from nccflow.data import SyntheticFlow, from_spec
-    from nccflow.evaluate import evaluate, zero_flow_estimator
+    from nccflow.evaluation.evaluate import evaluate, zero_flow_estimator
 
     zero = zero_flow_estimator()
     sets = {"synthetic validation": SyntheticFlow(VAL_PAIRS, seed=VAL_SEED, size=size),
@@ -201,10 +201,10 @@ def geometry_table(records: list[dict], out: Path, size: tuple[int, int], test_p
     """Markdown: how many crossing pairs and blocked pixels (:func:`nccflow.losses.geometry_violations`) the final
     forward flows of each variant have per test image, on the pixels the ground truth marks visible, next to the
     ground-truth flow itself. Per-run counts are cached in ``out/geometry.json``."""
-    from nccflow.checkpoint import load_checkpoint, model_from_checkpoint
     from nccflow.data import SyntheticFlow
-    from nccflow.estimator import Estimator
+    from nccflow.inference.estimator import Estimator
     from nccflow.losses import geometry_violations
+    from nccflow.models.checkpoint import load_checkpoint, model_from_checkpoint
 
     cache_file = out / "geometry.json"
     split = {"pairs": test_pairs, "seed": TEST_SEED, "size": list(size)}
@@ -226,7 +226,7 @@ def geometry_table(records: list[dict], out: Path, size: tuple[int, int], test_p
         if key in cache or not ckpt.exists():
             continue
         est = Estimator(model_from_checkpoint(load_checkpoint(ckpt), ckpt), device="cpu")
-        cache[key] = counts([est.predict_batch(s["images"][0:1], s["images"][1:2]) for s in samples])
+        cache[key] = counts([est.predict_batch(s["images"][0:1], s["images"][1:2]).flow for s in samples])
     cache_file.write_text(json.dumps(cache, indent=1))
     gt = cache["ground truth"]
     lines = ["| flow | crossing pairs per image | blocked pixels per image |", "|---|---|---|",
@@ -294,7 +294,7 @@ def main() -> None:
             with open(records_file, "a") as f:
                 f.write(json.dumps(r, default=float) + "\n")
     records = [r for r in records if r["variant"] in args.variants and r["seed"] in args.seeds]
-    from nccflow.config import load_config
+    from nccflow.training.config import load_config
 
     size = tuple(load_config("synthetic").data.synthetic["size"])
     zero = zero_flow_metrics(size, args.test_pairs)

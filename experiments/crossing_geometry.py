@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from nccflow.config import load_config
 from nccflow.data import SyntheticFlow
 from nccflow.losses import geometry_violations
+from nccflow.training.config import load_config
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from ablation import TEST_SEED  # noqa: E402

@@ -7,9 +7,9 @@
   held-out permissive clips for each candidate longer side (the smallest wins).
 - ``samples``: per-image EPE / Fl on the real samples of ../shared/data/samples at native resolution, per
   group, for the models (at their recommended inference options), zero flow, Farneback, DIS fast, DIS medium.
-- ``adapt``: the same for ``footage-cpu`` adapted on each pair with the default budget (:class:`nccflow.adapt.AdaptConfig`), with the seconds each adaptation took.
+- ``adapt``: the same for ``footage-cpu`` adapted on each pair with the default budget (:class:`nccflow.inference.adapt.AdaptConfig`), with the seconds each adaptation took.
 - ``synthetic``: the built-in synthetic test split (64 pairs, seed 2000, 96x128).
-- ``heldout``: label-free figures (:mod:`nccflow.labelfree`: census, photometric error, forward-backward
+- ``heldout``: label-free figures (:mod:`nccflow.evaluation.labelfree`: census, photometric error, forward-backward
   consistency, occlusion fraction, geometry violations) on clips the models never saw: the held-out
   permissive clips and the noncommercial ones (up to 4 pairs each, spread over the clip).
 
@@ -31,10 +31,10 @@ import torch
 from torch.utils.data import Subset
 
 from nccflow import load_estimator
-from nccflow.adapt import AdaptConfig
 from nccflow.data import SyntheticFlow, from_spec
-from nccflow.evaluate import evaluate, zero_flow_estimator
-from nccflow.labelfree import LABEL_FREE_KEYS
+from nccflow.evaluation.evaluate import evaluate, zero_flow_estimator
+from nccflow.evaluation.labelfree import LABEL_FREE_KEYS
+from nccflow.inference.adapt import AdaptConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from model_card import OpenCVFlow  # noqa: E402

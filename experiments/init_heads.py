@@ -20,13 +20,13 @@ from pathlib import Path
 
 import torch
 
-from nccflow.checkpoint import load_checkpoint, model_from_checkpoint
-from nccflow.config import load_config
 from nccflow.data import SyntheticFlow
-from nccflow.estimator import Estimator
-from nccflow.evaluate import evaluate
+from nccflow.evaluation.evaluate import evaluate
+from nccflow.inference.estimator import Estimator
 from nccflow.models import build_model
-from nccflow.train import train
+from nccflow.models.checkpoint import load_checkpoint, model_from_checkpoint
+from nccflow.training.config import load_config
+from nccflow.training.trainer import train
 
 OUT = Path(__file__).resolve().parents[1] / "docs" / "init-heads.json"
 VARIANTS = {

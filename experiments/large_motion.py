@@ -12,7 +12,7 @@ downloaded and no data file is committed, only this definition:
   compression with an exact answer (camera motion only, no parallax; the pixels that leave the frame are
   invalid). At most 960 px wide (frames are scaled down to it first).
 - ``footage-strided``: the same held-out clips at frame strides 4 and 8 (real motion, real occlusions, no
-  ground truth): judged by the label-free figures of :mod:`nccflow.labelfree`.
+  ground truth): judged by the label-free figures of :mod:`nccflow.evaluation.labelfree`.
 """
 
 from __future__ import annotations

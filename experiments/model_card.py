@@ -17,7 +17,8 @@ import torch
 
 from nccflow import load_estimator
 from nccflow.data import SyntheticFlow, from_spec
-from nccflow.evaluate import evaluate, zero_flow_estimator
+from nccflow.evaluation.evaluate import evaluate, zero_flow_estimator
+from nccflow.models import FlowPrediction
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from paths import SAMPLES  # noqa: E402
@@ -46,7 +47,7 @@ class OpenCVFlow:
             else:
                 flow = self.dis.calc(g1, g2, None)
             out.append(torch.from_numpy(flow).permute(2, 0, 1))
-        return torch.stack(out)
+        return FlowPrediction(torch.stack(out))
 
 
 def main() -> None:

@@ -8,7 +8,7 @@
    until issue 23; UFlow (and now nccflow) doubles it twice. Measured on the shipped models' 1/4 flows of the
    synthetic test split: how far apart the two full-resolution flows are.
 3. **Sampling with replacement.** Every training step draws its pairs uniformly with replacement, as a pure
-   function of (seed, step) (:func:`nccflow.batches.step_batch`); UFlow shuffles (buffer 1024) and repeats.
+   function of (seed, step) (:func:`nccflow.training.batches.step_batch`); UFlow shuffles (buffer 1024) and repeats.
    Counted over the chairs preset's 1e6 steps on FlyingChairs' 22,232 training pairs: how often each pair is
    drawn, and how many pairs one epoch's worth of steps (22,232) leaves out.
 
@@ -27,11 +27,11 @@ import torch
 import torch.nn.functional as F
 
 from nccflow import load_estimator
-from nccflow.batches import step_batch
-from nccflow.config import load_config
+from nccflow.core.warping import resize_flow
 from nccflow.data import SyntheticFlow, from_spec
 from nccflow.losses.objective import upsample_to
-from nccflow.warping import resize_flow
+from nccflow.training.batches import step_batch
+from nccflow.training.config import load_config
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from paths import SAMPLE_GROUPS, SAMPLES  # noqa: E402

@@ -12,7 +12,7 @@ Each part writes ``docs/real-motion/PART.json``; ``docs/real-motion.md`` is then
 - ``strided``: ``footage-strided`` (held-out clips at strides 4 and 8, no ground truth): label-free figures;
   compare methods by ``photo`` and ``fb`` (``census`` favours the networks, trained on it).
 - ``speed``: seconds per 448x1024 pair of every setting (median of 3 after a warm-up), in one run.
-- ``adapt``: the first real sample pair of each group adapted on itself (the default :class:`nccflow.adapt.AdaptConfig`, guarded)
+- ``adapt``: the first real sample pair of each group adapted on itself (the default :class:`nccflow.inference.adapt.AdaptConfig`, guarded)
   with the shipped default model and its default settings: EPE before / after, whether the guard kept the copy,
   seconds; DIS medium beside it.
 
@@ -41,8 +41,8 @@ from paths import ROOT, SAMPLE_GROUPS, SAMPLES  # noqa: E402
 
 from nccflow import Estimator, load_estimator  # noqa: E402
 from nccflow.data import from_spec  # noqa: E402
-from nccflow.evaluate import evaluate  # noqa: E402
-from nccflow.train import find_latest_checkpoint  # noqa: E402
+from nccflow.evaluation.evaluate import evaluate  # noqa: E402
+from nccflow.training.trainer import find_latest_checkpoint  # noqa: E402
 
 OUT = ROOT / "docs" / "real-motion"
 TABLES = ROOT / "docs" / "real-motion.md"

@@ -18,10 +18,10 @@ from pathlib import Path
 import torch
 
 from nccflow import load_estimator
+from nccflow.core.io import read_sintel_mask
+from nccflow.core.metrics import flow_metrics
 from nccflow.data import from_spec
-from nccflow.evaluate import evaluate, zero_flow_estimator
-from nccflow.io import read_sintel_mask
-from nccflow.metrics import flow_metrics
+from nccflow.evaluation.evaluate import evaluate, zero_flow_estimator
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from model_card import OpenCVFlow  # noqa: E402
@@ -46,7 +46,7 @@ def main() -> None:
             r = evaluate(method, ds, progress=False)["image"]
             # Fl over the valid-only pixels: the per-sample flow is not kept, so run the metric again on it.
             sample = ds[0]
-            flow = method.predict_batch(sample["images"][0:1], sample["images"][1:2]).detach().cpu()
+            flow = method.predict_batch(sample["images"][0:1], sample["images"][1:2]).flow.detach().cpu()
             valid_only = flow_metrics(flow, sample["flow"][None], (sample["valid"] & ~sample["invalid"])[None])
             assert abs(valid_only["epe"] - r["epe_valid"]) < 1e-9
             print(f"| {name} | {pass_name} | {r['epe']:.4f} | {r['epe_valid']:.4f} | {r['flall']:.2f} | "

@@ -15,13 +15,13 @@ import time
 import torch
 
 from nccflow import load_estimator
-from nccflow.checkpoint import load_checkpoint
-from nccflow.config import load_config
 from nccflow.data import SyntheticFlow
-from nccflow.estimator import resolve_checkpoint
-from nccflow.evaluate import evaluate, zero_flow_estimator
+from nccflow.evaluation.evaluate import evaluate, zero_flow_estimator
+from nccflow.inference.estimator import resolve_checkpoint
 from nccflow.losses import UnsupervisedObjective
 from nccflow.models import build_model
+from nccflow.models.checkpoint import load_checkpoint
+from nccflow.training.config import load_config
 
 
 def step_seconds(cfg, step: int, repeats: int = 12) -> float:

@@ -21,9 +21,9 @@ from pathlib import Path
 
 from paths import FOOTAGE
 
-from nccflow.checkpoint import load_checkpoint, save_checkpoint
-from nccflow.config import load_config
-from nccflow.train import find_latest_checkpoint, train
+from nccflow.models.checkpoint import load_checkpoint, save_checkpoint
+from nccflow.training.config import load_config
+from nccflow.training.trainer import find_latest_checkpoint, train
 
 WEIGHTS = Path(__file__).resolve().parents[1] / "src" / "nccflow" / "weights"
 # (clip, second stride): the first stride is always 1

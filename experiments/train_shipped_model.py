@@ -15,9 +15,9 @@ import argparse
 import logging
 from pathlib import Path
 
-from nccflow.checkpoint import load_checkpoint, save_checkpoint
-from nccflow.config import load_config
-from nccflow.train import train
+from nccflow.models.checkpoint import load_checkpoint, save_checkpoint
+from nccflow.training.config import load_config
+from nccflow.training.trainer import train
 
 TARGET = Path(__file__).resolve().parents[1] / "src" / "nccflow" / "weights" / "synthetic-cpu.pt"
 

@@ -7,7 +7,7 @@ compresses well even at full size.
 
 import numpy as np
 
-from nccflow.io import write_flow, write_image
+from nccflow.core.io import write_flow, write_image
 
 CHAIRS, SINTEL, KITTI = (384, 512), (436, 1024), (375, 1242)
 

@@ -8,10 +8,10 @@ import pytest
 import torch
 
 from nccflow import load_estimator
-from nccflow.cli import main
+from nccflow.cli.main import main
+from nccflow.core.io import read_flow, write_image
 from nccflow.data.synthetic import SyntheticConfig, render_pair
-from nccflow.io import read_flow, write_image
-from nccflow.labelfree import label_free_metrics
+from nccflow.evaluation.labelfree import label_free_metrics
 
 H, W = 64, 96
 
@@ -86,7 +86,7 @@ def test_adapt_returns_a_fine_tuned_copy_and_leaves_the_model_alone(tmp_path):
     assert moved, "adaptation changed no weight"
     assert adapted.adapted["steps"] == 12 and adapted.adapted["pairs"] == 2
     assert adapted.adapted["objective_last"] < adapted.adapted["objective_first"]
-    assert adapted.predict(frames[0], frames[1]).shape == (H, W, 2)
+    assert adapted.predict(frames[0], frames[1]).flow.shape == (H, W, 2)
 
 
 def test_adapt_refuses_a_single_frame():
@@ -96,12 +96,12 @@ def test_adapt_refuses_a_single_frame():
 
 
 def test_infer_adapt_on_a_folder_writes_flows_and_keeps_the_checkpoint(tmp_path, capsys):
-    from nccflow.estimator import SHIPPED_MODELS
+    from nccflow.inference.estimator import SHIPPED_MODELS
 
     root, _ = _clip(tmp_path / "clip")
     digest = hashlib.sha256(SHIPPED_MODELS["synthetic-cpu"].file.read_bytes()).hexdigest()
     out = tmp_path / "out"
-    assert main(["infer", str(root), "--adapt", "4", "--out", str(out), "--checkpoint", "synthetic-cpu",
+    assert main(["infer", str(root), "--adapt-steps", "4", "--out", str(out), "--checkpoint", "synthetic-cpu",
                  "--format", "flo", "--no-progress"]) == 0
     assert "adapted on 2 pair(s) for 4 steps" in capsys.readouterr().out
     assert read_flow(out / "f_0.flo")[0].shape == (H, W, 2) and (out / "f_1.flo").is_file()
@@ -111,7 +111,7 @@ def test_infer_adapt_on_a_folder_writes_flows_and_keeps_the_checkpoint(tmp_path,
 def test_eval_on_footage_reports_label_free_figures(tmp_path, capsys):
     root, _ = _clip(tmp_path / "clip")
     out = tmp_path / "ev"
-    assert main(["eval", "--dataset", f"frames:{root}", "--out", str(out), "--checkpoint", "synthetic-cpu",
+    assert main(["eval", "--data", f"frames:{root}", "--out", str(out), "--checkpoint", "synthetic-cpu",
                  "--no-progress"]) == 0
     printed = capsys.readouterr().out
     assert "| census | photo | fb | occluded | crossings | blocked |" in printed and "label-free" in printed
@@ -122,8 +122,8 @@ def test_eval_on_footage_reports_label_free_figures(tmp_path, capsys):
 
 def test_adapting_on_a_video_streams_it(tmp_path):
     pytest.importorskip("av")
-    from nccflow.adapt import pairs_from_frames
     from nccflow.data import Video
+    from nccflow.inference.adapt import pairs_from_frames
 
     from .helpers import write_moving_bar_video
 
@@ -147,8 +147,8 @@ def test_adapt_and_label_free_eval_at_the_sintel_size(tmp_path, capsys):
         write_image(root / f"frame_{t}.png", f)
     adapted = load_estimator("footage-cpu", device="cpu").adapt(frames, steps=1, progress=False)
     assert adapted.adapted["network_size"] == [448, 1024]
-    assert adapted.predict(*frames).shape == (436, 1024, 2)
-    assert main(["eval", "--dataset", f"frames:{root}", "--out", str(tmp_path / "ev"), "--no-progress"]) == 0
+    assert adapted.predict(*frames).flow.shape == (436, 1024, 2)
+    assert main(["eval", "--data", f"frames:{root}", "--out", str(tmp_path / "ev"), "--no-progress"]) == 0
     (row,) = list(csv.DictReader(open(tmp_path / "ev" / "results.csv")))
     assert row["resolution"] == "native" and "footage-cpu" in row["checkpoint"]
     assert 0 <= float(row["occluded"]) < 1 and float(row["census"]) > 0

@@ -1,9 +1,9 @@
 import numpy as np
 import torch
 
-from nccflow.augment import GeometricConfig, PhotometricAugmentation, PhotometricConfig, random_geometric
+from nccflow.core.warping import backward_warp
+from nccflow.data.augment import GeometricConfig, PhotometricAugmentation, PhotometricConfig, random_geometric
 from nccflow.models import cost_volume, cost_volume_naive
-from nccflow.warping import backward_warp
 
 
 def test_photometric_same_for_both_frames_and_in_range():
@@ -76,7 +76,7 @@ def test_resize_to_the_training_size_scales_the_flow():
     import numpy as np
     import torch
 
-    from nccflow.augment import GeometricConfig, random_geometric
+    from nccflow.data.augment import GeometricConfig, random_geometric
 
     for (h, w), size in (((436, 1024), (448, 1024)), ((375, 1242), (640, 640))):
         flow = torch.stack([torch.full((h, w), 3.0), torch.full((h, w), -2.0)])

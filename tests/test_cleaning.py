@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from paths import FOOTAGE
 
+from nccflow.core.io import write_image
 from nccflow.data import FrameFolder, Video, from_spec
 from nccflow.data.cleaning import CleaningConfig, clean_pairs, frame_summary, scene_cuts
-from nccflow.io import write_image
 
 H, W, BAR = 96, 128, 12
 

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from nccflow.checkpoint import load_checkpoint, save_checkpoint
-from nccflow.cli import main
-from nccflow.config import ConfigError, load_config
-from nccflow.io import read_flow, write_image
+from nccflow.cli.main import main
+from nccflow.core.io import read_flow, write_image
 from nccflow.models import build_model
+from nccflow.models.checkpoint import load_checkpoint, save_checkpoint
+from nccflow.training.config import ConfigError, load_config
 
 from .helpers import write_moving_bar_video
 
@@ -44,7 +44,7 @@ def test_train_writes_checkpoints_metrics_and_config(trained):
 def test_eval_prints_table_and_writes_json_csv(trained, tmp_path, samples):
     ckpt = trained / "checkpoints" / "best.pt"
     out = tmp_path / "eval"
-    assert main(["eval", "--checkpoint", str(ckpt), "--dataset", "synthetic:3:5", "--dataset",
+    assert main(["eval", "--checkpoint", str(ckpt), "--data", "synthetic:3:5", "--data",
                  f"sintel-clean:{samples}/Sintel:training", "--out", str(out), "--write-flow", str(tmp_path / "flows"),
                  "--no-progress"]) == 0
     results = json.loads((out / "results.json").read_text())
@@ -80,6 +80,28 @@ def test_infer_pair_folder_video_and_no_overwrite(trained, tmp_path, capsys):
     assert main(["infer", str(video), "--checkpoint", ckpt, "--out", str(tmp_path / "video"), "--no-progress"]) == 0
     assert len(list((tmp_path / "video").glob("*.flo"))) == 2
 
+
+
+def test_flags_are_named_alike_across_commands(trained, tmp_path, capsys):
+    """--adapt is a flag (its steps are --adapt-steps), so the images after it stay inputs; datasets are --data in
+    train, eval and submit; the earlier spellings still work with a one-line note."""
+    ckpt = str(trained / "checkpoints" / "best.pt")
+    rng = np.random.default_rng(1)
+    a, b = tmp_path / "a.png", tmp_path / "b.png"
+    base = (rng.random((48, 64, 3)) * 255).astype(np.uint8)
+    write_image(a, base)
+    write_image(b, np.roll(base, 2, axis=1))
+    out = tmp_path / "adapted"
+    assert main(["infer", "--adapt", str(a), str(b), "--checkpoint", ckpt, "--out", str(out), "--no-progress"]) == 0
+    assert "adapted on 1 pair(s) for 24 steps" in capsys.readouterr().out
+    assert read_flow(out / "a.flo")[0].shape == (48, 64, 2)
+    assert main(["eval", "--checkpoint", ckpt, "--dataset", "synthetic:1:5", "--out", str(tmp_path / "e"),
+                 "--no-progress"]) == 0
+    assert "--dataset is now --data" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as done:
+        main(["eval", "--checkpoint", ckpt, "--out", str(tmp_path / "e2")])
+    assert done.value.code == 2
+    assert capsys.readouterr().err.strip() == "nccflow: error: eval: the argument --data is required"
 
 def test_infer_bad_inputs(trained, tmp_path, capsys):
     ckpt = str(trained / "checkpoints" / "best.pt")
@@ -155,7 +177,7 @@ def test_checkpoint_is_data_only(tmp_path):
             return (os.system, ("echo pwned",))
 
     torch.save({"format": "nccflow-checkpoint", "payload": Evil()}, tmp_path / "evil.pt")
-    from nccflow.checkpoint import CheckpointError
+    from nccflow.models.checkpoint import CheckpointError
 
     with pytest.raises(CheckpointError, match="evil.pt"):
         load_checkpoint(tmp_path / "evil.pt")
@@ -194,7 +216,7 @@ def test_save_checkpoint_is_atomic(tmp_path, monkeypatch):
 
 
 def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(tmp_path, monkeypatch):
-    import nccflow.train as training
+    import nccflow.training.trainer as training
 
     calls = {"n": 0}
     real = training.UnsupervisedObjective.__call__
@@ -226,11 +248,11 @@ def test_submission_writers_follow_server_layouts(trained, tmp_path):
     for t in (10, 11):
         write_image(k / f"000007_{t}.png", (rng.random((32, 48, 3)) * 255).astype(np.uint8))
     ckpt = str(trained / "checkpoints" / "best.pt")
-    assert main(["submit", "sintel", "--root", str(tmp_path / "Sintel"), "--out", str(tmp_path / "sub"),
+    assert main(["submit", "sintel", "--data", str(tmp_path / "Sintel"), "--out", str(tmp_path / "sub"),
                  "--checkpoint", ckpt, "--no-progress"]) == 0
     names = sorted(str(p.relative_to(tmp_path / "sub")) for p in (tmp_path / "sub").rglob("*.flo"))
     assert names == [f"{p}/ambush_1/frame_{t:04d}.flo" for p in ("clean", "final") for t in (1, 2)]
-    assert main(["submit", "kitti2015", "--root", str(tmp_path / "KITTI"), "--out", str(tmp_path / "ksub"),
+    assert main(["submit", "kitti2015", "--data", str(tmp_path / "KITTI"), "--out", str(tmp_path / "ksub"),
                  "--checkpoint", ckpt, "--no-progress"]) == 0
     flow, valid = read_flow(tmp_path / "ksub" / "flow" / "000007_10.png")
     assert flow.shape == (32, 48, 2) and valid.all()

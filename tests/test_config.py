@@ -2,8 +2,8 @@
 
 import pytest
 
-from nccflow.cli import main
-from nccflow.config import ConfigError, load_config
+from nccflow.cli.main import main
+from nccflow.training.config import ConfigError, load_config
 
 
 def test_numbers_from_overrides_yaml_and_typed_flags(tmp_path, monkeypatch):
@@ -13,7 +13,7 @@ def test_numbers_from_overrides_yaml_and_typed_flags(tmp_path, monkeypatch):
     assert cfg.optim.lr == 1e-4 and isinstance(cfg.optim.lr, float)
     assert cfg.optim.steps == 1_000_000 and isinstance(cfg.optim.steps, int) and cfg.seed == 7
     seen = {}
-    monkeypatch.setattr("nccflow.train.train", lambda config, **kw: seen.setdefault("config", config) and 1 / 0)
+    monkeypatch.setattr("nccflow.training.trainer.train", lambda config, **kw: seen.setdefault("config", config) and 1 / 0)
     with pytest.raises(ZeroDivisionError):
         main(["train", "--lr", "1e-05", "--steps", "5", "--seed", "3", "--out", str(tmp_path / "r")])
     config = seen["config"]
@@ -71,17 +71,17 @@ def test_stage_2_presets_start_from_the_chairs_checkpoint_and_say_so_when_it_is_
     with it, the network starts from exactly those weights."""
     import torch
 
-    from nccflow.checkpoint import save_checkpoint
-    from nccflow.config import preset
     from nccflow.models import build_model
-    from nccflow.train import Trainer
+    from nccflow.models.checkpoint import save_checkpoint
+    from nccflow.training.config import preset
+    from nccflow.training.trainer import Trainer
 
     monkeypatch.chdir(tmp_path)  # no runs/chairs/ here
     chairs_best = f"{preset('chairs').out_dir}/checkpoints/best.pt"
     for name in ("sintel", "kitti"):
         assert preset(name).init_from == chairs_best == "runs/chairs/checkpoints/best.pt"
     assert preset("chairs").init_from == ""
-    argv = ["train", "--preset", "sintel", "--train-data", "synthetic:8:0", "--set", "data.val=", "--out",
+    argv = ["train", "--preset", "sintel", "--data", "synthetic:8:0", "--set", "data.val=", "--out",
             str(tmp_path / "sintel"), "--no-progress"]
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 import nccflow
-from nccflow.export import export_program
+from nccflow.inference.export import export_program
 from nccflow.losses.objective import LossConfig, UnsupervisedObjective
 from nccflow.models import MODELS, FlowNetwork, build_model
 
@@ -35,7 +35,8 @@ def test_contract(name, tmp_path):
     b = np.roll(a, 2, axis=1)
 
     est = nccflow.Estimator(model, device="cpu", precision="float32")
-    flow, visible = est.predict(a, b, occlusion=True)
+    out = est.predict(a, b, occlusion=True)
+    flow, visible = out.flow, out.visible
     assert flow.shape == (h, w, 2) and np.isfinite(flow).all() and visible.shape == (h, w)
     assert model.flow(torch.rand(1, 3, h, w), torch.rand(1, 3, h, w)).shape == (1, 2, h, w)
 

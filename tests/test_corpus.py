@@ -21,9 +21,17 @@ import numpy as np
 import pytest
 from paths import FOOTAGE
 
-from nccflow.cli import main
-from nccflow.corpus import COLUMNS, CorpusItem, FlowStatistics, _quantile, corpus_items, read_table, run_corpus
-from nccflow.io import read_flow, read_image, write_image
+from nccflow.cli.main import main
+from nccflow.core.io import read_flow, read_image, write_image
+from nccflow.inference.corpus import (
+    COLUMNS,
+    CorpusItem,
+    FlowStatistics,
+    _quantile,
+    corpus_items,
+    read_table,
+)
+from nccflow.inference.corpus_run import run_corpus
 
 av = pytest.importorskip("av")
 torch = pytest.importorskip("torch")

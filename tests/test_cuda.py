@@ -4,11 +4,11 @@ and export on the GPU. Skipped where there is no CUDA (``benchmarks/gpu_check.py
 import pytest
 import torch
 
-from nccflow.export import export_onnx, export_program
+from nccflow.inference.export import export_onnx, export_program
 from nccflow.losses import LossConfig, UnsupervisedObjective, non_blocking_loss, non_intersection_loss
 from nccflow.losses.photometric import census_loss
 from nccflow.models import build_model, cost_volume
-from nccflow.train import amp_dtype
+from nccflow.training.trainer import amp_dtype
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 TINY = dict(channels=8, decoder_widths=(16, 16, 8, 8, 8), refine_widths=(16, 16, 8, 8, 8, 8))
@@ -47,8 +47,8 @@ def test_bfloat16_estimator_on_cuda_follows_float32_on_the_cpu():
     g = torch.Generator().manual_seed(3)
     x1 = torch.rand(1, 3, 436, 1024, generator=g)
     x2 = torch.roll(x1, shifts=(2, 3), dims=(2, 3))
-    reference = load_estimator("footage-cpu", device="cpu").predict_batch(x1, x2)
-    fast = load_estimator("footage-cpu", device="cuda", precision="bfloat16").predict_batch(x1, x2).cpu()
+    reference = load_estimator("footage-cpu", device="cpu").predict_batch(x1, x2).flow
+    fast = load_estimator("footage-cpu", device="cuda", precision="bfloat16").predict_batch(x1, x2).flow.cpu()
     assert (reference - fast).norm(dim=1).mean() < 0.1
 
 

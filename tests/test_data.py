@@ -4,6 +4,8 @@ import numpy as np
 import pytest
 import torch
 
+from nccflow.core.io import read_flow, read_image, write_flow, write_image
+from nccflow.core.warping import backward_warp
 from nccflow.data import (
     KITTI2012,
     KITTI2015,
@@ -18,8 +20,6 @@ from nccflow.data import (
     from_spec,
 )
 from nccflow.data.synthetic import SyntheticConfig, render_pair
-from nccflow.io import read_flow, read_image, write_flow, write_image
-from nccflow.warping import backward_warp
 
 from .helpers import write_moving_bar_video
 from .standins import flow, image, write_chairs, write_kitti, write_sintel
@@ -108,7 +108,7 @@ def test_sintel_reads_back_what_was_written_and_keeps_every_pixel_valid(tmp_path
 def test_sintel_epe_is_over_all_pixels_with_the_valid_only_figure_beside_it(tmp_path):
     """Zero flow against a ground truth of 1 px everywhere and 11 px on the 10 invalid pixels of 96: the
     official EPE is (86 + 110) / 96, the valid-only one 1."""
-    from nccflow.evaluate import evaluate, zero_flow_estimator
+    from nccflow.evaluation.evaluate import evaluate, zero_flow_estimator
 
     rng = np.random.default_rng(4)
     _, _, _, invalid = _write_sintel_pair(tmp_path, "alley_1", 1, (8, 12), rng, 10)

@@ -9,12 +9,12 @@ import sys
 import pytest
 import torch
 
-from nccflow.checkpoint import load_checkpoint, model_from_checkpoint
-from nccflow.config import load_config
 from nccflow.data import from_spec
-from nccflow.estimator import Estimator
-from nccflow.evaluate import evaluate
-from nccflow.train import step_batch, train
+from nccflow.evaluation.evaluate import evaluate
+from nccflow.inference.estimator import Estimator
+from nccflow.models.checkpoint import load_checkpoint, model_from_checkpoint
+from nccflow.training.config import load_config
+from nccflow.training.trainer import step_batch, train
 
 # The synthetic preset at 64x64 with every flow head live (not zero-initialised), photometric augmentation and
 # self-supervision from the first step: every layer gets a gradient at every step. Level dropout is off because
@@ -82,8 +82,8 @@ def test_ddp_two_processes_equal_one_process_on_the_joint_batch(tmp_path):
 SCRIPT = """
 import os, sys
 import nccflow.losses.objective as objective
-from nccflow.config import load_config
-from nccflow.train import TrainingError, train
+from nccflow.training.config import load_config
+from nccflow.training.trainer import TrainingError, train
 
 real, calls = objective.smoothness_loss, []
 

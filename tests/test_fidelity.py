@@ -9,15 +9,15 @@ import torch
 import torch.nn.functional as F
 
 import nccflow.models.pwc as pwc
-from nccflow.checkpoint import save_checkpoint
-from nccflow.cli import main
+from nccflow.cli.main import main
+from nccflow.core.warping import backward_warp, resize_flow
 from nccflow.data import from_spec
-from nccflow.estimator import load_estimator
-from nccflow.evaluate import evaluate, zero_flow_estimator
+from nccflow.evaluation.evaluate import evaluate, zero_flow_estimator
+from nccflow.inference.estimator import load_estimator
 from nccflow.losses import LossConfig, UnsupervisedObjective
 from nccflow.losses.smoothness import edge_weights, smoothness_loss
 from nccflow.models import build_model
-from nccflow.warping import backward_warp, resize_flow
+from nccflow.models.checkpoint import save_checkpoint
 
 from .standins import write_kitti
 
@@ -217,7 +217,7 @@ def test_kitti_reports_all_and_non_occluded_pixels(tmp_path, capsys):
     # Only flow_occ/ downloaded: it is used alone, and eval says so.
     (root / "training" / "flow_noc").rename(root / "training" / "flow_noc.away")
     ckpt = save_checkpoint(tmp_path / "m.pt", "pwc", TINY, build_model("pwc", **TINY).state_dict())
-    assert main(["eval", "--checkpoint", str(ckpt), "--dataset", f"kitti2015:{root}:training", "--out",
+    assert main(["eval", "--checkpoint", str(ckpt), "--data", f"kitti2015:{root}:training", "--out",
                  str(tmp_path / "e"), "--no-progress", "--device", "cpu"]) == 0
     out = capsys.readouterr().out
     assert "only flow_occ/ exists" in out and "ground_truth: flow_occ" in out

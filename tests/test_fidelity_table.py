@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from nccflow.config import preset
 from nccflow.models import MODELS
+from nccflow.training.config import preset
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "recipes.md"
 PAPER = ("chairs", "sintel", "kitti")

@@ -89,7 +89,7 @@ def test_fit_pads_by_repeating_edges_and_brings_flow_back_in_input_pixels():
 def test_estimator_values_on_the_pad_and_resize_paths(mode, size, expect):
     net = ConstantFlow(1.0, -0.5)
     est = nccflow.Estimator(net, device="cpu", mode=mode, precision="float32")
-    flow = est.predict(np.zeros((*size, 3), np.uint8), np.zeros((*size, 3), np.uint8))
+    flow = est.predict(np.zeros((*size, 3), np.uint8), np.zeros((*size, 3), np.uint8)).flow
     assert flow.shape == (*size, 2)
     np.testing.assert_allclose(flow[..., 0], expect[0], rtol=1e-5)
     np.testing.assert_allclose(flow[..., 1], expect[1], rtol=1e-5)
@@ -98,7 +98,7 @@ def test_estimator_values_on_the_pad_and_resize_paths(mode, size, expect):
 
 def test_max_side_values():
     est = nccflow.Estimator(ConstantFlow(1.0, 1.0), device="cpu", max_side=512, precision="float32")
-    flow = est.predict_batch(torch.zeros(1, 3, 436, 1024), torch.zeros(1, 3, 436, 1024))
+    flow = est.predict_batch(torch.zeros(1, 3, 436, 1024), torch.zeros(1, 3, 436, 1024)).flow
     assert torch.allclose(flow, torch.full_like(flow, 8.0))  # 218x512 working size: x4 then x2
 
 
@@ -117,8 +117,8 @@ def test_coarse_to_fine_finds_motion_beyond_the_search_range_of_one_pass():
     x2 = torch.roll(x1, -shift, -1)  # frame 2 at x - 40 shows frame 1 at x: flow u = -40
     one = nccflow.Estimator(ShortSightedShift(), device="cpu", precision="float32")
     chain = nccflow.Estimator(ShortSightedShift(), device="cpu", precision="float32", coarse_to_fine=(128,))
-    u_one = float(one.predict_batch(x1, x2)[0, 0, :, 64:-64].mean())
-    u_chain = float(chain.predict_batch(x1, x2)[0, 0, :, 64:-64].mean())
+    u_one = float(one.predict_batch(x1, x2).flow[0, 0, :, 64:-64].mean())
+    u_chain = float(chain.predict_batch(x1, x2).flow[0, 0, :, 64:-64].mean())
     assert abs(u_one + shift) >= 20  # one pass cannot reach it
     assert abs(u_chain + shift) < 1.5, u_chain
     assert [f.working_size for f in chain.passes(h, w)] == [(32, 128), (128, 512)]
@@ -128,7 +128,7 @@ def test_coarse_to_fine_finds_motion_beyond_the_search_range_of_one_pass():
 
 
 def test_local_census_error_is_eq1s_distance_box_averaged():
-    from nccflow.labelfree import OUT_OF_FRAME_COST, local_census_error
+    from nccflow.evaluation.labelfree import OUT_OF_FRAME_COST, local_census_error
     from nccflow.losses.photometric import census_transform, soft_hamming
 
     g = torch.Generator().manual_seed(0)
@@ -142,7 +142,7 @@ def test_local_census_error_is_eq1s_distance_box_averaged():
 
 
 def test_fusion_takes_the_better_candidate_per_region():
-    from nccflow.labelfree import fuse_flows
+    from nccflow.evaluation.labelfree import fuse_flows
 
     h, w = 96, 192
     x1 = _texture(h, w, seed=3)
@@ -196,14 +196,14 @@ def test_guarded_adaptation_refuses_a_copy_that_explains_the_clip_worse():
     assert not ruined.adapted["kept"]
     assert ruined.adapted["after"]["census"] >= ruined.adapted["before"]["census"] or \
         ruined.adapted["after"]["occluded"] > ruined.adapted["before"]["occluded"] + 0.1
-    np.testing.assert_array_equal(ruined.predict(frames[0], frames[1]), est.predict(frames[0], frames[1]))
+    np.testing.assert_array_equal(ruined.predict(frames[0], frames[1]).flow, est.predict(frames[0], frames[1]).flow)
     forced = est.adapt(frames, steps=12, lr=1e-2, guard=False, progress=False)
-    assert forced.adapted["kept"] and not np.array_equal(forced.predict(frames[0], frames[1]),
-                                                         est.predict(frames[0], frames[1]))
+    assert forced.adapted["kept"] and not np.array_equal(forced.predict(frames[0], frames[1]).flow,
+                                                         est.predict(frames[0], frames[1]).flow)
 
 
 def test_held_out_split():
-    from nccflow.adapt import held_out_split
+    from nccflow.inference.adapt import held_out_split
 
     assert held_out_split(3) == ([0, 1, 2], [0, 1, 2])
     assert held_out_split(9) == ([0, 1, 2, 4, 5, 6, 8], [3, 7])
@@ -247,7 +247,7 @@ def test_adaptation_improves_a_pair_with_a_known_answer():
     adapted = est.adapt([a, b], progress=False)
 
     def epe(e):
-        return float(np.linalg.norm(e.predict(a, b) - gt, axis=2)[valid].mean())
+        return float(np.linalg.norm(e.predict(a, b).flow - gt, axis=2)[valid].mean())
 
     before, after = epe(est), epe(adapted)
     assert adapted.adapted["kept"]

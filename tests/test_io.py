@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
-from nccflow.io import FlowFormatError, read_flow, read_image, read_sintel_mask, write_flow, write_image
+from nccflow.core.io import FlowFormatError, read_flow, read_image, read_sintel_mask, write_flow, write_image
 
 
 @pytest.fixture

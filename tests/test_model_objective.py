@@ -5,7 +5,7 @@ from skimage import data
 from skimage.transform import resize
 
 import nccflow
-from nccflow.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from nccflow.core.warping import backward_warp, in_frame_mask, resize_flow
 from nccflow.losses import (
     LossConfig,
     UnsupervisedObjective,
@@ -16,7 +16,7 @@ from nccflow.losses import (
     wang_visibility,
 )
 from nccflow.models import FlowNetwork, build_model, cost_volume, cost_volume_naive, register_model
-from nccflow.warping import backward_warp, in_frame_mask, resize_flow
+from nccflow.models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 
 TINY = dict(channels=8, decoder_widths=(16, 16, 8, 8, 8), refine_widths=(16, 16, 8, 8, 8, 8))
 
@@ -160,13 +160,14 @@ def test_estimator_gives_the_network_flow_brought_back_to_the_input(size, mode, 
     a = (rng.random((*size, 3)) * 255).astype(np.uint8)
     b = np.roll(a, 2, axis=1)
     for x, y in ((a, a), (a, b)):
-        flow = est.predict(x, y)
+        flow = est.predict(x, y).flow
         assert flow.shape == (*size, 2) and flow.dtype == np.float32
         expected = _by_hand(model, x, y, working, network)
         assert np.abs(expected).max() > 0.5  # a random network: flows of several pixels, not zeros
         np.testing.assert_allclose(flow, expected, atol=1e-4, rtol=1e-4)
     grey = a[..., 0]
-    flow, visible = est.predict(grey, grey, occlusion=True)
+    out = est.predict(grey, grey, occlusion=True)
+    flow, visible = out.flow, out.visible
     np.testing.assert_allclose(flow, _by_hand(model, np.repeat(grey[..., None], 3, 2), np.repeat(grey[..., None], 3, 2),
                                               working, network), atol=1e-4, rtol=1e-4)
     assert visible.shape == size and visible.dtype == bool
@@ -360,7 +361,7 @@ def test_checkpoint_round_trip_and_errors(tmp_path):
     path = save_checkpoint(tmp_path / "m.pt", "pwc", TINY, model.state_dict(), step=3)
     est = nccflow.load_estimator(path, device="cpu")
     x = np.zeros((32, 32, 3), np.uint8)
-    assert est.predict(x, x).shape == (32, 32, 2)
+    assert est.predict(x, x).flow.shape == (32, 32, 2)
     assert load_checkpoint(path)["step"] == 3
     torch.save({"weights": 1}, tmp_path / "other.pt")
     with pytest.raises(CheckpointError, match="not an nccflow checkpoint"):
@@ -397,7 +398,7 @@ def test_fused_census_equals_composed_definition():
 
 def test_shipped_model_loads_and_beats_zero_flow():
     from nccflow.data import SyntheticFlow
-    from nccflow.evaluate import evaluate, zero_flow_estimator
+    from nccflow.evaluation.evaluate import evaluate, zero_flow_estimator
 
     est = nccflow.load_estimator("synthetic-cpu", device="cpu")
     assert est.max_side == 256 and est.recommended["train_size"] == [96, 128]
@@ -406,4 +407,4 @@ def test_shipped_model_loads_and_beats_zero_flow():
     zero = evaluate(zero_flow_estimator(), test, progress=False)["image"]["epe"]
     assert ours < 0.75 * zero
     a = np.zeros((300, 400, 3), np.uint8)
-    assert est.predict(a, a).shape == (300, 400, 2)  # downsized to max_side inside, flow at the input size
+    assert est.predict(a, a).flow.shape == (300, 400, 2)  # downsized to max_side inside, flow at the input size

@@ -1,4 +1,4 @@
-"""The atomic-write API every command writes through (nccflow.outputs.atomic_write): a temporary name in the
+"""The atomic-write API every command writes through (nccflow.core.outputs.atomic_write): a temporary name in the
 target folder, opened without following links, fsynced and renamed; a full disk is one error naming the file."""
 
 import os
@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from nccflow.outputs import DiskFullError, atomic_write, write_atomic
+from nccflow.core.outputs import DiskFullError, atomic_write, write_atomic
 
 
 def test_atomic_write_replaces_whole_file_and_leaves_no_temporary(tmp_path):
@@ -50,7 +50,7 @@ def test_a_link_made_inside_the_output_folder_is_not_followed(tmp_path):
 def test_real_file_size_limit_is_one_error_naming_the_file(tmp_path):
     target = tmp_path / "big.bin"
     target.write_bytes(b"earlier")
-    code = ("import sys\nfrom nccflow.outputs import write_atomic\n"
+    code = ("import sys\nfrom nccflow.core.outputs import write_atomic\n"
             f"write_atomic({str(target)!r}, b'x' * 200_000)\n")
     r = subprocess.run(["bash", "-c", f"ulimit -f 16; exec {sys.executable} -c \"$0\"", code],
                        capture_output=True, text=True)

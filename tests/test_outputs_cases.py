@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from nccflow.cli import main
-from nccflow.io import read_flow, read_image, write_flow, write_image
-from nccflow.outputs import LOCK, MANIFEST, read_manifest
+from nccflow.cli.main import main
+from nccflow.core.io import read_flow, read_image, write_flow, write_image
+from nccflow.core.outputs import LOCK, MANIFEST, read_manifest
 
 SMALL = ["--set", "data.synthetic.size=[64,64]", "--set", "data.train=synthetic:16:0", "--set", "data.val=",
          "--set", "data.workers=0", "--set", "log_every=1", "--set", "tensorboard=false", "--no-progress"]
@@ -117,7 +117,7 @@ def test_overwrite_delete_removes_only_the_runs_own_files(tmp_path):
     (out / "tensorboard").mkdir(exist_ok=True)
     (out / "tensorboard" / "notes.txt").write_text("my notes")
     (out / "notes.md").write_text("more notes")
-    assert _train(out, "--steps", "1", "--overwrite", "delete") == 0
+    assert _train(out, "--steps", "1", "--overwrite", "--delete-old") == 0
     assert mine.read_bytes() == b"the user's own model"
     assert (out / "tensorboard" / "notes.txt").read_text() == "my notes" and (out / "notes.md").is_file()
     assert sorted(p.name for p in (out / "checkpoints").glob("step_*.pt")) == ["step_00000001.pt"]
@@ -162,7 +162,7 @@ def test_export_refuses_an_existing_or_linked_onnx_sidecar(tmp_path, capsys):
 def test_eval_of_two_frame_folders_writes_two_flow_folders(tmp_path, capsys):
     fa, fb = _frames(tmp_path / "fA", 3, seed=1), _frames(tmp_path / "fB", 3, seed=2, step=5)
     wf = tmp_path / "wf"
-    args = ["eval", "--dataset", f"frames:{fa}", "--dataset", f"frames:{fb}", "--write-flow", str(wf), "--out",
+    args = ["eval", "--data", f"frames:{fa}", "--data", f"frames:{fb}", "--write-flow", str(wf), "--out",
             str(tmp_path / "ev"), "--no-progress"]
     assert main(args) == 0
     folders = sorted(p.name for p in wf.iterdir() if p.is_dir())
@@ -244,7 +244,7 @@ def test_kill_9_during_infer_leaves_no_truncated_output(tmp_path):
 
 
 _UNDER_LIMIT = """import resource, sys
-from nccflow.cli import main
+from nccflow.cli.main import main
 for limit, args in {commands!r}:
     resource.setrlimit(resource.RLIMIT_FSIZE, (limit, resource.RLIM_INFINITY))  # what ulimit -f sets
     print("exit", main(args), flush=True)
@@ -253,13 +253,13 @@ for limit, args in {commands!r}:
 
 
 def test_full_disk_during_infer_eval_synth_and_train_is_one_line_and_leaves_no_torn_file(tmp_path):
-    # One process under a real file-size limit runs the commands as the command line does (nccflow.cli.main).
+    # One process under a real file-size limit runs the commands as the command line does (nccflow.cli.main.main).
     frames = _frames(tmp_path / "frames", 3, size=(96, 128))
     inf, ev, syn, run = (tmp_path / n for n in ("inf", "ev", "syn", "run"))
     assert _train(run, "--steps", "2") == 0
     good = (run / "checkpoints" / "step_00000002.pt").read_bytes()
     commands = [(12 << 10, ["infer", str(frames), "--out", str(inf), "--no-progress"]),  # limits in bytes
-                (256, ["eval", "--dataset", "synthetic:1:3", "--out", str(ev), "--no-progress"]),
+                (256, ["eval", "--data", "synthetic:1:3", "--out", str(ev), "--no-progress"]),
                 (8 << 10, ["synth", "--out", str(syn), "--num", "2", "--size", "64", "64", "--no-progress"]),
                 (64 << 10, ["train", "--out", str(run), "--steps", "4", "--resume", *SMALL])]
     r = _run([sys.executable, "-c", _UNDER_LIMIT.format(commands=commands)])
@@ -412,9 +412,9 @@ def test_cleaning_a_video_streams_memory_flat_in_its_length(tmp_path):
 
 def test_a_clip_that_cleaning_empties_is_one_line_in_eval_and_train(tmp_path, capsys):
     clip = _video(tmp_path / "cuts.mp4", _cuts_only(8))
-    assert main(["eval", "--dataset", f"video:{clip}", "--out", str(tmp_path / "ev"), "--no-progress"]) == 2
+    assert main(["eval", "--data", f"video:{clip}", "--out", str(tmp_path / "ev"), "--no-progress"]) == 2
     _one_line_error(capsys, "cuts.mp4", "cleaning kept none of its 7 pair(s)", "7 across")
-    assert main(["train", "--preset", "footage", "--train-data", f"video:{clip}", "--val-data", "", "--out",
+    assert main(["train", "--preset", "footage", "--data", f"video:{clip}", "--val-data", "", "--out",
                  str(tmp_path / "run"), "--set", "data.workers=0", "--no-progress"]) == 2
     _one_line_error(capsys, "cuts.mp4", "cleaning kept none")
 
@@ -433,7 +433,7 @@ def test_one_line_errors_for_seed_train_out_dot_and_foreign_lock(tmp_path, capsy
     monkeypatch.chdir(tmp_path)
     (tmp_path / "notes.txt").write_text("mine")
     assert _train(".", "--steps", "1") == 0
-    assert _train(".", "--steps", "1", "--overwrite", "move") == 0
+    assert _train(".", "--steps", "1", "--overwrite") == 0
     assert (tmp_path / "notes.txt").read_text() == "mine"
     assert list(tmp_path.parent.glob(f"{tmp_path.name}.old-*/checkpoints/step_00000001.pt"))
     # A lock whose pid now belongs to an unrelated live process is stale (its start time differs) ...
@@ -463,7 +463,7 @@ def test_video_with_existing_outputs_is_refused_before_adaptation(tmp_path, caps
     assert main(["infer", str(clip), "--out", str(out), "--no-progress"]) == 0
     stamp = {p: p.stat().st_mtime_ns for p in out.glob("clip_*")}
     capsys.readouterr()
-    assert main(["infer", str(clip), "--out", str(out), "--adapt", "1", "--no-progress"]) == 2
+    assert main(["infer", str(clip), "--out", str(out), "--adapt-steps", "1", "--no-progress"]) == 2
     captured = capsys.readouterr()
     assert "adapted" not in captured.out and "exists" in captured.err and len(captured.err.splitlines()) == 1
     assert {p: p.stat().st_mtime_ns for p in out.glob("clip_*")} == stamp
@@ -471,7 +471,7 @@ def test_video_with_existing_outputs_is_refused_before_adaptation(tmp_path, caps
 
 def test_a_second_session_into_an_output_folder_is_refused(tmp_path):
     """The lock and the manifest are one API for every command (corpus included)."""
-    from nccflow.outputs import OutputFolder, OutputFolderError
+    from nccflow.core.outputs import OutputFolder, OutputFolderError
 
     with OutputFolder(tmp_path / "o", command="corpus") as first:
         first.write_bytes("a.txt", "x")
@@ -483,5 +483,5 @@ def test_a_second_session_into_an_output_folder_is_refused(tmp_path):
 def test_eval_of_frames_of_mixed_sizes_is_one_line(tmp_path, capsys):
     frames = _frames(tmp_path / "mixed", 4, size=(72, 96))
     write_image(frames / "f_002.png", np.zeros((64, 64, 3), np.uint8))
-    assert main(["eval", "--dataset", f"frames:{frames}", "--out", str(tmp_path / "ev"), "--no-progress"]) == 2
+    assert main(["eval", "--data", f"frames:{frames}", "--out", str(tmp_path / "ev"), "--no-progress"]) == 2
     _one_line_error(capsys, "f_002.png", "64x64", "96x72", "one size")

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from nccflow.checkpoint import load_checkpoint
-from nccflow.config import ConfigError, load_config
-from nccflow.train import train
+from nccflow.models.checkpoint import load_checkpoint
+from nccflow.training.config import ConfigError, load_config
+from nccflow.training.trainer import train
 
 from .standins import CHAIRS, KITTI, SINTEL, write_chairs, write_kitti, write_sintel
 
@@ -81,7 +81,7 @@ def test_a_crop_larger_than_the_frames_is_one_clear_error(layouts, tmp_path):
 def test_the_footage_preset_runs_on_real_sized_clips(tmp_path):
     """The footage preset as it ships (init from synthetic-cpu, 256x384 crops, synthetic mix, cleaning) on a
     letterboxed 480x848 clip with a cut (the Sintel trailer's size) and a 540x960 clip at stride 2."""
-    from nccflow.io import write_image
+    from nccflow.core.io import write_image
 
     rng = np.random.default_rng(0)
 

@@ -14,13 +14,13 @@ import pytest
 import torch
 from PIL import Image
 
-from nccflow.checkpoint import CheckpointError, load_checkpoint, model_from_checkpoint
-from nccflow.cli import main
+from nccflow.cli.main import main
+from nccflow.core.io import FlowFormatError, read_flow, read_image, write_flow, write_image
 from nccflow.data import FlyingChairs
-from nccflow.estimator import SHIPPED_MODELS
-from nccflow.evaluate import zero_flow_estimator
-from nccflow.infer import infer_dataset
-from nccflow.io import FlowFormatError, read_flow, read_image, write_flow, write_image
+from nccflow.evaluation.evaluate import zero_flow_estimator
+from nccflow.inference.estimator import SHIPPED_MODELS
+from nccflow.inference.infer import infer_dataset
+from nccflow.models.checkpoint import CheckpointError, load_checkpoint, model_from_checkpoint
 
 from .helpers import write_moving_bar_video
 
@@ -58,7 +58,7 @@ def test_two_concurrent_trainings_into_one_folder(tmp_path, capsys):
         first.wait()
     # The killed run left its lock behind: the next run reports it as stale and takes the folder over.
     assert (out / ".nccflow.lock").exists()
-    assert _train(out, "--steps", "2", "--overwrite", "delete") == 0
+    assert _train(out, "--steps", "2", "--overwrite", "--delete-old") == 0
     assert not (out / ".nccflow.lock").exists()
 
 
@@ -77,7 +77,7 @@ def test_a_second_run_into_a_used_folder(tmp_path, capsys):
     assert len(moved) == 1 and {p.name for p in (moved[0] / "checkpoints").glob("*.pt")} == set(old)
     assert [p.name for p in (out / "checkpoints").glob("step_*.pt")] == ["step_00000002.pt"]
     assert load_checkpoint(out / "checkpoints" / "step_00000002.pt")["config"]["optim"]["steps"] == 2
-    assert _train(out, "--steps", "3", "--overwrite", "delete") == 0
+    assert _train(out, "--steps", "3", "--overwrite", "--delete-old") == 0
     assert [p.name for p in (out / "checkpoints").glob("step_*.pt")] == ["step_00000003.pt"]
     assert len(list(tmp_path.glob("run.old-*"))) == 1
 
@@ -169,7 +169,7 @@ def test_output_commands_never_replace_silently(tmp_path, capsys):
     pairs = _pair(tmp_path)
     ev = tmp_path / "eval"
     for attempt, code in ((["--no-progress"], 0), (["--no-progress"], 2), (["--no-progress", "--overwrite"], 0)):
-        assert main(["eval", "--dataset", "synthetic:2:3", "--out", str(ev), *attempt]) == code
+        assert main(["eval", "--data", "synthetic:2:3", "--out", str(ev), *attempt]) == code
     assert "results.json exists" in capsys.readouterr().err
     model = tmp_path / "m"
     assert main(["export", "--out", str(model), "--size", "64", "96", "--format", "program"]) == 0
@@ -248,7 +248,7 @@ def _exit_code(argv) -> int:
     (["export", "--out", "m", "--size", "50", "64", "--format", "program"], ["--size", "multiples of 32"]),
     (["infer", "A", "--out", "o"], ["one image has no flow"]),
     (["infer", "A", "B", "--out", "o", "--format", "flo,jpeg"], ["--format", "flo,jpeg"]),
-    (["eval", "--dataset", "nope:x", "--out", "o"], ["unknown name 'nope'"]),
+    (["eval", "--data", "nope:x", "--out", "o"], ["unknown name 'nope'"]),
     (["train", "--steps", "-1"], ["--steps", "positive integer"]),
 ])
 def test_command_line_mistakes_are_one_line_exit_2(argv, needles, tmp_path, capsys, monkeypatch):
@@ -270,7 +270,7 @@ def test_export_writes_what_the_installed_packages_allow(tmp_path, monkeypatch, 
 
 
 def test_help_and_version_do_not_import_torch():
-    code = ("import sys, contextlib, io\nfrom nccflow.cli import main\n"
+    code = ("import sys, contextlib, io\nfrom nccflow.cli.main import main\n"
             "for argv in (['--help'], ['--version'], ['train', '--help']):\n"
             "    with contextlib.suppress(SystemExit), contextlib.redirect_stdout(io.StringIO()):\n"
             "        main(argv)\n"
@@ -284,7 +284,7 @@ def test_infer_format_and_default_model(tmp_path, capsys):
     # --format no longer swallows the images, and without --checkpoint the shipped model is used.
     assert main(["infer", "--format", "flo", *pair, "--out", str(tmp_path / "o"), "--no-progress"]) == 0
     assert [p.name for p in (tmp_path / "o").iterdir() if p.name != ".nccflow-outputs.jsonl"] == ["a.flo"]
-    assert main(["eval", "--dataset", "synthetic:1:2", "--out", str(tmp_path / "e"), "--no-progress"]) == 0
+    assert main(["eval", "--data", "synthetic:1:2", "--out", str(tmp_path / "e"), "--no-progress"]) == 0
     assert "footage-cpu.pt" in json.loads((tmp_path / "e" / "results.json").read_text())["synthetic:1:2"][
         "checkpoint"]["path"]
 
@@ -313,11 +313,11 @@ def test_unsafe_checkpoint_message_does_not_teach_how_to_load_it(tmp_path, capsy
 
 
 def test_an_internal_error_keeps_its_traceback(tmp_path, monkeypatch):
-    import nccflow.evaluate
+    import nccflow.evaluation.evaluate
 
     def bug(*args, **kwargs):
         raise ValueError("an internal bug")
 
-    monkeypatch.setattr(nccflow.evaluate, "evaluate", bug)
+    monkeypatch.setattr(nccflow.evaluation.evaluate, "evaluate", bug)
     with pytest.raises(ValueError, match="an internal bug"):
-        main(["eval", "--dataset", "synthetic:1:2", "--out", str(tmp_path / "e"), "--no-progress"])
+        main(["eval", "--data", "synthetic:1:2", "--out", str(tmp_path / "e"), "--no-progress"])

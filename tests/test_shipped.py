@@ -1,4 +1,4 @@
-"""Every shipped model's entry (nccflow.shipped) against its file, its committed evidence and its model card."""
+"""Every shipped model's entry (nccflow.inference.shipped) against its file, its committed evidence and its model card."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 
 import nccflow
-from nccflow.checkpoint import load_checkpoint, model_from_checkpoint
-from nccflow.shipped import DEFAULT_MODEL, SHIPPED_MODELS, describe_settings
+from nccflow.inference.shipped import DEFAULT_MODEL, SHIPPED_MODELS, describe_settings
+from nccflow.models.checkpoint import load_checkpoint, model_from_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -8,14 +8,8 @@ import pytest
 import torch
 
 from nccflow import Estimator, load_estimator
-from nccflow.cli import PRECISIONS as CLI_PRECISIONS
-from nccflow.config import load_config
-from nccflow.data import SyntheticFlow
-from nccflow.data.synthetic import SyntheticConfig
-from nccflow.losses import LossConfig, UnsupervisedObjective
-from nccflow.models import build_model, cost_volume, cost_volume_naive
-from nccflow.models.cost_volume import TILE
-from nccflow.precision import (
+from nccflow.cli.main import PRECISIONS as CLI_PRECISIONS
+from nccflow.core.precision import (
     PRECISION_CHOICES,
     PRECISIONS,
     channels_last,
@@ -24,7 +18,13 @@ from nccflow.precision import (
     network_input,
     resolve_precision,
 )
-from nccflow.train import Trainer
+from nccflow.data import SyntheticFlow
+from nccflow.data.synthetic import SyntheticConfig
+from nccflow.losses import LossConfig, UnsupervisedObjective
+from nccflow.models import build_model, cost_volume, cost_volume_naive
+from nccflow.models.cost_volume import TILE
+from nccflow.training.config import load_config
+from nccflow.training.trainer import Trainer
 
 from .test_model_objective import TINY
 from .test_trainer import TINY as TRAINER_TINY
@@ -82,7 +82,7 @@ def test_bfloat16_inference_follows_float32_at_sintel_size():
     reference = load_estimator("footage-cpu", device="cpu", precision="float32", coarse_to_fine=())
     fast = load_estimator("footage-cpu", device="cpu", precision="bfloat16", coarse_to_fine=())
     before = {k: v.clone() for k, v in fast.model.state_dict().items()}
-    a, b = reference.predict_batch(x1, x2), fast.predict_batch(x1, x2)
+    a, b = reference.predict_batch(x1, x2).flow, fast.predict_batch(x1, x2).flow
     assert b.dtype == torch.float32 and b.shape == a.shape == (1, 2, 436, 1024)
     difference = (a - b).norm(dim=1).mean().item()
     moving = a.norm(dim=1).mean().item()
@@ -90,7 +90,7 @@ def test_bfloat16_inference_follows_float32_at_sintel_size():
     assert next(fast.network.parameters()).dtype == torch.bfloat16
     assert all(p.dtype == torch.float32 for p in fast.model.parameters())
     assert all(torch.equal(before[k], v) for k, v in fast.model.state_dict().items())
-    _, visible = fast.predict_batch(x1, x2, occlusion=True)
+    visible = fast.predict_batch(x1, x2, occlusion=True).visible
     assert visible.shape == (1, 1, 436, 1024)
     small = pair["images"][0, :, :64, :96].permute(1, 2, 0).numpy()  # adaptation keeps the precision (any size)
     assert fast.adapt([small] * 2, steps=1, progress=False).precision == "bfloat16"
@@ -163,7 +163,7 @@ def test_amp_training_resumes_exactly(tmp_path):
         return load_config("synthetic", overrides=[*TRAINER_TINY, "amp=true", f"optim.steps={steps}", "data.val=",
                                                    f"out_dir={tmp_path / name}"])
 
-    from nccflow.train import train
+    from nccflow.training.trainer import train
 
     full = train(config("full", 3), progress=False)
     train(config("split", 3), progress=False, max_steps_this_run=1)
@@ -189,8 +189,8 @@ def test_trainer_amp_runs_channels_last_with_one_sync_per_step(tmp_path):
 def test_cli_precision_bfloat16_infer_and_eval(tmp_path, capsys):
     """``--precision bfloat16`` with the default model: infer writes the flow of a real-size (436x1024) pair
     close to the float32 one; eval records the precision; a wrong value is one clear line."""
-    from nccflow.cli import main
-    from nccflow.io import read_flow, write_image
+    from nccflow.cli.main import main
+    from nccflow.core.io import read_flow, write_image
 
     pair = SyntheticFlow(1, seed=3, config=SyntheticConfig(size=(436, 1024)))[0]["images"]
     for t in range(2):
@@ -206,7 +206,7 @@ def test_cli_precision_bfloat16_infer_and_eval(tmp_path, capsys):
     # let the fusion pick the other candidate in places: 0.24 px mean, most pixels within 0.1 (one pass: < 0.1).
     difference = abs(flows["bfloat16"] - flows["float32"])
     assert np.median(difference) < 0.1 and difference.mean() < 0.5, (np.median(difference), difference.mean())
-    assert main(["eval", "--dataset", "synthetic:2:5", "--out", str(tmp_path / "eval"), "--precision", "bfloat16",
+    assert main(["eval", "--data", "synthetic:2:5", "--out", str(tmp_path / "eval"), "--precision", "bfloat16",
                  "--no-progress"]) == 0
     import json
 

@@ -6,9 +6,9 @@ import json
 import pytest
 import torch
 
-from nccflow.checkpoint import load_checkpoint
-from nccflow.config import ConfigError, OptimConfig, load_config
-from nccflow.train import Trainer, amp_dtype, lr_factor, train
+from nccflow.models.checkpoint import load_checkpoint
+from nccflow.training.config import ConfigError, OptimConfig, load_config
+from nccflow.training.trainer import Trainer, amp_dtype, lr_factor, train
 
 
 def _records(folder):

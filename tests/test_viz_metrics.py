@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from nccflow.metrics import MetricAggregator, flow_metrics
-from nccflow.viz import epe_to_rgb, flow_to_rgb, make_panel, write_panel
+from nccflow.core.metrics import MetricAggregator, flow_metrics
+from nccflow.core.viz import epe_to_rgb, flow_to_rgb, make_panel, write_panel
 
 
 def test_reference_colours():

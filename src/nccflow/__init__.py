@@ -10,17 +10,21 @@ PyTorch until something needs it.
 
 from importlib import import_module
 
-__version__ = "0.2.0"
+from .core.version import __version__  # noqa: F401  (the package version, re-exported)
 
 _EXPORTS = {
-    "Estimator": "estimator", "load_estimator": "estimator", "SHIPPED_MODELS": "shipped",
+    "Estimator": "inference.estimator", "FlowPrediction": "inference.estimator",
+    "load_estimator": "inference.estimator", "SHIPPED_MODELS": "inference.shipped",
+    "AdaptConfig": "inference.adapt",
     "non_intersection_loss": "losses", "non_blocking_loss": "losses", "geometry_violations": "losses",
     "census_loss": "losses", "UnsupervisedObjective": "losses", "LossConfig": "losses",
-    "build_model": "models", "FlowNetwork": "models", "fit_to_network": "models",
-    "FlowFormatError": "io", "read_flow": "io", "read_image": "io", "read_sintel_mask": "io", "write_flow": "io",
-    "write_image": "io",
-    "MetricAggregator": "metrics", "flow_metrics": "metrics",
-    "flow_to_rgb": "viz", "make_panel": "viz", "write_panel": "viz",
+    "build_model": "models", "register_model": "models", "FlowNetwork": "models", "fit_to_network": "models",
+    "TrainConfig": "training.config", "load_config": "training.config", "train": "training.trainer",
+    "evaluate": "evaluation.evaluate",
+    "FlowFormatError": "core.io", "read_flow": "core.io", "read_image": "core.io", "write_flow": "core.io",
+    "write_image": "core.io",
+    "MetricAggregator": "core.metrics", "flow_metrics": "core.metrics",
+    "flow_to_rgb": "core.viz", "make_panel": "core.viz", "write_panel": "core.viz",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..io import read_flow, read_image, read_sintel_mask
+from ..core.io import read_flow, read_image, read_sintel_mask
 
 __all__ = ["DatasetLayoutError", "MissingDependencyError", "PairDataset", "natural_key", "load_pair"]
 

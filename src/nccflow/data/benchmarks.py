@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from ..io import read_sintel_mask
+from ..core.io import read_sintel_mask
 from .base import DatasetLayoutError, PairDataset, describe, natural_key, require_dir
 
 __all__ = ["FlyingChairs", "Sintel", "KITTI2015", "KITTI2012", "KITTIMultiview", "FlyingThings3D"]

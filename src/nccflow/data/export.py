@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from ..io import write_flow, write_image
-from ..outputs import OutputFolder
+from ..core.io import write_flow, write_image
+from ..core.outputs import OutputFolder
 
 __all__ = ["export_chairs_layout"]
 
@@ -17,7 +17,7 @@ def export_chairs_layout(dataset, root: str | Path, overwrite: bool = False, pro
     """Write ``dataset`` to ``root/data/NNNNN_img1.ppm, _img2.ppm, _flow.flo`` (plus ``_occ.png`` when the
     samples have occlusion masks) and ``root/FlyingChairs_train_val.txt`` (every pair marked 1 = train).
 
-    Follows the output policy of :mod:`nccflow.outputs`: the folder is locked while writing, every file is
+    Follows the output policy of :mod:`nccflow.core.outputs`: the folder is locked while writing, every file is
     written atomically and recorded in the folder's manifest; a folder that already holds pairs is refused
     unless ``overwrite``; with it, the files an earlier export wrote that this one does not rewrite are removed
     (only those: pairs nccflow did not write, e.g. a real FlyingChairs copy, are never deleted).

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..io import FlowFormatError, max_pixels, read_image
+from ..core.io import FlowFormatError, max_pixels, read_image
 from .base import DatasetLayoutError, PairDataset, describe, natural_key
 from .cleaning import CleaningConfig, clean_pairs, frame_summary, letterbox_box, letterbox_samples
 

@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import Tensor, nn
 
-from ..warping import backward_warp, in_frame_mask, resize_flow
+from ..core.warping import backward_warp, in_frame_mask, resize_flow
 from .geometric import PENALTIES, non_blocking_loss, non_intersection_loss
 from .occlusion import OCCLUSION_METHODS, visibility
 from .photometric import census_loss
@@ -29,7 +29,7 @@ TERMS = ("census", "smooth", "non_intersection", "non_blocking", "selfsup")
 
 @dataclass
 class LossConfig:
-    """Weights and variants of the objective (one source of truth; presets live in nccflow.config).
+    """Weights and variants of the objective (one source of truth; presets live in nccflow.training.config).
 
     Attributes:
         census, smooth, non_intersection, non_blocking, selfsup: the weights a1..a5 of eq. (3).

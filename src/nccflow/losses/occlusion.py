@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ..warping import backward_warp, pixel_grid
+from ..core.warping import backward_warp, pixel_grid
 
 __all__ = ["OCCLUSION_METHODS", "range_map", "wang_visibility", "brox_visibility", "visibility"]
 

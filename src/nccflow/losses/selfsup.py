@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..warping import backward_warp, in_frame_mask, resize_flow
+from ..core.warping import backward_warp, in_frame_mask, resize_flow
 
 __all__ = ["fb_consistency", "crop_and_resize", "selfsup_loss"]
 

@@ -11,11 +11,28 @@ objective (:mod:`nccflow.losses.objective`) relies on ``forward``'s list only.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
+import numpy as np
 from torch import Tensor, nn
 
 from .fitting import Fit, fit_to_network
 
-__all__ = ["FlowNetwork"]
+__all__ = ["FlowNetwork", "FlowPrediction"]
+
+
+@dataclass(frozen=True)
+class FlowPrediction:
+    """What an :class:`Estimator` returns: the flow and, when asked for, the forward-backward visibility.
+
+    From :meth:`Estimator.predict_batch`: ``flow`` a float32 (B, 2, H, W) tensor in pixels (channel 0 = x right,
+    1 = y down) and ``visible`` a (B, 1, H, W) float tensor in [0, 1] (1 = visible in the second image) or None.
+    From :meth:`Estimator.predict`: ``flow`` a float32 (H, W, 2) numpy array in pixels and ``visible`` a bool
+    (H, W) numpy array (True = visible) or None.
+    """
+
+    flow: Tensor | np.ndarray
+    visible: Tensor | np.ndarray | None = None
 
 
 class FlowNetwork(nn.Module):

@@ -15,19 +15,21 @@ Two steps, in this order:
    the next multiples; ``mode="resize"`` resizes it to the nearest multiples instead (at least one multiple).
 
 Flows coming back are cropped to the working frame (padding) and resized to (H, W) with their components scaled
-by the size ratios (:func:`nccflow.warping.resize_flow`), so they are in pixels of the input.
+by the size ratios (:func:`nccflow.core.warping.resize_flow`), so they are in pixels of the input.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..warping import resize_flow
+from ..core.warping import resize_flow
 
-__all__ = ["FIT_MODES", "Fit", "fit_to_network", "scaled_size"]
+__all__ = ["FIT_MODES", "Fit", "fit_to_network", "scaled_size", "image_tensor"]
 
 FIT_MODES = ("pad", "resize")
 
@@ -103,3 +105,24 @@ def fit_to_network(h: int, w: int, multiple: int, size: tuple[int, int] | None =
         working = (max(m, round(working[0] / m) * m), max(m, round(working[1] / m) * m))
     network = (-(-working[0] // m) * m, -(-working[1] // m) * m)
     return Fit((h, w), working, network)
+
+
+def image_tensor(image, name: str) -> Tensor:
+    """An image array as the network's input: a uint8 / float (H, W), (H, W, 1) or (H, W, 3) array -> float
+    (1, 3, H, W) in [0, 1]; ``name`` is what a ValueError calls it."""
+    arr = np.asarray(image)
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[..., 0]
+    if arr.ndim == 2:
+        arr = np.repeat(arr[..., None], 3, axis=2)
+    if arr.ndim != 3 or arr.shape[2] != 3:
+        raise ValueError(f"{name} must be an (H, W, 3) RGB or (H, W) grey image, got shape {arr.shape}")
+    if arr.dtype == np.uint8:
+        arr = arr.astype(np.float32) / 255.0
+    elif np.issubdtype(arr.dtype, np.floating):
+        arr = arr.astype(np.float32)
+        if arr.size and (arr.min() < -1e-3 or arr.max() > 1 + 1e-3):
+            raise ValueError(f"{name}: float images must lie in [0, 1], got [{arr.min():.3g}, {arr.max():.3g}]")
+    else:
+        raise ValueError(f"{name} must be uint8 or float in [0, 1], got {arr.dtype}")
+    return torch.from_numpy(np.ascontiguousarray(arr)).permute(2, 0, 1).unsqueeze(0)

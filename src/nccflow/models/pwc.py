@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..warping import backward_warp
+from ..core.warping import backward_warp
 from .base import FlowNetwork
 from .cost_volume import cost_volume
 

@@ -16,13 +16,13 @@ import os
 import sys
 from pathlib import Path
 
-from . import __version__
-from .shipped import DEFAULT_MODEL, SHIPPED_MODELS  # plain data: no torch import for --help
+from ..core.version import __version__
+from ..inference.shipped import DEFAULT_MODEL, SHIPPED_MODELS  # plain data: no torch import for --help
 
 log = logging.getLogger("nccflow")
 FORMATS = ("flo", "kitti", "color")
 EXPORT_FORMATS = ("onnx", "program", "torchscript")
-PRECISIONS = ("auto", "float32", "bfloat16")  # nccflow.precision.PRECISION_CHOICES (no torch import for --help)
+PRECISIONS = ("auto", "float32", "bfloat16")  # nccflow.core.precision.PRECISION_CHOICES (no torch import for --help)
 
 
 class UsageError(Exception):
@@ -70,12 +70,31 @@ def _choices_list(allowed: tuple[str, ...]):
     return parse
 
 
+class _Renamed(argparse.Action):
+    """An option's earlier spelling: still accepted, with a one-line note naming the current one."""
+
+    def __init__(self, *args, current: str, append: bool = False, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.current, self.append = current, append
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        print(f"nccflow: note: {option_string} is now {self.current}", file=sys.stderr)
+        if self.append:
+            values = [*(getattr(namespace, self.dest) or []), values]
+        setattr(namespace, self.dest, values)
+
+
+def _alias(p, old: str, dest: str, append: bool = False) -> None:
+    p.add_argument(old, dest=dest, action=_Renamed, current="--" + dest.replace("_", "-"), append=append,
+                   help=argparse.SUPPRESS)
+
+
 def _setup_logging(verbose: bool) -> None:
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
 
 
 def _device(args):
-    from .distributed import device_from_name
+    from ..core.devices import device_from_name
 
     try:
         return device_from_name(args.device or "auto")
@@ -84,7 +103,7 @@ def _device(args):
 
 
 def _estimator(args):
-    from .estimator import load_estimator
+    from ..inference.estimator import load_estimator
 
     return load_estimator(args.checkpoint, device=_device(args), resolution=getattr(args, "resolution", "train"),
                           precision=args.precision)
@@ -100,18 +119,19 @@ def _flatten(lists) -> list[str]:
 # -------------------------------------------------------------------------------------------- commands
 # Typed training flags and the configuration keys they set (argparse has already converted their values).
 TRAIN_FLAGS = (("steps", "optim.steps"), ("batch_size", "optim.batch_size"), ("lr", "optim.lr"), ("out", "out_dir"),
-               ("train_data", "data.train"), ("val_data", "data.val"), ("device", "device"), ("seed", "seed"))
+               ("data", "data.train"), ("val_data", "data.val"), ("device", "device"), ("seed", "seed"))
 
 
 def cmd_train(args) -> int:
-    from .config import load_config, requested_keys
-    from .train import train
+    from ..training.config import load_config, requested_keys
+    from ..training.trainer import train
 
     updates = {key: getattr(args, flag) for flag, key in TRAIN_FLAGS if getattr(args, flag) is not None}
     overrides = list(args.set or [])
     config = load_config(args.preset, args.config, overrides, updates=updates)
     result = train(config, resume=args.resume if args.resume in (False, True) else Path(args.resume),
-                   progress=not args.no_progress, overwrite=args.overwrite,
+                   progress=not args.no_progress,
+                   overwrite=("delete" if args.delete_old else "move") if args.overwrite else None,
                    requested=requested_keys(args.config, overrides, updates))
     if int(os.environ.get("RANK", "0")) == 0:  # under torchrun only rank 0 reports
         best = "; ".join(f"best {k} {v['value']:.3f}: {v['path']}" for k, v in result.best.items()
@@ -122,16 +142,16 @@ def cmd_train(args) -> int:
 
 
 def cmd_eval(args) -> int:
-    from .data import from_spec
-    from .evaluate import evaluate, format_table, write_results
-    from .outputs import OutputFolder
+    from ..core.outputs import OutputFolder
+    from ..data import from_spec
+    from ..evaluation.evaluate import evaluate, format_table, write_results
 
     out = Path(args.out)
     OutputFolder(out, args.overwrite).claim(["results.json", "results.csv"])  # refuse before any work
-    flow_dirs = _flow_folders(args.dataset)
+    flow_dirs = _flow_folders(args.data)
     estimator = _estimator(args)
     results = {}
-    for spec in args.dataset:
+    for spec in args.data:
         dataset = from_spec(spec)
         if getattr(dataset, "report", None):
             r = dataset.report
@@ -169,23 +189,23 @@ def _flow_folders(specs: list[str]) -> dict[str, str]:
 
 
 def cmd_submit(args) -> int:
-    from .evaluate import write_kitti_submission, write_sintel_submission
+    from ..evaluation.evaluate import write_kitti_submission, write_sintel_submission
 
     estimator = _estimator(args)
     if args.benchmark == "sintel":
-        path = write_sintel_submission(estimator, args.root, args.out, progress=not args.no_progress,
+        path = write_sintel_submission(estimator, args.data, args.out, progress=not args.no_progress,
                                        overwrite=args.overwrite)
     else:
-        path = write_kitti_submission(estimator, args.root, args.out, 2015 if args.benchmark == "kitti2015" else 2012,
+        path = write_kitti_submission(estimator, args.data, args.out, 2015 if args.benchmark == "kitti2015" else 2012,
                                       progress=not args.no_progress, overwrite=args.overwrite)
     print(f"wrote the {args.benchmark} submission to {path}")
     return 0
 
 
 def _infer_dataset(inputs: list[Path], stride: int):
-    from .data import FrameFolder, Video
-    from .data.footage import IMAGE_SUFFIXES
-    from .infer import TwoImages
+    from ..data import FrameFolder, Video
+    from ..data.footage import IMAGE_SUFFIXES
+    from ..inference.infer import TwoImages
 
     for p in inputs:
         if not p.exists():
@@ -203,7 +223,7 @@ def _infer_dataset(inputs: list[Path], stride: int):
 
 
 def cmd_infer(args) -> int:
-    from .infer import check_outputs, infer_dataset
+    from ..inference.infer import check_outputs, infer_dataset
 
     dataset = _infer_dataset([Path(p) for p in args.inputs], args.stride)
     formats = _flatten(args.format) or ["flo", "color"]
@@ -212,9 +232,8 @@ def cmd_infer(args) -> int:
     except ValueError as e:
         raise UsageError(str(e)) from None
     estimator = _estimator(args)
-    if args.adapt:
-        steps = None if args.adapt is True else args.adapt
-        estimator = estimator.adapt(dataset, steps=steps, progress=not args.no_progress)
+    if args.adapt or args.adapt_steps:
+        estimator = estimator.adapt(dataset, steps=args.adapt_steps, progress=not args.no_progress)
         a = estimator.adapted
         verdict = ("kept: it" if a["kept"] else "not kept (the unadapted model is used): it did not") + \
             f" lower the census error on {a['held_out']} held-out pair(s), {a['before']['census']:.3f} -> " \
@@ -229,7 +248,7 @@ def cmd_infer(args) -> int:
 
 
 def cmd_corpus(args) -> int:
-    from .corpus import run_corpus
+    from ..inference.corpus_run import run_corpus
 
     formats = _flatten(args.format)
     if "none" in formats and len(formats) > 1:
@@ -268,10 +287,10 @@ def cmd_demo(args) -> int:
 def cmd_export(args) -> int:
     import importlib.util
 
-    from .checkpoint import load_checkpoint, model_from_checkpoint
-    from .estimator import resolve_checkpoint
-    from .export import check_export_size, export_onnx, export_program, export_torchscript, onnx_opsets
-    from .outputs import OutputFolder
+    from ..core.outputs import OutputFolder
+    from ..inference.estimator import resolve_checkpoint
+    from ..inference.export import check_export_size, export_onnx, export_program, export_torchscript, onnx_opsets
+    from ..models.checkpoint import load_checkpoint, model_from_checkpoint
 
     size = tuple(args.size)
     if min(size) < 1:
@@ -316,7 +335,7 @@ def cmd_export(args) -> int:
 
 
 def cmd_synth(args) -> int:
-    from .data import SyntheticFlow, export_chairs_layout
+    from ..data import SyntheticFlow, export_chairs_layout
 
     ds = SyntheticFlow(args.num, seed=args.seed, size=tuple(args.size))
     root = export_chairs_layout(ds, args.out, overwrite=args.overwrite, progress=not args.no_progress)
@@ -331,13 +350,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    def common(p, checkpoint=True, overwrite="replace existing outputs"):
+    def common(p, checkpoint=True, overwrite="replace existing outputs", precision=True, device=None):
         if checkpoint:
             p.add_argument("--checkpoint", default=DEFAULT_MODEL,
                            help="nccflow checkpoint file, or a shipped model's name: " + "; ".join(
                                f"{m.name}: {m.summary}" for m in SHIPPED_MODELS.values()) +
                            f" (default: {DEFAULT_MODEL})")
-            p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: CUDA when available)")
+        if checkpoint if device is None else device:
+            p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 or mps (default: CUDA when available)")
+        if checkpoint and precision:
             p.add_argument("--precision", choices=PRECISIONS, default="auto",
                            help="auto (default: bfloat16 where the device runs it in hardware, else float32), float32 "
                                 "(the reference) or bfloat16 (2.6x faster for the shipped model on an AMX CPU, EPE "
@@ -355,23 +376,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=_positive)
     p.add_argument("--lr", type=float)
     p.add_argument("--out", help="run folder (checkpoints, metrics.jsonl, config.json, tensorboard)")
-    p.add_argument("--train-data", help="dataset spec, e.g. chairs:/data/FlyingChairs_release:train")
-    p.add_argument("--val-data", help="dataset spec with ground truth ('' for none)")
-    p.add_argument("--device")
+    p.add_argument("--data", help="training dataset spec, e.g. chairs:/data/FlyingChairs_release:train (+ joins "
+                                   "several)")
+    _alias(p, "--train-data", "data")
+    p.add_argument("--val-data", help="validation dataset spec with ground truth ('' for none)")
     p.add_argument("--seed", type=_non_negative)
     p.add_argument("--resume", nargs="?", const=True, default=False,
                    help="resume from the latest readable checkpoint of the run folder, or from the given file; "
                         "the run continues with the configuration stored in the checkpoint (only --steps may change)")
-    p.add_argument("--overwrite", nargs="?", const="move", choices=["move", "delete"], default=None,
-                   help="start a new run in a folder that holds another run: move the old run aside to "
-                        "FOLDER.old-TIME (default) or delete it")
-    common(p, checkpoint=False, overwrite=None)
+    common(p, checkpoint=False, device=True, overwrite="start a new run in a folder that holds another run: the old run's files "
+                                           "are moved aside to FOLDER.old-TIME (or deleted with --delete-old)")
+    p.add_argument("--delete-old", action="store_true", help="with --overwrite, delete the old run's files instead "
+                                                             "of moving them aside")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("eval", help="evaluate a checkpoint on datasets with ground truth, or label-free on footage")
-    p.add_argument("--dataset", action="append", required=True,
-                   help="dataset spec; repeat for several (video:/frames: specs, without ground truth, get the "
-                        "label-free figures)")
+    p.add_argument("--data", action="append",
+                   help="dataset spec (required); repeat for several (video:/frames: specs, without ground truth, get "
+                        "the label-free figures)")
+    _alias(p, "--dataset", "data", append=True)
     p.add_argument("--max-samples", type=_positive)
     p.add_argument("--write-flow", help="also save every prediction under this folder")
     p.add_argument("--out", default="eval", help="folder for results.json and results.csv")
@@ -379,14 +402,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run the network at the checkpoint's training size (default; images resized, flow "
                         "rescaled back, as UFlow evaluates) or at each pair's native size")
     common(p)
-    p.set_defaults(func=cmd_eval)
+    p.set_defaults(func=cmd_eval, requires=("data",))
 
     p = sub.add_parser("submit", help="write Sintel / KITTI test-server submissions")
     p.add_argument("benchmark", choices=["sintel", "kitti2015", "kitti2012"])
-    p.add_argument("--root", required=True, help="dataset root holding test/ (Sintel) or testing/ (KITTI)")
+    p.add_argument("--data", help="the benchmark's root folder, holding test/ (Sintel) or testing/ (KITTI) "
+                                   "(required)")
+    _alias(p, "--root", "data")
     p.add_argument("--out", required=True)
     common(p)
-    p.set_defaults(func=cmd_submit)
+    p.set_defaults(func=cmd_submit, requires=("data",))
 
     p = sub.add_parser("infer", help="flow of two images, a folder of frames or a video")
     p.add_argument("inputs", nargs="+", help="IMG1 IMG2 | FOLDER | VIDEO")
@@ -396,10 +421,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--occlusion", action="store_true", help="also write forward-backward visibility masks")
     p.add_argument("--stride", type=_positive, default=1, help="frame stride for folders and videos")
     p.add_argument("--batch-size", type=_positive, default=4)
-    p.add_argument("--adapt", nargs="?", type=_positive, const=True, default=False, metavar="STEPS",
-                   help="first fine-tune a copy of the model on the clip without ground truth, for STEPS steps "
-                        "(default: nccflow.adapt.AdaptConfig.steps, under a minute for a 1024x436 pair on a 2-core "
-                        "CPU); the checkpoint is not changed")
+    p.add_argument("--adapt", action="store_true",
+                   help="first fine-tune a copy of the model on the clip without ground truth, kept only if it "
+                        "explains held-out pairs of the clip better; the checkpoint is not changed")
+    p.add_argument("--adapt-steps", type=_positive, metavar="STEPS",
+                   help="adaptation steps (implies --adapt; default: nccflow.inference.adapt.AdaptConfig.steps, "
+                        "under a minute for a 1024x436 pair on a 2-core CPU)")
     common(p)
     p.set_defaults(func=cmd_infer)
 
@@ -437,15 +464,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("export", help="export a checkpoint to ONNX, torch.export and/or TorchScript")
-    p.add_argument("--checkpoint", default=DEFAULT_MODEL, help="nccflow checkpoint file, or a shipped model's name")
     p.add_argument("--out", required=True, help="output path without extension")
     p.add_argument("--format", action="append", type=_choices_list(EXPORT_FORMATS), metavar="F[,F...]",
                    help="onnx (.onnx), program (torch.export, .pt2), torchscript (.ts, deprecated by torch); "
                         "comma-separated or repeated (default: onnx,program)")
     p.add_argument("--size", type=int, nargs=2, default=[384, 512], metavar=("H", "W"))
     p.add_argument("--opset", type=int, default=18)
-    p.add_argument("--device", default=None, help="device to export and check on (default: CUDA when available)")
-    p.add_argument("--overwrite", action="store_true", help="replace existing exported files")
+    common(p, overwrite="replace existing exported files", precision=False)
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("synth", help="write synthetic pairs to disk in the FlyingChairs layout")
@@ -460,14 +485,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _user_errors() -> tuple[type[BaseException], ...]:
     """The exceptions that are the user's or the environment's, shown as one line (imported lazily)."""
-    from .checkpoint import CheckpointError
-    from .config import ConfigError
-    from .data import DatasetLayoutError, DatasetSpecError, MissingDependencyError
-    from .infer import MemoryLimitError
-    from .io import FlowFormatError
-    from .outputs import OutputFolderError
-    from .runfolder import RunFolderError
-    from .train import TrainingError
+    from ..core.io import FlowFormatError
+    from ..core.outputs import OutputFolderError
+    from ..data import DatasetLayoutError, DatasetSpecError, MissingDependencyError
+    from ..inference.infer import MemoryLimitError
+    from ..models.checkpoint import CheckpointError
+    from ..training.config import ConfigError
+    from ..training.runfolder import RunFolderError
+    from ..training.trainer import TrainingError
 
     return (UsageError, CheckpointError, ConfigError, DatasetLayoutError, DatasetSpecError, MissingDependencyError,
             FlowFormatError, RunFolderError, TrainingError, OSError, OutputFolderError, MemoryLimitError)
@@ -482,6 +507,9 @@ def _describe(e: BaseException) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    for name in getattr(args, "requires", ()):
+        if not getattr(args, name):
+            parser.error(f"{args.command}: the argument --{name} is required")
     _setup_logging(args.verbose)
     try:
         return args.func(args)

@@ -27,10 +27,10 @@ from pathlib import Path
 
 import yaml
 
-from .augment import GeometricConfig, PhotometricConfig
-from .checkpoint import plain_data
-from .data.cleaning import CleaningConfig
-from .losses.objective import LossConfig
+from ..data.augment import GeometricConfig, PhotometricConfig
+from ..data.cleaning import CleaningConfig
+from ..losses.objective import LossConfig
+from ..models.checkpoint import plain_data
 
 __all__ = ["ModelConfig", "DataConfig", "AugmentConfig", "OptimConfig", "TrainConfig", "PRESETS",
            "preset", "load_config", "apply_overrides", "config_from_dict", "validate", "requested_keys", "ConfigError"]
@@ -112,7 +112,7 @@ class TrainConfig:
             low-precision convolutions); flows, warping grids and losses stay float32.
         val_every: validate every N steps (0: never); val_metrics: the metrics to keep a best checkpoint for,
             as ``SET/METRIC`` (``sintel-clean/epe``) or ``METRIC`` for the first set (see
-            :meth:`nccflow.train.Trainer.validate`); the first one is ``checkpoints/best.pt``.
+            :meth:`nccflow.training.trainer.Trainer.validate`); the first one is ``checkpoints/best.pt``.
     """
 
     model: ModelConfig = field(default_factory=ModelConfig)
@@ -369,7 +369,7 @@ def _merge(instance, updates: dict, prefix: str = ""):
 
 # ---------------------------------------------------------------------------------------------- checks
 def _check_model_options(config: TrainConfig) -> None:
-    from .models import MODELS
+    from ..models import MODELS
 
     name = config.model.name
     if name not in MODELS:
@@ -391,7 +391,7 @@ def _check_model_options(config: TrainConfig) -> None:
 
 
 def _check_synthetic(config: TrainConfig) -> None:
-    from .data import SyntheticConfig
+    from ..data import SyntheticConfig
 
     checked = _merge(SyntheticConfig(), config.data.synthetic, "data.synthetic")
     config.data.synthetic = {k: plain_data(getattr(checked, k), strict=False) for k in config.data.synthetic}

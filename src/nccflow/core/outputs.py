@@ -40,7 +40,7 @@ from typing import IO
 __all__ = ["OutputFolder", "OutputFolderError", "FolderLock", "DiskFullError", "atomic_write", "write_atomic",
            "read_manifest", "TEMP_SUFFIX", "LOCK", "MANIFEST"]
 
-log = logging.getLogger("nccflow.outputs")
+log = logging.getLogger("nccflow.core.outputs")
 
 TEMP_SUFFIX = ".tmp"  # temporary names are ``.<final name>.<random>.tmp`` in the final folder
 _FULL = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)

@@ -237,8 +237,8 @@ def read_flow(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _open_output(path: Path):
-    """The atomic writer of an output (:mod:`nccflow.outputs`): through the :class:`OutputFolder` of the call
-    when :func:`write_flow` / :func:`write_image` got one, else :func:`nccflow.outputs.atomic_write`."""
+    """The atomic writer of an output (:mod:`nccflow.core.outputs`): through the :class:`OutputFolder` of the call
+    when :func:`write_flow` / :func:`write_image` got one, else :func:`nccflow.core.outputs.atomic_write`."""
     folder = _FOLDER.get()
     return folder.atomic(path) if folder is not None else atomic_write(path)
 
@@ -269,7 +269,7 @@ def write_flow(path: str | os.PathLike, flow: np.ndarray, valid: np.ndarray | No
     [-512, 511.98] px, warning with the number of clipped pixels.
 
     The file is written atomically (temporary name, fsync, rename; never through a link): through ``folder``
-    (an :class:`~nccflow.outputs.OutputFolder`, which records it in its manifest) when given.
+    (an :class:`~nccflow.core.outputs.OutputFolder`, which records it in its manifest) when given.
     """
     path = Path(path)
     writer = _WRITERS.get(path.suffix.lower())

@@ -13,27 +13,9 @@ from dataclasses import dataclass
 import torch
 import torch.distributed as dist
 
-__all__ = ["Distributed", "device_from_name"]
+from ..core.devices import device_from_name
 
-
-def device_from_name(name: str) -> torch.device:
-    """``auto`` (CUDA when available), ``cpu``, ``cuda``, ``cuda:N`` or ``mps`` as a torch device; a device
-    this build cannot use is a ``ValueError`` naming it."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        device = torch.device(name)
-    except RuntimeError as e:
-        raise ValueError(f"device {name!r}: not a device (expected auto, cpu, cuda, cuda:N or mps)") from e
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {name!r}: this PyTorch has no usable CUDA (build {torch.__version__}); use 'cpu'")
-    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
-        raise ValueError(f"device {name!r}: only {torch.cuda.device_count()} CUDA device(s) here")
-    if device.type not in ("cpu", "cuda", "mps"):
-        raise ValueError(f"device {name!r}: unsupported (expected auto, cpu, cuda, cuda:N or mps)")
-    if device.type == "mps" and not torch.backends.mps.is_available():
-        raise ValueError(f"device {name!r}: MPS is not available here; use 'cpu'")
-    return device
+__all__ = ["Distributed"]
 
 
 @dataclass

@@ -10,7 +10,8 @@ adapts under bfloat16 autocast (float32 master weights), as ``train.amp`` trains
 Adaptation is **guarded**: every fourth pair of the clip is held out (a clip of fewer than four pairs is judged on
 its own pairs), and the adapted copy is kept only when, on the held-out pairs and through the estimator's whole
 inference path, it lowers the census error of eq. (1) measured over the pixels both networks find visible
-(:func:`nccflow.labelfree.compare_label_free`, so neither can win by declaring pixels occluded) and does not find
+(:func:`nccflow.evaluation.labelfree.compare_label_free`, so neither can win by declaring pixels occluded) and does
+not find
 more than 10 % more of the frame occluded. Otherwise the unadapted network is returned; ``adapted["kept"]`` says
 which, and ``adapted["before"]`` / ``["after"]`` give the held-out figures.
 """
@@ -24,10 +25,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .data.cleaning import letterbox_samples
-from .labelfree import compare_label_free
-from .losses.objective import LossConfig, UnsupervisedObjective
-from .precision import channels_last, network_input
+from ..core.precision import channels_last, network_input
+from ..data.cleaning import letterbox_samples
+from ..evaluation.labelfree import compare_label_free
+from ..losses.objective import LossConfig, UnsupervisedObjective
+from ..models.fitting import image_tensor
 
 __all__ = ["AdaptConfig", "adapt", "pairs_from_frames", "held_out_split"]
 
@@ -72,8 +74,6 @@ class AdaptConfig:
 
 
 def _frame_tensor(frame, index: int) -> torch.Tensor:
-    from .estimator import image_tensor
-
     t = image_tensor(frame, f"frame {index}")[0]
     if not torch.isfinite(t).all():
         raise ValueError(f"adapt: frame {index} has non-finite values (NaN or inf)")
@@ -150,7 +150,7 @@ def _optimise(model, objective, optimiser, pairs, fit, config, rng, losses, prog
 
 def _bidirectional(estimator, pair: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     x1, x2 = pair[0:1], pair[1:2]
-    flows = estimator.predict_batch(torch.cat([x1, x2]), torch.cat([x2, x1]))
+    flows = estimator.predict_batch(torch.cat([x1, x2]), torch.cat([x2, x1])).flow
     return flows[:1].cpu(), flows[1:].cpu()
 
 
@@ -179,10 +179,8 @@ def adapt(estimator, frames, config: AdaptConfig | None = None, progress: bool =
         it holds the adapted network or, the guard having refused it, the original one), the steps, the pairs
         trained on and held out, the network size, the objective over the first and the last five steps, and
         the held-out figures ``before`` and ``after`` (census, photo, fb, occluded; see
-        :func:`nccflow.labelfree.compare_label_free`).
+        :func:`nccflow.evaluation.labelfree.compare_label_free`).
     """
-    from .estimator import Estimator
-
     config = config or AdaptConfig()
     pairs = pairs_from_frames(frames, config.max_pairs)
     train_ids, held_ids = held_out_split(len(pairs))
@@ -199,17 +197,15 @@ def adapt(estimator, frames, config: AdaptConfig | None = None, progress: bool =
         torch.manual_seed(config.seed)
         _optimise(model, objective, optimiser, [pairs[i] for i in train_ids], fit, config, rng, losses, progress,
                   amp)
-    settings = {"device": estimator.device, **estimator.settings}  # every inference setting, fusion included
-    candidate = Estimator(model.eval(), **settings)
+    candidate = estimator.with_model(model.eval())
     figures = _judge(estimator, candidate, [pairs[i] for i in held_ids])
     better = (figures["after"]["census"] < figures["before"]["census"]
               and figures["after"]["occluded"] <= figures["before"]["occluded"] + MAX_MORE_OCCLUDED)
     kept = better or not config.guard
-    result = candidate if kept else Estimator(estimator.model, **settings)
-    result.recommended = dict(estimator.recommended)
-    result.checkpoint = dict(estimator.checkpoint)
-    result.adapted = {"kept": kept, "guard": config.guard, "steps": config.steps, "pairs": len(train_ids),
-                      "held_out": len(held_ids), "network_size": list(fit.network_size),
-                      "objective_first": float(np.mean(losses[:5])) if losses else None,
-                      "objective_last": float(np.mean(losses[-5:])) if losses else None, **figures}
+    record = {"kept": kept, "guard": config.guard, "steps": config.steps, "pairs": len(train_ids),
+              "held_out": len(held_ids), "network_size": list(fit.network_size),
+              "objective_first": float(np.mean(losses[:5])) if losses else None,
+              "objective_last": float(np.mean(losses[-5:])) if losses else None, **figures}
+    # Every inference setting of the original (fusion included) carries over, the adapted network or not.
+    result = estimator.with_model(model if kept else estimator.model, adapted=record)
     return result

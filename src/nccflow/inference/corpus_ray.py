@@ -1,4 +1,5 @@
-"""The corpus run on Ray Data: :class:`nccflow.corpus.FlowStatistics` in an actor pool (``pip install 'nccflow[ray]'``).
+"""The corpus run on Ray Data: :class:`nccflow.inference.corpus.FlowStatistics` in an actor pool (``pip install
+'nccflow[ray]'``).
 
 The corpus becomes a Ray dataset of ``{"id", "path"}`` rows, one per block, mapped by ``map_batches`` with an
 actor pool: each actor loads the estimator once (a GPU per actor where the cluster has GPUs, else one CPU and one
@@ -23,7 +24,7 @@ from .corpus import COLUMNS, CorpusItem, FlowStatistics, _empty_row
 
 __all__ = ["run_on_ray", "corpus_dataset"]
 
-log = logging.getLogger("nccflow.corpus")
+log = logging.getLogger("nccflow.inference.corpus")
 WORKER_DIED = "WorkerDied: the worker processing this clip died twice (killed, or out of memory); rerun with " \
               "--retry-errors to try it again"
 
@@ -33,7 +34,7 @@ def _require_ray():
         import ray
         import ray.data  # noqa: F401
     except ImportError as e:
-        from .data.base import MissingDependencyError
+        from ..data.base import MissingDependencyError
 
         raise MissingDependencyError("--ray needs Ray Data: pip install 'nccflow[ray]'") from e
     return ray
@@ -42,8 +43,10 @@ def _require_ray():
 def corpus_dataset(items: list[CorpusItem], out_dir, options: dict, actors: int, gpus_per_actor: float = 0.0,
                    cpus_per_actor: float = 1.0, fn=FlowStatistics):
     """The lazy Ray dataset of the rows of ``items``: one block per clip, ``fn`` (a callable class such as
-    :class:`~nccflow.corpus.FlowStatistics`, constructed with ``out_dir`` and ``options``) in a pool of ``actors``
-    actors, each clip retried once if its worker dies. Rows have the columns of :data:`nccflow.corpus.COLUMNS`."""
+    :class:`~nccflow.inference.corpus.FlowStatistics`, constructed with ``out_dir`` and ``options``) in a pool of
+    ``actors``
+    actors, each clip retried once if its worker dies. Rows have the columns of
+    :data:`nccflow.inference.corpus.COLUMNS`."""
     ray = _require_ray()
     ds = ray.data.from_items([{"id": i.id, "path": i.path} for i in items], override_num_blocks=max(1, len(items)))
     threads = max(1, int(cpus_per_actor)) if not gpus_per_actor else None
@@ -66,15 +69,16 @@ def run_on_ray(items: list[CorpusItem], out_dir, options: dict, address: str | N
     Args:
         items: the clips to compute.
         out_dir: the corpus output folder (shared by every node).
-        options: keyword arguments of :class:`~nccflow.corpus.FlowStatistics` (checkpoint, formats, ...); a
+        options: keyword arguments of :class:`~nccflow.inference.corpus.FlowStatistics` (checkpoint, formats, ...); a
             ``device`` of None means a GPU per actor where the cluster has GPUs, else the CPU.
         address: a cluster's address (``ray://host:10001``, ``host:6379``, ``auto``); None: ``ray.init()``'s
             default (``RAY_ADDRESS``, else a local instance on this machine's CPUs and GPUs). An already
             initialised Ray is used as it is and left running.
         actors: actors in the pool (default: one per GPU, else one per CPU).
-        fn: the callable class (a subclass of :class:`~nccflow.corpus.FlowStatistics`).
+        fn: the callable class (a subclass of :class:`~nccflow.inference.corpus.FlowStatistics`).
         lost: ``lost(item, message) -> row`` for a clip whose worker died on both tries (the corpus run records
-            an error marker with :meth:`~nccflow.corpus.FlowStatistics.record_error`); None: an error row only.
+            an error marker with :meth:`~nccflow.inference.corpus.FlowStatistics.record_error`); None: an error row
+            only.
     """
     if not items:
         return

@@ -1,7 +1,7 @@
 """Batch inference on a user's own images: two images, a folder of frames or a video file.
 
 Writes, per pair, any of ``.flo``, KITTI 16-bit ``.png``, a colour-coded ``_flow.png`` and, with occlusion, a
-``_visible.png`` mask (255 = visible in the next frame), under the output policy of :mod:`nccflow.outputs`
+``_visible.png`` mask (255 = visible in the next frame), under the output policy of :mod:`nccflow.core.outputs`
 (the folder is locked for the command, every file written atomically and recorded in its manifest; nothing
 existing is replaced without ``overwrite``; links are not followed). Videos are streamed: memory does not grow
 with their length; a pair whose inference would not fit in the available memory is refused before it runs.
@@ -16,13 +16,14 @@ import torch
 from torch.utils.data import Dataset
 from tqdm import tqdm
 
-from .data.base import PairDataset
-from .io import max_pixels, write_flow, write_image
-from .outputs import OutputFolder
-from .viz import flow_to_rgb
+from ..core.devices import available_memory
+from ..core.io import max_pixels, write_flow, write_image
+from ..core.outputs import OutputFolder
+from ..core.viz import flow_to_rgb
+from ..data.base import PairDataset
 
 __all__ = ["OUTPUT_FORMATS", "TwoImages", "infer_dataset", "check_outputs", "inference_memory", "fitting_batch",
-           "MemoryLimitError", "available_memory"]
+           "MemoryLimitError"]
 
 OUTPUT_FORMATS = ("flo", "kitti", "color")
 _SUFFIXES = {"flo": ".flo", "kitti": "_kitti.png", "color": "_flow.png", "visible": "_visible.png"}
@@ -88,31 +89,6 @@ def _bytes_per_pixel(estimator) -> float:
     except (AttributeError, TypeError):
         params = 0
     return MEMORY_MARGIN * (BYTES_PER_PIXEL_BASE + BYTES_PER_PIXEL_PER_PARAMETER * params)
-
-
-def available_memory(device=None) -> int | None:
-    """Bytes this process may still allocate on ``device`` (None where unknown): a CUDA device's free memory;
-    on the CPU the system's available memory, within this process's address-space limit (``ulimit -v``)."""
-    if getattr(device, "type", "cpu") == "cuda":
-        return int(torch.cuda.mem_get_info(device)[0])
-    free = None
-    try:
-        with open("/proc/meminfo") as f:
-            info = dict(line.split(":", 1) for line in f)
-        free = int(info["MemAvailable"].split()[0]) * 1024
-    except (OSError, KeyError, ValueError):
-        pass
-    try:
-        import resource
-
-        soft = resource.getrlimit(resource.RLIMIT_AS)[0]
-        if soft != resource.RLIM_INFINITY:
-            with open("/proc/self/status") as f:
-                used = next(int(line.split()[1]) * 1024 for line in f if line.startswith("VmSize:"))
-            free = soft - used if free is None else min(free, soft - used)
-    except (ImportError, OSError, StopIteration, ValueError):
-        pass
-    return None if free is None else max(free, 0)
 
 
 def inference_memory(estimator, height: int, width: int, batch: int = 1) -> int:
@@ -230,7 +206,7 @@ def infer_dataset(estimator, dataset: Dataset, out_dir: str | Path, formats=("fl
                   batch_size: int = 4, overwrite: bool = False, progress: bool = True) -> list[Path]:
     """Predict every pair of ``dataset`` and write the requested outputs into ``out_dir``.
 
-    The output folder is owned for the whole command (:class:`~nccflow.outputs.OutputFolder`: a second
+    The output folder is owned for the whole command (:class:`~nccflow.core.outputs.OutputFolder`: a second
     inference into it is refused; every file is written atomically, never through a link, and recorded in the
     folder's manifest). Raises FileExistsError (or PermissionError for a link at an output name) before any
     work when an output exists and ``overwrite`` is False; for a streamed video, its expected outputs (from
@@ -267,7 +243,7 @@ def infer_dataset(estimator, dataset: Dataset, out_dir: str | Path, formats=("fl
                 part = chunk[start:start + fits[shape]]
                 images = torch.stack([s["images"] for s in part])
                 result = estimator.predict_batch(images[:, 0], images[:, 1], occlusion=occlusion)
-                flows, visible = (result if occlusion else (result, None))
+                flows, visible = result.flow, result.visible
                 for k, sample in enumerate(part):
                     name = sample.get("meta", {}).get("name") if streamed else names[done + k]
                     rel = _outputs(name, formats, occlusion)

@@ -16,9 +16,9 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from . import __version__
-from .models import build_model, upgrade_options
-from .outputs import atomic_write
+from ..core.outputs import atomic_write
+from ..core.version import __version__
+from .registry import build_model, upgrade_options
 
 __all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "model_from_checkpoint", "check_weights",
            "plain_data", "FORMAT"]
@@ -33,8 +33,8 @@ class CheckpointError(ValueError):
 
 def save_checkpoint(path: str | os.PathLike, model_name: str, model_options: dict, state_dict: dict,
                     folder=None, **extra) -> Path:
-    """Atomically write a checkpoint (temporary file + fsync + rename, :func:`nccflow.outputs.atomic_write`;
-    through ``folder``, an :class:`~nccflow.outputs.OutputFolder`, when given, which records it in the folder's
+    """Atomically write a checkpoint (temporary file + fsync + rename, :func:`nccflow.core.outputs.atomic_write`;
+    through ``folder``, an :class:`~nccflow.core.outputs.OutputFolder`, when given, which records it in the folder's
     manifest). ``extra`` entries must be plain data."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -1,4 +1,4 @@
-"""A training run's folder belongs to one run (the training side of the policy of :mod:`nccflow.outputs`).
+"""A training run's folder belongs to one run (the training side of the policy of :mod:`nccflow.core.outputs`).
 
 * :meth:`RunFolder.acquire` takes ``.nccflow.lock`` (the owner's pid, host, process start time, created
   exclusively; the lock every nccflow command takes on its output folder); a second run into the same folder
@@ -21,11 +21,11 @@ import os
 import time
 from pathlib import Path
 
-from .outputs import LOCK, MANIFEST, OutputFolder, OutputFolderError, read_manifest
+from ..core.outputs import LOCK, MANIFEST, OutputFolder, OutputFolderError, read_manifest
 
 __all__ = ["RunFolder", "RunFolderError", "OVERWRITE_MODES"]
 
-log = logging.getLogger("nccflow.runfolder")
+log = logging.getLogger("nccflow.training.runfolder")
 OVERWRITE_MODES = ("move", "delete")
 # What a run folder written before manifests existed holds of nccflow's own (moved or deleted with its run).
 _LEGACY = ("checkpoints/step_*.pt", "checkpoints/best.pt", "checkpoints/best-*.pt", "checkpoints/*.pt.unreadable",

@@ -34,17 +34,17 @@ from pathlib import Path
 import torch
 from torch.utils.data import ConcatDataset, DataLoader
 
+from ..core.metrics import MetricAggregator
+from ..core.precision import channels_last, network_input
+from ..data import from_spec
+from ..evaluation.evaluate import evaluate_shard, summarize
+from ..inference.estimator import Estimator, training_size
+from ..losses import UnsupervisedObjective
+from ..models import build_model, upgrade_options
+from ..models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .batches import AugmentedPairs, StepBatches, step_batch
-from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .config import ConfigError, OptimConfig, TrainConfig, config_from_dict
-from .data import from_spec
 from .distributed import Distributed
-from .estimator import Estimator, training_size
-from .evaluate import evaluate_shard, summarize
-from .losses import UnsupervisedObjective
-from .metrics import MetricAggregator
-from .models import build_model, upgrade_options
-from .precision import channels_last, network_input
 from .runfolder import RunFolder, RunFolderError
 from .runlog import RunLog, flat_record
 
@@ -52,7 +52,7 @@ __all__ = ["train", "Trainer", "TrainingError", "RunFolderError", "TrainResult",
            "lr_factor",
            "amp_dtype", "step_batch"]
 
-log = logging.getLogger("nccflow.train")
+log = logging.getLogger("nccflow.training.trainer")
 
 
 class TrainingError(RuntimeError):
@@ -143,7 +143,7 @@ class Trainer:
     """One training run (see the module docstring).
 
     Args:
-        config: the resolved configuration (see :mod:`nccflow.config`).
+        config: the resolved configuration (see :mod:`nccflow.training.config`).
         resume: False, True (the latest checkpoint in ``config.out_dir``) or a checkpoint path; the run then
             continues with the configuration stored in the checkpoint (only ``optim.steps`` may change).
         progress: show a progress bar (rank 0 only).
@@ -291,7 +291,7 @@ class Trainer:
         if cfg.amp and self.amp_dtype is None:
             log.warning("amp: no mixed precision on %s; training in float32", device)
         if self.amp_dtype is not None:
-            channels_last(self.model)  # the layout of the fast low-precision convolutions (nccflow.precision)
+            channels_last(self.model)  # the layout of the fast low-precision convolutions (nccflow.core.precision)
         self.scaler = torch.amp.GradScaler(device.type, enabled=self.amp_dtype == torch.float16)
         self.best = {m: {"value": None, "path": None} for m in self._metric_keys()}
         if state is None and cfg.init_from:
@@ -318,7 +318,7 @@ class Trainer:
         self.objective = UnsupervisedObjective(cfg.loss)
 
     def _load_init(self, path: str) -> None:
-        from .estimator import resolve_checkpoint
+        from ..inference.estimator import resolve_checkpoint
 
         if not resolve_checkpoint(path).is_file():  # e.g. the paper's stage 2 before its stage 1
             raise ConfigError(f"init_from: no checkpoint at {path}; the sintel and kitti presets continue the chairs "
@@ -344,7 +344,7 @@ class Trainer:
         """Training loader (checked against the crop before any step) and the validation sets."""
         cfg, d = self.config, self.dist
         train_set = from_spec(cfg.data.train, cfg.data.footage, **self._synthetic_options())
-        from .data import SyntheticFlow
+        from ..data import SyntheticFlow
 
         for spec, part in zip(_split_spec(cfg.data.train), _parts(train_set)):
             if isinstance(part, SyntheticFlow):
@@ -616,7 +616,7 @@ def train(config: TrainConfig, resume: bool | str | os.PathLike = False, progres
     """Run (or resume) training as configured; returns a :class:`TrainResult` (see :class:`Trainer`).
 
     Args:
-        config: the resolved configuration (see :mod:`nccflow.config`).
+        config: the resolved configuration (see :mod:`nccflow.training.config`).
         resume: False, True (the latest checkpoint in ``config.out_dir``) or a checkpoint path.
         progress: show a progress bar (rank 0 only).
         max_steps_this_run: stop after this many steps of this call (the schedule still follows
@@ -666,7 +666,7 @@ def _check_model_memory(cfg: TrainConfig, device: torch.device) -> None:
             params = sum(p.numel() for p in build_model(cfg.model.name, **cfg.model.options).parameters())
     except (TypeError, ValueError) as e:
         raise ConfigError(f"model.options: {e}") from None
-    from .infer import available_memory
+    from ..core.devices import available_memory
 
     need, free = 16 * params, available_memory(device)
     if free is not None and need > free:

@@ -25,10 +25,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .losses.geometric import geometry_violations
-from .losses.occlusion import brox_visibility
-from .losses.photometric import census_distance, census_loss
-from .warping import backward_warp, in_frame_mask
+from ..core.warping import backward_warp, in_frame_mask
+from ..losses.geometric import geometry_violations
+from ..losses.occlusion import brox_visibility
+from ..losses.photometric import census_distance, census_loss
 
 __all__ = ["LABEL_FREE_KEYS", "label_free_metrics", "compare_label_free", "local_census_error", "fuse_flows"]
 

@@ -12,18 +12,18 @@ import logging
 import time
 from pathlib import Path
 
-from .config import load_config
-from .data import SyntheticFlow
-from .estimator import Estimator
-from .evaluate import evaluate, format_table, zero_flow_estimator
-from .io import write_image
-from .outputs import OutputFolder
-from .train import train
-from .viz import make_panel
+from ..core.io import write_image
+from ..core.outputs import OutputFolder
+from ..core.viz import make_panel
+from ..data import SyntheticFlow
+from ..evaluation.evaluate import evaluate, format_table, zero_flow_estimator
+from ..inference.estimator import Estimator
+from ..training.config import load_config
+from ..training.trainer import train
 
 __all__ = ["run_demo"]
 
-log = logging.getLogger("nccflow.demo")
+log = logging.getLogger("nccflow.cli.demo")
 
 
 def run_demo(out_dir: str | Path = "nccflow-demo", steps: int = 1200, test_pairs: int = 64, seed: int = 0,
@@ -52,7 +52,7 @@ def _run_demo(folder: OutputFolder, out_dir: Path, steps: int, test_pairs: int, 
     train_time = time.perf_counter() - t0
     size = tuple(config.data.synthetic["size"])
     test = SyntheticFlow(test_pairs, seed=10_000 + seed, size=size)
-    from .checkpoint import load_checkpoint, model_from_checkpoint
+    from ..models.checkpoint import load_checkpoint, model_from_checkpoint
 
     model = model_from_checkpoint(load_checkpoint(result.last_checkpoint), result.last_checkpoint)
     estimator = Estimator(model, device="cpu")
@@ -62,7 +62,7 @@ def _run_demo(folder: OutputFolder, out_dir: Path, steps: int, test_pairs: int, 
     }
     for i, panel in enumerate(panel_paths):
         sample = test[i]
-        flow = estimator.predict_batch(sample["images"][0:1], sample["images"][1:2])[0]
+        flow = estimator.predict_batch(sample["images"][0:1], sample["images"][1:2]).flow[0]
         write_image(panel, make_panel(sample["images"][0].permute(1, 2, 0).numpy(), flow.permute(1, 2, 0).numpy(),
                                       sample["flow"].permute(1, 2, 0).numpy()), folder=folder)
     trained, zero = results["nccflow (trained)"]["image"]["epe"], results["zero flow"]["image"]["epe"]

@@ -7,18 +7,19 @@ import logging
 import os
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch import Tensor, nn
 
-from .labelfree import fuse_flows
-from .losses.occlusion import brox_visibility
-from .models.fitting import FIT_MODES, Fit, fit_to_network
-from .precision import fast_bfloat16, inference_network, network_input, resolve_precision
+from ..core.precision import fast_bfloat16, inference_network, network_input, resolve_precision
+from ..core.warping import backward_warp
+from ..evaluation.labelfree import fuse_flows
+from ..losses.occlusion import brox_visibility
+from ..models.base import FlowPrediction
+from ..models.fitting import FIT_MODES, Fit, fit_to_network, image_tensor
+from .adapt import AdaptConfig, adapt
 from .shipped import SHIPPED_MODELS
-from .warping import backward_warp
 
-__all__ = ["Estimator", "load_estimator", "training_size", "resolve_checkpoint", "image_tensor", "SHIPPED_MODELS"]
+__all__ = ["Estimator", "load_estimator", "training_size", "resolve_checkpoint", "FlowPrediction", "SHIPPED_MODELS"]
 
 # The Estimator settings a checkpoint may recommend (its "estimator" entry); the caller's options win.
 INFERENCE_KEYS = ("mode", "max_side", "coarse_to_fine", "fuse")
@@ -26,8 +27,8 @@ INFERENCE_KEYS = ("mode", "max_side", "coarse_to_fine", "fuse")
 
 def resolve_checkpoint(checkpoint: str | os.PathLike) -> Path:
     """The file of a checkpoint given as a path or as a shipped model's name
-    (:data:`nccflow.shipped.SHIPPED_MODELS`)."""
-    from .checkpoint import CheckpointError
+    (:data:`nccflow.inference.shipped.SHIPPED_MODELS`)."""
+    from ..models.checkpoint import CheckpointError
 
     if str(checkpoint) in SHIPPED_MODELS:
         path = SHIPPED_MODELS[str(checkpoint)].file
@@ -37,25 +38,10 @@ def resolve_checkpoint(checkpoint: str | os.PathLike) -> Path:
     return Path(checkpoint)
 
 
-def image_tensor(image, name: str) -> Tensor:
-    """An image array as the network's input: a uint8 / float (H, W), (H, W, 1) or (H, W, 3) array -> float
-    (1, 3, H, W) in [0, 1]; ``name`` is what a ValueError calls it."""
-    arr = np.asarray(image)
-    if arr.ndim == 3 and arr.shape[2] == 1:
-        arr = arr[..., 0]
-    if arr.ndim == 2:
-        arr = np.repeat(arr[..., None], 3, axis=2)
-    if arr.ndim != 3 or arr.shape[2] != 3:
-        raise ValueError(f"{name} must be an (H, W, 3) RGB or (H, W) grey image, got shape {arr.shape}")
-    if arr.dtype == np.uint8:
-        arr = arr.astype(np.float32) / 255.0
-    elif np.issubdtype(arr.dtype, np.floating):
-        arr = arr.astype(np.float32)
-        if arr.size and (arr.min() < -1e-3 or arr.max() > 1 + 1e-3):
-            raise ValueError(f"{name}: float images must lie in [0, 1], got [{arr.min():.3g}, {arr.max():.3g}]")
-    else:
-        raise ValueError(f"{name} must be uint8 or float in [0, 1], got {arr.dtype}")
-    return torch.from_numpy(np.ascontiguousarray(arr)).permute(2, 0, 1).unsqueeze(0)
+def _versions(module: nn.Module) -> tuple[int, ...]:
+    """The in-place version counters of a module's tensors: they change whenever an optimiser step or
+    ``load_state_dict`` writes into them."""
+    return tuple(t._version for t in (*module.parameters(), *module.buffers()))
 
 
 def _device_of(module: nn.Module) -> torch.device | None:
@@ -76,7 +62,7 @@ class Estimator:
     far beyond the network's search range at full size are found at the coarse size and refined at the fine
     one. Sides not below the working size's longer side are skipped. With ``fuse``, a plain single pass at the
     working size is run as well and the two answers are fused per pixel by their local census error
-    (:func:`nccflow.labelfree.fuse_flows`, 21x21 windows at the input resolution): the chain wins where the
+    (:func:`nccflow.evaluation.labelfree.fuse_flows`, 21x21 windows at the input resolution): the chain wins where the
     motion is large, the single pass where fine detail matters.
 
     Args:
@@ -86,18 +72,28 @@ class Estimator:
         mode: ``"pad"`` or ``"resize"`` (see :mod:`nccflow.models.fitting`).
         max_side: downsize inputs whose longer side exceeds it (ignored with ``size``).
         size: (H, W) to run the final pass at; None for the input size.
-        precision: ``"auto"`` (bfloat16 where the device has it in hardware, :func:`~nccflow.precision.fast_bfloat16`,
+        precision: ``"auto"`` (bfloat16 where the device has it in hardware,
+        :func:`~nccflow.core.precision.fast_bfloat16`,
             else float32), ``"float32"`` (the reference) or ``"bfloat16"`` (a bfloat16 channels-last copy of
-            the network, made at construction; flows stay float32; see :mod:`nccflow.precision`).
+            the network, made at construction; flows stay float32; see :mod:`nccflow.core.precision`).
         coarse_to_fine: longer sides of the coarse passes before the final one, coarsest first; () for one pass.
         fuse: also run the single pass and fuse it with the coarse-to-fine answer (no effect without coarse
             passes).
+        checkpoint: where the network came from (``path``, ``step``), as :func:`load_estimator` records it.
+        recommended: the inference settings its checkpoint or shipped entry recommends.
+        adapted: the record of :func:`nccflow.inference.adapt.adapt` when the network is an adapted copy.
+
+    ``checkpoint``, ``recommended`` and ``adapted`` are read-only records (copies are returned). A bfloat16
+    estimator runs a bfloat16 copy of the network; when the network's weights change (an optimiser step,
+    ``load_state_dict``), the copy is made again before the next prediction, so it never runs stale weights.
     """
 
     def __init__(self, model: nn.Module, device=None, mode: str = "pad", max_side: int | None = None,
                  size: tuple[int, int] | None = None, precision: str = "auto",
-                 coarse_to_fine: tuple[int, ...] | list[int] = (), fuse: bool = False) -> None:
-        from .distributed import device_from_name
+                 coarse_to_fine: tuple[int, ...] | list[int] = (), fuse: bool = False, *,
+                 checkpoint: dict | None = None, recommended: dict | None = None,
+                 adapted: dict | None = None) -> None:
+        from ..core.devices import device_from_name
 
         if mode not in FIT_MODES:
             raise ValueError(f"mode must be one of {FIT_MODES}, got {mode!r}")
@@ -110,7 +106,6 @@ class Estimator:
         if self.precision == "bfloat16" and not fast_bfloat16(self.device):
             logging.getLogger("nccflow").warning("precision bfloat16: %s has no bfloat16 arithmetic in hardware; "
                                                  "expect it to be slower than float32", self.device)
-        self._model = model
         master = model if _device_of(model) in (None, self.device) else copy.deepcopy(model).to(self.device)
         self.network = inference_network(master, self.precision)
         self.mode, self.max_side, self.multiple = mode, max_side, multiple
@@ -123,19 +118,45 @@ class Estimator:
         if any(s < multiple for s in sides) or list(sides) != sorted(set(sides)):
             raise ValueError(f"coarse_to_fine must be increasing sides of at least {multiple} px, got {list(sides)}")
         self.coarse_to_fine, self.fuse = sides, bool(fuse)
-        self.recommended: dict = {}
-        self.checkpoint: dict = {}
+        self._records = {"checkpoint": dict(checkpoint or {}), "recommended": dict(recommended or {}),
+                         "adapted": dict(adapted) if adapted is not None else None}
+        self._master = master
+        self._synced = _versions(master)
+
+    @property
+    def checkpoint(self) -> dict:
+        """Where the network came from: ``path`` and ``step`` of its checkpoint ({} for a network given
+        directly)."""
+        return dict(self._records["checkpoint"])
+
+    @property
+    def recommended(self) -> dict:
+        """The settings the checkpoint (or shipped entry) recommends, as :func:`load_estimator` read them."""
+        return dict(self._records["recommended"])
+
+    @property
+    def adapted(self) -> dict | None:
+        """The adaptation record (:func:`nccflow.inference.adapt.adapt`), None for a network that was not adapted."""
+        adapted = self._records["adapted"]
+        return None if adapted is None else dict(adapted)
+
+    def with_model(self, model: nn.Module, adapted: dict | None = None) -> Estimator:
+        """An estimator with the same device, settings and records that runs ``model`` instead (what adaptation
+        returns); ``adapted`` is its adaptation record."""
+        return Estimator(model, device=self.device, **self.settings, checkpoint=self.checkpoint,
+                         recommended=self.recommended, adapted=adapted)
+
+    def _refresh(self) -> None:
+        """Re-make the bfloat16 copy when the float32 network's weights changed since it was made."""
+        if self.network is not self._master and _versions(self._master) != self._synced:
+            self.network = inference_network(self._master, self.precision)
+            self._synced = _versions(self._master)
 
     @property
     def model(self) -> nn.Module:
         """The float32 network on the estimator's device (the caller's own module when it was there already):
         what :meth:`adapt` fine-tunes a copy of."""
-        return self.network if self.precision == "float32" else self._model_on_device()
-
-    def _model_on_device(self) -> nn.Module:
-        if _device_of(self._model) not in (None, self.device):
-            self._model = copy.deepcopy(self._model).to(self.device)
-        return self._model
+        return self._master
 
     @property
     def settings(self) -> dict:
@@ -164,10 +185,8 @@ class Estimator:
     def adapt(self, frames, steps: int | None = None, progress: bool = True, **options) -> Estimator:
         """A copy fine-tuned without ground truth on ``frames`` (a sequence of consecutive (H, W, 3) frames, or
         a dataset of pairs), kept only when it explains held-out pairs of the clip better; this estimator is
-        not modified. ``steps`` and ``options`` are the fields of :class:`nccflow.adapt.AdaptConfig`; see
-        :func:`nccflow.adapt.adapt`."""
-        from .adapt import AdaptConfig, adapt
-
+        not modified. ``steps`` and ``options`` are the fields of :class:`nccflow.inference.adapt.AdaptConfig`; see
+        :func:`nccflow.inference.adapt.adapt`."""
         config = AdaptConfig(**options) if steps is None else AdaptConfig(steps=steps, **options)
         return adapt(self, frames, config, progress=progress)
 
@@ -180,9 +199,13 @@ class Estimator:
         return residual if flow is None else residual + backward_warp(flow, residual)
 
     @torch.no_grad()
-    def predict_batch(self, image1: Tensor, image2: Tensor, occlusion: bool = False):
-        """Flow of (B, 3, H, W) float pairs in [0, 1]: (B, 2, H, W) tensor in pixels, plus (B, 1, H, W)
-        visibility (forward-backward check, 1 = visible) when ``occlusion``."""
+    def predict_batch(self, image1: Tensor, image2: Tensor, occlusion: bool = False) -> FlowPrediction:
+        """Flow of (B, 3, H, W) float pairs in [0, 1], at their resolution.
+
+        Returns:
+            A :class:`FlowPrediction`: ``flow`` (B, 2, H, W) float32 in pixels; with ``occlusion``, ``visible``
+            (B, 1, H, W), the forward-backward check of the two directions (1 = visible), else None.
+        """
         if image1.shape != image2.shape or image1.ndim != 4 or image1.shape[1] != 3:
             raise ValueError(f"image pairs must both be (B, 3, H, W) of the same size, got "
                              f"{tuple(image1.shape)} and {tuple(image2.shape)}")
@@ -190,6 +213,7 @@ class Estimator:
         b = x1.shape[0]
         if occlusion:
             x1, x2 = torch.cat([x1, x2]), torch.cat([x2, x1])
+        self._refresh()
         was_training = self.network.training
         self.network.eval()
         try:
@@ -202,30 +226,29 @@ class Estimator:
         finally:
             self.network.train(was_training)
         if not occlusion:
-            return flow
+            return FlowPrediction(flow)
         fw, bw = flow[:b], flow[b:]
-        return fw, brox_visibility(fw, bw)
+        return FlowPrediction(fw, brox_visibility(fw, bw))
 
-    def predict(self, image1, image2, occlusion: bool = False):
+    def predict(self, image1, image2, occlusion: bool = False) -> FlowPrediction:
         """Flow from ``image1`` to ``image2``.
 
         Args:
             image1, image2: uint8 or float [0, 1] arrays, (H, W, 3) RGB or (H, W) grey, same size.
-            occlusion: also return the forward-backward visibility mask.
+            occlusion: also compute the forward-backward visibility mask.
 
         Returns:
-            float32 (H, W, 2) numpy flow in pixels (x right, y down); with ``occlusion``, also a bool
-            (H, W) mask, True where the pixel is visible in the second frame.
+            A :class:`FlowPrediction` of numpy arrays: ``flow`` float32 (H, W, 2) in pixels (x right, y down);
+            with ``occlusion``, ``visible`` a bool (H, W) mask, True where the pixel is visible in the second
+            frame, else None.
         """
         t1, t2 = image_tensor(image1, "image1"), image_tensor(image2, "image2")
         if t1.shape != t2.shape:
             raise ValueError(f"image1 and image2 must have the same size, got {tuple(t1.shape[-2:])} and "
                              f"{tuple(t2.shape[-2:])}")
         out = self.predict_batch(t1, t2, occlusion)
-        if occlusion:
-            flow, visible = out
-            return flow[0].permute(1, 2, 0).cpu().numpy(), visible[0, 0].cpu().numpy() > 0.5
-        return out[0].permute(1, 2, 0).cpu().numpy()
+        visible = None if out.visible is None else out.visible[0, 0].cpu().numpy() > 0.5
+        return FlowPrediction(out.flow[0].permute(1, 2, 0).cpu().numpy(), visible)
 
 
 def training_size(data: dict) -> tuple[int, int] | None:
@@ -239,13 +262,14 @@ def training_size(data: dict) -> tuple[int, int] | None:
 
 def load_estimator(checkpoint: str | os.PathLike, device=None, resolution: str = "train", **options) -> Estimator:
     """Load an :class:`Estimator` from an nccflow checkpoint file, or a shipped model by name
-    (``"footage-cpu"``, ``"synthetic-cpu"``). Raises :class:`nccflow.checkpoint.CheckpointError` for anything else.
+    (``"footage-cpu"``, ``"synthetic-cpu"``). Raises :class:`nccflow.models.checkpoint.CheckpointError` for anything
+    else.
 
     ``resolution="train"`` (default) runs the network at the checkpoint's training size when it has one (see
     :func:`training_size`; the images are resized to it and the flow rescaled back, as UFlow evaluates);
     ``"native"`` runs it at each input's own size (padded to the network's multiple). ``options`` go to
     :class:`Estimator` and win over both."""
-    from .checkpoint import load_checkpoint, model_from_checkpoint
+    from ..models.checkpoint import load_checkpoint, model_from_checkpoint
 
     if resolution not in ("train", "native"):
         raise ValueError(f"resolution must be 'train' or 'native', got {resolution!r}")
@@ -261,7 +285,5 @@ def load_estimator(checkpoint: str | os.PathLike, device=None, resolution: str =
     if resolution == "train" and training_size(data) is not None:
         kwargs["size"] = training_size(data)
     kwargs.update(options)
-    est = Estimator(model_from_checkpoint(data, path), device=device, **kwargs)
-    est.recommended = recommended
-    est.checkpoint = {"path": str(path), "step": data.get("step")}
-    return est
+    return Estimator(model_from_checkpoint(data, path), device=device, **kwargs,
+                     checkpoint={"path": str(path), "step": data.get("step")}, recommended=recommended)

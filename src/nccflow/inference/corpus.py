@@ -4,9 +4,10 @@ A corpus is a glob, a folder of videos (and of frame folders), or a manifest (on
 with a ``path`` column and optionally an ``id`` column); :func:`corpus_items` lists it. For every clip,
 :class:`FlowStatistics` decodes the frames as a stream, predicts the flow of each consecutive pair (and the
 backward flow when the label-free figures or occlusion masks are asked for), and returns one row: frames, pairs,
-size, mean and 95th-percentile motion magnitude, the label-free figures of :mod:`nccflow.labelfree` (per-pair
-means), time and status. :func:`run_corpus` runs it over the corpus, in this process or on Ray
-(:mod:`nccflow.corpus_ray`), and writes ``results.csv`` (and ``results.parquet`` when pyarrow is installed).
+size, mean and 95th-percentile motion magnitude, the label-free figures of :mod:`nccflow.evaluation.labelfree` (per-pair
+means), time and status. :func:`nccflow.inference.corpus_run.run_corpus` runs it over the corpus, in this process or
+on Ray
+(:mod:`nccflow.inference.corpus_ray`), and writes ``results.csv`` (and ``results.parquet`` when pyarrow is installed).
 
 The output folder::
 
@@ -15,7 +16,7 @@ The output folder::
     OUT/items/<id>/000000.flo ...   per-pair outputs (``--format``; none by default)
     OUT/items/<id>/done.json        the item's marker, written last
 
-Resuming and faults: every file is written atomically (:func:`nccflow.outputs.atomic_write`: temporary name,
+Resuming and faults: every file is written atomically (:func:`nccflow.core.outputs.atomic_write`: temporary name,
 fsync, rename), and an item's marker (its row, its source's size and modification time, the settings' digest, and
 each output's size and sha256) is written after its outputs. A rerun skips an item only when its marker is
 readable, was made with the same settings from the same source, and every file it lists is there with its size
@@ -41,7 +42,6 @@ import math
 import os
 import re
 import shutil
-import socket
 import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -49,14 +49,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .data.base import natural_key
-from .data.spec import DatasetSpecError
-from .outputs import TEMP_SUFFIX, DiskFullError, write_atomic
+from ..core.outputs import DiskFullError, write_atomic
+from ..data.base import natural_key
+from ..data.spec import DatasetSpecError
 
-__all__ = ["CorpusError", "CorpusItem", "FlowStatistics", "CorpusSummary", "corpus_items", "run_corpus",
+__all__ = ["CorpusError", "CorpusItem", "FlowStatistics", "corpus_items",
            "read_table", "write_table", "source_signature", "COLUMNS", "VIDEO_SUFFIXES", "CORPUS_FORMATS"]
 
-log = logging.getLogger("nccflow.corpus")
+log = logging.getLogger("nccflow.inference.corpus")
 
 VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".mkv", ".avi", ".webm", ".mpg", ".mpeg", ".ts", ".wmv", ".flv", ".gif")
 MANIFEST_SUFFIXES = (".txt", ".csv", ".lst", ".list")
@@ -66,7 +66,6 @@ MARKER = "done.json"
 LOCK = ".nccflow-corpus.lock"
 _MARKER_FORMAT = "nccflow-corpus-item/1"
 _BINS_PER_PX, _MAX_PX = 64, 2048
-_TABLE_EVERY_S = 30.0
 
 # The table's columns and their types (str, int, float); missing numbers are NaN (empty in the CSV).
 COLUMNS = {"id": str, "path": str, "status": str, "error": str, "frames": int, "pairs": int, "height": int,
@@ -96,7 +95,7 @@ def _is_glob(text: str) -> bool:
 
 def _folder_entries(folder: Path) -> list[Path]:
     """The videos (by suffix) and the frame folders (folders holding images) directly in ``folder``."""
-    from .data.footage import IMAGE_SUFFIXES
+    from ..data.footage import IMAGE_SUFFIXES
 
     found = []
     for p in sorted(folder.iterdir(), key=natural_key):
@@ -195,8 +194,8 @@ def corpus_items(spec: str | os.PathLike) -> list[CorpusItem]:
 # ------------------------------------------------------------------------------------------ encoding
 def _flo_bytes(flow: np.ndarray) -> bytes:
     """Middlebury ``.flo`` of an (H, W, 2) float flow in px; non-finite vectors stored as unknown (1e10), as
-    :func:`nccflow.io.write_flow` does."""
-    from .io import FLO_MAGIC
+    :func:`nccflow.core.io.write_flow` does."""
+    from ..core.io import FLO_MAGIC
 
     out = flow.astype("<f4", copy=True)
     out[~np.isfinite(out).all(-1)] = 1e10
@@ -208,7 +207,7 @@ def _kitti_bytes(flow: np.ndarray) -> bytes:
     """KITTI 16-bit PNG of an (H, W, 2) flow (1/64 px, clipped to [-512, 511.98] px, non-finite invalid)."""
     import png
 
-    from .io import KITTI_OFFSET, KITTI_SCALE
+    from ..core.io import KITTI_OFFSET, KITTI_SCALE
 
     h, w = flow.shape[:2]
     valid = np.isfinite(flow).all(-1)
@@ -235,7 +234,7 @@ def _encode(kind: str, flow: np.ndarray, visible: np.ndarray | None) -> bytes:
     if kind == "kitti":
         return _kitti_bytes(flow)
     if kind == "color":
-        from .viz import flow_to_rgb
+        from ..core.viz import flow_to_rgb
 
         return _png_bytes(flow_to_rgb(flow))
     return _png_bytes((visible > 0.5).astype(np.uint8) * 255)
@@ -245,7 +244,7 @@ def _encode(kind: str, flow: np.ndarray, visible: np.ndarray | None) -> bytes:
 def source_signature(path: str | os.PathLike) -> dict | None:
     """What identifies a clip's content cheaply: a file's size and modification time (ns); for a folder of frames
     the number, total size and latest modification time of its images. None when the path does not exist."""
-    from .data.footage import IMAGE_SUFFIXES
+    from ..data.footage import IMAGE_SUFFIXES
 
     p = Path(path)
     try:
@@ -280,7 +279,7 @@ def _clear(folder: Path) -> None:
 
 def _pairs(path: Path, stride: int, max_frames: int | None) -> tuple[Iterator[dict], object]:
     """Pair samples ({"images": (2, 3, H, W) float in [0, 1]}) of a video (streamed) or a frame folder."""
-    from .data import FrameFolder, Video
+    from ..data import FrameFolder, Video
 
     if not path.exists():
         raise FileNotFoundError(2, "no such video or folder of frames", str(path))
@@ -288,7 +287,7 @@ def _pairs(path: Path, stride: int, max_frames: int | None) -> tuple[Iterator[di
         ds = FrameFolder(path, stride)
         n = len(ds) if not max_frames else max(0, min(len(ds), max_frames - stride))
         if n < 1:
-            from .data import DatasetLayoutError
+            from ..data import DatasetLayoutError
 
             raise DatasetLayoutError(f"{path}: --max-frames {max_frames} leaves no pair at stride {stride}")
         return (ds[i] for i in range(n)), ds
@@ -358,7 +357,7 @@ class FlowStatistics:
         ckpt = est.checkpoint.get("path")
         sha = hashlib.sha256(Path(ckpt).read_bytes()).hexdigest() if ckpt and Path(ckpt).is_file() else None
         # The file's name and hash, not its path: the nodes of a cluster install the weights in different places.
-        from . import __version__
+        from ..core.version import __version__
 
         # Every inference setting the estimator records with results (coarse-to-fine passes, fusion, ...), so that
         # a change of a shipped model's default inference redoes the clips rather than mixing two.
@@ -417,7 +416,7 @@ class FlowStatistics:
     def process(self, item: CorpusItem) -> dict:
         """Compute (or, when :meth:`finished`, read back) the row of one clip; a clip that cannot be read is a row
         with ``status`` ``"error"`` and the error, never an exception (a full disk still raises
-        :class:`~nccflow.outputs.DiskFullError`: every later item would fail the same way)."""
+        :class:`~nccflow.core.outputs.DiskFullError`: every later item would fail the same way)."""
         done = self.finished(item)
         if done is not None:
             return done
@@ -455,8 +454,8 @@ class FlowStatistics:
     def _clip(self, item: CorpusItem, files: dict) -> dict:
         import torch
 
-        from .labelfree import label_free_metrics
-        from .losses.occlusion import brox_visibility
+        from ..evaluation.labelfree import label_free_metrics
+        from ..losses.occlusion import brox_visibility
 
         samples, _ = _pairs(Path(item.path), self.stride, self.max_frames)
         est = self.estimator
@@ -473,10 +472,10 @@ class FlowStatistics:
             x2 = torch.stack([s["images"][1] for s in chunk])
             b = x1.shape[0]
             if both:
-                flows = est.predict_batch(torch.cat([x1, x2]), torch.cat([x2, x1]))
+                flows = est.predict_batch(torch.cat([x1, x2]), torch.cat([x2, x1])).flow
                 fw, bw = flows[:b], flows[b:]
             else:
-                fw, bw = est.predict_batch(x1, x2), None
+                fw, bw = est.predict_batch(x1, x2).flow, None
             # One torch operation, the rest in numpy: on a busy CPU every small multi-threaded torch operation
             # waits for its threads to be scheduled (measured: 1.45x the CPU time of a loop with torch histograms).
             mag = fw.norm(dim=1).cpu().numpy().ravel()
@@ -577,167 +576,3 @@ def read_table(path: str | os.PathLike) -> list[dict]:
 
 
 # ------------------------------------------------------------------------------------------ the run
-@dataclass
-class CorpusSummary:
-    """What a run did: ``items`` in the corpus, ``skipped`` (finished earlier), ``done`` now (ok), ``errors``
-    (rows with status error, earlier ones included), ``pairs`` computed now, wall ``seconds``, and the table's
-    paths."""
-
-    items: int
-    skipped: int
-    done: int
-    errors: int
-    pairs: int
-    seconds: float
-    tables: list[Path]
-    error_rows: list[dict]
-
-
-class _Lock:
-    """``OUT/.nccflow-corpus.lock``: one corpus run per output folder (a dead owner's lock is taken over)."""
-
-    def __init__(self, out: Path) -> None:
-        self.path, self.held = out / LOCK, False
-
-    def __enter__(self):
-        me = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.strftime("%Y-%m-%d %H:%M:%S")}
-        for _ in range(2):
-            try:
-                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY | getattr(os, "O_NOFOLLOW", 0), 0o644)
-            except FileExistsError:
-                try:
-                    owner = json.loads(self.path.read_text())
-                except (OSError, ValueError):
-                    owner = {}
-                if owner.get("host") == me["host"] and isinstance(owner.get("pid"), int) and not _alive(owner["pid"]):
-                    log.warning("%s: removed the lock of pid %s, which no longer runs", self.path, owner["pid"])
-                    self.path.unlink(missing_ok=True)
-                    continue
-                raise CorpusError(f"{self.path.parent}: in use by another corpus run (pid {owner.get('pid', '?')} on "
-                                  f"{owner.get('host', '?')}, since {owner.get('started', '?')}); wait for it or use "
-                                  "another --out") from None
-            with os.fdopen(fd, "w") as f:
-                json.dump(me, f)
-            self.held = True
-            return self
-        raise CorpusError(f"{self.path}: could not take the lock")
-
-    def __exit__(self, *exc) -> None:
-        if self.held:
-            self.path.unlink(missing_ok=True)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def _prepare(out: Path, settings: dict, overwrite: bool) -> None:
-    """Refuse a folder that holds another run (other settings) or other files, unless ``overwrite``; write
-    ``corpus.json``; remove temporary files of killed writes."""
-    meta = out / "corpus.json"
-    if meta.is_file():
-        try:
-            earlier = json.loads(meta.read_text()).get("settings")
-        except (OSError, ValueError, AttributeError):
-            earlier = None
-        if earlier != settings and not overwrite:
-            changed = sorted(k for k in set(settings) | set(earlier or {}) if (earlier or {}).get(k) != settings.get(k))
-            raise CorpusError(f"{out}: holds a corpus run with other settings ({', '.join(changed) or 'unreadable'}); "
-                              "pass --overwrite to redo it with these, or use another --out")
-    elif any(p.name != LOCK for p in out.iterdir()) and not overwrite:
-        raise CorpusError(f"{out}: not empty and not a corpus run's folder (no corpus.json); use an empty or new "
-                          "--out, or pass --overwrite to write into it")
-    items = out / "items"
-    if items.is_symlink() or (items.exists() and not items.is_dir()):
-        raise CorpusError(f"{items}: is a link or a file; nccflow writes the items only into a folder of its own")
-    write_atomic(meta, json.dumps({"settings": settings}, indent=1), root=out)
-    if items.is_dir():
-        for p in items.glob(f"*/.*{TEMP_SUFFIX}"):
-            p.unlink(missing_ok=True)
-
-
-def run_corpus(spec, out_dir: str | os.PathLike, *, checkpoint: str | os.PathLike = "footage-cpu",
-               formats: Iterable[str] = (), occlusion: bool = False, label_free: bool = True, stride: int = 1,
-               max_frames: int | None = None, batch_size: int = 4, device=None, precision: str = "float32",
-               max_side: int | None = None, verify: bool = False, retry_errors: bool = False,
-               overwrite: bool = False, progress: bool = True, ray: str | bool | None = None,
-               actors: int | None = None, estimator=None, fn: type[FlowStatistics] | None = None) -> CorpusSummary:
-    """Run :class:`FlowStatistics` over a corpus and write its table; see the module docstring.
-
-    Args:
-        spec: what :func:`corpus_items` takes, or a list of :class:`CorpusItem`.
-        out_dir: the output folder (one corpus run; resumed when it holds this run's settings).
-        ray: None / False for this process; True for Ray (``ray.init()``: the cluster of ``RAY_ADDRESS``, or a
-            local one); a string for that cluster's address (:func:`nccflow.corpus_ray.run_on_ray`).
-        actors: Ray actors (default: one per GPU, else one per CPU of the cluster).
-        estimator: an already loaded estimator for the one-process run (instead of loading ``checkpoint``).
-        fn: the callable class that computes the rows (default :class:`FlowStatistics`; a subclass must keep its
-            columns).
-        overwrite: redo a folder that holds a run with other settings; with it, item folders of clips no longer in
-            the corpus are removed.
-        other arguments: those of :class:`FlowStatistics`.
-
-    Returns:
-        A :class:`CorpusSummary`.
-    """
-    from tqdm import tqdm
-
-    started = time.perf_counter()
-    items = list(spec) if isinstance(spec, (list, tuple)) else corpus_items(spec)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    options = dict(formats=list(formats), occlusion=occlusion, label_free=label_free, stride=stride,
-                   max_frames=max_frames, batch_size=batch_size, precision=precision, max_side=max_side,
-                   verify=verify, retry_errors=retry_errors)
-    with _Lock(out):
-        # On Ray the actors load their own copies on their devices; this one only checks the markers.
-        fn = fn or FlowStatistics
-        local = fn(out, checkpoint, device=device if not ray else "cpu", estimator=estimator if not ray else None,
-                   **options)
-        _prepare(out, local.settings, overwrite)
-        if overwrite and (out / "items").is_dir():
-            wanted = {i.id for i in items}
-            for p in (out / "items").iterdir():
-                if p.name not in wanted and p.is_dir() and not p.is_symlink():
-                    shutil.rmtree(p)
-        rows: dict[str, dict] = {}
-        for item in items:
-            row = local.finished(item)
-            if row is not None:
-                rows[item.id] = row
-        todo = [i for i in items if i.id not in rows]
-        skipped = len(rows)
-        bar = tqdm(total=len(items), initial=skipped, unit="clip", desc="corpus", disable=not progress,
-                   dynamic_ncols=True)
-        pairs, errors_now, last_table = 0, 0, time.monotonic()
-        if ray:
-            from .corpus_ray import run_on_ray
-
-            # "auto" precision is resolved here, once, so that every actor computes alike (and marks alike)
-            options["precision"] = local.estimator.precision
-            source = run_on_ray(todo, out, dict(checkpoint=str(checkpoint), device=device, **options),
-                                address=None if ray is True else str(ray), actors=actors, fn=fn,
-                                lost=local.record_error)
-        else:
-            source = (local.process(item) for item in todo)
-        for row in source:
-            rows[row["id"]] = row
-            pairs += int(row["pairs"])
-            errors_now += row["status"] != "ok"
-            bar.set_postfix(pairs=pairs, errors=errors_now, refresh=False)
-            bar.update(1)
-            if time.monotonic() - last_table > _TABLE_EVERY_S:
-                write_table([rows[i.id] for i in items if i.id in rows], out)
-                last_table = time.monotonic()
-        bar.close()
-        table = [rows[i.id] for i in items if i.id in rows]
-        tables = write_table(table, out)
-    errors = [r for r in table if r["status"] != "ok"]
-    return CorpusSummary(items=len(items), skipped=skipped, done=len(todo) - errors_now, errors=len(errors),
-                         pairs=pairs, seconds=time.perf_counter() - started, tables=tables, error_rows=errors)

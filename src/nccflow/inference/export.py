@@ -9,7 +9,7 @@ device the model is on:
 
 Every export is written into a temporary folder beside its target (ONNX may write an external-data sidecar
 ``NAME.onnx.data`` beside the model), checked from there, and only then renamed into place, the main file last
-(:meth:`nccflow.outputs.OutputFolder.commit`): a failed or killed export leaves no half-written file, and an
+(:meth:`nccflow.core.outputs.OutputFolder.commit`): a failed or killed export leaves no half-written file, and an
 ``OutputFolder`` given as ``folder`` records the files in its manifest.
 """
 
@@ -26,8 +26,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from .models.fitting import fit_to_network
-from .outputs import OutputFolder
+from ..core.outputs import OutputFolder
+from ..models.fitting import fit_to_network
 
 __all__ = ["FlowOnly", "check_export_size", "export_program", "export_onnx", "export_torchscript", "onnx_opsets",
            "ONNX_MIN_OPSET"]

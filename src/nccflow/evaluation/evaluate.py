@@ -2,10 +2,10 @@
 submission writers.
 
 :func:`evaluate` runs an :class:`~nccflow.Estimator` over a dataset. With ground truth it aggregates the
-metrics of :mod:`nccflow.metrics` both per image (KITTI's convention, and the paper's KITTI numbers) and
+metrics of :mod:`nccflow.core.metrics` both per image (KITTI's convention, and the paper's KITTI numbers) and
 pixel-pooled (Sintel's server); every table says which is which. ``_noc`` / ``_occ`` figures appear where the
 dataset has occlusion masks, Sintel speed bands always. Without ground truth (``video:`` and ``frames:``
-specs, a user's own clips) it reports the label-free figures of :mod:`nccflow.labelfree`, per-image means.
+specs, a user's own clips) it reports the label-free figures of :mod:`nccflow.evaluation.labelfree`, per-image means.
 """
 
 from __future__ import annotations
@@ -19,10 +19,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from .data.base import DatasetLayoutError
-from .io import write_flow
-from .metrics import MetricAggregator
-from .outputs import OutputFolder
+from ..core.io import write_flow
+from ..core.metrics import MetricAggregator
+from ..core.outputs import OutputFolder
+from ..data.base import DatasetLayoutError
+from ..models.base import FlowPrediction
 
 __all__ = ["evaluate", "evaluate_shard", "evaluate_label_free",
            "summarize", "format_table", "write_results", "write_sintel_submission",
@@ -39,10 +40,11 @@ LABEL_FREE_NOTE = ("label-free (no ground truth): census = census loss of eq. (1
 class _ZeroFlow:
     """Stand-in estimator predicting zero flow: the floor every method must beat."""
 
-    def predict_batch(self, image1, image2, occlusion=False):
+    def predict_batch(self, image1, image2, occlusion=False) -> FlowPrediction:
         import torch
 
-        return torch.zeros(image1.shape[0], 2, *image1.shape[-2:])
+        b, (h, w) = image1.shape[0], image1.shape[-2:]
+        return FlowPrediction(torch.zeros(b, 2, h, w), torch.ones(b, 1, h, w) if occlusion else None)
 
 
 def zero_flow_estimator():
@@ -54,7 +56,7 @@ def evaluate_shard(estimator, dataset, indices, write_flow_dir: str | Path | Non
                    flow_format: str = ".flo", overwrite: bool = False) -> tuple[MetricAggregator, list[dict]]:
     """Metrics of ``estimator`` on the samples ``indices`` of ``dataset``: the aggregator and per-sample rows
     (one process's share of a validation; :func:`evaluate` for a whole set). Predictions written to
-    ``write_flow_dir`` follow the output policy of :mod:`nccflow.outputs`."""
+    ``write_flow_dir`` follow the output policy of :mod:`nccflow.core.outputs`."""
     agg = MetricAggregator()
     per_sample = []
     with _flow_folder(write_flow_dir, overwrite) as out_dir:
@@ -64,7 +66,7 @@ def evaluate_shard(estimator, dataset, indices, write_flow_dir: str | Path | Non
                 raise DatasetLayoutError(f"evaluate: sample {i} of {type(dataset).__name__} has no ground-truth flow "
                                          "(evaluation needs a dataset with ground truth)")
             images = sample["images"]
-            flow = estimator.predict_batch(images[0:1], images[1:2])
+            flow = estimator.predict_batch(images[0:1], images[1:2]).flow
             flow = flow.detach().cpu()
             noc = None if "occ" not in sample else ~sample["occ"][None]
             invalid = sample["invalid"][None] if "invalid" in sample else None  # Sintel: epe_valid beside epe
@@ -84,7 +86,7 @@ def _flow_folder(write_flow_dir, overwrite: bool):
 
 def evaluate_label_free(estimator, dataset, indices, write_flow_dir: str | Path | None = None,
                         progress: bool = True, flow_format: str = ".flo", overwrite: bool = False) -> dict:
-    """Label-free figures (:func:`nccflow.labelfree.label_free_metrics`) of ``estimator`` on the samples
+    """Label-free figures (:func:`nccflow.evaluation.labelfree.label_free_metrics`) of ``estimator`` on the samples
     ``indices`` of a dataset without ground truth: ``{"label_free": {key: per-image mean}, "count",
     "per_sample"}``. Each pair is run both ways in one batch; forward flows may be written as in
     :func:`evaluate_shard`."""
@@ -97,7 +99,7 @@ def evaluate_label_free(estimator, dataset, indices, write_flow_dir: str | Path 
         for i in tqdm(list(indices), desc="eval (label-free)", disable=not progress):
             sample = dataset[i]
             x1, x2 = sample["images"][0:1], sample["images"][1:2]
-            flows = estimator.predict_batch(torch.cat([x1, x2]), torch.cat([x2, x1])).detach().cpu()
+            flows = estimator.predict_batch(torch.cat([x1, x2]), torch.cat([x2, x1])).flow.detach().cpu()
             row = label_free_metrics(x1, x2, flows[0:1], flows[1:2])[0]
             name = sample.get("meta", {}).get("name", str(i))
             per_sample.append({"name": name, **row})
@@ -121,7 +123,7 @@ def summarize(agg: MetricAggregator, per_sample: list[dict]) -> dict:
 def evaluate(estimator, dataset, max_samples: int | None = None, write_flow_dir: str | Path | None = None,
              progress: bool = True, flow_format: str = ".flo", overwrite: bool = False) -> dict:
     """Metrics of ``estimator`` on ``dataset``: against the ground truth where its samples have ``flow``, the
-    label-free figures of :mod:`nccflow.labelfree` where they have none (footage).
+    label-free figures of :mod:`nccflow.evaluation.labelfree` where they have none (footage).
 
     Args:
         estimator: an :class:`~nccflow.Estimator` (or anything with ``predict_batch``).
@@ -239,7 +241,7 @@ def write_sintel_submission(estimator, root: str | Path, out_dir: str | Path, pr
                             overwrite: bool = False) -> Path:
     """Predict every test pair of Sintel (clean and final) into the server's layout:
     ``out_dir/<pass>/<scene>/frame_NNNN.flo`` (existing files refused unless ``overwrite``)."""
-    from .data import Sintel
+    from ..data import Sintel
 
     sets = [Sintel(root, "test", pass_name) for pass_name in ("clean", "final")]
     with OutputFolder(out_dir, overwrite, command="submit") as folder:
@@ -247,7 +249,7 @@ def write_sintel_submission(estimator, root: str | Path, out_dir: str | Path, pr
         for ds in sets:
             for i in tqdm(range(len(ds)), desc=f"sintel {ds.items[0]['name'].split('/')[0]}", disable=not progress):
                 sample = ds[i]
-                flow = estimator.predict_batch(sample["images"][0:1], sample["images"][1:2])[0]
+                flow = estimator.predict_batch(sample["images"][0:1], sample["images"][1:2]).flow[0]
                 write_flow(next(targets), flow.permute(1, 2, 0).cpu().numpy(), folder=folder)
     return Path(out_dir)
 
@@ -256,13 +258,13 @@ def write_kitti_submission(estimator, root: str | Path, out_dir: str | Path, yea
                            progress: bool = True, overwrite: bool = False) -> Path:
     """Predict every KITTI test pair into ``out_dir/flow/NNNNNN_10.png`` (16-bit KITTI format), the layout
     the KITTI server expects zipped (existing files refused unless ``overwrite``)."""
-    from .data import KITTI2012, KITTI2015
+    from ..data import KITTI2012, KITTI2015
 
     ds = (KITTI2015 if year == 2015 else KITTI2012)(root, "testing")
     with OutputFolder(out_dir, overwrite, command="submit") as folder:
         targets = folder.claim(f"flow/{item['name']}_10.png" for item in ds.items)
         for i in tqdm(range(len(ds)), desc=f"kitti {year}", disable=not progress):
             sample = ds[i]
-            flow = estimator.predict_batch(sample["images"][0:1], sample["images"][1:2])[0]
+            flow = estimator.predict_batch(sample["images"][0:1], sample["images"][1:2]).flow[0]
             write_flow(targets[i], flow.permute(1, 2, 0).cpu().numpy(), np.ones(flow.shape[-2:], bool), folder=folder)
     return Path(out_dir)

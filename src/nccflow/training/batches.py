@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from .augment import PhotometricAugmentation, random_geometric
+from ..data.augment import PhotometricAugmentation, random_geometric
 from .config import TrainConfig
 
 __all__ = ["step_batch", "StepBatches", "AugmentedPairs"]

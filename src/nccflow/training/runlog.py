@@ -9,11 +9,11 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from .outputs import write_atomic
+from ..core.outputs import write_atomic
 
 __all__ = ["RunLog", "flat_record"]
 
-log = logging.getLogger("nccflow.train")
+log = logging.getLogger("nccflow.training.trainer")
 
 class RunLog:
     """The run's records: ``metrics.jsonl`` (one JSON object per line), TensorBoard when installed, and the
