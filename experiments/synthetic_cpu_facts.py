@@ -8,6 +8,7 @@ own log and wall time were not kept).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import platform
 import time
@@ -62,7 +63,7 @@ def main() -> None:
           f"{zero['epe']:.2f} px)")
     ckpt_cfg = load_config("synthetic", updates={"optim.steps": ckpt["step"]})
     start = int(ckpt_cfg.selfsup_start_fraction * ckpt["step"])
-    ckpt_cfg.loss.selfsup_start_step = start
+    ckpt_cfg.loss = dataclasses.replace(ckpt_cfg.loss, selfsup_start_step=start)
     before, after = step_seconds(ckpt_cfg, start - 1), step_seconds(ckpt_cfg, ckpt["step"] - 1)
     print(f"one training step of the preset (batch {cfg.optim.batch_size}): {before:.2f} s before "
           f"self-supervision (steps 0-{start - 1}), {after:.2f} s after")

@@ -178,9 +178,9 @@ def test_estimator_gives_the_network_flow_brought_back_to_the_input(size, mode, 
 def test_registry_is_pluggable(monkeypatch):
     """A second architecture is one decorator away: registered, built by name with its options, and trained
     by the objective like the PWC-Net."""
-    import nccflow.models as models
+    import nccflow.models.registry as registry
 
-    monkeypatch.setattr(models, "MODELS", dict(models.MODELS))
+    monkeypatch.setattr(registry, "MODELS", dict(registry.MODELS))  # registrations stay in this test
 
     @register_model("tiny-test-net")
     class Tiny(FlowNetwork):
@@ -408,3 +408,60 @@ def test_shipped_model_loads_and_beats_zero_flow():
     assert ours < 0.75 * zero
     a = np.zeros((300, 400, 3), np.uint8)
     assert est.predict(a, a).flow.shape == (300, 400, 2)  # downsized to max_side inside, flow at the input size
+
+
+def test_a_new_term_is_one_function_and_one_line(monkeypatch):
+    """A term added to the registry enters the total with its weight, averaged over the two directions, with the
+    shared context (flows, masks, images of its direction); weight 0 does not compute it; names are unique."""
+    import nccflow.losses.objective as obj
+
+    monkeypatch.setattr(obj, "TERMS", dict(obj.TERMS))  # the registration stays in this test
+    seen = []
+
+    def magnitude(ctx):
+        seen.append((ctx.direction, ctx.flow.shape, ctx.mask.shape, ctx.source is ctx.image1))
+        return (ctx.source - backward_warp(ctx.target, ctx.flow)).abs().mul(ctx.mask).mean()
+
+    cfg = LossConfig(selfsup=0.0)
+    base_total, base = _objective_terms(cfg)
+    obj.register_term(obj.Term("magnitude", magnitude, 0.5))
+    total, terms = _objective_terms(cfg)
+    assert [s[0] for s in seen] == ["fw", "bw"] and seen[0][3] and not seen[1][3]
+    assert seen[0][1] == (1, 2, 128, 128) and seen[0][2] == (1, 1, 128, 128)
+    assert float(terms["magnitude"]) > 0
+    assert float(total) == pytest.approx(float(base_total) + 0.5 * float(terms["magnitude"]), rel=1e-5)
+    assert {k: float(v) for k, v in terms.items() if k in base and k != "total"} == pytest.approx(
+        {k: float(v) for k, v in base.items() if k != "total"})
+    seen.clear()
+    objective = obj.UnsupervisedObjective(cfg, terms=[obj.Term("magnitude", magnitude, lambda c, step: 0.0)])
+    model = build_model("pwc", zero_heads=True, **TINY)
+    a, b = _translated_pair(128, 128, 2, 1)
+    total, terms = objective(model, a, b, 0)
+    assert not seen and "magnitude" not in terms and float(total) == 0.0
+    with pytest.raises(ValueError, match="already registered"):
+        obj.register_term(obj.Term("census", magnitude, 1.0))
+    with pytest.raises(ValueError, match="distinct"):
+        obj.UnsupervisedObjective(cfg, terms=[obj.TERMS["census"], obj.TERMS["census"]])
+
+
+def test_both_directions_share_one_pyramid_per_image():
+    """PWCFlow's both_ways: the forward and backward flows equal the stacked two-direction call, and each image's
+    pyramid runs once (one pyramid call on the 2B images, where the stacked call makes two)."""
+    torch.manual_seed(0)
+    model = build_model("pwc", **TINY).eval()
+    a, b = torch.rand(2, 3, 64, 96), torch.rand(2, 3, 64, 96)
+    calls = []
+    hook = model.pyramid.register_forward_hook(lambda m, i, o: calls.append(i[0].shape[0]))
+    shared = model(a, b, both_ways=True)
+    assert calls == [4]
+    calls.clear()
+    stacked = model(torch.cat([a, b]), torch.cat([b, a]), groups=2)
+    assert calls == [4, 4]
+    hook.remove()
+    for s, t in zip(shared, stacked):
+        torch.testing.assert_close(s, t, rtol=1e-5, atol=1e-5)
+    from nccflow.losses.objective import flows_both_ways
+
+    fw, bw = flows_both_ways(model, a, b)
+    torch.testing.assert_close(fw[0], stacked[0][:2], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(bw[0], stacked[0][2:], rtol=1e-5, atol=1e-5)

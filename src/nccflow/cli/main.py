@@ -16,13 +16,13 @@ import os
 import sys
 from pathlib import Path
 
+from ..core.io import FLOW_FORMATS
+from ..core.precision import PRECISION_CHOICES
 from ..core.version import __version__
 from ..inference.shipped import DEFAULT_MODEL, SHIPPED_MODELS  # plain data: no torch import for --help
 
 log = logging.getLogger("nccflow")
-FORMATS = ("flo", "kitti", "color")
 EXPORT_FORMATS = ("onnx", "program", "torchscript")
-PRECISIONS = ("auto", "float32", "bfloat16")  # nccflow.core.precision.PRECISION_CHOICES (no torch import for --help)
 
 
 class UsageError(Exception):
@@ -359,10 +359,10 @@ def build_parser() -> argparse.ArgumentParser:
         if checkpoint if device is None else device:
             p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 or mps (default: CUDA when available)")
         if checkpoint and precision:
-            p.add_argument("--precision", choices=PRECISIONS, default="auto",
+            p.add_argument("--precision", choices=PRECISION_CHOICES, default="auto",
                            help="auto (default: bfloat16 where the device runs it in hardware, else float32), float32 "
                                 "(the reference) or bfloat16 (2.6x faster for the shipped model on an AMX CPU, EPE "
-                                "within 0.002 px: README, Performance)")
+                                "within 0.002 px: docs/performance.md)")
         if overwrite:
             p.add_argument("--overwrite", action="store_true", help=overwrite)
         p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -384,8 +384,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", nargs="?", const=True, default=False,
                    help="resume from the latest readable checkpoint of the run folder, or from the given file; "
                         "the run continues with the configuration stored in the checkpoint (only --steps may change)")
-    common(p, checkpoint=False, device=True, overwrite="start a new run in a folder that holds another run: the old run's files "
-                                           "are moved aside to FOLDER.old-TIME (or deleted with --delete-old)")
+    common(p, checkpoint=False, device=True,
+           overwrite="start a new run in a folder that holds another run: the old run's files are moved aside to "
+                     "FOLDER.old-TIME (or deleted with --delete-old)")
     p.add_argument("--delete-old", action="store_true", help="with --overwrite, delete the old run's files instead "
                                                              "of moving them aside")
     p.set_defaults(func=cmd_train)
@@ -416,8 +417,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("infer", help="flow of two images, a folder of frames or a video")
     p.add_argument("inputs", nargs="+", help="IMG1 IMG2 | FOLDER | VIDEO")
     p.add_argument("--out", required=True)
-    p.add_argument("--format", action="append", type=_choices_list(FORMATS), metavar="F[,F...]",
-                   help=f"outputs among {', '.join(FORMATS)}, comma-separated or repeated (default: flo,color)")
+    p.add_argument("--format", action="append", type=_choices_list(FLOW_FORMATS), metavar="F[,F...]",
+                   help=f"outputs among {', '.join(FLOW_FORMATS)}, comma-separated or repeated (default: flo,color)")
     p.add_argument("--occlusion", action="store_true", help="also write forward-backward visibility masks")
     p.add_argument("--stride", type=_positive, default=1, help="frame stride for folders and videos")
     p.add_argument("--batch-size", type=_positive, default=4)
@@ -435,8 +436,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("corpus", help="a folder of videos (and frame folders), a glob ('clips/**/*.mp4', quoted) or a "
                                   "manifest (.txt: one path per line; .csv: a 'path' column, optionally 'id')")
     p.add_argument("--out", required=True, help="output folder: results.csv/.parquet, items/<id>/ (rerun to resume)")
-    p.add_argument("--format", action="append", type=_choices_list(FORMATS + ("none",)), metavar="F[,F...]",
-                   help=f"per-pair outputs among {', '.join(FORMATS)}, or none (default: none, the table only)")
+    p.add_argument("--format", action="append", type=_choices_list(FLOW_FORMATS + ("none",)), metavar="F[,F...]",
+                   help=f"per-pair outputs among {', '.join(FLOW_FORMATS)}, or none (default: none, the table only)")
     p.add_argument("--occlusion", action="store_true", help="also write forward-backward visibility masks")
     p.add_argument("--no-label-free", action="store_true",
                    help="skip the label-free figures (census, photo, fb, occluded, ...): forward flow only, about "

@@ -29,6 +29,8 @@ from PIL import Image, UnidentifiedImageError
 from .outputs import OutputFolder, atomic_write
 
 __all__ = [
+    "FLOW_FORMATS",
+    "FLOW_SUFFIXES",
     "FlowFormatError",
     "read_flow",
     "write_flow",
@@ -36,6 +38,11 @@ __all__ = [
     "write_image",
     "read_sintel_mask",
 ]
+
+# The per-pair flow outputs of the commands that write flow (infer, corpus), and the file-name suffix of each
+# (after the first frame's stem); "visible" is the forward-backward visibility mask written beside them.
+FLOW_FORMATS = ("flo", "kitti", "color")
+FLOW_SUFFIXES = {"flo": ".flo", "kitti": "_kitti.png", "color": "_flow.png", "visible": "_visible.png"}
 
 FLO_MAGIC = np.float32(202021.25)
 FLO_UNKNOWN = 1e9

@@ -22,11 +22,12 @@ import math
 
 import numpy as np
 
-__all__ = ["flow_metrics", "MetricAggregator", "AGGREGATIONS"]
+__all__ = ["flow_metrics", "MetricAggregator", "AGGREGATIONS", "METRIC_NAMES"]
 
 AGGREGATIONS = ("image", "pixel")
 _SPEED_BANDS = (("s0-10", 0.0, 10.0), ("s10-40", 10.0, 40.0), ("s40+", 40.0, math.inf))
-_COUNTED = ("epe", "flall", "px1", "px3", "px5")
+# The per-pixel error figures every evaluation reports (ptlflow names them alike), each also as _noc / _occ.
+METRIC_NAMES = ("epe", "flall", "px1", "px3", "px5")
 
 
 def _to_numpy_batch(x, name: str, channels: int | None) -> np.ndarray:

@@ -5,16 +5,18 @@
 AMX / AVX-512-BF16 convolutions on recent x86 CPUs and the tensor cores of GPUs are several times faster in that
 format (``benchmarks/speed.py``). The network keeps its flow estimates, warping grids and sampling in float32
 (see :class:`nccflow.models.PWCFlow`), so only the features lose precision (8 mantissa bits); the effect on the
-shipped models' benchmark errors is measured by ``benchmarks/precision_accuracy.py`` and stated in the README.
+shipped models' benchmark errors is measured by ``benchmarks/precision_accuracy.py`` and stated in docs/performance.md.
 Training under ``train.amp`` uses the same layout (:func:`channels_last`) with float32 master weights.
 """
 
 from __future__ import annotations
 
 import copy
+from typing import TYPE_CHECKING
 
-import torch
-from torch import Tensor, nn
+if TYPE_CHECKING:  # torch is imported where it is used, so that the command line's --help lists the choices
+    import torch
+    from torch import Tensor, nn
 
 __all__ = ["PRECISIONS", "PRECISION_CHOICES", "check_precision", "resolve_precision", "inference_network",
            "network_input", "channels_last", "fast_bfloat16"]
@@ -43,6 +45,8 @@ def resolve_precision(precision: str, device: torch.device) -> str:
 def fast_bfloat16(device: torch.device) -> bool:
     """Whether ``device`` has bfloat16 arithmetic in hardware (CUDA with bf16 support, or an x86 CPU with
     AVX-512-BF16 / AMX as oneDNN reports it); elsewhere bfloat16 is emulated and slower than float32."""
+    import torch
+
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
     if device.type == "cpu":
@@ -55,12 +59,16 @@ def fast_bfloat16(device: torch.device) -> bool:
 
 def channels_last(module: nn.Module) -> nn.Module:
     """``module`` with its 4-D weights in channels-last memory format (in place; values unchanged)."""
+    import torch
+
     return module.to(memory_format=torch.channels_last)
 
 
 def inference_network(model: nn.Module, precision: str) -> nn.Module:
     """The module to run for inference at ``precision``: ``model`` itself for float32; for bfloat16 a
     channels-last bfloat16 copy in eval mode (``model`` is left as it is, the master copy)."""
+    import torch
+
     if check_precision(precision) == "float32":
         return model
     return channels_last(copy.deepcopy(model).to(torch.bfloat16)).eval()
@@ -69,6 +77,8 @@ def inference_network(model: nn.Module, precision: str) -> nn.Module:
 def network_input(x: Tensor, network: nn.Module) -> Tensor:
     """(B, C, H, W) images in the dtype and memory format of ``network``'s first weight (a no-op for a
     float32 contiguous network)."""
+    import torch
+
     weight = next(network.parameters(), None)
     if weight is None:  # a network without weights (a test double, a classical method) takes float32 as given
         return x

@@ -203,7 +203,6 @@ def render_pair(seed: int, config: SyntheticConfig | None = None, ground_truth: 
             centre = np.array([w / 2, h / 2])
             motions.append(_affine(rng, centre, cfg.background_motion * w, cfg))
             centres.append(centre)
-            polygons.append(None)
             continue
         centre = np.array([rng.uniform(0, w), rng.uniform(0, h)])
         radius = rng.uniform(*cfg.object_size) * min(h, w)
@@ -216,7 +215,7 @@ def render_pair(seed: int, config: SyntheticConfig | None = None, ground_truth: 
     inv = torch.tensor(np.linalg.inv(motions_np), dtype=torch.float32)
     centres_t = torch.tensor(np.stack(centres), dtype=torch.float32)
     verts, angles, outlines = [None], [None], [None]
-    for poly in polygons[1:]:
+    for poly in polygons:  # the foreground layers' outlines (the background has none)
         v = torch.tensor(poly, dtype=torch.float32)
         ang = torch.atan2(v[:, 1], v[:, 0])
         order = torch.argsort(ang)

@@ -28,12 +28,11 @@ from torch import Tensor
 from ..core.warping import backward_warp, in_frame_mask
 from ..losses.geometric import geometry_violations
 from ..losses.occlusion import brox_visibility
-from ..losses.photometric import census_distance, census_loss
+from ..losses.photometric import census_distance, census_loss, grey255
 
 __all__ = ["LABEL_FREE_KEYS", "label_free_metrics", "compare_label_free", "local_census_error", "fuse_flows"]
 
 LABEL_FREE_KEYS = ("census", "photo", "fb", "occluded", "crossings", "blocked")
-_GREY = torch.tensor([0.2989, 0.5870, 0.1140]).view(1, 3, 1, 1)
 
 
 @torch.no_grad()
@@ -52,8 +51,7 @@ def label_free_metrics(image1: Tensor, image2: Tensor, forward_flow: Tensor, bac
     inside = in_frame_mask(fw)
     visible = brox_visibility(fw, bw) * inside
     warped = backward_warp(image2, fw)
-    grey = _GREY.to(image1.device)
-    photo = ((image1 - warped) * grey).sum(1, keepdim=True).abs() * 255.0
+    photo = grey255(image1 - warped).abs()
     inconsistency = (fw + backward_warp(bw, fw)).norm(dim=1, keepdim=True)
     violations = geometry_violations(fw, visible)
     rows = []
@@ -88,7 +86,6 @@ def compare_label_free(image1: Tensor, image2: Tensor, flows_a: tuple[Tensor, Te
         pixels in frame for that method) and ``occluded`` (the method's own fraction), batch means.
     """
     image1, image2 = image1.float(), image2.float()
-    grey = _GREY.to(image1.device)
     parts, masks = [], []
     for fw, bw in (flows_a, flows_b):
         fw, bw = fw.float().to(image1.device), bw.float().to(image1.device)
@@ -101,7 +98,7 @@ def compare_label_free(image1: Tensor, image2: Tensor, flows_a: tuple[Tensor, Te
     n = float(common.sum().clamp(min=1.0))
     rows = []
     for (warped, fb), own in zip(parts, masks):
-        photo = ((image1 - warped) * grey).sum(1, keepdim=True).abs() * 255.0
+        photo = grey255(image1 - warped).abs()
         rows.append({"census": float(census_loss(image1, warped, common)), "photo": float((photo * common).sum()) / n,
                      "fb": fb, "occluded": 1.0 - float(own.mean())})
     return rows[0], rows[1]
@@ -133,9 +130,8 @@ def local_census_error(image1: Tensor, image2: Tensor, flow: Tensor, window: int
     Returns:
         (B, 1, H, W) float32, lower is better.
     """
-    grey = _GREY.to(image1.device)
-    g1 = (image1.float() * grey).sum(1, keepdim=True) * 255.0
-    g2 = (backward_warp(image2.float(), flow.float()) * grey).sum(1, keepdim=True) * 255.0
+    g1 = grey255(image1.float())
+    g2 = grey255(backward_warp(image2.float(), flow.float()))
     cost = census_distance(g1, g2)
     cost = torch.where(in_frame_mask(flow.float()) > 0, cost, torch.full_like(cost, OUT_OF_FRAME_COST))
     return _box_mean(cost, window)

@@ -49,19 +49,18 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.io import FLOW_FORMATS, FLOW_SUFFIXES
 from ..core.outputs import DiskFullError, write_atomic
 from ..data.base import natural_key
 from ..data.spec import DatasetSpecError
 
 __all__ = ["CorpusError", "CorpusItem", "FlowStatistics", "corpus_items",
-           "read_table", "write_table", "source_signature", "COLUMNS", "VIDEO_SUFFIXES", "CORPUS_FORMATS"]
+           "read_table", "write_table", "source_signature", "COLUMNS", "VIDEO_SUFFIXES"]
 
 log = logging.getLogger("nccflow.inference.corpus")
 
 VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".mkv", ".avi", ".webm", ".mpg", ".mpeg", ".ts", ".wmv", ".flv", ".gif")
 MANIFEST_SUFFIXES = (".txt", ".csv", ".lst", ".list")
-CORPUS_FORMATS = ("flo", "kitti", "color")
-_SUFFIXES = {"flo": ".flo", "kitti": "_kitti.png", "color": "_flow.png", "visible": "_visible.png"}
 MARKER = "done.json"
 LOCK = ".nccflow-corpus.lock"
 _MARKER_FORMAT = "nccflow-corpus-item/1"
@@ -308,7 +307,7 @@ class FlowStatistics:
     Args:
         out_dir: the corpus output folder (created).
         checkpoint: a checkpoint file or shipped model name (:func:`nccflow.load_estimator`).
-        formats: per-pair outputs among :data:`CORPUS_FORMATS` (``.flo``, KITTI ``_kitti.png``, colour
+        formats: per-pair outputs among :data:`nccflow.core.io.FLOW_FORMATS` (``.flo``, KITTI ``_kitti.png``, colour
             ``_flow.png``); empty for none (statistics only).
         occlusion: also write ``_visible.png`` forward-backward visibility masks (255 = visible).
         label_free: compute the label-free figures (needs the backward flow: about twice the inference).
@@ -331,9 +330,9 @@ class FlowStatistics:
         import torch
 
         formats = list(dict.fromkeys(formats))
-        bad = [f for f in formats if f not in CORPUS_FORMATS]
+        bad = [f for f in formats if f not in FLOW_FORMATS]
         if bad:
-            raise ValueError(f"unknown output format(s) {bad}; choose from {CORPUS_FORMATS}")
+            raise ValueError(f"unknown output format(s) {bad}; choose from {FLOW_FORMATS}")
         if stride < 1 or batch_size < 1 or (max_frames is not None and max_frames < 2):
             raise ValueError(f"stride and batch_size must be >= 1 and max_frames >= 2, got {stride}, {batch_size}, "
                              f"{max_frames}")
@@ -346,7 +345,7 @@ class FlowStatistics:
             estimator = load_estimator(checkpoint, device=device, **options)
         self.estimator = estimator
         self.out = Path(out_dir)
-        self.kinds = [f for f in CORPUS_FORMATS if f in formats] + (["visible"] if occlusion else [])
+        self.kinds = [f for f in FLOW_FORMATS if f in formats] + (["visible"] if occlusion else [])
         self.label_free, self.stride, self.max_frames, self.batch_size = label_free, stride, max_frames, batch_size
         self.verify, self.retry_errors = verify, retry_errors
         self.settings = self._settings(formats, occlusion)
@@ -366,7 +365,7 @@ class FlowStatistics:
                                                         "size": list(est.size) if est.size else None}
         return {"nccflow": __version__, "checkpoint": Path(ckpt).name if ckpt else None, "checkpoint_sha256": sha,
                 "step": est.checkpoint.get("step"), **inference,
-                "formats": [f for f in CORPUS_FORMATS if f in formats], "occlusion": occlusion,
+                "formats": [f for f in FLOW_FORMATS if f in formats], "occlusion": occlusion,
                 "label_free": self.label_free, "stride": self.stride, "max_frames": self.max_frames}
 
     # ---------------------------------------------------------------- markers
@@ -493,7 +492,7 @@ class FlowStatistics:
                 flow = fw[k].permute(1, 2, 0).cpu().numpy()
                 vis = None if visible is None else visible[k, 0].cpu().numpy()
                 for kind in self.kinds:
-                    name = f"{pairs + k:06d}{_SUFFIXES[kind]}"
+                    name = f"{pairs + k:06d}{FLOW_SUFFIXES[kind]}"
                     data = _encode(kind, flow, vis)
                     write_atomic(self.folder(item) / name, data, root=self.out)
                     files[name] = {"size": len(data), "sha256": hashlib.sha256(data).hexdigest()}

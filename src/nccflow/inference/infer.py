@@ -17,16 +17,14 @@ from torch.utils.data import Dataset
 from tqdm import tqdm
 
 from ..core.devices import available_memory
-from ..core.io import max_pixels, write_flow, write_image
+from ..core.io import FLOW_FORMATS, FLOW_SUFFIXES, max_pixels, write_flow, write_image
 from ..core.outputs import OutputFolder
 from ..core.viz import flow_to_rgb
 from ..data.base import PairDataset
 
-__all__ = ["OUTPUT_FORMATS", "TwoImages", "infer_dataset", "check_outputs", "inference_memory", "fitting_batch",
+__all__ = ["TwoImages", "infer_dataset", "check_outputs", "inference_memory", "fitting_batch",
            "MemoryLimitError"]
 
-OUTPUT_FORMATS = ("flo", "kitti", "color")
-_SUFFIXES = {"flo": ".flo", "kitti": "_kitti.png", "color": "_flow.png", "visible": "_visible.png"}
 
 
 class TwoImages(PairDataset):
@@ -40,8 +38,8 @@ class TwoImages(PairDataset):
 
 
 def _outputs(name: str, formats, occlusion: bool) -> dict[str, str]:
-    kinds = [f for f in OUTPUT_FORMATS if f in formats] + (["visible"] if occlusion else [])
-    return {kind: f"{name}{_SUFFIXES[kind]}" for kind in kinds}
+    kinds = [f for f in FLOW_FORMATS if f in formats] + (["visible"] if occlusion else [])
+    return {kind: f"{name}{FLOW_SUFFIXES[kind]}" for kind in kinds}
 
 
 def _chunks(dataset: Dataset, batch_size: int):
@@ -186,8 +184,8 @@ def _claim_outputs(folder: OutputFolder, dataset, formats, occlusion: bool) -> l
     if hasattr(dataset, "stream"):
         prefix = Path(getattr(dataset, "path", "video")).stem
         expected = [rel for n in (_stream_names(dataset) or []) for rel in _outputs(n, formats, occlusion).values()]
-        existing = [p.relative_to(folder.root) for kind in _SUFFIXES
-                    for p in folder.root.glob(f"{prefix}_*{_SUFFIXES[kind]}")]
+        existing = [p.relative_to(folder.root) for kind in FLOW_SUFFIXES
+                    for p in folder.root.glob(f"{prefix}_*{FLOW_SUFFIXES[kind]}")]
         folder.claim(dict.fromkeys([*expected, *existing]))
         return None
     names = _pair_names(dataset)
@@ -216,9 +214,9 @@ def infer_dataset(estimator, dataset: Dataset, out_dir: str | Path, formats=("fl
     Pairs whose estimated inference memory exceeds what is available are refused
     (:class:`MemoryLimitError`), and batches shrink to fit.
     """
-    unknown = set(formats) - set(OUTPUT_FORMATS)
+    unknown = set(formats) - set(FLOW_FORMATS)
     if unknown:
-        raise ValueError(f"unknown output format(s) {sorted(unknown)}; choose from {OUTPUT_FORMATS}")
+        raise ValueError(f"unknown output format(s) {sorted(unknown)}; choose from {FLOW_FORMATS}")
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     streamed = hasattr(dataset, "stream")

@@ -10,7 +10,8 @@ constant (UFlow: 0.6 after a linear ramp). A weight of 0 skips the computation o
 from __future__ import annotations
 
 import inspect
-from dataclasses import asdict, dataclass
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass, replace
 
 import torch
 from torch import Tensor, nn
@@ -22,12 +23,14 @@ from .photometric import census_loss
 from .selfsup import crop_and_resize, selfsup_loss
 from .smoothness import smoothness_loss
 
-__all__ = ["LossConfig", "UnsupervisedObjective", "TERMS", "upsample_to"]
+__all__ = ["LossConfig", "UnsupervisedObjective", "LossContext", "Term", "TERMS", "register_term", "flows_both_ways",
+           "upsample_to", "WEIGHTS"]
 
-TERMS = ("census", "smooth", "non_intersection", "non_blocking", "selfsup")
+# The weights a1..a5 of eq. (3), fields of LossConfig.
+WEIGHTS = ("census", "smooth", "non_intersection", "non_blocking", "selfsup")
 
 
-@dataclass
+@dataclass(frozen=True)
 class LossConfig:
     """Weights and variants of the objective (one source of truth; presets live in nccflow.training.config).
 
@@ -70,7 +73,7 @@ class LossConfig:
             raise ValueError(f"penalty must be one of {PENALTIES}, got {self.penalty!r}")
         if self.smooth_order not in (1, 2):
             raise ValueError(f"smooth_order must be 1 or 2, got {self.smooth_order}")
-        for name in TERMS:
+        for name in WEIGHTS:
             if getattr(self, name) < 0:
                 raise ValueError(f"loss weight {name} must be >= 0, got {getattr(self, name)}")
 
@@ -86,20 +89,27 @@ class LossConfig:
         return asdict(self)
 
 
-def _takes_groups(model: nn.Module) -> bool:
-    """Whether the network's ``forward`` takes ``groups`` (:class:`~nccflow.models.PWCFlow` does); looks through
-    DistributedDataParallel to the module it wraps."""
+def _accepts(model: nn.Module, name: str) -> bool:
+    """Whether the network's ``forward`` takes keyword ``name``; looks through DistributedDataParallel to the
+    module it wraps."""
     net = getattr(model, "module", model)
-    return "groups" in inspect.signature(net.forward).parameters
+    return name in inspect.signature(net.forward).parameters
 
 
-def _flows_both_ways(model: nn.Module, image1: Tensor, image2: Tensor) -> tuple[list[Tensor], list[Tensor]]:
-    """Forward and backward flows of a pair in one batched pass: (fw levels, bw levels). A network that takes
-    ``groups`` gets ``groups=2``, so that its random choices (level dropout) are drawn for each direction on its
-    own, as in UFlow's two calls; the registry's contract (two images in) stays enough for any other network."""
+def flows_both_ways(model: nn.Module, image1: Tensor, image2: Tensor) -> tuple[list[Tensor], list[Tensor]]:
+    """Forward and backward flows of a (B, 3, H, W) pair in one call of the network (through its wrapper, so that
+    DistributedDataParallel sees it): (fw levels, bw levels), each a list finest first of (B, 2, h, w).
+
+    A network whose ``forward`` takes ``both_ways`` (:class:`~nccflow.models.PWCFlow`) computes each image's
+    features once for both directions; one that takes ``groups`` gets the stacked pair with ``groups=2``, so that
+    its random choices (level dropout) are drawn for each direction on its own, as in UFlow's two calls; any other
+    network (the registry's contract: two images in) gets the stacked pair."""
     b = image1.shape[0]
-    pair = torch.cat([image1, image2]), torch.cat([image2, image1])
-    flows = model(*pair, groups=2) if _takes_groups(model) else model(*pair)
+    if _accepts(model, "both_ways"):
+        flows = model(image1, image2, both_ways=True)
+    else:
+        pair = torch.cat([image1, image2]), torch.cat([image2, image1])
+        flows = model(*pair, groups=2) if _accepts(model, "groups") else model(*pair)
     return [f[:b] for f in flows], [f[b:] for f in flows]
 
 
@@ -117,77 +127,213 @@ def upsample_to(flow: Tensor, size: tuple[int, int]) -> Tensor:
     return resize_flow(flow, size)
 
 
-class UnsupervisedObjective:
-    """Callable computing eq. (3) for a batch of image pairs.
+@dataclass(frozen=True)
+class LossContext:
+    """What every term of the objective sees for one batch (shared, computed once).
 
-    ``objective(model, image1, image2, step, net_image1=None, net_image2=None)`` runs the network (both
-    directions in one batched pass), and returns ``(total, terms)``: ``total`` the scalar to minimise and
-    ``terms`` a dict of detached scalars: every weighted-in term (unweighted value), the self-supervision
-    weight in force, and ``visible_fraction``, the mean of the forward visibility mask, which the trainer
-    watches for the degenerate all-occluded solution. ``net_image*`` are the (photometrically augmented)
-    images the network sees; the losses always use the un-augmented ``image*``.
+    Attributes:
+        config: the :class:`LossConfig`.
+        step: the training step.
+        model: the network (a term may run it again, as self-supervision does).
+        image1, image2: the un-augmented (B, 3, H, W) images in [0, 1], on which the losses are computed.
+        net_image1, net_image2: the images the network saw (photometrically augmented).
+        flows: ``"fw"`` / ``"bw"`` -> (B, 2, H, W) flow in pixels at the image size.
+        flows_low: ``"fw"`` / ``"bw"`` -> the network's finest (1/4) flow (B, 2, H/4, W/4), float32.
+        masks: ``"fw"`` / ``"bw"`` -> (B, 1, H, W) visibility (1 = visible and inside the frame) of each direction.
+        direction: ``"fw"`` or ``"bw"`` for a per-direction term (see :class:`Term`), None otherwise.
     """
 
-    def __init__(self, config: LossConfig | None = None) -> None:
-        self.config = config or LossConfig()
+    config: LossConfig
+    step: int
+    model: nn.Module
+    image1: Tensor
+    image2: Tensor
+    net_image1: Tensor
+    net_image2: Tensor
+    flows: dict
+    flows_low: dict
+    masks: dict
+    direction: str | None = None
 
-    def __call__(self, model: nn.Module, image1: Tensor, image2: Tensor, step: int = 0,
-                 net_image1: Tensor | None = None, net_image2: Tensor | None = None):
+    def along(self, direction: str) -> LossContext:
+        """The context of one direction: ``"fw"`` (image1 -> image2) or ``"bw"`` (image2 -> image1)."""
+        return replace(self, direction=direction)
+
+    def _pick(self, fw, bw):
+        if self.direction is None:
+            raise ValueError("this is not a per-direction context: use along('fw') or along('bw')")
+        return fw if self.direction == "fw" else bw
+
+    @property
+    def flow(self) -> Tensor:
+        """This direction's flow at the image size, (B, 2, H, W) px."""
+        return self.flows[self._pick("fw", "bw")]
+
+    @property
+    def flow_low(self) -> Tensor:
+        """This direction's finest network flow, (B, 2, H/4, W/4) px of that resolution."""
+        return self.flows_low[self._pick("fw", "bw")]
+
+    @property
+    def mask(self) -> Tensor:
+        """This direction's visibility, (B, 1, H, W)."""
+        return self.masks[self._pick("fw", "bw")]
+
+    @property
+    def source(self) -> Tensor:
+        """The image the flow starts from (image1 forward, image2 backward)."""
+        return self._pick(self.image1, self.image2)
+
+    @property
+    def target(self) -> Tensor:
+        """The image the flow points into (image2 forward, image1 backward)."""
+        return self._pick(self.image2, self.image1)
+
+
+@dataclass(frozen=True)
+class Term:
+    """One term of the objective: ``total += weight(config, step) * value``.
+
+    Attributes:
+        name: the term's name (its entry in the terms dict the objective returns, and in ``metrics.jsonl``).
+        fn: ``fn(ctx) -> Tensor`` a scalar. With ``per_direction`` (the default) it is called on
+            ``ctx.along("fw")`` and ``ctx.along("bw")`` and the two values are averaged, as UFlow averages every
+            loss over the two directions; otherwise it is called once on the shared context.
+        weight: a number, or ``weight(config, step) -> float``. A weight of 0 skips the term (it is not computed).
+        per_direction: see ``fn``.
+        log_weight: also record the weight in force as ``NAME_weight`` (for scheduled weights).
+    """
+
+    name: str
+    fn: Callable[[LossContext], Tensor]
+    weight: float | Callable[[LossConfig, int], float]
+    per_direction: bool = True
+    log_weight: bool = False
+
+    def weight_at(self, config: LossConfig, step: int) -> float:
+        """The weight of this term at ``step``."""
+        return float(self.weight(config, step) if callable(self.weight) else self.weight)
+
+
+def census_term(ctx: LossContext) -> Tensor:
+    """a1's term: the census loss of eq. (1) between the source and the target warped back by the flow, over the
+    visible pixels."""
+    return census_loss(ctx.source, backward_warp(ctx.target, ctx.flow), ctx.mask)
+
+
+def smooth_term(ctx: LossContext) -> Tensor:
+    """a2's term: the edge-aware smoothness of eq. (2) of order k on the network's 1/4 flow."""
+    return smoothness_loss(ctx.flow_low, ctx.source, ctx.config.smooth_order, ctx.config.edge_constant)
+
+
+def non_intersection_term(ctx: LossContext) -> Tensor:
+    """a3's term: the non-intersection loss, eqs. (4)-(7), on the visible pixels."""
+    return non_intersection_loss(ctx.flow, ctx.source, ctx.mask, penalty=ctx.config.penalty)
+
+
+def non_blocking_term(ctx: LossContext) -> Tensor:
+    """a4's term: the non-blocking loss, eqs. (8)-(11), on the visible pixels."""
+    return non_blocking_loss(ctx.flow, ctx.mask, penalty=ctx.config.penalty)
+
+
+def selfsup_term(ctx: LossContext) -> Tensor:
+    """a5's term: UFlow's self-supervision. The teacher is the network on the un-augmented full images (eval
+    mode, no gradient); the student is the network on the augmented images cropped by ``selfsup_crop`` on every
+    side and resized back. Both directions are computed together and averaged."""
+    cfg, model = ctx.config, ctx.model
+    h, w = ctx.image1.shape[-2:]
+    crop = cfg.selfsup_crop
+    if 2 * crop >= min(h, w):
+        raise ValueError(f"selfsup_crop={crop} leaves nothing of a {h}x{w} image")
+    was_training = model.training
+    model.eval()
+    with torch.no_grad():
+        t_fw, t_bw = flows_both_ways(model, ctx.image1, ctx.image2)
+    model.train(was_training)
+    s_fw, s_bw = flows_both_ways(model, crop_and_resize(ctx.net_image1, crop), crop_and_resize(ctx.net_image2, crop))
+    border = (crop / h, crop / w)
+    forward = selfsup_loss(t_fw[0], t_bw[0], s_fw[0], s_bw[0], border, cfg.sigma_teacher, cfg.sigma_student)
+    backward = selfsup_loss(t_bw[0], t_fw[0], s_bw[0], s_fw[0], border, cfg.sigma_teacher, cfg.sigma_student)
+    return 0.5 * (forward + backward)
+
+
+# The terms of eq. (3), in order; their weights are the LossConfig fields a1..a5.
+TERMS: dict[str, Term] = {}
+
+
+def register_term(term: Term) -> Term:
+    """Add a term to :data:`TERMS`, the default list of every :class:`UnsupervisedObjective` made afterwards
+    (one line per new loss; ``docs/objective.md``). A name that is already registered is refused."""
+    if term.name in TERMS or term.name in ("total", "visible_fraction"):
+        raise ValueError(f"an objective term named {term.name!r} is already registered")
+    TERMS[term.name] = term
+    return term
+
+
+register_term(Term("census", census_term, lambda cfg, step: cfg.census))
+register_term(Term("smooth", smooth_term, lambda cfg, step: cfg.smooth))
+register_term(Term("non_intersection", non_intersection_term, lambda cfg, step: cfg.non_intersection))
+register_term(Term("non_blocking", non_blocking_term, lambda cfg, step: cfg.non_blocking))
+register_term(Term("selfsup", selfsup_term, lambda cfg, step: cfg.selfsup_weight(step), per_direction=False,
+                   log_weight=True))
+
+
+class UnsupervisedObjective:
+    """Callable computing eq. (3) for a batch of image pairs, as a list of :class:`Term`.
+
+    ``objective(model, image1, image2, step, net_image1=None, net_image2=None)`` runs the network once for both
+    directions (:func:`flows_both_ways`), builds the shared :class:`LossContext` (flows at the image size,
+    visibility masks), and sums the weighted terms. It returns ``(total, terms)``: ``total`` the scalar to
+    minimise and ``terms`` a dict of detached scalars: every weighted-in term (unweighted value), the weight of
+    terms that log it (``selfsup_weight``), ``visible_fraction`` (the mean of the forward visibility mask, which
+    the trainer watches for the degenerate all-occluded solution) and ``total``. ``net_image*`` are the
+    (photometrically augmented) images the network sees; the losses always use the un-augmented ``image*``.
+
+    Args:
+        config: the :class:`LossConfig` (weights and variants).
+        terms: the terms, in order; default: :data:`TERMS` as registered when the objective is made.
+    """
+
+    def __init__(self, config: LossConfig | None = None, terms: Iterable[Term] | None = None) -> None:
+        self.config = config or LossConfig()
+        self.terms = tuple(TERMS.values() if terms is None else terms)
+        names = [term.name for term in self.terms]
+        if len(set(names)) != len(names):
+            raise ValueError(f"objective terms must have distinct names, got {names}")
+
+    def context(self, model: nn.Module, image1: Tensor, image2: Tensor, step: int = 0,
+                net_image1: Tensor | None = None, net_image2: Tensor | None = None) -> LossContext:
+        """The shared context of one batch: the network's flows both ways, brought to the image size, and the
+        visibility of each direction (occlusion masking starts at ``occlusion_after_steps``)."""
         cfg = self.config
         n1 = image1 if net_image1 is None else net_image1
         n2 = image2 if net_image2 is None else net_image2
-        fw_levels, bw_levels = _flows_both_ways(model, n1, n2)
-        h, w = image1.shape[-2:]
-        fw, bw = fw_levels[0].float(), bw_levels[0].float()  # finest level (1/4); losses in float32
-        fw_full, bw_full = upsample_to(fw, (h, w)), upsample_to(bw, (h, w))
-        terms: dict[str, Tensor] = {}
-        total = fw.new_zeros(())
-        masks = {}
-        for name, flow, other in (("fw", fw_full, bw_full), ("bw", bw_full, fw_full)):
-            method = cfg.occlusion if step >= cfg.occlusion_after_steps else "none"
-            masks[name] = visibility(flow, other, method) * in_frame_mask(flow)
-        terms["visible_fraction"] = masks["fw"].mean().detach()
+        fw_levels, bw_levels = flows_both_ways(model, n1, n2)
+        size = image1.shape[-2:]
+        low = {"fw": fw_levels[0].float(), "bw": bw_levels[0].float()}  # finest level (1/4); losses in float32
+        full = {k: upsample_to(v, size) for k, v in low.items()}
+        method = cfg.occlusion if step >= cfg.occlusion_after_steps else "none"
+        masks = {k: visibility(full[k], full[o], method) * in_frame_mask(full[k]) for k, o in (("fw", "bw"),
+                                                                                                ("bw", "fw"))}
+        return LossContext(cfg, step, model, image1, image2, n1, n2, full, low, masks)
 
-        def add(term: str, weight: float, fn) -> None:
-            nonlocal total
+    def __call__(self, model: nn.Module, image1: Tensor, image2: Tensor, step: int = 0,
+                 net_image1: Tensor | None = None, net_image2: Tensor | None = None):
+        ctx = self.context(model, image1, image2, step, net_image1, net_image2)
+        low = ctx.flows_low["fw"]
+        terms: dict[str, Tensor] = {"visible_fraction": ctx.masks["fw"].mean().detach()}
+        total = low.new_zeros(())
+        for term in self.terms:
+            weight = term.weight_at(self.config, step)
+            if term.log_weight:
+                terms[f"{term.name}_weight"] = low.new_full((), weight)  # made on the device: no host copy
             if weight == 0:
-                return
-            value = 0.5 * (fn(fw_full, fw, image1, image2, masks["fw"]) + fn(bw_full, bw, image2, image1, masks["bw"]))
-            terms[term] = value.detach()
-            total = total + weight * value
-
-        add("census", cfg.census, lambda full, low, a, b, m: census_loss(a, backward_warp(b, full), m))
-        add("smooth", cfg.smooth,
-            lambda full, low, a, b, m: smoothness_loss(low, a, cfg.smooth_order, cfg.edge_constant))
-        add("non_intersection", cfg.non_intersection,
-            lambda full, low, a, b, m: non_intersection_loss(full, a, m, penalty=cfg.penalty))
-        add("non_blocking", cfg.non_blocking,
-            lambda full, low, a, b, m: non_blocking_loss(full, m, penalty=cfg.penalty))
-
-        weight = cfg.selfsup_weight(step)
-        terms["selfsup_weight"] = fw.new_full((), weight)  # made on the device: no host-to-device copy
-        if weight > 0:
-            value = self._selfsup(model, image1, image2, fw, bw, n1, n2)
-            terms["selfsup"] = value.detach()
+                continue
+            if term.per_direction:
+                value = 0.5 * (term.fn(ctx.along("fw")) + term.fn(ctx.along("bw")))
+            else:
+                value = term.fn(ctx)
+            terms[term.name] = value.detach()
             total = total + weight * value
         terms["total"] = total.detach()
         return total, terms
-
-    def _selfsup(self, model, image1, image2, teacher_fw, teacher_bw, n1, n2) -> Tensor:
-        cfg = self.config
-        h, w = image1.shape[-2:]
-        crop = cfg.selfsup_crop
-        if 2 * crop >= min(h, w):
-            raise ValueError(f"selfsup_crop={crop} leaves nothing of a {h}x{w} image")
-        # The teacher: the network on the un-augmented images, without dropout and without gradient.
-        was_training = model.training
-        model.eval()
-        with torch.no_grad():
-            t_fw, t_bw = _flows_both_ways(model, image1, image2)
-        model.train(was_training)
-        s_fw, s_bw = _flows_both_ways(model, crop_and_resize(n1, crop), crop_and_resize(n2, crop))
-        forward = selfsup_loss(t_fw[0], t_bw[0], s_fw[0], s_bw[0], (crop / h, crop / w),
-                               cfg.sigma_teacher, cfg.sigma_student)
-        backward = selfsup_loss(t_bw[0], t_fw[0], s_bw[0], s_fw[0], (crop / h, crop / w),
-                                cfg.sigma_teacher, cfg.sigma_student)
-        return 0.5 * (forward + backward)

@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["census_transform", "soft_hamming", "census_loss", "robust_l1", "zero_border"]
+__all__ = ["census_transform", "soft_hamming", "census_loss", "census_distance", "grey255", "robust_l1", "zero_border"]
 
 _GREY = (0.2989, 0.5870, 0.1140)  # ITU-R BT.601 luma, as tf.image.rgb_to_grayscale
 _kernels: dict[tuple, Tensor] = {}
@@ -40,7 +40,7 @@ def census_transform(image: Tensor, patch: int = 7) -> Tensor:
         (B, patch*patch, H, W) tensor of d / sqrt(0.81 + d^2), d the grey-level (x255) difference between
         each patch pixel and the centre (zero padding at the border, which :func:`zero_border` masks).
     """
-    grey = _grey255(image)
+    grey = grey255(image)
     neighbours = F.conv2d(grey, _patch_kernel(patch, grey), padding=patch // 2)
     diff = neighbours - grey
     return diff * torch.rsqrt(0.81 + diff * diff)
@@ -61,7 +61,9 @@ def zero_border(mask: Tensor, width: int) -> Tensor:
     return out
 
 
-def _grey255(image: Tensor) -> Tensor:
+def grey255(image: Tensor) -> Tensor:
+    """(B, 3, H, W) RGB in [0, 1] -> (B, 1, H, W) grey level in [0, 255] (ITU-R BT.601 luma, as UFlow's census
+    uses); linear, so the grey difference of two images is ``grey255(a - b)``."""
     w = torch.tensor(_GREY, dtype=image.dtype, device=image.device).view(1, 3, 1, 1)
     return (image * w).sum(1, keepdim=True) * 255.0
 
@@ -147,4 +149,4 @@ def census_loss(image: Tensor, warped: Tensor, mask: Tensor, patch: int = 7) -> 
     # Normalised per image, then averaged over the batch: a batch split across processes (DDP) then gives
     # the same loss and gradient as the whole batch in one process.
     weight = mask / (mask.sum((1, 2, 3), keepdim=True) + 1e-6) / mask.shape[0]
-    return _CensusLoss.apply(_grey255(image.detach()), _grey255(warped), weight, patch)
+    return _CensusLoss.apply(grey255(image.detach()), grey255(warped), weight, patch)

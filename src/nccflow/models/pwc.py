@@ -160,11 +160,12 @@ class PWCFlow(FlowNetwork):
             both directions as one batch, so ``"batch"`` pools the forward and backward pairs together, where
             UFlow pools each direction's batch on its own.
 
-    ``forward(image1, image2, groups=1)`` takes (B, 3, H, W) RGB in [0, 1] with H, W divisible by
-    2**num_levels (:attr:`multiple`) and returns the list of flows, finest (1/4) first, each (B, 2, H/s, W/s)
-    in pixels of its own level, float32. ``groups`` says how many independent calls the batch stacks (the
-    objective runs the forward and the backward flow as one batch: 2): level dropout draws once per group and
-    level, so the two directions get independent draws, as UFlow's two calls do.
+    ``forward(image1, image2, groups=1, both_ways=False)`` takes (B, 3, H, W) RGB in [0, 1] with H, W divisible
+    by 2**num_levels (:attr:`multiple`) and returns the list of flows, finest (1/4) first, each (B, 2, H/s, W/s)
+    in pixels of its own level, float32. ``groups`` says how many independent calls the batch stacks: level
+    dropout draws once per group and level. With ``both_ways`` it returns the forward and the backward flows
+    stacked, (2B, 2, H/s, W/s) with the forward ones first, from one pyramid per image, and the two directions
+    draw their level dropout independently, as UFlow's two calls do (what the objective uses).
     """
 
     def __init__(self, num_levels: int = 5, output_level: int = 2, channels: int = 32,
@@ -213,10 +214,21 @@ class PWCFlow(FlowNetwork):
                 nn.init.zeros_(head.weight)
                 nn.init.zeros_(head.bias)
 
-    def forward(self, image1: Tensor, image2: Tensor, groups: int = 1) -> list[Tensor]:
+    def forward(self, image1: Tensor, image2: Tensor, groups: int = 1, both_ways: bool = False) -> list[Tensor]:
         self.check_input(image1, image2)
-        feats1 = self.pyramid(image1 * 2 - 1)
-        feats2 = self.pyramid(image2 * 2 - 1)
+        if both_ways:
+            # The forward and the backward flow of each pair: the pyramid of each image is computed once and
+            # used by both directions (as UFlow computes features once per image), the two directions decoded
+            # as one stacked batch [image1 -> image2; image2 -> image1] of two groups.
+            b = image1.shape[0]
+            feats = self.pyramid(torch.cat([image1, image2]) * 2 - 1)
+            swapped = [torch.cat([f[b:], f[:b]]) for f in feats]
+            return self._decode(feats, swapped, 2 * groups)
+        return self._decode(self.pyramid(image1 * 2 - 1), self.pyramid(image2 * 2 - 1), groups)
+
+    def _decode(self, feats1: list[Tensor], feats2: list[Tensor], groups: int) -> list[Tensor]:
+        """PWC-Net's coarse-to-fine decoding (warp, cost volume, decoder per level; refinement): the flows from the
+        two pyramids' levels, finest first."""
         flows: list[Tensor] = []
         flow = context = None
         for level in range(self.num_levels, self.output_level - 1, -1):

@@ -21,6 +21,7 @@ calls them (:meth:`Trainer.run`). :func:`train` runs a whole configuration in on
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import logging
 import math
@@ -34,7 +35,7 @@ from pathlib import Path
 import torch
 from torch.utils.data import ConcatDataset, DataLoader
 
-from ..core.metrics import MetricAggregator
+from ..core.metrics import METRIC_NAMES, MetricAggregator
 from ..core.precision import channels_last, network_input
 from ..data import from_spec
 from ..evaluation.evaluate import evaluate_shard, summarize
@@ -131,7 +132,7 @@ def _labels(specs: list[str]) -> list[str]:
     return [n if names.count(n) == 1 else f"{n}#{names[:i + 1].count(n)}" for i, n in enumerate(names)]
 
 
-VAL_METRICS = tuple(f"{m}{s}" for m in ("epe", "flall", "px1", "px3", "px5") for s in ("", "_noc", "_occ"))
+VAL_METRICS = tuple(f"{m}{s}" for m in METRIC_NAMES for s in ("", "_noc", "_occ"))
 
 
 def _higher_is_better(metric: str) -> bool:
@@ -249,7 +250,8 @@ class Trainer:
             self.own_checkpoints = self.folder.own_checkpoints(self.step) if self.dist.is_main else set()
             log.info("resuming from %s at step %d", path, self.step)
         if config.selfsup_start_fraction is not None:
-            config.loss.selfsup_start_step = int(round(config.selfsup_start_fraction * config.optim.steps))
+            config.loss = dataclasses.replace(
+                config.loss, selfsup_start_step=int(round(config.selfsup_start_fraction * config.optim.steps)))
         self.config = config
         return state
 
