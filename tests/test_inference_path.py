@@ -252,3 +252,32 @@ def test_adaptation_improves_a_pair_with_a_known_answer():
     before, after = epe(est), epe(adapted)
     assert adapted.adapted["kept"]
     assert after < 0.8 * before, (before, after)
+
+
+def test_a_bfloat16_estimator_follows_its_networks_weights_and_its_records_are_read_only():
+    """The bfloat16 copy is made again when the float32 network's weights change (an optimiser step, a
+    load_state_dict), so predictions never come from stale weights; checkpoint / recommended / adapted are given
+    at construction and handed out as copies; with_model keeps the settings and the records."""
+    torch.manual_seed(0)
+    net = nccflow.build_model("pwc", channels=8, decoder_widths=[8, 8, 8, 8, 8], refine_widths=[8, 8, 8, 8, 8, 8],
+                              num_levels=3).eval()
+    est = nccflow.Estimator(net, device="cpu", precision="bfloat16", checkpoint={"path": "x.pt", "step": 3},
+                            recommended={"max_side": 64})
+    x1, x2 = torch.rand(1, 3, 32, 48), torch.rand(1, 3, 32, 48)
+    before = est.predict_batch(x1, x2).flow
+    with torch.no_grad():
+        for p in net.parameters():
+            p.mul_(0.5)  # in place, as an optimiser step writes
+    after = est.predict_batch(x1, x2).flow
+    reference = nccflow.Estimator(net, device="cpu", precision="bfloat16").predict_batch(x1, x2).flow
+    assert not torch.equal(before, after) and torch.equal(after, reference)
+    net.load_state_dict({k: v * 2 for k, v in net.state_dict().items()})
+    assert not torch.equal(est.predict_batch(x1, x2).flow, after)
+    est.checkpoint["step"] = 99
+    est.recommended.clear()
+    assert est.checkpoint == {"path": "x.pt", "step": 3} and est.recommended == {"max_side": 64}
+    assert est.adapted is None
+    other = est.with_model(net, adapted={"kept": True})
+    assert other.settings == est.settings and other.checkpoint == est.checkpoint and other.adapted == {"kept": True}
+    with pytest.raises(AttributeError):
+        est.checkpoint = {}

@@ -103,7 +103,7 @@ class FlowDecoder(nn.Module):
     ending in a residual flow (2 channels) and a context (the last layer's features).
 
     ``head="context"`` (UFlow) computes the flow from the last layer's output; ``"dense"`` from the whole
-    dense concatenation (the head of nccflow 0.1 models)."""
+    dense concatenation (the head of the small CPU models, ``SMALL_PWC`` in :mod:`nccflow.training.config`)."""
 
     def __init__(self, cin: int, widths=(128, 128, 96, 64, 32), head: str = "context") -> None:
         super().__init__()
