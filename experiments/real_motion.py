@@ -60,7 +60,7 @@ ADAPT_PAIRS_PER_GROUP = 1  # the first pair of each group (an adaptation takes m
 RUNS = {"footage-motion-cpu (run)": ROOT / "runs" / "footage-motion-cpu"}
 
 
-def candidates(models: list[str], settings: list[str] | None = None) -> dict:
+def candidates(models: list[str], settings: list[str] | None = None, baselines: bool = True) -> dict:
     """{name: estimator-like}: every model under every setting of ``settings`` (labels of :data:`SETTINGS`, all
     by default; float32, the reference), synthetic-cpu at its old default, then DIS."""
     found = {}
@@ -75,10 +75,11 @@ def candidates(models: list[str], settings: list[str] | None = None) -> dict:
             if settings and label not in settings:
                 continue
             found[f"{name} | {label}"] = Estimator(base.model, device="cpu", precision="float32", **options)
-    found["synthetic-cpu | max_side 256 (its old default)"] = load_estimator("synthetic-cpu", device="cpu",
-                                                                           precision="float32", max_side=256)
-    found["DIS medium"] = OpenCVFlow("dis-medium")
-    found["DIS fast"] = OpenCVFlow("dis-fast")
+    if baselines:
+        found["synthetic-cpu | max_side 256 (its old default)"] = load_estimator("synthetic-cpu", device="cpu",
+                                                                               precision="float32", max_side=256)
+        found["DIS medium"] = OpenCVFlow("dis-medium")
+        found["DIS fast"] = OpenCVFlow("dis-fast")
     return found
 
 
@@ -174,7 +175,9 @@ def write_tables() -> None:
         if not path.is_file():
             continue
         data = json.loads(path.read_text())
-        lines += [f"## {part}", "", f"Machine: {data['machine']}; {data['date']}.", ""]
+        runs = data.get("runs") or [{"machine": data["machine"], "date": data["date"]}]
+        lines += [f"## {part}", ""] + [f"Machine: {r['machine']}; {r['date']}" + (
+            f" ({len(r['methods'])} rows)." if len(runs) > 1 and "methods" in r else ".") for r in runs] + [""]
         table = data["table"]
         if part == "adapt":
             lines += [f"Settings: `{table['settings']}`.", "", "| group | before | after | DIS medium | kept | s per pair |",
@@ -205,16 +208,25 @@ def main() -> None:
     parser.add_argument("--part", default="all", choices=(*PARTS, "all", "tables"))
     parser.add_argument("--models", nargs="+", default=["footage-cpu"])
     parser.add_argument("--settings", nargs="+", default=None, help="labels of SETTINGS to run (default: all)")
+    parser.add_argument("--no-baselines", dest="baselines", action="store_false",
+                        help="skip synthetic-cpu and DIS (their rows stay from the earlier run)")
     args = parser.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
     if args.part != "tables":
-        methods = candidates(args.models, args.settings) if args.part != "adapt" else {}
+        methods = candidates(args.models, args.settings, args.baselines) if args.part != "adapt" else {}
         for part in PARTS if args.part == "all" else (args.part,):
             table = globals()[f"part_{part}"](methods)
-            record = {"machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M"), "table": table}
+            path = OUT / f"{part}.json"
+            run = {"machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M"), "methods": list(table)}
+            record = {"machine": run["machine"], "date": run["date"], "table": table, "runs": [run]}
+            if path.is_file() and part != "adapt":  # a later run adds its rows (and replaces those it measured again)
+                old = json.loads(path.read_text())
+                runs = old.get("runs") or [{"machine": old["machine"], "date": old["date"],
+                                            "methods": list(old["table"])}]
+                record = {**record, "table": {**old["table"], **table}, "runs": [*runs, run]}
             tmp = OUT / f".{part}.json.{os.getpid()}.tmp"
             tmp.write_text(json.dumps(record, indent=1))
-            tmp.replace(OUT / f"{part}.json")
+            tmp.replace(path)
     write_tables()
     print(f"wrote {TABLES}")
 

@@ -50,3 +50,18 @@ def test_metrics_come_from_the_committed_evidence(name):
 
 def test_default_model_is_shipped():
     assert DEFAULT_MODEL in SHIPPED_MODELS
+
+
+@pytest.mark.parametrize("name", sorted(SHIPPED_MODELS))
+def test_a_shipped_model_gives_its_committed_figure(name, samples):
+    """The shipped weights, loaded as users load them (defaults, float32), give the committed FlyingChairs figure
+    of their entry: the package's structure and inference path change nothing in the numbers."""
+    from paths import SAMPLE_GROUPS
+
+    from nccflow.data import from_spec
+    from nccflow.evaluation.evaluate import evaluate
+
+    group = "chairs 00001-00003"
+    est = nccflow.load_estimator(name, device="cpu", precision="float32")
+    result = evaluate(est, from_spec(SAMPLE_GROUPS[group].format(samples)), progress=False)
+    assert result["image"]["epe"] == pytest.approx(SHIPPED_MODELS[name].metrics[group], abs=2e-3)
