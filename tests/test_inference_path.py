@@ -281,3 +281,33 @@ def test_a_bfloat16_estimator_follows_its_networks_weights_and_its_records_are_r
     assert other.settings == est.settings and other.checkpoint == est.checkpoint and other.adapted == {"kept": True}
     with pytest.raises(AttributeError):
         est.checkpoint = {}
+
+
+def test_dominant_translation_recovers_a_known_pan_of_a_real_frame(samples):
+    """On a real Sintel frame shifted by a known (dx, dy) (cropped views of one frame, so no wrap-around), the
+    phase correlation finds the shift to within a pixel of the 256 px scale; a static pair gives zero."""
+    from nccflow.core.io import read_image
+    from nccflow.inference.estimator import dominant_translation
+
+    frame = torch.from_numpy(read_image(samples / "Sintel/training/clean/alley_1/frame_0002.png")).permute(2, 0, 1)
+    frame = frame.float()[None] / 255
+    for dx, dy in ((-90, 30), (120, -45), (0, 0)):
+        x1 = frame[..., 60:60 + 320, 150:150 + 720]
+        x2 = frame[..., 60 - dy:60 - dy + 320, 150 - dx:150 - dx + 720]  # content of x1 at p appears at p + d
+        t = dominant_translation(x1, x2)[0]
+        assert abs(float(t[0]) - dx) <= 720 / 256 and abs(float(t[1]) - dy) <= 720 / 256, (dx, dy, t)
+
+
+def test_global_init_finds_a_pan_beyond_every_pass():
+    """A pan of 150 px is beyond the reach of the short-sighted network at every size of the chain; started from
+    the dominant translation, the chain finds it."""
+    h, w, shift = 128, 1024, 150
+    x1 = _texture(h, w, seed=3)
+    x2 = torch.roll(x1, -shift, -1)
+    chain = nccflow.Estimator(ShortSightedShift(), device="cpu", precision="float32", coarse_to_fine=(256,))
+    started = nccflow.Estimator(ShortSightedShift(), device="cpu", precision="float32", coarse_to_fine=(256,),
+                                global_init=True)
+    assert abs(float(chain.predict_batch(x1, x2).flow[0, 0, :, 128:-256].mean()) + shift) > 50
+    # within the stand-in network's own resolution (whole pixels at 1/4 of its input: 4 px)
+    assert abs(float(started.predict_batch(x1, x2).flow[0, 0, :, 128:-256].mean()) + shift) <= 4
+    assert started.settings["global_init"] and not chain.settings["global_init"]

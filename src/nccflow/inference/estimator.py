@@ -8,21 +8,25 @@ import os
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..core.precision import fast_bfloat16, inference_network, network_input, resolve_precision
 from ..core.warping import backward_warp
 from ..evaluation.labelfree import fuse_flows
 from ..losses.occlusion import brox_visibility
+from ..losses.photometric import grey255
 from ..models.base import FlowPrediction
-from ..models.fitting import FIT_MODES, Fit, fit_to_network, image_tensor
+from ..models.fitting import FIT_MODES, Fit, fit_to_network, image_tensor, scaled_size
 from .adapt import AdaptConfig, adapt
 from .shipped import SHIPPED_MODELS
 
 __all__ = ["Estimator", "load_estimator", "training_size", "resolve_checkpoint", "FlowPrediction", "SHIPPED_MODELS"]
 
 # The Estimator settings a checkpoint may recommend (its "estimator" entry); the caller's options win.
-INFERENCE_KEYS = ("mode", "max_side", "coarse_to_fine", "fuse")
+INFERENCE_KEYS = ("mode", "max_side", "coarse_to_fine", "fuse", "global_init")
+# The longer side at which global_init measures the dominant translation (phase correlation).
+GLOBAL_INIT_SIDE = 256
 
 
 def resolve_checkpoint(checkpoint: str | os.PathLike) -> Path:
@@ -36,6 +40,31 @@ def resolve_checkpoint(checkpoint: str | os.PathLike) -> Path:
             raise CheckpointError(f"shipped model {checkpoint!r} is not installed ({path} missing)")
         return path
     return Path(checkpoint)
+
+
+def dominant_translation(image1: Tensor, image2: Tensor, side: int = GLOBAL_INIT_SIDE) -> Tensor:
+    """The translation that best explains each pair as a whole: (B, 2) float32 (x right, y down) in pixels of the
+    input, the displacement of image1's content in image2.
+
+    Phase correlation (:func:`skimage.registration.phase_cross_correlation`) of the Hann-windowed grey images
+    scaled so that their longer side is ``side`` (area averaging), whole-pixel peak at that scale; a camera pan or
+    a dominant moving surface gives its motion, a static or uncorrelated pair about zero. Motions up to half the
+    frame are told apart (the correlation wraps around beyond).
+    """
+    from skimage.filters import window
+    from skimage.registration import phase_cross_correlation
+
+    h, w = image1.shape[-2:]
+    sh, sw = scaled_size(h, w, side)
+    shrink = (lambda x: F.interpolate(grey255(x.float()), size=(sh, sw), mode="area")) if (sh, sw) != (h, w) else \
+        (lambda x: grey255(x.float()))
+    g1, g2 = shrink(image1).cpu().numpy()[:, 0], shrink(image2).cpu().numpy()[:, 0]
+    hann = window("hann", (sh, sw))
+    out = []
+    for a, b in zip(g1, g2):
+        shift, _, _ = phase_cross_correlation(a * hann, b * hann, normalization="phase")
+        out.append((-shift[1] * w / sw, -shift[0] * h / sh))  # the shift that registers b onto a, negated
+    return torch.tensor(out, dtype=torch.float32, device=image1.device)
 
 
 def _versions(module: nn.Module) -> tuple[int, ...]:
@@ -79,6 +108,10 @@ class Estimator:
         coarse_to_fine: longer sides of the coarse passes before the final one, coarsest first; () for one pass.
         fuse: also run the single pass and fuse it with the coarse-to-fine answer (no effect without coarse
             passes).
+        global_init: start the passes from the pair's dominant translation (:func:`dominant_translation`)
+            instead of zero: the first pass sees the second image shifted back by it, so a pan larger than the
+            network's reach at any size is found; with ``fuse`` the single pass (from zero) still competes per
+            pixel, so a wrong start costs nothing where the single pass explains the pair better.
         checkpoint: where the network came from (``path``, ``step``), as :func:`load_estimator` records it.
         recommended: the inference settings its checkpoint or shipped entry recommends.
         adapted: the record of :func:`nccflow.inference.adapt.adapt` when the network is an adapted copy.
@@ -90,7 +123,7 @@ class Estimator:
 
     def __init__(self, model: nn.Module, device=None, mode: str = "pad", max_side: int | None = None,
                  size: tuple[int, int] | None = None, precision: str = "auto",
-                 coarse_to_fine: tuple[int, ...] | list[int] = (), fuse: bool = False, *,
+                 coarse_to_fine: tuple[int, ...] | list[int] = (), fuse: bool = False, global_init: bool = False, *,
                  checkpoint: dict | None = None, recommended: dict | None = None,
                  adapted: dict | None = None) -> None:
         from ..core.devices import device_from_name
@@ -117,7 +150,7 @@ class Estimator:
         sides = tuple(int(s) for s in coarse_to_fine)
         if any(s < multiple for s in sides) or list(sides) != sorted(set(sides)):
             raise ValueError(f"coarse_to_fine must be increasing sides of at least {multiple} px, got {list(sides)}")
-        self.coarse_to_fine, self.fuse = sides, bool(fuse)
+        self.coarse_to_fine, self.fuse, self.global_init = sides, bool(fuse), bool(global_init)
         self._records = {"checkpoint": dict(checkpoint or {}), "recommended": dict(recommended or {}),
                          "adapted": dict(adapted) if adapted is not None else None}
         self._master = master
@@ -163,7 +196,8 @@ class Estimator:
         """The inference settings, as recorded with results (the keyword arguments of the constructor but the
         device): mode, max_side, size, precision, coarse_to_fine, fuse."""
         return {"mode": self.mode, "max_side": self.max_side, "size": list(self.size) if self.size else None,
-                "precision": self.precision, "coarse_to_fine": list(self.coarse_to_fine), "fuse": self.fuse}
+                "precision": self.precision, "coarse_to_fine": list(self.coarse_to_fine), "fuse": self.fuse,
+                "global_init": self.global_init}
 
     def fit(self, h: int, w: int) -> Fit:
         """How the final pass fits an (h, w) input to the network (:func:`~nccflow.models.fitting.fit_to_network`
@@ -219,9 +253,12 @@ class Estimator:
         try:
             passes = self.passes(*x1.shape[-2:])
             flow = None
+            if self.global_init:
+                start = dominant_translation(x1, x2)
+                flow = start[:, :, None, None].expand(-1, -1, *x1.shape[-2:]).contiguous()
             for fit in passes:
                 flow = self._pass(x1, x2, fit, flow)
-            if self.fuse and len(passes) > 1:
+            if self.fuse and (len(passes) > 1 or self.global_init):
                 flow = fuse_flows(x1, x2, [self._pass(x1, x2, passes[-1], None), flow])
         finally:
             self.network.train(was_training)

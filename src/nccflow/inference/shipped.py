@@ -54,6 +54,8 @@ class ShippedModel:
 def describe_settings(settings: dict) -> str:
     """The inference settings in words, as the model cards state them."""
     parts = []
+    if settings.get("global_init"):
+        parts.append("started from the pair's dominant translation (phase correlation)")
     if settings.get("coarse_to_fine"):
         parts.append("coarse-to-fine passes at " + ", ".join(str(s) for s in settings["coarse_to_fine"]) +
                      " px then the input size")
