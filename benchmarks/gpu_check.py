@@ -16,6 +16,7 @@ Writes ``gpu_check.json`` (and prints it) under ``--out``; numbers belong to the
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import subprocess
@@ -58,14 +59,12 @@ def cuda_tests() -> dict:
 def training_step(preset: str, device: torch.device, dtype: torch.dtype | None, selfsup: bool, quick: bool) -> dict:
     cfg = load_config(preset)
     size = (64, 128) if quick else tuple(cfg.augment.geometric.resize_to)
-    cfg.loss.selfsup_start_step = 0 if selfsup else 10**9
-    cfg.loss.selfsup_ramp_steps = 0
-    if quick:
-        cfg.loss.selfsup_crop = 8
+    loss = dataclasses.replace(cfg.loss, selfsup_start_step=0 if selfsup else 10**9, selfsup_ramp_steps=0,
+                               **({"selfsup_crop": 8} if quick else {}))
     torch.manual_seed(0)
     model = build_model(cfg.model.name, **cfg.model.options).to(device).train()
     opt = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr)
-    objective = UnsupervisedObjective(cfg.loss)
+    objective = UnsupervisedObjective(loss)
     a, b = torch.rand(1, 3, *size, device=device), torch.rand(1, 3, *size, device=device)
     if dtype is not None:  # as the trainer runs amp
         channels_last(model)

@@ -155,7 +155,7 @@ def data_time(h: int, w: int, pairs: int = 8) -> float:
     cfg = load_config("chairs")
     data = SyntheticFlow(pairs, seed=0, size=(h, w))
     data.ground_truth = "none"
-    augmented = AugmentedPairs(data, cfg)
+    augmented = AugmentedPairs(data, cfg.augment)
     augmented[(0, 0)]
     t0 = time.perf_counter()
     for i in range(pairs):

@@ -28,6 +28,7 @@ where one was available (``benchmarks/gpu_check.py`` runs it).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -140,8 +141,8 @@ def build_case(name: str, device):
         loss = LossConfig(selfsup=0.6 if opt["selfsup"] else 0.0, selfsup_start_step=0)
         return _step_case(device, build_model("pwc").to(device).train(), loss, *UFLOW_STEP, 1, opt["amp"])
     cfg = load_config("footage")
-    loss = cfg.loss
-    loss.selfsup, loss.selfsup_start_step, loss.selfsup_ramp_steps = (0.6 if opt["selfsup"] else 0.0), 0, 0
+    loss = dataclasses.replace(cfg.loss, selfsup=0.6 if opt["selfsup"] else 0.0, selfsup_start_step=0,
+                               selfsup_ramp_steps=0)
     model = build_model(cfg.model.name, **cfg.model.options).to(device).train()
     return _step_case(device, model, loss, *FOOTAGE_STEP, opt["amp"])
 

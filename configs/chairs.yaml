@@ -4,9 +4,7 @@
 # form of the authors' code. docs/recipes.md lists every setting against UFlow's and the authors'.
 #   nccflow train --config configs/chairs.yaml --set data.train=chairs:/data/FlyingChairs_release:train \
 #                 --set data.val=chairs:/data/FlyingChairs_release:val
+# The preset is the recipe: a key added here sets only what differs from it (tests/test_config.py checks).
+# For the equations' normalisation of the geometric losses (per unit) instead of the authors' (per hit):
+# --set loss.penalty=paper
 preset: chairs
-loss:
-  non_intersection: 0.01
-  non_blocking: 0.01
-  penalty: released   # 'paper' for the equations' normalisation (per unit) instead of the authors' (per hit)
-out_dir: runs/chairs

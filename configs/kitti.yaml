@@ -4,10 +4,6 @@
 # validation on KITTI 2015 training (EPE and Fl, all and non-occluded pixels), best checkpoints by EPE and Fl.
 #   nccflow train --config configs/kitti.yaml --set data.train=kitti-multiview:/data/KITTI2015_multiview:all \
 #                 --set data.val=kitti2015:/data/KITTI2015:training --set init_from=runs/chairs/checkpoints/best.pt
+# The preset is the recipe, init_from included: a key added here sets only what differs from it
+# (tests/test_config.py checks).
 preset: kitti
-init_from: runs/chairs/checkpoints/best.pt
-loss:
-  non_intersection: 0.01
-  non_blocking: 0.01
-  penalty: released
-out_dir: runs/kitti

@@ -6,10 +6,6 @@
 #   nccflow train --config configs/sintel.yaml --set data.train=sintel:/data/Sintel:test \
 #                 --set data.val=sintel-clean:/data/Sintel:training+sintel-final:/data/Sintel:training \
 #                 --set init_from=runs/chairs/checkpoints/best.pt
+# The preset is the recipe, init_from included: a key added here sets only what differs from it
+# (tests/test_config.py checks).
 preset: sintel
-init_from: runs/chairs/checkpoints/best.pt
-loss:
-  non_intersection: 0.01
-  non_blocking: 0.01
-  penalty: released
-out_dir: runs/sintel

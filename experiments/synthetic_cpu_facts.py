@@ -61,8 +61,7 @@ def main() -> None:
     print(f"validation (64 pairs, seed 1000, {size[0]}x{size[1]}): EPE {ours['epe']:.2f} px (zero flow "
           f"{zero['epe']:.2f} px)")
     ckpt_cfg = load_config("synthetic", updates={"optim.steps": ckpt["step"]})
-    start = int(ckpt_cfg.selfsup_start_fraction * ckpt["step"])
-    ckpt_cfg.loss.selfsup_start_step = start
+    start = ckpt_cfg.loss.selfsup_start_step  # selfsup_start_fraction x optim.steps, resolved at load
     before, after = step_seconds(ckpt_cfg, start - 1), step_seconds(ckpt_cfg, ckpt["step"] - 1)
     print(f"one training step of the preset (batch {cfg.optim.batch_size}): {before:.2f} s before "
           f"self-supervision (steps 0-{start - 1}), {after:.2f} s after")

@@ -1,9 +1,16 @@
 """Configuration accepts what people type and refuses the rest with one line naming the key (issue 11.3)."""
 
+import dataclasses
+from pathlib import Path
+
 import pytest
+import yaml
 
 from nccflow.cli.main import main
-from nccflow.training.config import ConfigError, load_config
+from nccflow.models.checkpoint import load_checkpoint
+from nccflow.training.config import ConfigError, config_from_dict, dotted_items, load_config, parse_config, preset
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_numbers_from_overrides_yaml_and_typed_flags(tmp_path, monkeypatch):
@@ -98,3 +105,97 @@ def test_stage_2_presets_start_from_the_chairs_checkpoint_and_say_so_when_it_is_
         assert all(torch.equal(started[k], v) for k, v in chairs.state_dict().items())
     finally:
         trainer.close()
+
+
+def test_one_parse_gives_the_frozen_config_and_the_keys_the_user_set(tmp_path):
+    """YAML (with its own preset), typed updates and overrides in one pass: the keys set through each of them,
+    whatever their values; every section of the result frozen, and the presets themselves untouched."""
+    (tmp_path / "c.yaml").write_text("preset: synthetic\noptim:\n  lr: 3e-4\nmodel:\n  options:\n    channels: 8\n")
+    overrides, updates = ["loss.smooth=3", "data.val=", "out_dir=runs/synthetic"], {"optim.steps": 10, "seed": 4}
+    parsed = parse_config("kitti", tmp_path / "c.yaml", overrides, updates)
+    assert parsed.requested == {"optim.lr", "model.options.channels", "loss.smooth", "data.val", "out_dir",
+                                "optim.steps", "seed"}
+    assert isinstance(parsed.requested, frozenset)
+    cfg = parsed.config
+    assert (cfg.optim.lr, cfg.model.options["channels"], cfg.loss.smooth, cfg.data.val, cfg.optim.steps,
+            cfg.seed) == (3e-4, 8, 3.0, "", 10, 4)
+    assert cfg.data.train == preset("synthetic").data.train  # the YAML's preset, not the argument's
+    assert load_config("kitti", tmp_path / "c.yaml", overrides, updates) == cfg
+    sections = [parsed, cfg, cfg.model, cfg.data, cfg.data.footage, cfg.augment, cfg.augment.geometric,
+                cfg.augment.photometric_options, cfg.optim]
+    for section in sections:
+        name = dataclasses.fields(section)[0].name
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            setattr(section, name, getattr(section, name))
+    assert preset("synthetic").optim.lr == 2e-4 and preset("synthetic").model.options["channels"] == 16
+
+
+def test_the_selfsup_start_is_resolved_at_parse_and_the_fraction_wins():
+    """``selfsup_start_fraction`` sets ``loss.selfsup_start_step`` in the parsed configuration; a start step
+    given beside a fraction is replaced, and counts only with the fraction set to null."""
+    cfg = load_config("synthetic", overrides=["optim.steps=10"])
+    assert cfg.selfsup_start_fraction == 0.5 and cfg.loss.selfsup_start_step == 5
+    assert load_config("synthetic", overrides=["optim.steps=10", "loss.selfsup_start_step=7"]).loss.selfsup_start_step == 5
+    assert load_config("synthetic", overrides=["optim.steps=10", "loss.selfsup_start_step=7",
+                                               "selfsup_start_fraction=null"]).loss.selfsup_start_step == 7
+    assert load_config("footage", updates={"optim.steps": 10}).loss.selfsup_start_step == 7
+    assert load_config("sintel").loss.selfsup_start_step == 100_000  # no fraction: the preset's own step
+    assert preset("synthetic").loss.selfsup_start_step == 0  # the preset as defined; parsing resolves it
+
+
+def test_a_resumed_run_resolves_the_selfsup_start_with_its_length(tmp_path, caplog):
+    """A resumed run with another ``--steps`` starts self-supervision at the fraction of the new length; without
+    ``optim.steps`` among the requested keys it keeps its stored length; without a fraction, its stored step.
+    The start it derives is no requested change to report as ignored."""
+    from nccflow.training.trainer import Trainer
+
+    def tiny(folder, *more):
+        return ["data.synthetic.size=[64,64]", "data.train=synthetic:8:0", "data.val=", "data.workers=0",
+                "tensorboard=false", f"out_dir={tmp_path / folder}", *more]
+
+    for folder, more, start in (("fraction", [], 2), ("step", ["selfsup_start_fraction=null",
+                                                                "loss.selfsup_start_step=3"], 3)):
+        first = load_config("synthetic", overrides=tiny(folder, "optim.steps=4", *more))
+        with Trainer(first, progress=False) as trainer:
+            assert trainer.run(max_steps=1).step == 1
+        stored = load_checkpoint(tmp_path / folder / "checkpoints" / "step_00000001.pt")["config"]
+        assert stored["optim"]["steps"] == 4 and stored["loss"]["selfsup_start_step"] == start
+        longer = parse_config("synthetic", overrides=tiny(folder, "optim.steps=10", *more))
+        with Trainer(longer.config, resume=True, progress=False, requested=longer.requested) as trainer:
+            assert trainer.config.optim.steps == 10
+            assert trainer.config.loss.selfsup_start_step == (5 if folder == "fraction" else 3)
+        with Trainer(longer.config, resume=True, progress=False) as trainer:  # no keys: every difference counts
+            assert trainer.config.loss.selfsup_start_step == (5 if folder == "fraction" else 3)
+        assert "ignored" not in caplog.text and "from 4 to 10 steps" in caplog.text
+        same = parse_config("synthetic", overrides=tiny(folder, *more))
+        with Trainer(same.config, resume=True, progress=False, requested=same.requested) as trainer:
+            assert trainer.config.optim.steps == 4 and trainer.config.loss.selfsup_start_step == start
+        assert same.config.optim.steps == 3000  # the caller's configuration is left as it was
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "configs").glob("*.yaml")), ids=lambda p: p.name)
+def test_recipe_files_set_only_what_differs_from_their_preset(path):
+    """Each recipe names its preset, parses, and every key it sets has another value than the preset's (as
+    parsed, derived values resolved): a recipe restating its preset could drift from it unseen."""
+    raw = yaml.safe_load(path.read_text())
+    assert isinstance(raw, dict) and raw.get("preset"), f"{path.name}: names no preset"
+    parsed = parse_config(None, path)
+    ours, theirs = dotted_items(parsed.config), dotted_items(parse_config(raw["preset"]).config)
+
+    def under(items, key):
+        return {k: v for k, v in items.items() if k == key or k.startswith(key + ".")}
+
+    same = sorted(key for key in parsed.requested if under(ours, key) == under(theirs, key))
+    assert not same, f"{path.name} restates its preset's {', '.join(same)}"
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "src" / "nccflow" / "weights").glob("*.pt")), ids=lambda p: p.name)
+def test_shipped_checkpoints_configs_read_back(path):
+    """The configuration stored in a shipped checkpoint reads back as a frozen :class:`TrainConfig` with every stored
+    value (keys added since it was written take their defaults)."""
+    stored = load_checkpoint(path)["config"]
+    cfg = config_from_dict(stored)
+    parsed = dotted_items(cfg)
+    assert {k: parsed.get(k) for k in dotted_items(stored)} == dotted_items(stored)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.seed = 1

@@ -166,7 +166,8 @@ def test_amp_training_resumes_exactly(tmp_path):
     from nccflow.training.trainer import train
 
     full = train(config("full", 3), progress=False)
-    train(config("split", 3), progress=False, max_steps_this_run=1)
+    with Trainer(config("split", 3), progress=False) as trainer:
+        trainer.run(max_steps=1)
     resumed = train(config("split", 3), resume=True, progress=False)
     a = [r["total"] for r in full.history if "total" in r]
     b = [r["total"] for r in resumed.history if "total" in r]

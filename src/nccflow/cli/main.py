@@ -123,16 +123,15 @@ TRAIN_FLAGS = (("steps", "optim.steps"), ("batch_size", "optim.batch_size"), ("l
 
 
 def cmd_train(args) -> int:
-    from ..training.config import load_config, requested_keys
+    from ..training.config import parse_config
     from ..training.trainer import train
 
     updates = {key: getattr(args, flag) for flag, key in TRAIN_FLAGS if getattr(args, flag) is not None}
-    overrides = list(args.set or [])
-    config = load_config(args.preset, args.config, overrides, updates=updates)
-    result = train(config, resume=args.resume if args.resume in (False, True) else Path(args.resume),
+    parsed = parse_config(args.preset, args.config, list(args.set or []), updates=updates)
+    result = train(parsed.config, resume=args.resume if args.resume in (False, True) else Path(args.resume),
                    progress=not args.no_progress,
                    overwrite=("delete" if args.delete_old else "move") if args.overwrite else None,
-                   requested=requested_keys(args.config, overrides, updates))
+                   requested=parsed.requested)
     if int(os.environ.get("RANK", "0")) == 0:  # under torchrun only rank 0 reports
         best = "; ".join(f"best {k} {v['value']:.3f}: {v['path']}" for k, v in result.best.items()
                          if v["value"] is not None) or "no validation"
@@ -384,8 +383,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", nargs="?", const=True, default=False,
                    help="resume from the latest readable checkpoint of the run folder, or from the given file; "
                         "the run continues with the configuration stored in the checkpoint (only --steps may change)")
-    common(p, checkpoint=False, device=True, overwrite="start a new run in a folder that holds another run: the old run's files "
-                                           "are moved aside to FOLDER.old-TIME (or deleted with --delete-old)")
+    common(p, checkpoint=False, device=True,
+           overwrite="start a new run in a folder that holds another run: the old run's files are moved aside to "
+                     "FOLDER.old-TIME (or deleted with --delete-old)")
     p.add_argument("--delete-old", action="store_true", help="with --overwrite, delete the old run's files instead "
                                                              "of moving them aside")
     p.set_defaults(func=cmd_train)

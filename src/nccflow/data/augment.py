@@ -21,7 +21,7 @@ from torch import Tensor
 __all__ = ["PhotometricConfig", "PhotometricAugmentation", "GeometricConfig", "random_geometric"]
 
 
-@dataclass
+@dataclass(frozen=True)
 class PhotometricConfig:
     """Ranges of the photometric augmentation (probability 0 or a zero range switches a part off)."""
 
@@ -88,7 +88,7 @@ class PhotometricAugmentation:
         return x[:, 0], x[:, 1]
 
 
-@dataclass
+@dataclass(frozen=True)
 class GeometricConfig:
     """Geometric augmentation of a training sample, applied in UFlow's order (``uflow_data.py``,
     ``uflow_augmentation.geometric_augmentation``): resize to ``resize_to``, flips, random scale, random crop.

@@ -35,7 +35,7 @@ BINS = 8  # per colour channel: 8 x 8 x 8 = 512 histogram bins
 MIN_THUMB = 8  # cuts are detected only in pictures of at least 8 x 8 thumbnail cells (64 x 64 px)
 
 
-@dataclass
+@dataclass(frozen=True)
 class CleaningConfig:
     """How ``video:`` and ``frames:`` datasets clean a clip (see the module docstring for each decision).
 

@@ -12,7 +12,7 @@ import torch
 from torch.utils.data import Dataset, Sampler
 
 from ..data.augment import PhotometricAugmentation, random_geometric
-from .config import TrainConfig
+from .config import AugmentConfig
 
 __all__ = ["step_batch", "StepBatches", "AugmentedPairs"]
 
@@ -44,19 +44,23 @@ class StepBatches(Sampler):
 
 class AugmentedPairs(Dataset):
     """Training view of a dataset: geometric augmentation, then the photometric one (what the network sees,
-    ``net_images``), both seeded by the sample's own seed."""
+    ``net_images``), both seeded by the sample's own seed (the second item of a :func:`step_batch` pair).
 
-    def __init__(self, dataset: Dataset, config: TrainConfig) -> None:
-        self.dataset, self.config = dataset, config
-        aug = config.augment
-        self.photometric = PhotometricAugmentation(aug.photometric_options) if aug.photometric else None
+    Args:
+        dataset: the training pairs.
+        augment: the configuration's ``augment`` section (:class:`nccflow.training.config.AugmentConfig`).
+    """
+
+    def __init__(self, dataset: Dataset, augment: AugmentConfig) -> None:
+        self.dataset, self.augment = dataset, augment
+        self.photometric = PhotometricAugmentation(augment.photometric_options) if augment.photometric else None
 
     def __len__(self) -> int:
         return len(self.dataset)
 
     def __getitem__(self, item):
         index, seed = item
-        sample = random_geometric(self.dataset[index], self.config.augment.geometric, np.random.default_rng(seed))
+        sample = random_geometric(self.dataset[index], self.augment.geometric, np.random.default_rng(seed))
         out = {"images": sample["images"]}
         if self.photometric is not None:
             a, b = self.photometric(sample["images"][0:1], sample["images"][1:2], torch.Generator().manual_seed(seed))

@@ -1,12 +1,15 @@
-"""Training configuration: typed dataclasses, named presets, YAML files and ``key=value`` overrides.
+"""Training configuration: typed frozen dataclasses, named presets, YAML files and ``key=value`` overrides.
 
 One source of truth: a preset gives a complete :class:`TrainConfig`; a YAML file, then typed updates (the
-command line's own flags) and then ``--set section.key=value`` overrides are merged on top. Every key is
-checked against the dataclasses' type hints, including the items of tuples and fields whose default is
-``None``; numbers written as strings (YAML 1.1 reads ``1e-4`` as one) are parsed; the free-form sections
-``model.options`` and ``data.synthetic`` are checked against the network's and the synthetic generator's own
-parameters; and :func:`validate` rejects impossible values. Every mistake is one :class:`ConfigError` naming
-the key. The resolved configuration is stored, as plain data, in every checkpoint.
+command line's own flags) and then ``--set section.key=value`` overrides are merged on top, each by building new
+instances (every configuration dataclass is frozen). :func:`parse_config` does all of it in one pass and returns
+a :class:`ParsedConfig`: the typed configuration, with its derived values resolved (:func:`resolve_derived`),
+and the dotted keys the user set. Every key is checked against the dataclasses' type hints, including the items
+of tuples and fields whose default is ``None``; numbers written as strings (YAML 1.1 reads ``1e-4`` as one) are
+parsed; the free-form sections ``model.options`` and ``data.synthetic`` are checked against the network's and
+the synthetic generator's own parameters; and :func:`validate` rejects impossible values. Every mistake is one
+:class:`ConfigError` naming the key. The resolved configuration is stored, as plain data, in every checkpoint,
+and :func:`config_from_dict` reads it back.
 
 The three presets of the paper's protocol (``chairs``, ``sintel``, ``kitti``), the CPU preset for the built-in
 data (``synthetic``) and the CPU preset for a user's own clips (``footage``) are defined here;
@@ -32,15 +35,16 @@ from ..data.cleaning import CleaningConfig
 from ..losses.objective import LossConfig
 from ..models.checkpoint import plain_data
 
-__all__ = ["ModelConfig", "DataConfig", "AugmentConfig", "OptimConfig", "TrainConfig", "PRESETS",
-           "preset", "load_config", "apply_overrides", "config_from_dict", "validate", "requested_keys", "ConfigError"]
+__all__ = ["ModelConfig", "DataConfig", "AugmentConfig", "OptimConfig", "TrainConfig", "PRESETS", "ParsedConfig",
+           "preset", "parse_config", "load_config", "apply_overrides", "config_from_dict", "validate",
+           "resolve_derived", "dotted_items", "ConfigError"]
 
 
 class ConfigError(ValueError):
     """An unknown preset or key, a value of the wrong type or an impossible value; names the key."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class ModelConfig:
     """Network name in the registry (:func:`nccflow.models.build_model`) and its keyword options."""
 
@@ -48,7 +52,7 @@ class ModelConfig:
     options: dict = field(default_factory=dict)
 
 
-@dataclass
+@dataclass(frozen=True)
 class DataConfig:
     """Training and validation data as dataset spec strings (see :mod:`nccflow.data.spec`).
 
@@ -70,14 +74,17 @@ class DataConfig:
     val_max_samples: int | None = 64
 
 
-@dataclass
+@dataclass(frozen=True)
 class AugmentConfig:
+    """What :class:`nccflow.training.batches.AugmentedPairs` applies to every training sample: the geometric
+    augmentation, then (when ``photometric``) the photometric one with ``photometric_options``."""
+
     photometric: bool = True
     photometric_options: PhotometricConfig = field(default_factory=PhotometricConfig)
     geometric: GeometricConfig = field(default_factory=GeometricConfig)
 
 
-@dataclass
+@dataclass(frozen=True)
 class OptimConfig:
     """Adam with a constant or exponentially decaying learning rate.
 
@@ -99,13 +106,15 @@ class OptimConfig:
     grad_clip: float = 0.0
 
 
-@dataclass
+@dataclass(frozen=True)
 class TrainConfig:
     """Everything a training run needs.
 
     Attributes:
         selfsup_start_fraction: when set, self-supervision starts (``loss.selfsup_start_step``) at this
-            fraction of ``optim.steps`` (UFlow: half of training); None keeps ``loss.selfsup_start_step``.
+            fraction of ``optim.steps`` (UFlow: half of training), and this knob wins over
+            ``loss.selfsup_start_step``; None keeps ``loss.selfsup_start_step``. Resolved by
+            :func:`resolve_derived` (see there, also for resumed runs).
         init_from: a checkpoint whose network weights start a new run (the optimiser starts fresh).
         amp: mixed precision: bfloat16 autocast on CPUs and on GPUs that support it, float16 with a gradient
             scaler on other GPUs, with the network and its inputs in channels-last memory (the layout of the fast
@@ -134,6 +143,7 @@ class TrainConfig:
     tensorboard: bool = True
 
     def to_dict(self) -> dict:
+        """The configuration as plain data (nested dicts, lists for tuples): what checkpoints store."""
         return plain_data(asdict(self), strict=False)
 
 
@@ -155,31 +165,27 @@ UFLOW_PHOTOMETRIC = PhotometricConfig(prob_channel_swap=1.0, max_hue_delta=0.5, 
 UFLOW_EPOCH = 1000
 
 
-def _paper(train: str, val: str, size: tuple[int, int], flip_ud: float, out: str) -> TrainConfig:
+def _paper(train: str, val: str, size: tuple[int, int], flip_ud: float, out: str, **fields) -> TrainConfig:
     """What the three paper presets share: UFlow's network and constants, the paper's loss weights, the
     authors' ('released') normalisation of the geometric losses, resize to the training size, UFlow's
-    photometric augmentation, batch 1, validation on the whole validation sets."""
-    cfg = TrainConfig()
-    cfg.data = DataConfig(train=train, val=val, workers=4, val_max_samples=None)
-    cfg.augment = AugmentConfig(photometric=True, photometric_options=dataclasses.replace(UFLOW_PHOTOMETRIC),
-                                geometric=GeometricConfig(resize_to=size, crop_size=None, prob_flip_lr=0.0,
-                                                          prob_flip_ud=flip_ud))
-    cfg.val_every = 5000
-    cfg.checkpoint_every = 5000
-    cfg.out_dir = out
-    return cfg
+    photometric augmentation, batch 1, validation on the whole validation sets; ``fields`` are the stage's own
+    :class:`TrainConfig` fields."""
+    return TrainConfig(data=DataConfig(train=train, val=val, workers=4, val_max_samples=None),
+                       augment=AugmentConfig(photometric=True, photometric_options=UFLOW_PHOTOMETRIC,
+                                             geometric=GeometricConfig(resize_to=size, crop_size=None,
+                                                                       prob_flip_lr=0.0, prob_flip_ud=flip_ud)),
+                       val_every=5000, checkpoint_every=5000, out_dir=out, **fields)
 
 
 def _chairs() -> TrainConfig:
     """Stage 1 (pre-training) of Section V-A: UFlow's FlyingChairs setting (1e6 steps at a constant 1e-4,
     which is also what the paper states), self-supervision from step 5e5 with a 1e5-step ramp."""
-    cfg = _paper("chairs:data/FlyingChairs_release:train", "chairs:data/FlyingChairs_release:val", (384, 512),
-                 0.0, "runs/chairs")
-    cfg.optim = OptimConfig(lr=1e-4, schedule="constant", steps=1_000_000, batch_size=1)
-    cfg.loss = LossConfig(smooth=4.0, smooth_order=1, occlusion="wang", penalty="released",
-                          occlusion_after_steps=UFLOW_EPOCH, selfsup_ramp_steps=100_000)
-    cfg.selfsup_start_fraction = 0.5
-    return cfg
+    return _paper("chairs:data/FlyingChairs_release:train", "chairs:data/FlyingChairs_release:val", (384, 512),
+                  0.0, "runs/chairs",
+                  optim=OptimConfig(lr=1e-4, schedule="constant", steps=1_000_000, batch_size=1),
+                  loss=LossConfig(smooth=4.0, smooth_order=1, occlusion="wang", penalty="released",
+                                  occlusion_after_steps=UFLOW_EPOCH, selfsup_ramp_steps=100_000),
+                  selfsup_start_fraction=0.5)
 
 
 # Where the chairs preset writes its best checkpoint: the start of both stage-2 presets (Section V-A).
@@ -193,16 +199,15 @@ def _training_stage(train: str, val: str, size: tuple[int, int], flip_ud: float,
     constant for 3e5 steps, then halving every 2e5, 4e6 steps in all), self-supervision from step 1e5 with a
     1e5-step ramp (authors' code); UFlow's per-dataset smoothness and occlusion; initialised from the chairs
     preset's best checkpoint (``init_from``), as UFlow and the authors chain the stages."""
-    cfg = _paper(train, val, size, flip_ud, out)
-    cfg.init_from = CHAIRS_CHECKPOINT  # the protocol's chain; training says so in one line when it is missing
-    cfg.optim = OptimConfig(lr=1e-4, schedule="exponential", decay_after=300_000, decay_every=200_000,
-                            min_lr=1e-8, steps=4_000_000, batch_size=1)
-    cfg.selfsup_start_fraction = None
-    cfg.loss = LossConfig(smooth=smooth, smooth_order=order, occlusion=occlusion, penalty="released",
-                          occlusion_after_steps=UFLOW_EPOCH, selfsup_start_step=100_000,
-                          selfsup_ramp_steps=100_000)
-    cfg.val_metrics = val_metrics
-    return cfg
+    return _paper(train, val, size, flip_ud, out,
+                  init_from=CHAIRS_CHECKPOINT,  # the protocol's chain; training says so in one line when it is missing
+                  optim=OptimConfig(lr=1e-4, schedule="exponential", decay_after=300_000, decay_every=200_000,
+                                    min_lr=1e-8, steps=4_000_000, batch_size=1),
+                  selfsup_start_fraction=None,
+                  loss=LossConfig(smooth=smooth, smooth_order=order, occlusion=occlusion, penalty="released",
+                                  occlusion_after_steps=UFLOW_EPOCH, selfsup_start_step=100_000,
+                                  selfsup_ramp_steps=100_000),
+                  val_metrics=val_metrics)
 
 
 def _sintel() -> TrainConfig:
@@ -221,18 +226,13 @@ def _synthetic() -> TrainConfig:
     """The built-in data at a size where a CPU run is useful (its own short schedule, not the paper's). One
     step's time before and after self-supervision starts (half of training) is measured by
     ``experiments/synthetic_cpu_facts.py`` (output beside it)."""
-    cfg = TrainConfig()
-    cfg.model = ModelConfig("pwc", dict(SMALL_PWC))
-    cfg.data = DataConfig(train="synthetic:4000:0", val="synthetic:64:1000", synthetic={"size": [96, 128]},
-                          workers=2, val_max_samples=64)
-    cfg.augment.photometric = False
-    cfg.augment.geometric = GeometricConfig(prob_flip_lr=0.0)
-    cfg.optim = OptimConfig(lr=2e-4, schedule="constant", steps=3000, batch_size=4)
-    cfg.loss = LossConfig(occlusion="wang", occlusion_after_steps=500, selfsup_crop=8)
-    cfg.val_every = 250
-    cfg.checkpoint_every = 500
-    cfg.out_dir = "runs/synthetic"
-    return cfg
+    return TrainConfig(model=ModelConfig("pwc", dict(SMALL_PWC)),
+                       data=DataConfig(train="synthetic:4000:0", val="synthetic:64:1000",
+                                       synthetic={"size": [96, 128]}, workers=2, val_max_samples=64),
+                       augment=AugmentConfig(photometric=False, geometric=GeometricConfig(prob_flip_lr=0.0)),
+                       optim=OptimConfig(lr=2e-4, schedule="constant", steps=3000, batch_size=4),
+                       loss=LossConfig(occlusion="wang", occlusion_after_steps=500, selfsup_crop=8),
+                       val_every=250, checkpoint_every=500, out_dir="runs/synthetic")
 
 
 # The motion range of the footage preset's synthetic scenes (fractions of the width; at 256x384 objects move up to
@@ -252,30 +252,25 @@ def _footage() -> TrainConfig:
     synthetic pairs with ground truth at 96x128 would need another size, so the preset validates on 256x384
     synthetic pairs; the label-free figures of ``nccflow eval`` on held-out clips are the measure for real
     footage."""
-    cfg = TrainConfig()
-    cfg.model = ModelConfig("pwc", dict(SMALL_PWC))
-    cfg.init_from = "synthetic-cpu"
-    cfg.data = DataConfig(train="frames:data/footage", val="synthetic:32:1000",
-                          synthetic={"size": [256, 384], **FOOTAGE_SYNTHETIC_MOTION},
-                          footage=CleaningConfig(skip_static=True), workers=2, val_max_samples=32)
-    cfg.augment.photometric = True
-    cfg.augment.geometric = GeometricConfig(crop_size=(256, 384), prob_flip_lr=0.5, scale_range=(0.5, 1.25))
-    cfg.optim = OptimConfig(lr=1e-4, schedule="constant", steps=3000, batch_size=2)
-    cfg.loss = LossConfig(occlusion="wang", penalty="released", selfsup_crop=16, selfsup_ramp_steps=200)
-    cfg.selfsup_start_fraction = 0.7
-    cfg.val_every = 500
-    cfg.checkpoint_every = 250
-    cfg.keep_last = 40
-    cfg.out_dir = "runs/footage"
-    return cfg
+    return TrainConfig(model=ModelConfig("pwc", dict(SMALL_PWC)), init_from="synthetic-cpu",
+                       data=DataConfig(train="frames:data/footage", val="synthetic:32:1000",
+                                       synthetic={"size": [256, 384], **FOOTAGE_SYNTHETIC_MOTION},
+                                       footage=CleaningConfig(skip_static=True), workers=2, val_max_samples=32),
+                       augment=AugmentConfig(photometric=True,
+                                             geometric=GeometricConfig(crop_size=(256, 384), prob_flip_lr=0.5,
+                                                                       scale_range=(0.5, 1.25))),
+                       optim=OptimConfig(lr=1e-4, schedule="constant", steps=3000, batch_size=2),
+                       loss=LossConfig(occlusion="wang", penalty="released", selfsup_crop=16, selfsup_ramp_steps=200),
+                       selfsup_start_fraction=0.7, val_every=500, checkpoint_every=250, keep_last=40,
+                       out_dir="runs/footage")
 
 
 PRESETS = {"chairs": _chairs, "sintel": _sintel, "kitti": _kitti, "synthetic": _synthetic, "footage": _footage}
 
 
 def preset(name: str) -> TrainConfig:
-    """A fresh :class:`TrainConfig` of a named preset (``chairs``, ``sintel``, ``kitti``, ``synthetic``,
-    ``footage``)."""
+    """The :class:`TrainConfig` of a named preset (``chairs``, ``sintel``, ``kitti``, ``synthetic``,
+    ``footage``), as defined: not yet validated, derived values not resolved (:func:`parse_config` does both)."""
     if name not in PRESETS:
         raise ConfigError(f"unknown preset {name!r}; available: {', '.join(PRESETS)}")
     return PRESETS[name]()
@@ -368,7 +363,8 @@ def _merge(instance, updates: dict, prefix: str = ""):
 
 
 # ---------------------------------------------------------------------------------------------- checks
-def _check_model_options(config: TrainConfig) -> None:
+def _check_model_options(config: TrainConfig) -> dict:
+    """``model.options`` checked against the network's parameters, values converted to their defaults' types."""
     from ..models import MODELS
 
     name = config.model.name
@@ -376,7 +372,7 @@ def _check_model_options(config: TrainConfig) -> None:
         raise ConfigError(f"model.name: unknown model {name!r}; registered: {', '.join(sorted(MODELS))}")
     params = inspect.signature(MODELS[name]).parameters
     if any(p.kind is p.VAR_KEYWORD for p in params.values()):
-        return
+        return config.model.options
     checked = {}
     for key, value in config.model.options.items():
         if key not in params:
@@ -387,14 +383,15 @@ def _check_model_options(config: TrainConfig) -> None:
             checked[key] = _coerce(value, type(default), f"model.options.{key}")
         else:
             checked[key] = value
-    config.model.options = checked
+    return checked
 
 
-def _check_synthetic(config: TrainConfig) -> None:
+def _check_synthetic(config: TrainConfig) -> dict:
+    """``data.synthetic`` checked against :class:`nccflow.data.SyntheticConfig`, as plain data of its types."""
     from ..data import SyntheticConfig
 
     checked = _merge(SyntheticConfig(), config.data.synthetic, "data.synthetic")
-    config.data.synthetic = {k: plain_data(getattr(checked, k), strict=False) for k in config.data.synthetic}
+    return {k: plain_data(getattr(checked, k), strict=False) for k in config.data.synthetic}
 
 
 def _require(ok: bool, key: str, expected: str, value) -> None:
@@ -403,8 +400,8 @@ def _require(ok: bool, key: str, expected: str, value) -> None:
 
 
 def validate(config: TrainConfig) -> TrainConfig:
-    """Check the values that types cannot (ranges, choices, the free-form sections); returns ``config``
-    (with ``model.options`` and ``data.synthetic`` converted to their types) or raises :class:`ConfigError`."""
+    """Check the values that types cannot (ranges, choices, the free-form sections); returns a copy of ``config``
+    with ``model.options`` and ``data.synthetic`` converted to their types, or raises :class:`ConfigError`."""
     o, d, g = config.optim, config.data, config.augment.geometric
     _require(o.batch_size >= 1, "optim.batch_size", "an integer >= 1", o.batch_size)
     _require(o.steps >= 1, "optim.steps", "an integer >= 1", o.steps)
@@ -435,15 +432,45 @@ def validate(config: TrainConfig) -> TrainConfig:
     _require(0 < lo <= hi, "augment.geometric.scale_range", "0 < min <= max", list(g.scale_range))
     for key in ("prob_flip_lr", "prob_flip_ud"):
         _require(0 <= getattr(g, key) <= 1, f"augment.geometric.{key}", "a probability in [0, 1]", getattr(g, key))
-    _check_model_options(config)
-    _check_synthetic(config)
-    return config
+    return dataclasses.replace(config, model=dataclasses.replace(config.model, options=_check_model_options(config)),
+                               data=dataclasses.replace(config.data, synthetic=_check_synthetic(config)))
+
+
+def resolve_derived(config: TrainConfig) -> TrainConfig:
+    """``config`` with its derived values set: when ``selfsup_start_fraction`` is not None,
+    ``loss.selfsup_start_step = round(selfsup_start_fraction * optim.steps)``.
+
+    The fraction wins: a ``loss.selfsup_start_step`` given together with a fraction is replaced (set
+    ``selfsup_start_fraction`` to null to choose the step itself). Idempotent, so it is applied wherever a
+    configuration is settled: by :func:`parse_config`, by :func:`config_from_dict` and by the trainer (for a
+    configuration built in code). A resumed run with another ``--steps`` resolves again with the new length:
+    with a fraction, self-supervision then starts at that fraction of the new ``optim.steps``; without one, at
+    the stored ``loss.selfsup_start_step``.
+    """
+    if config.selfsup_start_fraction is None:
+        return config
+    start = int(round(config.selfsup_start_fraction * config.optim.steps))
+    return dataclasses.replace(config, loss=dataclasses.replace(config.loss, selfsup_start_step=start))
+
+
+def dotted_items(data: dict | TrainConfig, prefix: str = "") -> dict:
+    """The leaves of a configuration (or of its plain data) by dotted key: ``{"optim.lr": 0.0001, ...}``, the
+    free-form sections included key by key (``model.options.channels``); tuples as lists."""
+    if not isinstance(data, dict):
+        data = data.to_dict()
+    items = {}
+    for key, value in data.items():
+        full = f"{prefix}.{key}" if prefix else str(key)
+        items.update(dotted_items(value, full) if isinstance(value, dict) else {full: value})
+    return items
 
 
 # ---------------------------------------------------------------------------------------------- sources
 def config_from_dict(data: dict, base: TrainConfig | None = None) -> TrainConfig:
-    """Build a :class:`TrainConfig` from plain data (as stored in checkpoints or YAML), checked."""
-    return validate(_merge(base or TrainConfig(), data))
+    """Build a :class:`TrainConfig` from plain data (as stored in checkpoints or YAML) merged on ``base`` (default
+    :class:`TrainConfig`), checked (:func:`validate`) and with its derived values resolved (:func:`resolve_derived`).
+    A key the data lacks keeps the base's value (a field added after a checkpoint was written: its default)."""
+    return resolve_derived(validate(_merge(base or TrainConfig(), data)))
 
 
 def _nested(key: str, value) -> dict:
@@ -456,65 +483,101 @@ def _nested(key: str, value) -> dict:
     return nested
 
 
+def _override(item: str) -> tuple[str, object]:
+    """The dotted key and typed value of one ``section.key=value`` override."""
+    if "=" not in item:
+        raise ConfigError(f"override {item!r}: expected section.key=value")
+    key, raw = item.split("=", 1)
+    if not raw.strip():  # "data.val=" is the empty string, not YAML's null
+        return key.strip(), ""
+    try:
+        return key.strip(), yaml.safe_load(raw)
+    except yaml.YAMLError as e:
+        raise ConfigError(f"override {item!r}: value is not valid YAML ({e})") from e
+
+
 def apply_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
-    """Apply ``section.key=value`` strings; values are parsed as YAML (``1e-4``, ``[96, 128]``, ``true``,
-    ``null``), numbers in strings converted by the field's type."""
+    """A new configuration: ``config`` with ``section.key=value`` strings applied; values are parsed as YAML
+    (``1e-4``, ``[96, 128]``, ``true``, ``null``), numbers in strings converted by the field's type."""
     for item in overrides:
-        if "=" not in item:
-            raise ConfigError(f"override {item!r}: expected section.key=value")
-        key, raw = item.split("=", 1)
-        if not raw.strip():  # "data.val=" is the empty string, not YAML's null
-            config = _merge(config, _nested(key, ""))
-            continue
-        try:
-            value = yaml.safe_load(raw)
-        except yaml.YAMLError as e:
-            raise ConfigError(f"override {item!r}: value is not valid YAML ({e})") from e
+        key, value = _override(item)
         config = _merge(config, _nested(key, value))
     return config
 
 
-def load_config(preset_name: str | None = "synthetic", yaml_path: str | os.PathLike | None = None,
-                overrides: list[str] | None = None, updates: dict | None = None) -> TrainConfig:
-    """Preset, then YAML file (which may name its own ``preset:``), then ``updates`` (typed values as nested
-    dicts or dotted keys, e.g. ``{"optim.lr": 1e-5}``), then ``key=value`` overrides; validated."""
+def _read_yaml(path: str | os.PathLike) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such configuration file")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML ({e})") from e
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    return data
+
+
+def _set_keys(data: dict, prefix: str = "") -> set[str]:
+    """The dotted keys a YAML mapping sets: its leaves, an empty mapping counting as one."""
+    keys = set()
+    for k, v in data.items():
+        key = f"{prefix}.{k}" if prefix else str(k)
+        keys |= _set_keys(v, key) if isinstance(v, dict) and v else {key}
+    return keys
+
+
+@dataclass(frozen=True)
+class ParsedConfig:
+    """What :func:`parse_config` returns.
+
+    Attributes:
+        config: the typed, validated configuration, derived values resolved (:func:`resolve_derived`).
+        requested: the dotted keys the user set through the YAML file (its leaves, ``preset`` excepted), typed
+            updates and ``key=value`` overrides, whatever their values (a resumed run reports those of them that
+            differ from the stored configuration as ignored).
+    """
+
+    config: TrainConfig
+    requested: frozenset[str]
+
+
+def parse_config(preset_name: str | None = "synthetic", yaml_path: str | os.PathLike | None = None,
+                 overrides: list[str] | None = None, updates: dict | None = None) -> ParsedConfig:
+    """The one parse of a training configuration: preset, then YAML file, then typed updates, then overrides.
+
+    Args:
+        preset_name: the preset to start from (:data:`PRESETS`); None starts from :class:`TrainConfig`'s
+            defaults. A YAML file's own ``preset:`` key takes its place.
+        yaml_path: a YAML file of nested sections (``optim: {lr: 1e-4}``), or None.
+        overrides: ``section.key=value`` strings, values parsed as YAML (``--set`` on the command line).
+        updates: typed values by dotted key or as nested dicts (``{"optim.lr": 1e-5}``: the command line's own
+            flags).
+
+    Returns:
+        a :class:`ParsedConfig`: the configuration, validated and with its derived values resolved
+        (``loss.selfsup_start_step`` from ``selfsup_start_fraction``: the fraction wins; see
+        :func:`resolve_derived`), and the keys the user set. Any mistake raises one :class:`ConfigError`.
+    """
     data = {}
     if yaml_path is not None:
-        path = Path(yaml_path)
-        if not path.is_file():
-            raise ConfigError(f"{path}: no such configuration file")
-        try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except yaml.YAMLError as e:
-            raise ConfigError(f"{path}: not valid YAML ({e})") from e
-        if not isinstance(data, dict):
-            raise ConfigError(f"{path}: expected a mapping at the top level")
+        data = _read_yaml(yaml_path)
         preset_name = data.pop("preset", preset_name)
     config = preset(preset_name) if preset_name else TrainConfig()
+    requested = _set_keys(data) | set(updates or {})
     if data:
         config = _merge(config, data)
     for key, value in (updates or {}).items():
         config = _merge(config, _nested(key, value))
-    return validate(apply_overrides(config, overrides or []))
+    for item in overrides or []:
+        key, value = _override(item)
+        requested.add(key)
+        config = _merge(config, _nested(key, value))
+    return ParsedConfig(resolve_derived(validate(config)), frozenset(requested))
 
 
-def requested_keys(yaml_path: str | os.PathLike | None = None, overrides: list[str] | None = None,
-                   updates: dict | None = None) -> set[str]:
-    """The dotted keys a user set through a YAML file, ``key=value`` overrides and typed updates (what a
-    resumed run reports as ignored when it differs from the stored configuration)."""
-
-    def dotted(data: dict, prefix: str = "") -> set[str]:
-        keys = set()
-        for k, v in data.items():
-            key = f"{prefix}.{k}" if prefix else str(k)
-            keys |= dotted(v, key) if isinstance(v, dict) and v else {key}
-        return keys
-
-    keys = set(updates or {})
-    keys |= {item.split("=", 1)[0].strip() for item in overrides or [] if "=" in item}
-    if yaml_path is not None and Path(yaml_path).is_file():
-        data = yaml.safe_load(Path(yaml_path).read_text()) or {}
-        if isinstance(data, dict):
-            data.pop("preset", None)
-            keys |= dotted(data)
-    return keys
+def load_config(preset_name: str | None = "synthetic", yaml_path: str | os.PathLike | None = None,
+                overrides: list[str] | None = None, updates: dict | None = None) -> TrainConfig:
+    """``parse_config(...).config``: the configuration alone, for callers that need not know which keys the user
+    set (see :func:`parse_config` for the arguments and the order they apply in)."""
+    return parse_config(preset_name, yaml_path, overrides, updates).config

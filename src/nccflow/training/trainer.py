@@ -3,7 +3,8 @@
 :class:`Trainer` holds one run; its phases are methods with one job each: set-up and resume
 (:meth:`Trainer.__init__`), one optimisation step (:meth:`Trainer.train_step`), validation
 (:meth:`Trainer.validate`), checkpointing (:meth:`Trainer.save`), logging (:class:`RunLog`) and the loop that
-calls them (:meth:`Trainer.run`). :func:`train` runs a whole configuration in one call.
+calls them (:meth:`Trainer.run`). :func:`train` runs a whole configuration in one call; a run in parts (a given
+number of steps per call) is ``Trainer(...).run(max_steps=N)``.
 
 * Deterministic and exactly resumable: the batch of step ``s`` (indices and augmentation seeds, photometric
   augmentation included) is a pure function of (seed, s), split between the ranks; the data loader draws from
@@ -21,6 +22,7 @@ calls them (:meth:`Trainer.run`). :func:`train` runs a whole configuration in on
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import logging
 import math
@@ -28,6 +30,7 @@ import os
 import signal
 import threading
 import time
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -43,10 +46,10 @@ from ..losses import UnsupervisedObjective
 from ..models import build_model, upgrade_options
 from ..models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .batches import AugmentedPairs, StepBatches, step_batch
-from .config import ConfigError, OptimConfig, TrainConfig, config_from_dict
+from .config import ConfigError, OptimConfig, TrainConfig, config_from_dict, dotted_items, resolve_derived
 from .distributed import Distributed
 from .runfolder import RunFolder, RunFolderError
-from .runlog import RunLog, flat_record
+from .runlog import RunLog
 
 __all__ = ["train", "Trainer", "TrainingError", "RunFolderError", "TrainResult", "RunLog", "find_latest_checkpoint",
            "lr_factor",
@@ -143,14 +146,21 @@ class Trainer:
     """One training run (see the module docstring).
 
     Args:
-        config: the resolved configuration (see :mod:`nccflow.training.config`).
+        config: the configuration (:func:`nccflow.training.config.parse_config`); the trainer never changes it,
+            and resolves its derived values itself (:func:`~nccflow.training.config.resolve_derived`) for one
+            built in code.
         resume: False, True (the latest checkpoint in ``config.out_dir``) or a checkpoint path; the run then
             continues with the configuration stored in the checkpoint (only ``optim.steps`` may change).
         progress: show a progress bar (rank 0 only).
+        overwrite, requested: as for :func:`train`.
+
+    ``self.config`` is the configuration the run uses. A trainer holds the run folder's lock until
+    :meth:`close`; as a context manager (``with Trainer(config) as trainer: trainer.run(max_steps=3)``) it
+    closes itself.
     """
 
     def __init__(self, config: TrainConfig, resume: bool | str | os.PathLike = False, progress: bool = True,
-                 overwrite: str | None = None, requested: set[str] | None = None) -> None:
+                 overwrite: str | None = None, requested: Collection[str] | None = None) -> None:
         try:
             self.dist = Distributed.setup(config.device)
         except ValueError as e:  # a device this machine does not have
@@ -228,7 +238,7 @@ class Trainer:
             raise TrainingError(f"--resume: no readable checkpoint in {self.ckpt_dir} to resume from")
         return chosen, state if state is not None else load_checkpoint(chosen, map_location="cpu")
 
-    def _resolve(self, config: TrainConfig, resume, requested: set[str] | None) -> dict | None:
+    def _resolve(self, config: TrainConfig, resume, requested: Collection[str] | None) -> dict | None:
         """Settle the configuration and start step (from the checkpoint when resuming); returns its state."""
         self.out = Path(config.out_dir)
         self.ckpt_dir = self.out / "checkpoints"
@@ -238,7 +248,7 @@ class Trainer:
             path, state = self._checkpoint_to_resume(resume)
             if "optimizer" not in state or "step" not in state:
                 raise CheckpointError(f"{path}: a model-only checkpoint cannot be resumed (no optimiser state)")
-            config = self._stored_config(state, config, path, requested)
+            config = self._resumed_config(state, config, path, requested)
             self.step = int(state["step"])
             if self.step >= config.optim.steps:
                 raise TrainingError(f"--resume: the run in {self.out} is already at step {self.step} and optim.steps "
@@ -248,36 +258,34 @@ class Trainer:
             # writes): never a checkpoint copied in by hand or the resumed checkpoint of another run.
             self.own_checkpoints = self.folder.own_checkpoints(self.step) if self.dist.is_main else set()
             log.info("resuming from %s at step %d", path, self.step)
-        if config.selfsup_start_fraction is not None:
-            config.loss.selfsup_start_step = int(round(config.selfsup_start_fraction * config.optim.steps))
-        self.config = config
+        self.config = resolve_derived(config)  # a no-op for a parsed or resumed configuration
         return state
 
-    def _stored_config(self, state: dict, requested: TrainConfig, path: Path, keys: set[str] | None) -> TrainConfig:
+    def _resumed_config(self, state: dict, requested: TrainConfig, path: Path,
+                       keys: Collection[str] | None) -> TrainConfig:
+        """The configuration a resumed run continues with: the checkpoint's, in the requested ``out_dir`` and
+        with the requested ``optim.steps`` (the stored length when ``keys`` are given and hold no
+        ``optim.steps``), derived values resolved with that length. Requested values that differ from it are
+        reported as ignored: only those named in ``keys`` (the command line's), or every difference without
+        ``keys``."""
         data = dict(state["config"])
         model = dict(data.get("model", {}))
         model["options"] = upgrade_options(model.get("name", "pwc"), model.get("options", {}),
                                            state.get("nccflow_version"))
         data["model"] = model
         saved = config_from_dict(data)
-        saved.out_dir = requested.out_dir
-        if keys is not None and "optim.steps" not in keys:  # no --steps: the run keeps its own length
-            requested.optim.steps = saved.optim.steps
-        want, stored = flat_record(requested.to_dict()), flat_record(saved.to_dict())
-        # Only what the caller asked for (``keys``, from the command line) can be "ignored"; without keys,
-        # every difference from the stored configuration is reported.
-        ignored = sorted(k for k in want if want[k] != stored.get(k) and k not in ("out_dir", "optim/steps")
-                         and (keys is None or any(k == q.replace(".", "/") or k.startswith(q.replace(".", "/") + "/")
-                                                  for q in keys)))
-        ignored = [k.replace("/", ".") for k in ignored]
+        steps = saved.optim.steps if keys is not None and "optim.steps" not in keys else requested.optim.steps
+        resumed = resolve_derived(dataclasses.replace(saved, out_dir=requested.out_dir,
+                                                      optim=dataclasses.replace(saved.optim, steps=steps)))
+        want, used = dotted_items(requested), dotted_items(resumed)
+        ignored = sorted(k for k, v in want.items() if v != used.get(k) and k not in ("out_dir", "optim.steps")
+                         and (keys is None or any(k == q or k.startswith(q + ".") for q in keys)))
         if ignored and self.dist.is_main:
             log.warning("resume: continuing with the configuration stored in %s; requested changes to %s are "
                         "ignored (only optim.steps may change on resume)", path, ", ".join(ignored))
-        if saved.optim.steps != requested.optim.steps and self.dist.is_main:
-            log.warning("resume: training length changed from %d to %d steps (--steps)", saved.optim.steps,
-                        requested.optim.steps)
-        saved.optim.steps = requested.optim.steps
-        return saved
+        if saved.optim.steps != steps and self.dist.is_main:
+            log.warning("resume: training length changed from %d to %d steps (--steps)", saved.optim.steps, steps)
+        return resumed
 
     def _build_model(self, state: dict | None) -> None:
         """Network, optimiser, schedule and gradient scaler; weights from the checkpoint or ``init_from``."""
@@ -367,7 +375,7 @@ class Trainer:
             log.warning("the validation set is the training set (%s): validation is not a held-out measure",
                         cfg.data.val)
         self.stop = cfg.optim.steps
-        self.train_set = AugmentedPairs(train_set, cfg)
+        self.train_set = AugmentedPairs(train_set, cfg.augment)
 
     def _check_fits(self, spec: str, dataset) -> None:
         """A crop larger than a dataset's frames, or a self-supervision crop that leaves nothing, is a
@@ -548,8 +556,9 @@ class Trainer:
         log.debug("resolved configuration:\n%s", json.dumps(cfg.to_dict(), indent=2))
 
     def run(self, max_steps: int | None = None) -> TrainResult:
-        """Train from the current step to ``optim.steps`` (or ``max_steps`` more, saving then: used to test
-        resumption), validating and checkpointing as configured; returns a :class:`TrainResult`."""
+        """Train from the current step to ``optim.steps``, validating and checkpointing as configured; returns a
+        :class:`TrainResult`. With ``max_steps``, stop after that many steps of this call, saving a checkpoint
+        there (the schedule still follows ``optim.steps``): a run in parts, each resumable."""
         cfg, d = self.config, self.dist
         stop = self.stop if max_steps is None else min(self.stop, self.step + max_steps)
         self._announce()
@@ -609,28 +618,30 @@ class Trainer:
         self.folder.release()
         self.dist.close()
 
+    def __enter__(self) -> Trainer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
 
 def train(config: TrainConfig, resume: bool | str | os.PathLike = False, progress: bool = True,
-          max_steps_this_run: int | None = None, overwrite: str | None = None,
-          requested: set[str] | None = None) -> TrainResult:
+          overwrite: str | None = None, requested: Collection[str] | None = None) -> TrainResult:
     """Run (or resume) training as configured; returns a :class:`TrainResult` (see :class:`Trainer`).
 
     Args:
         config: the resolved configuration (see :mod:`nccflow.training.config`).
         resume: False, True (the latest checkpoint in ``config.out_dir``) or a checkpoint path.
         progress: show a progress bar (rank 0 only).
-        max_steps_this_run: stop after this many steps of this call (the schedule still follows
-            ``optim.steps``), saving a checkpoint; used to test resumption.
         overwrite: for a new run into a folder that holds another run: ``"move"`` it aside or ``"delete"`` it
             (otherwise such a run is refused).
-        requested: the configuration keys the user set (dotted); on resume only those are reported as ignored.
+        requested: the configuration keys the user set (dotted, :attr:`ParsedConfig.requested
+            <nccflow.training.config.ParsedConfig.requested>`); on resume only those are reported as ignored, and
+            without ``optim.steps`` among them the run keeps its stored length. None: every difference from the
+            stored configuration is reported, and ``config.optim.steps`` is the length.
     """
-    with _sigterm_as_interrupt():
-        trainer = Trainer(config, resume, progress, overwrite, requested)
-        try:
-            return trainer.run(max_steps_this_run)
-        finally:
-            trainer.close()
+    with _sigterm_as_interrupt(), Trainer(config, resume, progress, overwrite, requested) as trainer:
+        return trainer.run()
 
 
 @contextlib.contextmanager
