@@ -45,7 +45,7 @@ class LossConfig:
             and the non-blocking distance to the edges' lines, on the paper's blocked test); see
             :func:`non_intersection_loss`, :func:`non_blocking_loss`.
         selfsup_start_step / selfsup_ramp_steps: a5 is 0 before the start step, then ramps linearly to its
-            value over the ramp (the trainer sets the start to half of training by default).
+            value over the ramp (a training configuration's ``selfsup_start_fraction`` sets the start at parse).
         selfsup_crop: pixels cropped on each side for the student; sigma_teacher / sigma_student: UFlow's
             Gaussian consistency constants.
     """
