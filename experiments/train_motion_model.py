@@ -7,7 +7,7 @@ where real pairs move 20-200 px (KITTI, fast pans; ``docs/real-motion.md``). Thi
 ``footage`` preset on the same permissive clips (the same two held out) at frame strides 1, 2, 4 and 8 (the
 trailer, the dashcam and the tennis pan at stride 8 move 30-140 px), mixed with 4000 built-in synthetic scenes
 whose objects move up to 0.3 and whose camera moves up to 0.12 of the frame width (up to 115 / 46 px at 256x384;
-the preset's ``FOOTAGE_SYNTHETIC_MOTION``), random crops at scales 0.5-1.25, 2400 steps, self-supervision in the
+the preset's ``FOOTAGE_SYNTHETIC_MOTION``), random crops at scales 0.5-1.25, 1600 steps, self-supervision in the
 last 15 %, float32 (bfloat16 ``amp`` is emulated, ten times slower, on CPUs without AVX-512-BF16 / AMX). No ground
 truth is read. ``--resume`` continues an interrupted run exactly; on a finished run it only writes the weights
 again.
@@ -30,7 +30,7 @@ WEIGHTS = Path(__file__).resolve().parents[1] / "src" / "nccflow" / "weights"
 STRIDES = (1, 2, 4, 8)
 SYNTHETIC = "synthetic:4000:0"
 # The footage preset carries the motion range (synthetic motions, crop scales); the strides are in the spec.
-OVERRIDES = ["init_from=footage-cpu", "selfsup_start_fraction=0.85", "optim.steps=2400", "tensorboard=false",
+OVERRIDES = ["init_from=footage-cpu", "selfsup_start_fraction=0.85", "optim.steps=1600", "tensorboard=false",
              "data.workers=1"]
 
 
@@ -54,7 +54,11 @@ def main() -> None:
     if latest is not None and load_checkpoint(latest)["step"] >= cfg.optim.steps:
         print(f"{args.out} finished at step {cfg.optim.steps}: writing the weights from {latest}")
     else:
-        latest = train(cfg, resume=args.resume, progress=False).last_checkpoint
+        result = train(cfg, resume=args.resume, progress=False)
+        if result.interrupted:  # the weights ship from the finished run only
+            print(f"interrupted at step {result.step}: resume with --resume")
+            return
+        latest = result.last_checkpoint
     data = load_checkpoint(latest)
     target = Path(args.target)
     save_checkpoint(target, data["model"]["name"], data["model"]["options"], data["state_dict"],
