@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from nccflow import Estimator, load_estimator
-from nccflow.cli.main import PRECISIONS as CLI_PRECISIONS
+from nccflow.cli.main import build_parser
 from nccflow.core.precision import (
     PRECISION_CHOICES,
     PRECISIONS,
@@ -62,7 +62,9 @@ def test_banded_cost_volume_in_bfloat16_is_close_to_float32():
 
 
 def test_precision_choices_agree_and_are_checked():
-    assert CLI_PRECISIONS == PRECISION_CHOICES and PRECISION_CHOICES == ("auto", *PRECISIONS)
+    infer = build_parser()._subparsers._group_actions[0].choices["infer"]
+    (option,) = [a for a in infer._actions if "--precision" in a.option_strings]
+    assert tuple(option.choices) == PRECISION_CHOICES and PRECISION_CHOICES == ("auto", *PRECISIONS)
     cpu = torch.device("cpu")
     assert resolve_precision("auto", cpu) == ("bfloat16" if fast_bfloat16(cpu) else "float32")
     assert Estimator(build_model("pwc", **TINY), device="cpu").precision == resolve_precision("auto", cpu)
