@@ -221,7 +221,8 @@ def main() -> None:
             path = OUT / f"{part}.json"
             run = {"machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M"), "methods": list(table)}
             record = {"machine": run["machine"], "date": run["date"], "table": table, "runs": [run]}
-            if path.is_file() and part != "adapt":  # a later run adds its rows (and replaces those it measured again)
+            # A later run adds its rows (and replaces those it measured again); times are compared within one run only.
+            if path.is_file() and part not in ("adapt", "speed"):
                 old = json.loads(path.read_text())
                 runs = old.get("runs") or [{"machine": old["machine"], "date": old["date"],
                                             "methods": list(old["table"])}]
