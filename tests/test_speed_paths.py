@@ -81,8 +81,9 @@ def test_bfloat16_inference_follows_float32_at_sintel_size():
     pair = SyntheticFlow(1, seed=5, config=SyntheticConfig(size=(436, 1024)))[0]
     x1, x2 = pair["images"][0:1], pair["images"][1:2]
     # one pass (the default's coarse passes and fusion are the same code in both precisions)
-    reference = load_estimator("footage-cpu", device="cpu", precision="float32", coarse_to_fine=())
-    fast = load_estimator("footage-cpu", device="cpu", precision="bfloat16", coarse_to_fine=())
+    one_pass = {"coarse_to_fine": (), "global_init": False}
+    reference = load_estimator("footage-cpu", device="cpu", precision="float32", **one_pass)
+    fast = load_estimator("footage-cpu", device="cpu", precision="bfloat16", **one_pass)
     before = {k: v.clone() for k, v in fast.model.state_dict().items()}
     a, b = reference.predict_batch(x1, x2).flow, fast.predict_batch(x1, x2).flow
     assert b.dtype == torch.float32 and b.shape == a.shape == (1, 2, 436, 1024)
@@ -195,7 +196,8 @@ def test_cli_precision_bfloat16_infer_and_eval(tmp_path, capsys):
     from nccflow.cli.main import main
     from nccflow.core.io import read_flow, write_image
 
-    pair = SyntheticFlow(1, seed=3, config=SyntheticConfig(size=(436, 1024)))[0]["images"]
+    sample = SyntheticFlow(1, seed=3, config=SyntheticConfig(size=(436, 1024)))[0]
+    pair, truth = sample["images"], sample["flow"].permute(1, 2, 0).numpy()
     for t in range(2):
         write_image(tmp_path / f"f_{t}.png", (pair[t].permute(1, 2, 0).numpy() * 255).round().astype("uint8"))
     flows = {}
@@ -205,10 +207,15 @@ def test_cli_precision_bfloat16_infer_and_eval(tmp_path, capsys):
                      "--precision", precision, "--no-progress"]) == 0
         flows[precision] = read_flow(out / "f_0.flo")[0]
     assert flows["bfloat16"].shape == (436, 1024, 2)
-    # The default path (coarse-to-fine passes, fusion) carries bfloat16's differences from pass to pass and can
-    # let the fusion pick the other candidate in places: 0.24 px mean, most pixels within 0.1 (one pass: < 0.1).
+    # The default path (a start from the dominant translation, coarse-to-fine passes, fusion) carries bfloat16's
+    # differences from pass to pass and lets the fusion pick the other candidate where the two explain the pair
+    # about equally well: most pixels stay within 0.1 px (one pass: all, on average), about 5 % move by more than
+    # 1 px (0.9 px mean here), and the error against the ground truth moves by a few hundredths of a pixel.
     difference = abs(flows["bfloat16"] - flows["float32"])
-    assert np.median(difference) < 0.1 and difference.mean() < 0.5, (np.median(difference), difference.mean())
+    far = float((np.linalg.norm(flows["bfloat16"] - flows["float32"], axis=2) > 1).mean())
+    epe = {k: float(np.linalg.norm(v - truth, axis=2).mean()) for k, v in flows.items()}
+    assert np.median(difference) < 0.1 and far < 0.1, (np.median(difference), far)
+    assert abs(epe["bfloat16"] - epe["float32"]) < 0.1, epe
     assert main(["eval", "--data", "synthetic:2:5", "--out", str(tmp_path / "eval"), "--precision", "bfloat16",
                  "--no-progress"]) == 0
     import json
