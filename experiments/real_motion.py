@@ -56,6 +56,7 @@ SETTINGS = {
     "c2f 192-384 + fuse": {"coarse_to_fine": (192, 384), "fuse": True},
     "c2f 256-512 + fuse": {"coarse_to_fine": (256, 512), "fuse": True},
     "c2f 192-384 + fuse + global": {"coarse_to_fine": (192, 384), "fuse": True, "global_init": True},
+    "c2f 256-512 + fuse + global": {"coarse_to_fine": (256, 512), "fuse": True, "global_init": True},
     "global + fuse": {"fuse": True, "global_init": True},
 }
 ADAPT_PAIRS_PER_GROUP = 1  # the first pair of each group (an adaptation takes minutes on the 2-core CPU)
