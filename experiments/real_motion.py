@@ -41,7 +41,7 @@ from paths import ROOT, SAMPLE_GROUPS, SAMPLES  # noqa: E402
 
 from nccflow import Estimator, load_estimator  # noqa: E402
 from nccflow.data import from_spec  # noqa: E402
-from nccflow.evaluation.evaluate import evaluate  # noqa: E402
+from nccflow.evaluation.evaluate import evaluate, zero_flow_estimator  # noqa: E402
 from nccflow.training.trainer import find_latest_checkpoint  # noqa: E402
 
 OUT = ROOT / "docs" / "real-motion"
@@ -83,6 +83,7 @@ def candidates(models: list[str], settings: list[str] | None = None, baselines: 
                                                                                precision="float32", max_side=256)
         found["DIS medium"] = OpenCVFlow("dis-medium")
         found["DIS fast"] = OpenCVFlow("dis-fast")
+        found["zero flow"] = zero_flow_estimator()  # the floor: a method that finds no motion scores this
     return found
 
 
@@ -121,7 +122,7 @@ def part_strided(methods: dict) -> dict:
 
 def part_speed(methods: dict) -> dict:
     x1, x2 = torch.rand(1, 3, 448, 1024), torch.rand(1, 3, 448, 1024)
-    nets = {k: m for k, m in methods.items() if isinstance(m, Estimator)}
+    nets = {k: m for k, m in methods.items() if isinstance(m, Estimator)}  # classical methods and zero flow: not timed
     times = {k: [] for k in nets}
     for m in nets.values():
         m.predict_batch(x1, x2)  # warm-up

@@ -48,8 +48,8 @@ def dominant_translation(image1: Tensor, image2: Tensor, side: int = GLOBAL_INIT
 
     Phase correlation (:func:`skimage.registration.phase_cross_correlation`) of the Hann-windowed grey images
     scaled so that their longer side is ``side`` (area averaging), whole-pixel peak at that scale; a camera pan or
-    a dominant moving surface gives its motion, a static or uncorrelated pair about zero. Motions up to half the
-    frame are told apart (the correlation wraps around beyond).
+    a dominant moving surface gives its motion, a static or uncorrelated pair about zero. The correlation is
+    circular, so a shift beyond half the frame is read as the opposite one; tested up to a sixth of the frame.
     """
     from skimage.filters import window
     from skimage.registration import phase_cross_correlation
