@@ -55,9 +55,14 @@ SETTINGS = {
     "c2f 384 + fuse": {"coarse_to_fine": (384,), "fuse": True},
     "c2f 192-384 + fuse": {"coarse_to_fine": (192, 384), "fuse": True},
     "c2f 256-512 + fuse": {"coarse_to_fine": (256, 512), "fuse": True},
-    "c2f 192-384 + fuse + global": {"coarse_to_fine": (192, 384), "fuse": True, "global_init": True},
-    "c2f 256-512 + fuse + global": {"coarse_to_fine": (256, 512), "fuse": True, "global_init": True},
-    "global + fuse": {"fuse": True, "global_init": True},
+    "c2f 192-384 + fuse + global": {"coarse_to_fine": (192, 384), "fuse": True, "starts": ("global",)},
+    "c2f 256-512 + fuse + global": {"coarse_to_fine": (256, 512), "fuse": True, "starts": ("global",)},
+    "global + fuse": {"fuse": True, "starts": ("global",)},
+    # "two starts": coarse chains from zero and from the dominant translation, chosen per pixel at the last coarse size.
+    "c2f 192-384 + two starts": {"coarse_to_fine": (192, 384), "starts": ("zero", "global")},
+    "c2f 192-384 + two starts + fuse": {"coarse_to_fine": (192, 384), "starts": ("zero", "global"), "fuse": True},
+    "c2f 256-512 + two starts": {"coarse_to_fine": (256, 512), "starts": ("zero", "global")},
+    "c2f 384 + two starts": {"coarse_to_fine": (384,), "starts": ("zero", "global")},
 }
 ADAPT_PAIRS_PER_GROUP = 1  # the first pair of each group (an adaptation takes minutes on the 2-core CPU)
 RUNS = {"footage-motion-cpu (run)": ROOT / "runs" / "footage-motion-cpu"}
@@ -170,10 +175,32 @@ def _cell(name: str) -> str:
     return name.replace(" | ", ", ")
 
 
+def _overview() -> list[str]:
+    """Every method measured on all the ground-truth parts (samples, synthetic, warped): its EPE per group side by
+    side, their mean (each group counts once), and its seconds per pair where the speed part has it."""
+    parts = [json.loads((OUT / f"{p}.json").read_text())["table"] for p in ("samples", "synthetic", "warped")
+             if (OUT / f"{p}.json").is_file()]
+    if len(parts) < 3:
+        return []
+    speed = json.loads((OUT / "speed.json").read_text())["table"] if (OUT / "speed.json").is_file() else {}
+    groups = [g for t in parts for g in next(iter(t.values()))]
+    lines = ["## overview", "", "EPE of every method measured on all three parts with ground truth; `mean` counts each "
+             "group once; seconds from the speed part (one run, when it timed the method).", "",
+             f"| method | {' | '.join(groups)} | mean | s per 448x1024 pair |", "|---|" + "---|" * (len(groups) + 2)]
+    for name in parts[0]:
+        if not all(name in t for t in parts):
+            continue
+        values = [t[name][g]["epe"] for t in parts for g in t[name]]
+        seconds = f"{speed[name]['seconds']:.3f}" if name in speed else "-"
+        lines.append(f"| {_cell(name)} | {' | '.join(f'{v:.3f}' for v in values)} | {np.mean(values):.3f} | {seconds} |")
+    return lines + [""]
+
+
 def write_tables() -> None:
     lines = ["# Real motion: models and inference settings on small and large motion", "",
              "Written by `experiments/real_motion.py` from `docs/real-motion/*.json` (per-image mean EPE in px; "
              "label-free figures where there is no ground truth). Lower is better everywhere.", ""]
+    lines += _overview()
     for part in PARTS:
         path = OUT / f"{part}.json"
         if not path.is_file():
@@ -200,7 +227,11 @@ def write_tables() -> None:
                 lines.append(f"| {_cell(name)} | {' | '.join(f'{v:.3f}' for v in values)} | {np.mean(values):.3f} |")
             if part == "strided":
                 lines += ["", "Figures: `photo` (mean |grey difference| 0-255 after warping, over visible pixels). "
-                              "The JSON also holds census, fb and occluded."]
+                              "The JSON also holds census, fb and occluded; their means over the clips:", "",
+                          "| method | photo | fb | census | occluded |", "|---|---|---|---|---|"]
+                lines += [f"| {_cell(name)} | " + " | ".join(f"{np.mean([r[k] for r in row.values()]):.3f}"
+                                                              for k in ("photo", "fb", "census", "occluded")) + " |"
+                          for name, row in table.items()]
         lines.append("")
     tmp = TABLES.with_name(f".{TABLES.name}.{os.getpid()}.tmp")
     tmp.write_text("\n".join(lines))

@@ -98,6 +98,11 @@ def test_flags_are_named_alike_across_commands(trained, tmp_path, capsys):
     assert main(["eval", "--checkpoint", ckpt, "--dataset", "synthetic:1:5", "--out", str(tmp_path / "e"),
                  "--no-progress"]) == 0
     assert "--dataset is now --data" in capsys.readouterr().err
+    for flag, fused in ((["--fuse"], True), (["--no-fuse"], False), ([], False)):  # the model's setting: no fusion
+        folder = tmp_path / f"fuse{len(flag)}{fused}"
+        assert main(["eval", "--data", "synthetic:1:5", "--out", str(folder), "--no-progress", *flag]) == 0
+        settings = json.loads((folder / "results.json").read_text())["synthetic:1:5"]["settings"]
+        assert settings["fuse"] is fused and settings["starts"] == ["zero", "global"], settings  # footage-cpu's
     with pytest.raises(SystemExit) as done:
         main(["eval", "--checkpoint", ckpt, "--out", str(tmp_path / "e2")])
     assert done.value.code == 2

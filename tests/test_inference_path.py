@@ -39,12 +39,25 @@ class ShortSightedShift(FlowNetwork):
     def forward(self, image1, image2):
         self.check_input(image1, image2)
         a, b = F.avg_pool2d(image1.mean(1, keepdim=True), 4), F.avg_pool2d(image2.mean(1, keepdim=True), 4)
+        flow = torch.zeros(a.shape[0], 2, *a.shape[-2:])
+        flow[:, 0] = self.shifts(a, b)
+        return [flow + 0 * self.dummy]
+
+    def shifts(self, a, b):
+        """The horizontal shift(s) in [-4, 4] of the 1/4-scale grey images: one for the whole pair."""
         w = a.shape[-1]
         errors = [(a[..., 8:w - 8] - torch.roll(b, -d, -1)[..., 8:w - 8]).abs().mean() for d in range(-4, 5)]
-        d = float(torch.stack(errors).argmin()) - 4
-        flow = torch.zeros(a.shape[0], 2, *a.shape[-2:])
-        flow[:, 0] = d
-        return [flow + 0 * self.dummy]
+        return float(torch.stack(errors).argmin()) - 4
+
+
+class ShortSightedLocal(ShortSightedShift):
+    """The same search range, but each pixel's own shift by block matching (9x9 boxes at 1/4 of the input): a
+    local network too short-sighted for large motion at full size."""
+
+    def shifts(self, a, b):
+        errors = torch.cat([F.avg_pool2d((a - torch.roll(b, -d, -1)).abs(), 9, 1, 4, count_include_pad=False)
+                            for d in range(-4, 5)], 1)
+        return errors.argmin(1).float() - 4
 
 
 def _texture(h, w, seed=0):
@@ -93,7 +106,7 @@ def test_estimator_values_on_the_pad_and_resize_paths(mode, size, expect):
     assert flow.shape == (*size, 2)
     np.testing.assert_allclose(flow[..., 0], expect[0], rtol=1e-5)
     np.testing.assert_allclose(flow[..., 1], expect[1], rtol=1e-5)
-    assert net.seen == [est.fit(*size).network_size]
+    assert est.network.seen == [est.fit(*size).network_size]  # the network the estimator runs (a copy of net)
 
 
 def test_max_side_values():
@@ -141,7 +154,10 @@ def test_local_census_error_is_eq1s_distance_box_averaged():
     assert torch.allclose(local_census_error(x1, x2, away, window=5), torch.full((1, 1, 40, 56), OUT_OF_FRAME_COST))
 
 
-def test_fusion_takes_the_better_candidate_per_region():
+@pytest.mark.parametrize("size", [None, (48, 96)])
+def test_fusion_takes_the_better_candidate_per_region(size):
+    """Per region, the candidate that explains the pair; also when judged at half the size (how the estimator
+    chooses between its starts), the choice brought back to full size."""
     from nccflow.evaluation.labelfree import fuse_flows
 
     h, w = 96, 192
@@ -153,7 +169,7 @@ def test_fusion_takes_the_better_candidate_per_region():
     left[..., : w // 2], left[..., w // 2:] = good[..., : w // 2], bad[..., w // 2:]
     right = torch.zeros(1, 2, h, w)
     right[..., : w // 2], right[..., w // 2:] = bad[..., : w // 2], good[..., w // 2:]
-    fused = fuse_flows(x1, x2, [left, right], window=9)
+    fused = fuse_flows(x1, x2, [left, right], window=9, size=size)
     u = fused[0, 0, 12:-12]
     away = torch.cat([u[:, 24: w // 2 - 8], u[:, w // 2 + 8: -24]], 1)  # away from the frame edges and the seam
     assert torch.equal(away, torch.full_like(away, -6.0))  # the good half of each candidate
@@ -254,14 +270,16 @@ def test_adaptation_improves_a_pair_with_a_known_answer():
     assert after < 0.8 * before, (before, after)
 
 
-def test_a_bfloat16_estimator_follows_its_networks_weights_and_its_records_are_read_only():
-    """The bfloat16 copy is made again when the float32 network's weights change (an optimiser step, a
-    load_state_dict), so predictions never come from stale weights; checkpoint / recommended / adapted are given
-    at construction and handed out as copies; with_model keeps the settings and the records."""
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_an_estimator_follows_its_networks_weights_and_its_records_are_read_only(precision):
+    """The inference copy (channels-last, in either precision) is made again when the float32 network's weights
+    change (an optimiser step, a load_state_dict), so predictions never come from stale weights; checkpoint /
+    recommended / adapted are given at construction and handed out as copies; with_model keeps the settings and
+    the records."""
     torch.manual_seed(0)
     net = nccflow.build_model("pwc", channels=8, decoder_widths=[8, 8, 8, 8, 8], refine_widths=[8, 8, 8, 8, 8, 8],
                               num_levels=3).eval()
-    est = nccflow.Estimator(net, device="cpu", precision="bfloat16", checkpoint={"path": "x.pt", "step": 3},
+    est = nccflow.Estimator(net, device="cpu", precision=precision, checkpoint={"path": "x.pt", "step": 3},
                             recommended={"max_side": 64})
     x1, x2 = torch.rand(1, 3, 32, 48), torch.rand(1, 3, 32, 48)
     before = est.predict_batch(x1, x2).flow
@@ -269,7 +287,7 @@ def test_a_bfloat16_estimator_follows_its_networks_weights_and_its_records_are_r
         for p in net.parameters():
             p.mul_(0.5)  # in place, as an optimiser step writes
     after = est.predict_batch(x1, x2).flow
-    reference = nccflow.Estimator(net, device="cpu", precision="bfloat16").predict_batch(x1, x2).flow
+    reference = nccflow.Estimator(net, device="cpu", precision=precision).predict_batch(x1, x2).flow
     assert not torch.equal(before, after) and torch.equal(after, reference)
     net.load_state_dict({k: v * 2 for k, v in net.state_dict().items()})
     assert not torch.equal(est.predict_batch(x1, x2).flow, after)
@@ -298,7 +316,7 @@ def test_dominant_translation_recovers_a_known_pan_of_a_real_frame(samples):
         assert abs(float(t[0]) - dx) <= 720 / 256 and abs(float(t[1]) - dy) <= 720 / 256, (dx, dy, t)
 
 
-def test_global_init_finds_a_pan_beyond_every_pass():
+def test_global_start_finds_a_pan_beyond_every_pass():
     """A pan of 150 px is beyond the reach of the short-sighted network at every size of the chain; started from
     the dominant translation, the chain finds it."""
     h, w, shift = 128, 1024, 150
@@ -306,8 +324,37 @@ def test_global_init_finds_a_pan_beyond_every_pass():
     x2 = torch.roll(x1, -shift, -1)
     chain = nccflow.Estimator(ShortSightedShift(), device="cpu", precision="float32", coarse_to_fine=(256,))
     started = nccflow.Estimator(ShortSightedShift(), device="cpu", precision="float32", coarse_to_fine=(256,),
-                                global_init=True)
+                                starts=("global",))
     assert abs(float(chain.predict_batch(x1, x2).flow[0, 0, :, 128:-256].mean()) + shift) > 50
     # within the stand-in network's own resolution (whole pixels at 1/4 of its input: 4 px)
     assert abs(float(started.predict_batch(x1, x2).flow[0, 0, :, 128:-256].mean()) + shift) <= 4
-    assert started.settings["global_init"] and not chain.settings["global_init"]
+    assert started.settings["starts"] == ["global"] and chain.settings["starts"] == ["zero"]
+
+
+def test_the_two_starts_compete_per_pixel():
+    """A background that pans 150 px (beyond the local stand-in's reach at every size) behind a textured block
+    that stays put: the chain from the dominant translation gets the background and loses the block, the chain
+    from zero the reverse; with both starts, chosen per pixel at the coarse size, both are right. Breaking the
+    choice (always the first or the last chain) fails one of the two regions."""
+    h, w, shift = 256, 1024, 150
+    background, block = _texture(h, w, seed=3), _texture(h, w, seed=11)
+    x1, x2 = background.clone(), torch.roll(background, -shift, -1)
+    x1[..., 64:320], x2[..., 64:320] = block[..., 64:320], block[..., 64:320]  # off-centre: the Hann window
+    flows = {}
+    for starts in (("zero",), ("global",), ("zero", "global")):
+        est = nccflow.Estimator(ShortSightedLocal(), device="cpu", precision="float32", coarse_to_fine=(256,),
+                                starts=starts)
+        u = est.predict_batch(x1, x2).flow[0, 0, 24:-24]
+        flows[starts] = (float(u[:, 520:640].add(shift).abs().mean()), float(u[:, 660:840].add(shift).abs().mean()),
+                         float(u[:, 110:274].abs().mean()))  # |error| on the background (clear of the pixels the
+    # block hides in the second frame, 320-470) and on the block
+    assert max(flows[("zero", "global")]) <= 4, flows
+    assert min(flows[("zero",)][:2]) > 50 and flows[("zero",)][2] <= 4, flows
+    assert min(flows[("global",)][:2]) <= 4 and flows[("global",)][2] > 50, flows
+
+
+def test_starts_are_checked():
+    for bad in ((), ("global", "zero"), ("zero", "pan"), ("zero", "zero")):
+        with pytest.raises(ValueError, match="starts must be a non-empty subset"):
+            nccflow.Estimator(ShortSightedShift(), device="cpu", starts=bad)
+    assert nccflow.Estimator(ShortSightedShift(), device="cpu", starts="global").starts == ("global",)

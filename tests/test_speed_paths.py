@@ -68,8 +68,13 @@ def test_precision_choices_agree_and_are_checked():
     cpu = torch.device("cpu")
     assert resolve_precision("auto", cpu) == ("bfloat16" if fast_bfloat16(cpu) else "float32")
     assert Estimator(build_model("pwc", **TINY), device="cpu").precision == resolve_precision("auto", cpu)
-    model = build_model("pwc", **TINY)
-    assert inference_network(model, "float32") is model
+    model = build_model("pwc", **TINY).train()
+    for precision in PRECISIONS:  # a channels-last copy in eval mode (bfloat16 for bfloat16), the model untouched
+        net = inference_network(model, precision)
+        weight = net.pyramid.levels[0][0][0].weight
+        assert net is not model and not net.training and model.training
+        assert weight.is_contiguous(memory_format=torch.channels_last) and not weight.is_contiguous()
+        assert weight.dtype == getattr(torch, precision) and model.pyramid.levels[0][0][0].weight.is_contiguous()
     with pytest.raises(ValueError, match="precision must be one of"):
         Estimator(model, device="cpu", precision="float16")
 
@@ -81,7 +86,7 @@ def test_bfloat16_inference_follows_float32_at_sintel_size():
     pair = SyntheticFlow(1, seed=5, config=SyntheticConfig(size=(436, 1024)))[0]
     x1, x2 = pair["images"][0:1], pair["images"][1:2]
     # one pass (the default's coarse passes and fusion are the same code in both precisions)
-    one_pass = {"coarse_to_fine": (), "global_init": False}
+    one_pass = {"coarse_to_fine": (), "starts": ("zero",)}
     reference = load_estimator("footage-cpu", device="cpu", precision="float32", **one_pass)
     fast = load_estimator("footage-cpu", device="cpu", precision="bfloat16", **one_pass)
     before = {k: v.clone() for k, v in fast.model.state_dict().items()}

@@ -65,13 +65,16 @@ def channels_last(module: nn.Module) -> nn.Module:
 
 
 def inference_network(model: nn.Module, precision: str) -> nn.Module:
-    """The module to run for inference at ``precision``: ``model`` itself for float32; for bfloat16 a
-    channels-last bfloat16 copy in eval mode (``model`` is left as it is, the master copy)."""
+    """The module to run for inference at ``precision``: a channels-last copy of ``model`` in eval mode, in
+    bfloat16 for ``"bfloat16"`` (``model`` is left as it is, the master copy). Channels-last is also faster in
+    float32: on this project's 2-core CPU the shipped models' network takes 0.69-0.80x the time it takes in the
+    contiguous layout (flows equal to 1e-5 px; ``benchmarks/layout.txt``)."""
     import torch
 
-    if check_precision(precision) == "float32":
-        return model
-    return channels_last(copy.deepcopy(model).to(torch.bfloat16)).eval()
+    copied = copy.deepcopy(model)
+    if check_precision(precision) == "bfloat16":
+        copied = copied.to(torch.bfloat16)
+    return channels_last(copied).eval()
 
 
 def network_input(x: Tensor, network: nn.Module) -> Tensor:

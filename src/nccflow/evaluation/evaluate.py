@@ -154,6 +154,8 @@ def evaluate(estimator, dataset, max_samples: int | None = None, write_flow_dir:
         result["ground_truth"] = dataset.gt_folders
     if getattr(estimator, "checkpoint", None):
         result["checkpoint"] = estimator.checkpoint
+    if isinstance(getattr(estimator, "settings", None), dict):
+        result["settings"] = estimator.settings  # how the numbers were made: passes, starts, fusion
     return result
 
 

@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..core.warping import backward_warp, in_frame_mask
+from ..core.warping import backward_warp, in_frame_mask, resize_flow
 from ..losses.geometric import geometry_violations
 from ..losses.occlusion import brox_visibility
 from ..losses.photometric import census_distance, census_loss, grey255
@@ -138,20 +138,35 @@ def local_census_error(image1: Tensor, image2: Tensor, flow: Tensor, window: int
 
 
 @torch.no_grad()
-def fuse_flows(image1: Tensor, image2: Tensor, flows: list[Tensor], window: int = 21) -> Tensor:
+def fuse_flows(image1: Tensor, image2: Tensor, flows: list[Tensor], window: int = 21,
+               size: tuple[int, int] | None = None) -> Tensor:
     """Per pixel, the candidate flow with the lowest :func:`local_census_error` (a label-free choice made at one
     resolution, so candidates found at different scales are judged alike).
 
     Args:
         image1, image2: (B, 3, H, W) RGB in [0, 1]. flows: candidate (B, 2, H, W) flows in px, same size.
-        window: side of the box the census error is averaged over (px).
+        window: side of the box the census error is averaged over (px of the input).
+        size: (h, w) to judge at instead of (H, W): the images are area-downscaled and the flows resized (their
+            values scaled) to it, the window keeps about its extent in input pixels (``window * h // H``, made
+            odd, at least 3), and the choice is brought back to (H, W) by nearest-neighbour upsampling; it costs
+            (h w) / (H W) as much. The estimator judges its two starts so (:class:`nccflow.inference.Estimator`).
 
     Returns:
         (B, 2, H, W) float32 flow; with one candidate, that candidate.
     """
     if len(flows) == 1:
         return flows[0].float()
-    costs = torch.cat([local_census_error(image1, image2, f, window) for f in flows], 1)
-    pick = costs.argmin(1, keepdim=True)  # (B, 1, H, W)
+    h, w = image1.shape[-2:]
+    a, b, judged = image1, image2, flows
+    if size is not None and tuple(size) != (h, w):
+        sh, sw = int(size[0]), int(size[1])
+        a = F.interpolate(image1.float(), size=(sh, sw), mode="area")
+        b = F.interpolate(image2.float(), size=(sh, sw), mode="area")
+        judged = [resize_flow(f.float(), (sh, sw)) for f in flows]
+        window = max(3, (window * sh // h) | 1)
+    costs = torch.cat([local_census_error(a, b, f, window) for f in judged], 1)
+    pick = costs.argmin(1, keepdim=True)  # (B, 1, h, w)
+    if pick.shape[-2:] != (h, w):
+        pick = F.interpolate(pick.float(), size=(h, w), mode="nearest").long()
     stack = torch.stack([f.float() for f in flows], 1)  # (B, K, 2, H, W)
     return torch.gather(stack, 1, pick[:, :, None].expand(-1, -1, 2, -1, -1))[:, 0]

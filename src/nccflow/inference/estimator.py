@@ -24,8 +24,10 @@ from .shipped import SHIPPED_MODELS
 __all__ = ["Estimator", "load_estimator", "training_size", "resolve_checkpoint", "FlowPrediction", "SHIPPED_MODELS"]
 
 # The Estimator settings a checkpoint may recommend (its "estimator" entry); the caller's options win.
-INFERENCE_KEYS = ("mode", "max_side", "coarse_to_fine", "fuse", "global_init")
-# The longer side at which global_init measures the dominant translation (phase correlation).
+INFERENCE_KEYS = ("mode", "max_side", "coarse_to_fine", "fuse", "starts")
+# Where a coarse-to-fine chain may start: zero flow, or the pair's dominant translation (:func:`dominant_translation`).
+STARTS = ("zero", "global")
+# The longer side at which the "global" start measures the dominant translation (phase correlation).
 GLOBAL_INIT_SIDE = 256
 
 
@@ -89,14 +91,20 @@ class Estimator:
     with its longer side scaled to s1, then s2, ..., and last at the working size: each later pass sees the
     second image warped by the flow so far and adds the residual it finds (f = r + f_prev(p + r)), so motions
     far beyond the network's search range at full size are found at the coarse size and refined at the fine
-    one. Sides not below the working size's longer side are skipped. With ``fuse``, a plain single pass at the
-    working size is run as well and the two answers are fused per pixel by their local census error
-    (:func:`nccflow.evaluation.labelfree.fuse_flows`, 21x21 windows at the input resolution): the chain wins where the
-    motion is large, the single pass where fine detail matters.
+    one. Sides not below the working size's longer side are skipped.
+
+    ``starts`` says where the coarse chain begins: ``"zero"`` (no motion) and/or ``"global"`` (the pair's
+    dominant translation, :func:`dominant_translation`, so that a pan larger than the network's reach at any
+    size is found). With both, one coarse chain runs from each and the two answers compete per pixel by local
+    census error judged at the last coarse pass's size (:func:`nccflow.evaluation.labelfree.fuse_flows`): the
+    pan's start wins on the background, the zero start on what moves against it; the final pass refines the
+    winner. With ``fuse``, a plain single pass at the working size is run as well and fused with the final
+    answer per pixel at the input resolution (finer detail on small motion, one more full-size pass; it also
+    picks the single pass on some large motions it misses: ``docs/real-motion.md``).
 
     Args:
-        model: a :class:`~nccflow.models.FlowNetwork`. It is not changed: it is run in eval mode for each call
-            (its mode restored after), and copied when it is on another device or another precision is asked.
+        model: a :class:`~nccflow.models.FlowNetwork`. It is not changed: the estimator runs a copy of it (on
+            the estimator's device, channels-last, in eval mode; :func:`~nccflow.core.precision.inference_network`).
         device: torch device; CUDA when available by default.
         mode: ``"pad"`` or ``"resize"`` (see :mod:`nccflow.models.fitting`).
         max_side: downsize inputs whose longer side exceeds it (ignored with ``size``).
@@ -106,24 +114,24 @@ class Estimator:
             else float32), ``"float32"`` (the reference) or ``"bfloat16"`` (a bfloat16 channels-last copy of
             the network, made at construction; flows stay float32; see :mod:`nccflow.core.precision`).
         coarse_to_fine: longer sides of the coarse passes before the final one, coarsest first; () for one pass.
-        fuse: also run the single pass and fuse it with the coarse-to-fine answer (no effect without coarse
-            passes).
-        global_init: start the passes from the pair's dominant translation (:func:`dominant_translation`)
-            instead of zero: the first pass sees the second image shifted back by it, so a pan larger than the
-            network's reach at any size is found; with ``fuse`` the single pass (from zero) still competes per
-            pixel, so a wrong start costs nothing where the single pass explains the pair better.
+        fuse: also run a single pass from zero at the working size and fuse it with the final answer (no effect
+            with one pass from zero only).
+        starts: where the coarse chain starts, a non-empty subset of :data:`STARTS` in that order (see above).
         checkpoint: where the network came from (``path``, ``step``), as :func:`load_estimator` records it.
         recommended: the inference settings its checkpoint or shipped entry recommends.
         adapted: the record of :func:`nccflow.inference.adapt.adapt` when the network is an adapted copy.
 
-    ``checkpoint``, ``recommended`` and ``adapted`` are read-only records (copies are returned). A bfloat16
-    estimator runs a bfloat16 copy of the network; when the network's weights change (an optimiser step,
-    ``load_state_dict``), the copy is made again before the next prediction, so it never runs stale weights.
+    ``checkpoint``, ``recommended`` and ``adapted`` are read-only records (copies are returned). The
+    estimator runs a channels-last copy of the network (in bfloat16 for ``"bfloat16"``); when the network's weights
+    change (an optimiser step, ``load_state_dict``, any in-place operation on a parameter), the copy is made again
+    before the next prediction, so it never runs stale weights. Writes through ``parameter.data`` bypass PyTorch's
+    version counters that this relies on: make a new estimator after them.
     """
 
     def __init__(self, model: nn.Module, device=None, mode: str = "pad", max_side: int | None = None,
                  size: tuple[int, int] | None = None, precision: str = "auto",
-                 coarse_to_fine: tuple[int, ...] | list[int] = (), fuse: bool = False, global_init: bool = False, *,
+                 coarse_to_fine: tuple[int, ...] | list[int] = (), fuse: bool = False,
+                 starts: tuple[str, ...] | list[str] = ("zero",), *,
                  checkpoint: dict | None = None, recommended: dict | None = None,
                  adapted: dict | None = None) -> None:
         from ..core.devices import device_from_name
@@ -150,7 +158,10 @@ class Estimator:
         sides = tuple(int(s) for s in coarse_to_fine)
         if any(s < multiple for s in sides) or list(sides) != sorted(set(sides)):
             raise ValueError(f"coarse_to_fine must be increasing sides of at least {multiple} px, got {list(sides)}")
-        self.coarse_to_fine, self.fuse, self.global_init = sides, bool(fuse), bool(global_init)
+        starts = (starts,) if isinstance(starts, str) else tuple(starts)
+        if not starts or any(x not in STARTS for x in starts) or list(starts) != [x for x in STARTS if x in starts]:
+            raise ValueError(f"starts must be a non-empty subset of {list(STARTS)} in that order, got {list(starts)}")
+        self.coarse_to_fine, self.fuse, self.starts = sides, bool(fuse), starts
         self._records = {"checkpoint": dict(checkpoint or {}), "recommended": dict(recommended or {}),
                          "adapted": dict(adapted) if adapted is not None else None}
         self._master = master
@@ -180,7 +191,7 @@ class Estimator:
                          recommended=self.recommended, adapted=adapted)
 
     def _refresh(self) -> None:
-        """Re-make the bfloat16 copy when the float32 network's weights changed since it was made."""
+        """Re-make the inference copy when the float32 network's weights changed since it was made."""
         if self.network is not self._master and _versions(self._master) != self._synced:
             self.network = inference_network(self._master, self.precision)
             self._synced = _versions(self._master)
@@ -194,10 +205,10 @@ class Estimator:
     @property
     def settings(self) -> dict:
         """The inference settings, as recorded with results (the keyword arguments of the constructor but the
-        device): mode, max_side, size, precision, coarse_to_fine, fuse."""
+        device): mode, max_side, size, precision, coarse_to_fine, fuse, starts."""
         return {"mode": self.mode, "max_side": self.max_side, "size": list(self.size) if self.size else None,
                 "precision": self.precision, "coarse_to_fine": list(self.coarse_to_fine), "fuse": self.fuse,
-                "global_init": self.global_init}
+                "starts": list(self.starts)}
 
     def fit(self, h: int, w: int) -> Fit:
         """How the final pass fits an (h, w) input to the network (:func:`~nccflow.models.fitting.fit_to_network`
@@ -232,6 +243,30 @@ class Estimator:
         residual = fit.flow(out)
         return residual if flow is None else residual + backward_warp(flow, residual)
 
+    def _flow(self, x1: Tensor, x2: Tensor) -> Tensor:
+        """The flow of the class docstring: the coarse chains from each start, their per-pixel choice, the final
+        pass, and with ``fuse`` the fusion with a single pass."""
+        h, w = x1.shape[-2:]
+        passes = self.passes(h, w)
+        coarse, final = passes[:-1], passes[-1]
+        # Each start's chain runs through the coarse passes, or through the final pass when there are none (an
+        # input no larger than the coarse sides), so that every candidate is the network's answer.
+        chained = coarse if coarse else [final]
+        chains = []
+        for start in self.starts:
+            flow = None
+            if start == "global":
+                flow = dominant_translation(x1, x2)[:, :, None, None].expand(-1, -1, h, w).contiguous()
+            for fit in chained:
+                flow = self._pass(x1, x2, fit, flow)
+            chains.append(flow)
+        flow = chains[0] if len(chains) == 1 else fuse_flows(x1, x2, chains, size=chained[-1].working_size)
+        if coarse:
+            flow = self._pass(x1, x2, final, flow)
+        if self.fuse and (coarse or self.starts != ("zero",)):
+            flow = fuse_flows(x1, x2, [self._pass(x1, x2, final, None), flow])
+        return flow
+
     @torch.no_grad()
     def predict_batch(self, image1: Tensor, image2: Tensor, occlusion: bool = False) -> FlowPrediction:
         """Flow of (B, 3, H, W) float pairs in [0, 1], at their resolution.
@@ -251,15 +286,7 @@ class Estimator:
         was_training = self.network.training
         self.network.eval()
         try:
-            passes = self.passes(*x1.shape[-2:])
-            flow = None
-            if self.global_init:
-                start = dominant_translation(x1, x2)
-                flow = start[:, :, None, None].expand(-1, -1, *x1.shape[-2:]).contiguous()
-            for fit in passes:
-                flow = self._pass(x1, x2, fit, flow)
-            if self.fuse and (len(passes) > 1 or self.global_init):
-                flow = fuse_flows(x1, x2, [self._pass(x1, x2, passes[-1], None), flow])
+            flow = self._flow(x1, x2)
         finally:
             self.network.train(was_training)
         if not occlusion:

@@ -54,13 +54,22 @@ class ShippedModel:
 def describe_settings(settings: dict) -> str:
     """The inference settings in words, as the model cards state them."""
     parts = []
-    if settings.get("global_init"):
-        parts.append("started from the pair's dominant translation (phase correlation)")
+    starts = list(settings.get("starts") or ["zero"])
     if settings.get("coarse_to_fine"):
-        parts.append("coarse-to-fine passes at " + ", ".join(str(s) for s in settings["coarse_to_fine"]) +
-                     " px then the input size")
-        if settings.get("fuse"):
-            parts.append("fused per pixel with a single pass by local census error")
+        chain = "coarse-to-fine passes at " + ", ".join(str(s) for s in settings["coarse_to_fine"]) + " px"
+        if starts == ["zero", "global"]:
+            chain += (" from zero and from the pair's dominant translation (phase correlation), the two chosen "
+                      "per pixel by local census error")
+        elif starts == ["global"]:
+            chain += " from the pair's dominant translation (phase correlation)"
+        parts.append(chain + ", then the input size")
+    elif starts == ["global"]:
+        parts.append("started from the pair's dominant translation (phase correlation)")
+    elif starts == ["zero", "global"]:
+        parts.append("started from zero or from the pair's dominant translation (phase correlation), chosen per "
+                     "pixel by local census error")
+    if settings.get("fuse") and (settings.get("coarse_to_fine") or starts != ["zero"]):
+        parts.append("fused per pixel with a single pass by local census error")
     if settings.get("max_side"):
         parts.append(f"longer side at most {settings['max_side']} px")
     return "; ".join(parts) or "one pass at the input size"
@@ -76,11 +85,11 @@ SHIPPED_MODELS: dict[str, ShippedModel] = {
         data="5 clips of ../shared/data/footage/permissive (strides 1 and 2-3) + 2000 built-in synthetic pairs",
         licence="footage MIT / Apache-2.0 / CC BY 3.0; synthetic textures from scikit-image's bundled photographs",
         train_size=(256, 384),
-        inference={"coarse_to_fine": [192, 384], "fuse": True, "global_init": True},
+        inference={"coarse_to_fine": [192, 384], "starts": ["zero", "global"]},
         parameters=679_334,
-        metrics={"chairs 00001-00003": 3.571, "sintel clean alley_1": 0.491, "sintel final alley_1": 0.51,
-                 "kitti 2015 000000": 35.794},
-        evidence="docs/real-motion/samples.json", evidence_row="footage-cpu | c2f 192-384 + fuse + global",
+        metrics={"chairs 00001-00003": 3.909, "sintel clean alley_1": 0.589, "sintel final alley_1": 0.578,
+                 "kitti 2015 000000": 31.633},
+        evidence="docs/real-motion/samples.json", evidence_row="footage-cpu | c2f 192-384 + two starts",
         card="docs/model_card_footage.md"),
     "synthetic-cpu": ShippedModel(
         name="synthetic-cpu", file=_WEIGHTS / "synthetic-cpu.pt",
