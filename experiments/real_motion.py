@@ -11,7 +11,7 @@ Each part writes ``docs/real-motion/PART.json``; ``docs/real-motion.md`` is then
 - ``warped``: ``footage-warped`` (real held-out frames under known homographies, 20-200 px): EPE.
 - ``strided``: ``footage-strided`` (held-out clips at strides 4 and 8, no ground truth): label-free figures;
   compare methods by ``photo`` and ``fb`` (``census`` favours the networks, trained on it).
-- ``speed``: seconds per 448x1024 pair of every setting (median of 3 after a warm-up), in one run.
+- ``speed``: seconds per 448x1024 pair of the settings asked for (median of 3 after a warm-up), in one run.
 - ``adapt``: the first real sample pair of each group adapted on itself (the default :class:`nccflow.inference.adapt.AdaptConfig`, guarded)
   with the shipped default model and its default settings: EPE before / after, whether the guard kept the copy,
   seconds; DIS medium beside it.

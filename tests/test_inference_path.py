@@ -358,3 +358,24 @@ def test_starts_are_checked():
         with pytest.raises(ValueError, match="starts must be a non-empty subset"):
             nccflow.Estimator(ShortSightedShift(), device="cpu", starts=bad)
     assert nccflow.Estimator(ShortSightedShift(), device="cpu", starts="global").starts == ("global",)
+
+
+def test_small_inputs_run_each_start_once_and_old_checkpoints_keep_their_start(tmp_path):
+    """Without coarse passes, each start's chain is the full-size pass itself, and ``fuse`` reuses the zero
+    start's pass as its single pass (two network calls, not three); a checkpoint that recommends the earlier key
+    ``global_init`` runs from the translation; the settings' description takes ``starts`` as a string too."""
+    from nccflow.inference.shipped import describe_settings
+    from nccflow.models.checkpoint import save_checkpoint
+
+    net = ConstantFlow(1.0, -0.5)
+    est = nccflow.Estimator(net, device="cpu", precision="float32", coarse_to_fine=(192,), starts=("zero", "global"),
+                            fuse=True)
+    x = _texture(64, 96, seed=2)  # a static pair: the translation is zero, both chains give the network's flow
+    flow = est.predict_batch(x, x).flow
+    assert est.network.seen == [(64, 96)] * 2 and torch.allclose(flow, torch.tensor([4.0, -2.0]).view(1, 2, 1, 1))
+    model = nccflow.build_model("pwc", channels=8, decoder_widths=[8] * 5, refine_widths=[8] * 6, num_levels=3)
+    path = save_checkpoint(tmp_path / "old.pt", "pwc", {"channels": 8, "decoder_widths": [8] * 5,
+                                                        "refine_widths": [8] * 6, "num_levels": 3},
+                           model.state_dict(), estimator={"global_init": True, "coarse_to_fine": [64]})
+    assert nccflow.load_estimator(path, device="cpu").settings["starts"] == ["global"]
+    assert "dominant translation" in describe_settings({"coarse_to_fine": [192], "starts": "global"})

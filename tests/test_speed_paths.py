@@ -85,7 +85,7 @@ def test_bfloat16_inference_follows_float32_at_sintel_size():
     and the estimator's master model stays float32 and untouched."""
     pair = SyntheticFlow(1, seed=5, config=SyntheticConfig(size=(436, 1024)))[0]
     x1, x2 = pair["images"][0:1], pair["images"][1:2]
-    # one pass (the default's coarse passes and fusion are the same code in both precisions)
+    # one pass (the default's coarse passes and per-pixel choice are the same code in both precisions)
     one_pass = {"coarse_to_fine": (), "starts": ("zero",)}
     reference = load_estimator("footage-cpu", device="cpu", precision="float32", **one_pass)
     fast = load_estimator("footage-cpu", device="cpu", precision="bfloat16", **one_pass)
@@ -212,10 +212,10 @@ def test_cli_precision_bfloat16_infer_and_eval(tmp_path, capsys):
                      "--precision", precision, "--no-progress"]) == 0
         flows[precision] = read_flow(out / "f_0.flo")[0]
     assert flows["bfloat16"].shape == (436, 1024, 2)
-    # The default path (a start from the dominant translation, coarse-to-fine passes, fusion) carries bfloat16's
-    # differences from pass to pass and lets the fusion pick the other candidate where the two explain the pair
-    # about equally well: most pixels stay within 0.1 px (one pass: all, on average), about 5 % move by more than
-    # 1 px (0.9 px mean here), and the error against the ground truth moves by a few hundredths of a pixel.
+    # The default path (coarse chains from two starts, a per-pixel choice between them, a full-size pass) carries
+    # bfloat16's differences from pass to pass and lets the choice flip where the two starts explain the pair
+    # about equally well: most pixels stay within 0.1 px (one pass: all, on average), about 6 % move by more than
+    # 1 px (0.7 px mean here), and the error against the ground truth moves by a few hundredths of a pixel.
     difference = abs(flows["bfloat16"] - flows["float32"])
     far = float((np.linalg.norm(flows["bfloat16"] - flows["float32"], axis=2) > 1).mean())
     epe = {k: float(np.linalg.norm(v - truth, axis=2).mean()) for k, v in flows.items()}

@@ -361,7 +361,7 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--precision", choices=PRECISION_CHOICES, default="auto",
                            help="auto (default: bfloat16 where the device runs it in hardware, else float32), float32 "
                                 "(the reference) or bfloat16 (2.6x faster for the shipped model on an AMX CPU, EPE "
-                                "within 0.002 px: docs/performance.md)")
+                                "within 0.005 px on the Chairs and Sintel samples: docs/performance.md)")
         if overwrite:
             p.add_argument("--overwrite", action="store_true", help=overwrite)
         p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -369,8 +369,9 @@ def build_parser() -> argparse.ArgumentParser:
     def fuse_flag(p):
         p.add_argument("--fuse", action=argparse.BooleanOptionalAction, default=None,
                        help="also run one pass at the input size and keep per pixel whichever explains the pair "
-                            "better: finer detail on small motion, worse on some large motion, about 2x the time "
-                            "(default: the model's setting; docs/real-motion.md)")
+                            "better: finer detail on small motion, worse on some large motion, about 2x the time; "
+                            "no effect on a single pass from zero (default: the model's setting; "
+                            "docs/real-motion.md)")
 
     p = sub.add_parser("train", help="train a model without ground truth")
     p.add_argument("--preset", default="synthetic", help="chairs, sintel, kitti, footage (your own clips: --train-data "

@@ -6,7 +6,8 @@ AMX / AVX-512-BF16 convolutions on recent x86 CPUs and the tensor cores of GPUs 
 format (``benchmarks/speed.py``). The network keeps its flow estimates, warping grids and sampling in float32
 (see :class:`nccflow.models.PWCFlow`), so only the features lose precision (8 mantissa bits); the effect on the
 shipped models' benchmark errors is measured by ``benchmarks/precision_accuracy.py`` and stated in docs/performance.md.
-Training under ``train.amp`` uses the same layout (:func:`channels_last`) with float32 master weights.
+Training under ``train.amp`` uses the same layout (:func:`channels_last`) with float32 master weights. Inference
+runs channels-last in float32 too (:func:`inference_network`): faster on CPU as well, the same flows to rounding.
 """
 
 from __future__ import annotations
@@ -35,8 +36,9 @@ def check_precision(precision: str) -> str:
 
 def resolve_precision(precision: str, device: torch.device) -> str:
     """The precision to run at on ``device``: ``precision`` itself, or for ``"auto"`` bfloat16 where
-    :func:`fast_bfloat16` holds (its effect on the shipped models' errors is at most 0.002 px of EPE on the real
-    samples, ``benchmarks/precision_accuracy.txt``) and float32 elsewhere."""
+    :func:`fast_bfloat16` holds (its effect on the shipped models' EPE on the real samples: at most 0.005 px on
+    chairs and Sintel, up to 0.08 px on the KITTI pair, ``benchmarks/precision_accuracy.txt``) and float32
+    elsewhere."""
     if precision == "auto":
         return "bfloat16" if fast_bfloat16(device) else "float32"
     return check_precision(precision)
@@ -67,8 +69,8 @@ def channels_last(module: nn.Module) -> nn.Module:
 def inference_network(model: nn.Module, precision: str) -> nn.Module:
     """The module to run for inference at ``precision``: a channels-last copy of ``model`` in eval mode, in
     bfloat16 for ``"bfloat16"`` (``model`` is left as it is, the master copy). Channels-last is also faster in
-    float32: on this project's 2-core CPU the shipped models' network takes 0.69-0.80x the time it takes in the
-    contiguous layout (flows equal to 1e-5 px; ``benchmarks/layout.txt``)."""
+    float32: on this project's 2-core CPU ``footage-cpu``'s network (the architecture of both shipped models) takes
+    0.69-0.80x the time it takes in the contiguous layout, flows equal to 1e-5 px (``benchmarks/layout.txt``)."""
     import torch
 
     copied = copy.deepcopy(model)

@@ -146,10 +146,11 @@ def fuse_flows(image1: Tensor, image2: Tensor, flows: list[Tensor], window: int 
     Args:
         image1, image2: (B, 3, H, W) RGB in [0, 1]. flows: candidate (B, 2, H, W) flows in px, same size.
         window: side of the box the census error is averaged over (px of the input).
-        size: (h, w) to judge at instead of (H, W): the images are area-downscaled and the flows resized (their
-            values scaled) to it, the window keeps about its extent in input pixels (``window * h // H``, made
-            odd, at least 3), and the choice is brought back to (H, W) by nearest-neighbour upsampling; it costs
-            (h w) / (H W) as much. The estimator judges its two starts so (:class:`nccflow.inference.Estimator`).
+        size: (h, w) to judge at instead of (H, W), normally smaller: the images are area-resized and the flows
+            bilinearly resized (their values scaled) to it, the window keeps about its extent in input pixels
+            (``window * h // H``, made odd, at least 3), and the choice is brought back to (H, W) by
+            nearest-neighbour upsampling; it costs (h w) / (H W) as much. The estimator judges its two starts so
+            (:class:`nccflow.inference.Estimator`).
 
     Returns:
         (B, 2, H, W) float32 flow; with one candidate, that candidate.

@@ -28,7 +28,7 @@ INFERENCE_KEYS = ("mode", "max_side", "coarse_to_fine", "fuse", "starts")
 # Where a coarse-to-fine chain may start: zero flow, or the pair's dominant translation (:func:`dominant_translation`).
 STARTS = ("zero", "global")
 # The longer side at which the "global" start measures the dominant translation (phase correlation).
-GLOBAL_INIT_SIDE = 256
+GLOBAL_START_SIDE = 256
 
 
 def resolve_checkpoint(checkpoint: str | os.PathLike) -> Path:
@@ -44,7 +44,7 @@ def resolve_checkpoint(checkpoint: str | os.PathLike) -> Path:
     return Path(checkpoint)
 
 
-def dominant_translation(image1: Tensor, image2: Tensor, side: int = GLOBAL_INIT_SIDE) -> Tensor:
+def dominant_translation(image1: Tensor, image2: Tensor, side: int = GLOBAL_START_SIDE) -> Tensor:
     """The translation that best explains each pair as a whole: (B, 2) float32 (x right, y down) in pixels of the
     input, the displacement of image1's content in image2.
 
@@ -98,9 +98,11 @@ class Estimator:
     size is found). With both, one coarse chain runs from each and the two answers compete per pixel by local
     census error judged at the last coarse pass's size (:func:`nccflow.evaluation.labelfree.fuse_flows`): the
     pan's start wins on the background, the zero start on what moves against it; the final pass refines the
-    winner. With ``fuse``, a plain single pass at the working size is run as well and fused with the final
-    answer per pixel at the input resolution (finer detail on small motion, one more full-size pass; it also
-    picks the single pass on some large motions it misses: ``docs/real-motion.md``).
+    winner. An input with no coarse pass (its longer side not above the coarse sides) runs each start's chain
+    through the final pass itself, and the choice, judged at the working size, comes last. With ``fuse``, a
+    plain single pass at the working size is run as well and fused with the final answer per pixel at the input
+    resolution (finer detail on small motion, one more full-size pass; it also picks the single pass on some
+    large motions it misses: ``docs/real-motion.md``).
 
     Args:
         model: a :class:`~nccflow.models.FlowNetwork`. It is not changed: the estimator runs a copy of it (on
@@ -110,9 +112,9 @@ class Estimator:
         max_side: downsize inputs whose longer side exceeds it (ignored with ``size``).
         size: (H, W) to run the final pass at; None for the input size.
         precision: ``"auto"`` (bfloat16 where the device has it in hardware,
-        :func:`~nccflow.core.precision.fast_bfloat16`,
-            else float32), ``"float32"`` (the reference) or ``"bfloat16"`` (a bfloat16 channels-last copy of
-            the network, made at construction; flows stay float32; see :mod:`nccflow.core.precision`).
+            :func:`~nccflow.core.precision.fast_bfloat16`, else float32), ``"float32"`` (the reference) or
+            ``"bfloat16"``; either way the network runs as a channels-last copy made at construction (in bfloat16
+            weights for ``"bfloat16"``; flows stay float32; see :mod:`nccflow.core.precision`).
         coarse_to_fine: longer sides of the coarse passes before the final one, coarsest first; () for one pass.
         fuse: also run a single pass from zero at the working size and fuse it with the final answer (no effect
             with one pass from zero only).
@@ -192,7 +194,7 @@ class Estimator:
 
     def _refresh(self) -> None:
         """Re-make the inference copy when the float32 network's weights changed since it was made."""
-        if self.network is not self._master and _versions(self._master) != self._synced:
+        if _versions(self._master) != self._synced:
             self.network = inference_network(self._master, self.precision)
             self._synced = _versions(self._master)
 
@@ -260,11 +262,14 @@ class Estimator:
             for fit in chained:
                 flow = self._pass(x1, x2, fit, flow)
             chains.append(flow)
-        flow = chains[0] if len(chains) == 1 else fuse_flows(x1, x2, chains, size=chained[-1].working_size)
+        judge = chained[-1].working_size
+        flow = chains[0] if len(chains) == 1 else fuse_flows(x1, x2, chains, size=judge if judge[0] < h else None)
         if coarse:
             flow = self._pass(x1, x2, final, flow)
         if self.fuse and (coarse or self.starts != ("zero",)):
-            flow = fuse_flows(x1, x2, [self._pass(x1, x2, final, None), flow])
+            # the single pass from zero; without coarse passes it is the zero start's chain, already run
+            single = chains[0] if not coarse and self.starts[0] == "zero" else self._pass(x1, x2, final, None)
+            flow = fuse_flows(x1, x2, [single, flow])
         return flow
 
     @torch.no_grad()
@@ -345,6 +350,8 @@ def load_estimator(checkpoint: str | os.PathLike, device=None, resolution: str =
     if str(checkpoint) in SHIPPED_MODELS:
         recommended = {k: v for k, v in recommended.items() if k not in INFERENCE_KEYS}
         recommended.update(SHIPPED_MODELS[str(checkpoint)].inference)
+    if recommended.get("global_init") and "starts" not in recommended:  # the key of nccflow before "starts"
+        recommended["starts"] = ["global"]
     kwargs = {k: v for k, v in recommended.items() if k in INFERENCE_KEYS}
     if resolution == "train" and training_size(data) is not None:
         kwargs["size"] = training_size(data)

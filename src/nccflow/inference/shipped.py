@@ -54,7 +54,8 @@ class ShippedModel:
 def describe_settings(settings: dict) -> str:
     """The inference settings in words, as the model cards state them."""
     parts = []
-    starts = list(settings.get("starts") or ["zero"])
+    starts = settings.get("starts") or ["zero"]
+    starts = [starts] if isinstance(starts, str) else list(starts)
     if settings.get("coarse_to_fine"):
         chain = "coarse-to-fine passes at " + ", ".join(str(s) for s in settings["coarse_to_fine"]) + " px"
         if starts == ["zero", "global"]:
