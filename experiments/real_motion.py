@@ -64,6 +64,19 @@ SETTINGS = {
     "c2f 256-512 + two starts": {"coarse_to_fine": (256, 512), "starts": ("zero", "global")},
     "c2f 384 + two starts": {"coarse_to_fine": (384,), "starts": ("zero", "global")},
 }
+
+
+class ChosenAtInputSize(Estimator):
+    """The two-start default with the starts' chains compared at the input size instead of their last pass's size
+    (the evidence for :meth:`nccflow.inference.estimator.Estimator._choice_size`)."""
+
+    def _choice_size(self, fit, h):
+        return None
+
+
+# Settings that need another estimator class: label -> (class, keyword arguments).
+VARIANTS = {"c2f 192-384 + two starts, chosen at the input size":
+            (ChosenAtInputSize, {"coarse_to_fine": (192, 384), "starts": ("zero", "global")})}
 ADAPT_PAIRS_PER_GROUP = 1  # the first pair of each group (an adaptation takes minutes on the 2-core CPU)
 RUNS = {"footage-motion-cpu (run)": ROOT / "runs" / "footage-motion-cpu"}
 
@@ -79,10 +92,11 @@ def candidates(models: list[str], settings: list[str] | None = None, baselines: 
             sources[name] = latest
     for name, source in sources.items():
         base = load_estimator(source, device="cpu", precision="float32")
-        for label, options in SETTINGS.items():
+        every = {label: (Estimator, options) for label, options in SETTINGS.items()} | VARIANTS
+        for label, (cls, options) in every.items():
             if settings and label not in settings:
                 continue
-            found[f"{name} | {label}"] = Estimator(base.model, device="cpu", precision="float32", **options)
+            found[f"{name} | {label}"] = cls(base.model, device="cpu", precision="float32", **options)
     if baselines:
         found["synthetic-cpu | max_side 256 (its old default)"] = load_estimator("synthetic-cpu", device="cpu",
                                                                                precision="float32", max_side=256)
@@ -242,7 +256,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--part", default="all", choices=(*PARTS, "all", "tables"))
     parser.add_argument("--models", nargs="+", default=["footage-cpu"])
-    parser.add_argument("--settings", nargs="+", default=None, help="labels of SETTINGS to run (default: all)")
+    parser.add_argument("--settings", nargs="+", default=None,
+                        help="labels of SETTINGS and VARIANTS to run (default: all)")
     parser.add_argument("--no-baselines", dest="baselines", action="store_false",
                         help="skip synthetic-cpu and DIS (their rows stay from the earlier run)")
     args = parser.parse_args()

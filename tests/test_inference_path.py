@@ -154,26 +154,26 @@ def test_local_census_error_is_eq1s_distance_box_averaged():
     assert torch.allclose(local_census_error(x1, x2, away, window=5), torch.full((1, 1, 40, 56), OUT_OF_FRAME_COST))
 
 
-@pytest.mark.parametrize("size", [None, (48, 96)])
+@pytest.mark.parametrize("size", [None, (48, 96), (48, 64)])
 def test_fusion_takes_the_better_candidate_per_region(size):
-    """Per region, the candidate that explains the pair; also when judged at half the size (how the estimator
-    chooses between its starts), the choice brought back to full size."""
+    """Per region, the candidate that explains the pair, against the same flow with its axes swapped or its sign
+    flipped; also when judged at a smaller size, the same in both axes or not (how the estimator chooses between
+    its starts), the choice brought back to full size."""
     from nccflow.evaluation.labelfree import fuse_flows
 
     h, w = 96, 192
     x1 = _texture(h, w, seed=3)
-    x2 = torch.roll(x1, -6, -1)  # true flow u = -6 everywhere
-    good, bad = torch.zeros(1, 2, h, w), torch.zeros(1, 2, h, w)
-    good[:, 0], bad[:, 0] = -6.0, 3.0
-    left = torch.zeros(1, 2, h, w)
-    left[..., : w // 2], left[..., w // 2:] = good[..., : w // 2], bad[..., w // 2:]
-    right = torch.zeros(1, 2, h, w)
-    right[..., : w // 2], right[..., w // 2:] = bad[..., : w // 2], good[..., w // 2:]
+    x2 = torch.roll(x1, (4, -6), (-2, -1))  # true flow (u, v) = (-6, 4) everywhere
+    good, swapped, flipped = (torch.tensor(uv).view(1, 2, 1, 1).expand(1, 2, h, w)
+                              for uv in ((-6.0, 4.0), (4.0, -6.0), (6.0, -4.0)))
+    left = torch.cat([good[..., : w // 2], swapped[..., w // 2:]], -1)
+    right = torch.cat([flipped[..., : w // 2], good[..., w // 2:]], -1)
     fused = fuse_flows(x1, x2, [left, right], window=9, size=size)
-    u = fused[0, 0, 12:-12]
-    away = torch.cat([u[:, 24: w // 2 - 8], u[:, w // 2 + 8: -24]], 1)  # away from the frame edges and the seam
-    assert torch.equal(away, torch.full_like(away, -6.0))  # the good half of each candidate
-    assert float((u[:, 24:-24] + 6).abs().mean()) < 0.5  # and mostly also at the seam
+    assert fused.shape == (1, 2, h, w)
+    inner = fused[0, :, 12:-12]
+    away = torch.cat([inner[..., 24: w // 2 - 8], inner[..., w // 2 + 8: -24]], -1)  # off the edges and the seam
+    assert torch.equal(away[0], torch.full_like(away[0], -6.0)) and torch.equal(away[1], torch.full_like(away[1], 4.0))
+    assert float((inner[0, :, 24:-24] + 6).abs().mean()) < 0.5  # and mostly also at the seam
 
 
 def test_adapt_trains_at_the_size_and_on_the_fit_inference_uses():

@@ -245,6 +245,12 @@ class Estimator:
         residual = fit.flow(out)
         return residual if flow is None else residual + backward_warp(flow, residual)
 
+    def _choice_size(self, fit: Fit, h: int) -> tuple[int, int] | None:
+        """The (H, W) at which the starts' chains are compared: the working size of their last pass, None for the
+        input size itself. Judging costs (h w) / (H W) of judging at the input size: 0.14 for the 384 px pass of a
+        1024x436 input. ``experiments/real_motion.py`` ("chosen at the input size") compares the two."""
+        return fit.working_size if fit.working_size[0] < h else None
+
     def _flow(self, x1: Tensor, x2: Tensor) -> Tensor:
         """The flow of the class docstring: the coarse chains from each start, their per-pixel choice, the final
         pass, and with ``fuse`` the fusion with a single pass."""
@@ -262,8 +268,7 @@ class Estimator:
             for fit in chained:
                 flow = self._pass(x1, x2, fit, flow)
             chains.append(flow)
-        judge = chained[-1].working_size
-        flow = chains[0] if len(chains) == 1 else fuse_flows(x1, x2, chains, size=judge if judge[0] < h else None)
+        flow = chains[0] if len(chains) == 1 else fuse_flows(x1, x2, chains, size=self._choice_size(chained[-1], h))
         if coarse:
             flow = self._pass(x1, x2, final, flow)
         if self.fuse and (coarse or self.starts != ("zero",)):
