@@ -42,6 +42,7 @@ from paths import ROOT, SAMPLE_GROUPS, SAMPLES  # noqa: E402
 from nccflow import Estimator, load_estimator  # noqa: E402
 from nccflow.data import from_spec  # noqa: E402
 from nccflow.evaluation.evaluate import evaluate, zero_flow_estimator  # noqa: E402
+from nccflow.inference.refinement import VariationalConfig  # noqa: E402
 from nccflow.training.trainer import find_latest_checkpoint  # noqa: E402
 
 OUT = ROOT / "docs" / "real-motion"
@@ -63,6 +64,17 @@ SETTINGS = {
     "c2f 192-384 + two starts + fuse": {"coarse_to_fine": (192, 384), "starts": ("zero", "global"), "fuse": True},
     "c2f 256-512 + two starts": {"coarse_to_fine": (256, 512), "starts": ("zero", "global")},
     "c2f 384 + two starts": {"coarse_to_fine": (384,), "starts": ("zero", "global")},
+    # "refine": variational refinement at the input size after the network (nccflow.inference.refinement).
+    # "192-384": a chain at 192 px, then the final pass at a longer side of 384 (max_side), the input size refined.
+    "native + refine": {"refine": True},
+    "192-384 two starts": {"max_side": 384, "coarse_to_fine": (192,), "starts": ("zero", "global")},
+    "192-384 two starts + refine": {"max_side": 384, "coarse_to_fine": (192,), "starts": ("zero", "global"),
+                                    "refine": True},
+    "256-512 two starts + refine": {"max_side": 512, "coarse_to_fine": (256,), "starts": ("zero", "global"),
+                                    "refine": True},
+    "c2f 192-384 + two starts + refine": {"coarse_to_fine": (192, 384), "starts": ("zero", "global"), "refine": True},
+    "c2f 192-384 + fuse + global + refine": {"coarse_to_fine": (192, 384), "fuse": True, "starts": ("global",),
+                                             "refine": True},
 }
 
 
@@ -74,9 +86,32 @@ class ChosenAtInputSize(Estimator):
         return None
 
 
+class OneLevelRefinement(Estimator):
+    """The default with its refinement at the input size only (no pyramid)."""
+
+    refinement = VariationalConfig(levels=1)
+
+
+class OctaveRefinement(Estimator):
+    """The default with a refinement pyramid of 3 levels an octave apart (1/4, 1/2, 1) instead of 5 at 1/sqrt(2)."""
+
+    refinement = VariationalConfig(levels=3, ratio=0.5)
+
+
+class LightRefinement(Estimator):
+    """The default with half the fixed-point iterations per level (5)."""
+
+    refinement = VariationalConfig(fixed_point_iterations=5)
+
+
 # Settings that need another estimator class: label -> (class, keyword arguments).
+_DEFAULT = {"max_side": 384, "coarse_to_fine": (192,), "starts": ("zero", "global"), "refine": True}
 VARIANTS = {"c2f 192-384 + two starts, chosen at the input size":
-            (ChosenAtInputSize, {"coarse_to_fine": (192, 384), "starts": ("zero", "global")})}
+            (ChosenAtInputSize, {"coarse_to_fine": (192, 384), "starts": ("zero", "global")}),
+            "192-384 two starts + refine, chosen at the input size": (ChosenAtInputSize, _DEFAULT),
+            "192-384 two starts + refine at the input size only": (OneLevelRefinement, _DEFAULT),
+            "192-384 two starts + refine, 3 octave levels": (OctaveRefinement, _DEFAULT),
+            "192-384 two starts + refine, 5 fixed-point iterations": (LightRefinement, _DEFAULT)}
 ADAPT_PAIRS_PER_GROUP = 1  # the first pair of each group (an adaptation takes minutes on the 2-core CPU)
 RUNS = {"footage-motion-cpu (run)": ROOT / "runs" / "footage-motion-cpu"}
 

@@ -98,11 +98,14 @@ def test_flags_are_named_alike_across_commands(trained, tmp_path, capsys):
     assert main(["eval", "--checkpoint", ckpt, "--dataset", "synthetic:1:5", "--out", str(tmp_path / "e"),
                  "--no-progress"]) == 0
     assert "--dataset is now --data" in capsys.readouterr().err
-    for flag, fused in ((["--fuse"], True), (["--no-fuse"], False), ([], False)):  # the model's setting: no fusion
-        folder = tmp_path / f"fuse{len(flag)}{fused}"
+    # footage-cpu's settings: no fusion, refined; the flags change them
+    for flag, fused, refined in ((["--fuse"], True, True), (["--no-fuse", "--no-refine"], False, False),
+                                 ([], False, True)):
+        folder = tmp_path / f"fuse{len(flag)}{fused}{refined}"
         assert main(["eval", "--data", "synthetic:1:5", "--out", str(folder), "--no-progress", *flag]) == 0
         settings = json.loads((folder / "results.json").read_text())["synthetic:1:5"]["settings"]
-        assert settings["fuse"] is fused and settings["starts"] == ["zero", "global"], settings  # footage-cpu's
+        assert settings["fuse"] is fused and settings["refine"] is refined, settings
+        assert settings["starts"] == ["zero", "global"] and settings["max_side"] == 384, settings
     with pytest.raises(SystemExit) as done:
         main(["eval", "--checkpoint", ckpt, "--out", str(tmp_path / "e2")])
     assert done.value.code == 2

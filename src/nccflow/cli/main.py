@@ -104,7 +104,7 @@ def _device(args):
 def _estimator(args):
     from ..inference.estimator import load_estimator
 
-    options = {} if getattr(args, "fuse", None) is None else {"fuse": args.fuse}
+    options = {k: getattr(args, k) for k in ("fuse", "refine") if getattr(args, k, None) is not None}
     return load_estimator(args.checkpoint, device=_device(args), resolution=getattr(args, "resolution", "train"),
                           precision=args.precision, **options)
 
@@ -366,12 +366,16 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--overwrite", action="store_true", help=overwrite)
         p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
-    def fuse_flag(p):
+    def inference_flags(p):
         p.add_argument("--fuse", action=argparse.BooleanOptionalAction, default=None,
-                       help="also run one pass at the input size and keep per pixel whichever explains the pair "
-                            "better: finer detail on small motion, worse on some large motion, about 2x the time; "
+                       help="also run one pass from zero at the working size and keep per pixel whichever explains the "
+                            "pair better: finer detail on small motion, worse on some large motion; "
                             "no effect on a single pass from zero (default: the model's setting; "
                             "docs/real-motion.md)")
+        p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
+                       help="refine the flow at the input resolution by variational refinement (OpenCV; sub-pixel "
+                            "detail, about 0.15 s per 448x1024 pair on a 2-core CPU; default: the model's setting, "
+                            "on for footage-cpu; docs/real-motion.md)")
 
     p = sub.add_parser("train", help="train a model without ground truth")
     p.add_argument("--preset", default="synthetic", help="chairs, sintel, kitti, footage (your own clips: --train-data "
@@ -409,7 +413,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run the network at the checkpoint's training size (default; images resized, flow "
                         "rescaled back, as UFlow evaluates) or at each pair's native size")
     common(p)
-    fuse_flag(p)
+    inference_flags(p)
     p.set_defaults(func=cmd_eval, requires=("data",))
 
     p = sub.add_parser("submit", help="write Sintel / KITTI test-server submissions")
@@ -419,7 +423,7 @@ def build_parser() -> argparse.ArgumentParser:
     _alias(p, "--root", "data")
     p.add_argument("--out", required=True)
     common(p)
-    fuse_flag(p)
+    inference_flags(p)
     p.set_defaults(func=cmd_submit, requires=("data",))
 
     p = sub.add_parser("infer", help="flow of two images, a folder of frames or a video")
@@ -437,7 +441,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="adaptation steps (implies --adapt; default: nccflow.inference.adapt.AdaptConfig.steps, "
                         "under a minute for a 1024x436 pair on a 2-core CPU)")
     common(p)
-    fuse_flag(p)
+    inference_flags(p)
     p.set_defaults(func=cmd_infer)
 
     p = sub.add_parser("corpus", help="flow and motion statistics over many videos: one table, resumable, "

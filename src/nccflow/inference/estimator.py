@@ -19,12 +19,13 @@ from ..losses.photometric import grey255
 from ..models.base import FlowPrediction
 from ..models.fitting import FIT_MODES, Fit, fit_to_network, image_tensor, scaled_size
 from .adapt import AdaptConfig, adapt
+from .refinement import VARIATIONAL, VariationalConfig, refine_flow
 from .shipped import SHIPPED_MODELS
 
 __all__ = ["Estimator", "load_estimator", "training_size", "resolve_checkpoint", "FlowPrediction", "SHIPPED_MODELS"]
 
 # The Estimator settings a checkpoint may recommend (its "estimator" entry); the caller's options win.
-INFERENCE_KEYS = ("mode", "max_side", "coarse_to_fine", "fuse", "starts")
+INFERENCE_KEYS = ("mode", "max_side", "coarse_to_fine", "fuse", "starts", "refine")
 # Where a coarse-to-fine chain may start: zero flow, or the pair's dominant translation (:func:`dominant_translation`).
 STARTS = ("zero", "global")
 # The longer side at which the "global" start measures the dominant translation (phase correlation).
@@ -93,16 +94,17 @@ class Estimator:
     far beyond the network's search range at full size are found at the coarse size and refined at the fine
     one. Sides not below the working size's longer side are skipped.
 
-    ``starts`` says where the coarse chain begins: ``"zero"`` (no motion) and/or ``"global"`` (the pair's
+    ``starts`` says where the chain of passes begins: ``"zero"`` (no motion) and/or ``"global"`` (the pair's
     dominant translation, :func:`dominant_translation`, so that a pan larger than the network's reach at any
-    size is found). With both, one coarse chain runs from each and the two answers compete per pixel by local
-    census error judged at the last coarse pass's size (:func:`nccflow.evaluation.labelfree.fuse_flows`): the
-    pan's start wins on the background, the zero start on what moves against it; the final pass refines the
-    winner. An input with no coarse pass (its longer side not above the coarse sides) runs each start's chain
-    through the final pass itself, and the choice, judged at the working size, comes last. With ``fuse``, a
-    plain single pass at the working size is run as well and fused with the final answer per pixel at the input
-    resolution (finer detail on small motion, one more full-size pass; it also picks the single pass on some
-    large motions it misses: ``docs/real-motion.md``).
+    size is found). With both, one chain runs from each through every pass, and the two answers compete per
+    pixel by local census error judged at the final pass's working size
+    (:func:`nccflow.evaluation.labelfree.fuse_flows`): the pan's start wins on the background, the zero start on
+    what moves against it. With ``fuse``, a plain single pass at the working size is run as well and fused with
+    that answer per pixel at the input resolution (finer detail on small motion, one more pass; it also picks the
+    single pass on some large motions it misses: ``docs/real-motion.md``). With ``refine``, the flow is last
+    refined at the input resolution by :func:`nccflow.inference.refinement.refine_flow` (a variational energy
+    minimised from the network's answer on a small pyramid: sub-pixel detail the network at its working size
+    cannot give; on the CPU, OpenCV).
 
     Args:
         model: a :class:`~nccflow.models.FlowNetwork`. It is not changed: the estimator runs a copy of it (on
@@ -118,6 +120,8 @@ class Estimator:
         coarse_to_fine: longer sides of the coarse passes before the final one, coarsest first; () for one pass.
         fuse: also run a single pass from zero at the working size and fuse it with the final answer (no effect
             with one pass from zero only).
+        refine: refine the flow at the input resolution (:func:`~nccflow.inference.refinement.refine_flow` with
+            :data:`~nccflow.inference.refinement.VARIATIONAL`).
         starts: where the coarse chain starts, a non-empty subset of :data:`STARTS` in that order (see above).
         checkpoint: where the network came from (``path``, ``step``), as :func:`load_estimator` records it.
         recommended: the inference settings its checkpoint or shipped entry recommends.
@@ -130,10 +134,13 @@ class Estimator:
     version counters that this relies on: make a new estimator after them.
     """
 
+    # The parameters of ``refine`` (a subclass may set others; ``experiments/real_motion.py`` compares some).
+    refinement: VariationalConfig = VARIATIONAL
+
     def __init__(self, model: nn.Module, device=None, mode: str = "pad", max_side: int | None = None,
                  size: tuple[int, int] | None = None, precision: str = "auto",
                  coarse_to_fine: tuple[int, ...] | list[int] = (), fuse: bool = False,
-                 starts: tuple[str, ...] | list[str] = ("zero",), *,
+                 starts: tuple[str, ...] | list[str] = ("zero",), refine: bool = False, *,
                  checkpoint: dict | None = None, recommended: dict | None = None,
                  adapted: dict | None = None) -> None:
         from ..core.devices import device_from_name
@@ -163,7 +170,9 @@ class Estimator:
         starts = (starts,) if isinstance(starts, str) else tuple(starts)
         if not starts or any(x not in STARTS for x in starts) or list(starts) != [x for x in STARTS if x in starts]:
             raise ValueError(f"starts must be a non-empty subset of {list(STARTS)} in that order, got {list(starts)}")
-        self.coarse_to_fine, self.fuse, self.starts = sides, bool(fuse), starts
+        if not isinstance(refine, bool):
+            raise TypeError(f"refine must be True or False, got {refine!r}")
+        self.coarse_to_fine, self.fuse, self.starts, self.refine = sides, bool(fuse), starts, refine
         self._records = {"checkpoint": dict(checkpoint or {}), "recommended": dict(recommended or {}),
                          "adapted": dict(adapted) if adapted is not None else None}
         self._master = master
@@ -207,10 +216,10 @@ class Estimator:
     @property
     def settings(self) -> dict:
         """The inference settings, as recorded with results (the keyword arguments of the constructor but the
-        device): mode, max_side, size, precision, coarse_to_fine, fuse, starts."""
+        device): mode, max_side, size, precision, coarse_to_fine, fuse, starts, refine."""
         return {"mode": self.mode, "max_side": self.max_side, "size": list(self.size) if self.size else None,
                 "precision": self.precision, "coarse_to_fine": list(self.coarse_to_fine), "fuse": self.fuse,
-                "starts": list(self.starts)}
+                "starts": list(self.starts), "refine": self.refine}
 
     def fit(self, h: int, w: int) -> Fit:
         """How the final pass fits an (h, w) input to the network (:func:`~nccflow.models.fitting.fit_to_network`
@@ -246,36 +255,31 @@ class Estimator:
         return residual if flow is None else residual + backward_warp(flow, residual)
 
     def _choice_size(self, fit: Fit, h: int) -> tuple[int, int] | None:
-        """The (H, W) at which the starts' chains are compared: the working size of their last pass, None for the
-        input size itself. Judging costs (h w) / (H W) of judging at the input size: 0.14 for the 384 px pass of a
+        """The (H, W) at which the starts' chains are compared: the working size of their final pass, None for the
+        input size itself. Judging costs (h w) / (H W) of judging at the input size: 0.14 for a 384 px pass of a
         1024x436 input. ``experiments/real_motion.py`` ("chosen at the input size") compares the two."""
         return fit.working_size if fit.working_size[0] < h else None
 
     def _flow(self, x1: Tensor, x2: Tensor) -> Tensor:
-        """The flow of the class docstring: the coarse chains from each start, their per-pixel choice, the final
-        pass, and with ``fuse`` the fusion with a single pass."""
+        """The flow of the class docstring: a chain of passes from each start, their per-pixel choice, with
+        ``fuse`` the fusion with a single pass, with ``refine`` the refinement at the input resolution."""
         h, w = x1.shape[-2:]
         passes = self.passes(h, w)
-        coarse, final = passes[:-1], passes[-1]
-        # Each start's chain runs through the coarse passes, or through the final pass when there are none (an
-        # input no larger than the coarse sides), so that every candidate is the network's answer.
-        chained = coarse if coarse else [final]
         chains = []
         for start in self.starts:
             flow = None
             if start == "global":
                 flow = dominant_translation(x1, x2)[:, :, None, None].expand(-1, -1, h, w).contiguous()
-            for fit in chained:
+            for fit in passes:
                 flow = self._pass(x1, x2, fit, flow)
             chains.append(flow)
-        flow = chains[0] if len(chains) == 1 else fuse_flows(x1, x2, chains, size=self._choice_size(chained[-1], h))
-        if coarse:
-            flow = self._pass(x1, x2, final, flow)
-        if self.fuse and (coarse or self.starts != ("zero",)):
-            # the single pass from zero; without coarse passes it is the zero start's chain, already run
-            single = chains[0] if not coarse and self.starts[0] == "zero" else self._pass(x1, x2, final, None)
+        flow = chains[0] if len(chains) == 1 else fuse_flows(x1, x2, chains, size=self._choice_size(passes[-1], h))
+        if self.fuse and (len(passes) > 1 or self.starts != ("zero",)):
+            # the single pass from zero; with no coarse pass it is the zero start's chain, already run
+            single = chains[0] if len(passes) == 1 and self.starts[0] == "zero" else \
+                self._pass(x1, x2, passes[-1], None)
             flow = fuse_flows(x1, x2, [single, flow])
-        return flow
+        return refine_flow(x1, x2, flow, self.refinement) if self.refine else flow
 
     @torch.no_grad()
     def predict_batch(self, image1: Tensor, image2: Tensor, occlusion: bool = False) -> FlowPrediction:

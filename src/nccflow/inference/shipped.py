@@ -53,27 +53,23 @@ class ShippedModel:
 
 def describe_settings(settings: dict) -> str:
     """The inference settings in words, as the model cards state them."""
-    parts = []
     starts = settings.get("starts") or ["zero"]
     starts = [starts] if isinstance(starts, str) else list(starts)
-    if settings.get("coarse_to_fine"):
-        chain = "coarse-to-fine passes at " + ", ".join(str(s) for s in settings["coarse_to_fine"]) + " px"
-        if starts == ["zero", "global"]:
-            chain += (" from zero and from the pair's dominant translation (phase correlation), the two chosen "
-                      "per pixel by local census error")
-        elif starts == ["global"]:
-            chain += " from the pair's dominant translation (phase correlation)"
-        parts.append(chain + ", then the input size")
+    coarse = settings.get("coarse_to_fine") or []
+    final = f"a longer side of at most {settings['max_side']} px" if settings.get("max_side") else "the input size"
+    chain = (f"coarse-to-fine passes at {', '.join(str(s) for s in coarse)} px, then at {final}" if coarse
+             else f"one pass at {final}")
+    if starts == ["zero", "global"]:
+        chain += (", from zero and from the pair's dominant translation (phase correlation), the two chosen per "
+                  "pixel by local census error")
     elif starts == ["global"]:
-        parts.append("started from the pair's dominant translation (phase correlation)")
-    elif starts == ["zero", "global"]:
-        parts.append("started from zero or from the pair's dominant translation (phase correlation), chosen per "
-                     "pixel by local census error")
-    if settings.get("fuse") and (settings.get("coarse_to_fine") or starts != ["zero"]):
+        chain += ", started from the pair's dominant translation (phase correlation)"
+    parts = [chain]
+    if settings.get("fuse") and (coarse or starts != ["zero"]):
         parts.append("fused per pixel with a single pass by local census error")
-    if settings.get("max_side"):
-        parts.append(f"longer side at most {settings['max_side']} px")
-    return "; ".join(parts) or "one pass at the input size"
+    if settings.get("refine"):
+        parts.append("refined at the input resolution by variational refinement (a 5-level pyramid, OpenCV)")
+    return "; ".join(parts)
 
 
 DEFAULT_MODEL = "footage-cpu"
@@ -86,11 +82,11 @@ SHIPPED_MODELS: dict[str, ShippedModel] = {
         data="5 clips of ../shared/data/footage/permissive (strides 1 and 2-3) + 2000 built-in synthetic pairs",
         licence="footage MIT / Apache-2.0 / CC BY 3.0; synthetic textures from scikit-image's bundled photographs",
         train_size=(256, 384),
-        inference={"coarse_to_fine": [192, 384], "starts": ["zero", "global"]},
+        inference={"max_side": 384, "coarse_to_fine": [192], "starts": ["zero", "global"], "refine": True},
         parameters=679_334,
-        metrics={"chairs 00001-00003": 3.909, "sintel clean alley_1": 0.589, "sintel final alley_1": 0.578,
-                 "kitti 2015 000000": 31.633},
-        evidence="docs/real-motion/samples.json", evidence_row="footage-cpu | c2f 192-384 + two starts",
+        metrics={"chairs 00001-00003": 3.388, "sintel clean alley_1": 0.323, "sintel final alley_1": 0.316,
+                 "kitti 2015 000000": 32.802},
+        evidence="docs/real-motion/samples.json", evidence_row="footage-cpu | 192-384 two starts + refine",
         card="docs/model_card_footage.md"),
     "synthetic-cpu": ShippedModel(
         name="synthetic-cpu", file=_WEIGHTS / "synthetic-cpu.pt",

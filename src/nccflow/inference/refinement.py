@@ -1,0 +1,126 @@
+"""Variational refinement of an estimated flow at the input resolution (OpenCV's implementation).
+
+The network finds the motion; this step sharpens it. Each level of a small image pyramid (finest = the input
+size) minimises, from the flow it is given, the energy of Brox et al. (2004, "High accuracy optical flow
+estimation based on a theory for warping", eq. 5) as DIS does after its patch search (Kroeger et al. 2016,
+"Fast optical flow using dense inverse search", Sec. 2.3):
+
+    E(u) = sum_x  delta * Psi(|I2(x + u) - I1(x)|^2) + gamma * Psi(|grad I2(x + u) - grad I1(x)|^2)
+                 + alpha * Psi(|grad u_x|^2 + |grad u_y|^2),          Psi(s^2) = sqrt(s^2 + eps^2),
+
+linearised about the current flow and solved by fixed-point iterations with successive over-relaxation inside
+(:class:`cv2.VariationalRefinement`, on grey images). It is not part of the NccFlow paper: the paper's losses
+train the network, and this refines what the trained network outputs. Its parameters and where the estimator
+applies it were chosen on ``experiments/real_motion.py`` (``docs/real-motion.md``: small motion on the Chairs,
+Sintel and KITTI samples, 20-200 px on the synthetic-large and footage-warped splits, label-free figures on
+strided held-out footage).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from ..core.warping import resize_flow
+from ..losses.photometric import grey255
+
+__all__ = ["VariationalConfig", "VARIATIONAL", "refinement_sizes", "refine_flow"]
+
+
+@dataclass(frozen=True)
+class VariationalConfig:
+    """Parameters of :func:`refine_flow` (the energy of the module docstring and its pyramid).
+
+    Args:
+        levels: pyramid levels, coarsest first, each ``ratio`` times the size of the next; the last is the input
+            size. Levels whose shorter side would be below ``min_side`` px are skipped.
+        ratio: size ratio between consecutive levels (1/sqrt(2): the coarsest of 5 levels is a quarter size).
+        min_side: the smallest shorter side (px) a level may have.
+        alpha: weight of the smoothness term. gamma: of gradient constancy. delta: of brightness constancy.
+        fixed_point_iterations: outer (re-linearisation) iterations per level.
+        sor_iterations: inner successive over-relaxation iterations per fixed-point iteration; omega: its
+            relaxation factor.
+    """
+
+    levels: int = 5
+    ratio: float = 2 ** -0.5
+    min_side: int = 16
+    alpha: float = 20.0
+    gamma: float = 10.0
+    delta: float = 5.0
+    fixed_point_iterations: int = 10
+    sor_iterations: int = 5
+    omega: float = 1.6
+
+    def __post_init__(self) -> None:
+        if self.levels < 1 or not 0 < self.ratio < 1 or self.min_side < 1:
+            raise ValueError(f"VariationalConfig needs levels >= 1, 0 < ratio < 1 and min_side >= 1, got "
+                             f"levels={self.levels}, ratio={self.ratio}, min_side={self.min_side}")
+        if min(self.fixed_point_iterations, self.sor_iterations) < 1 or not 0 < self.omega < 2:
+            raise ValueError("VariationalConfig needs at least one fixed-point and one SOR iteration and "
+                             f"0 < omega < 2, got {self.fixed_point_iterations}, {self.sor_iterations}, {self.omega}")
+
+
+# The estimator's refinement (``Estimator(refine=True)``); chosen on docs/real-motion.md.
+VARIATIONAL = VariationalConfig()
+
+
+def refinement_sizes(h: int, w: int, config: VariationalConfig = VARIATIONAL) -> list[tuple[int, int]]:
+    """The (H, W) of each pyramid level :func:`refine_flow` runs for an (h, w) input, coarsest first, (h, w) last."""
+    sizes = []
+    for k in range(config.levels - 1, -1, -1):
+        s = config.ratio ** k
+        size = (max(1, round(h * s)), max(1, round(w * s)))
+        if k == 0 or min(size) >= config.min_side:
+            sizes.append(size)
+    return sizes
+
+
+def _grey_u8(image: Tensor) -> np.ndarray:
+    """(3, H, W) RGB in [0, 1] -> (H, W) uint8 grey (BT.601 luma, as the census loss uses)."""
+    return grey255(image[None].float())[0, 0].round().clamp(0, 255).to(torch.uint8).cpu().numpy()
+
+
+def refine_flow(image1: Tensor, image2: Tensor, flow: Tensor, config: VariationalConfig = VARIATIONAL) -> Tensor:
+    """Refine ``flow`` by minimising the variational energy of the module docstring on each pyramid level.
+
+    Args:
+        image1, image2: (B, 3, H, W) RGB in [0, 1].
+        flow: (B, 2, H, W) flow from image1 to image2 in px (x right, y down), the starting point.
+        config: the energy's weights and the pyramid (:class:`VariationalConfig`).
+
+    Returns:
+        (B, 2, H, W) float32 refined flow in px, on ``flow``'s device. Runs on the CPU (OpenCV), one pair at a
+        time, whatever the tensors' device.
+    """
+    import cv2
+
+    if image1.shape != image2.shape or image1.ndim != 4 or image1.shape[1] != 3 or \
+            flow.shape != (image1.shape[0], 2, *image1.shape[-2:]):
+        raise ValueError(f"refine_flow needs (B, 3, H, W) images and a (B, 2, H, W) flow of their size, got "
+                         f"{tuple(image1.shape)}, {tuple(image2.shape)} and {tuple(flow.shape)}")
+    h, w = image1.shape[-2:]
+    sizes = refinement_sizes(h, w, config)
+    x1, x2, current = image1.detach().float().cpu(), image2.detach().float().cpu(), flow.detach().float().cpu()
+    out = []
+    for i in range(image1.shape[0]):
+        f = current[i:i + 1]
+        for size in sizes:
+            a = F.interpolate(x1[i:i + 1], size=size, mode="area") if size != (h, w) else x1[i:i + 1]
+            b = F.interpolate(x2[i:i + 1], size=size, mode="area") if size != (h, w) else x2[i:i + 1]
+            solver = cv2.VariationalRefinement_create()
+            solver.setAlpha(config.alpha)
+            solver.setGamma(config.gamma)
+            solver.setDelta(config.delta)
+            solver.setFixedPointIterations(config.fixed_point_iterations)
+            solver.setSorIterations(config.sor_iterations)
+            solver.setOmega(config.omega)
+            level = np.ascontiguousarray(resize_flow(f, size)[0].permute(1, 2, 0).numpy(), dtype=np.float32)
+            solver.calc(_grey_u8(a[0]), _grey_u8(b[0]), level)  # refines ``level`` in place
+            f = torch.from_numpy(level).permute(2, 0, 1)[None]
+        out.append(resize_flow(f, (h, w)))
+    return torch.cat(out).to(flow.device)
