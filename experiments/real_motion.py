@@ -42,7 +42,9 @@ from paths import ROOT, SAMPLE_GROUPS, SAMPLES  # noqa: E402
 from nccflow import Estimator, load_estimator  # noqa: E402
 from nccflow.data import from_spec  # noqa: E402
 from nccflow.evaluation.evaluate import evaluate, zero_flow_estimator  # noqa: E402
-from nccflow.inference.refinement import VariationalConfig  # noqa: E402
+from nccflow.evaluation.labelfree import fuse_flows  # noqa: E402
+from nccflow.inference.estimator import dominant_translation  # noqa: E402
+from nccflow.inference.refinement import VariationalConfig, refine_flow  # noqa: E402
 from nccflow.training.trainer import find_latest_checkpoint  # noqa: E402
 
 OUT = ROOT / "docs" / "real-motion"
@@ -59,7 +61,8 @@ SETTINGS = {
     "c2f 192-384 + fuse + global": {"coarse_to_fine": (192, 384), "fuse": True, "starts": ("global",)},
     "c2f 256-512 + fuse + global": {"coarse_to_fine": (256, 512), "fuse": True, "starts": ("global",)},
     "global + fuse": {"fuse": True, "starts": ("global",)},
-    # "two starts": coarse chains from zero and from the dominant translation, chosen per pixel at the last coarse size.
+    # "two starts": chains from zero and from the dominant translation through every pass, chosen per pixel after the
+    # last one (judged at its working size).
     "c2f 192-384 + two starts": {"coarse_to_fine": (192, 384), "starts": ("zero", "global")},
     "c2f 192-384 + two starts + fuse": {"coarse_to_fine": (192, 384), "starts": ("zero", "global"), "fuse": True},
     "c2f 256-512 + two starts": {"coarse_to_fine": (256, 512), "starts": ("zero", "global")},
@@ -70,6 +73,8 @@ SETTINGS = {
     "192-384 two starts": {"max_side": 384, "coarse_to_fine": (192,), "starts": ("zero", "global")},
     "192-384 two starts + refine": {"max_side": 384, "coarse_to_fine": (192,), "starts": ("zero", "global"),
                                     "refine": True},
+    "192-384 two starts + fuse + refine": {"max_side": 384, "coarse_to_fine": (192,), "starts": ("zero", "global"),
+                                           "fuse": True, "refine": True},
     "256-512 two starts + refine": {"max_side": 512, "coarse_to_fine": (256,), "starts": ("zero", "global"),
                                     "refine": True},
     "c2f 192-384 + two starts + refine": {"coarse_to_fine": (192, 384), "starts": ("zero", "global"), "refine": True},
@@ -84,6 +89,25 @@ class ChosenAtInputSize(Estimator):
 
     def _choice_size(self, fit, h):
         return None
+
+
+class ChosenBeforeTheLastPass(Estimator):
+    """The two starts' chains compared after the coarse passes, then one last pass from the winner (the ordering of
+    the estimator at 43f5bd2; since then the chains run through every pass before the choice)."""
+
+    def _flow(self, x1, x2):
+        h, w = x1.shape[-2:]
+        *coarse, final = self.passes(h, w)
+        chains = []
+        for start in self.starts:
+            flow = None
+            if start == "global":
+                flow = dominant_translation(x1, x2)[:, :, None, None].expand(-1, -1, h, w).contiguous()
+            for fit in coarse:
+                flow = self._pass(x1, x2, fit, flow)
+            chains.append(flow)
+        flow = self._pass(x1, x2, final, fuse_flows(x1, x2, chains, size=self._choice_size(coarse[-1], h)))
+        return refine_flow(x1, x2, flow, self.refinement) if self.refine else flow
 
 
 class OneLevelRefinement(Estimator):
@@ -106,9 +130,8 @@ class LightRefinement(Estimator):
 
 # Settings that need another estimator class: label -> (class, keyword arguments).
 _DEFAULT = {"max_side": 384, "coarse_to_fine": (192,), "starts": ("zero", "global"), "refine": True}
-VARIANTS = {"c2f 192-384 + two starts, chosen at the input size":
-            (ChosenAtInputSize, {"coarse_to_fine": (192, 384), "starts": ("zero", "global")}),
-            "192-384 two starts + refine, chosen at the input size": (ChosenAtInputSize, _DEFAULT),
+VARIANTS = {"192-384 two starts + refine, chosen at the input size": (ChosenAtInputSize, _DEFAULT),
+            "192-384 two starts + refine, chosen before the last pass": (ChosenBeforeTheLastPass, _DEFAULT),
             "192-384 two starts + refine at the input size only": (OneLevelRefinement, _DEFAULT),
             "192-384 two starts + refine, 3 octave levels": (OctaveRefinement, _DEFAULT),
             "192-384 two starts + refine, 5 fixed-point iterations": (LightRefinement, _DEFAULT)}

@@ -136,8 +136,8 @@ def test_adapting_on_a_video_streams_it(tmp_path):
 
 
 def test_adapt_and_label_free_eval_at_the_sintel_size(tmp_path, capsys):
-    """The defaults at a real size: a 436x1024 pair (not a multiple of the network's 32: the working size is
-    rounded), adapted with the default configuration for one step, then evaluated label-free by the CLI."""
+    """The defaults at a real size: a 436x1024 pair (the default's working size, 164x384, is not a multiple of the
+    network's 32: it is padded), adapted with the default configuration for one step, then evaluated label-free by the CLI."""
     rng = np.random.default_rng(0)
     base = np.kron(rng.integers(0, 256, (56, 132, 3)), np.ones((8, 8, 1))).astype(np.uint8)
     root = tmp_path / "sintel-size"
@@ -145,10 +145,12 @@ def test_adapt_and_label_free_eval_at_the_sintel_size(tmp_path, capsys):
     frames = [base[:436, 2 * t:2 * t + 1024] for t in range(2)]
     for t, f in enumerate(frames):
         write_image(root / f"frame_{t}.png", f)
-    adapted = load_estimator("footage-cpu", device="cpu").adapt(frames, steps=1, progress=False)
-    assert adapted.adapted["network_size"] == [448, 1024]
+    est = load_estimator("footage-cpu", device="cpu")
+    adapted = est.adapt(frames, steps=1, progress=False)
+    # the default's final pass: a longer side of 384 (max_side), 164x384 padded to 192x384
+    assert adapted.adapted["network_size"] == list(est.fit(436, 1024).network_size) == [192, 384]
     assert adapted.predict(*frames).flow.shape == (436, 1024, 2)
     assert main(["eval", "--data", f"frames:{root}", "--out", str(tmp_path / "ev"), "--no-progress"]) == 0
     (row,) = list(csv.DictReader(open(tmp_path / "ev" / "results.csv")))
-    assert row["resolution"] == "native" and "footage-cpu" in row["checkpoint"]
+    assert row["resolution"] == "native, longer side at most 384 px" and "footage-cpu" in row["checkpoint"]
     assert 0 <= float(row["occluded"]) < 1 and float(row["census"]) > 0

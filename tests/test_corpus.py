@@ -367,6 +367,10 @@ def test_the_command_over_a_folder_a_manifest_and_a_glob(small, tmp_path, capsys
     # a manifest: relative paths, a missing file (a row, not the end of the run), ids from a CSV column
     (small / "list.txt").write_text("# my clips\nclip1.mp4\n\nframes\nmissing.mp4\n")
     assert main(["corpus", str(small / "list.txt"), "--out", str(tmp_path / "m"), "--no-progress"]) == 0
+    settings = json.loads((out / "corpus.json").read_text())["settings"]
+    assert settings["refine"] is True and settings["max_side"] == 384, settings  # footage-cpu's default
+    assert main(["corpus", str(small / "list.txt"), "--out", str(tmp_path / "n"), "--no-progress", "--no-refine"]) == 0
+    assert json.loads((tmp_path / "n" / "corpus.json").read_text())["settings"]["refine"] is False
     rows = read_table(tmp_path / "m" / "results.csv")
     assert [r["id"] for r in rows] == ["clip1", "frames", "missing"]
     assert rows[2]["status"] == "error" and "no such video" in rows[2]["error"] and rows[0]["outputs"] == 0

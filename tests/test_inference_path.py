@@ -334,8 +334,9 @@ def test_global_start_finds_a_pan_beyond_every_pass():
 def test_the_two_starts_compete_per_pixel():
     """A background that pans 150 px (beyond the local stand-in's reach at every size) behind a textured block
     that stays put: the chain from the dominant translation gets the background and loses the block, the chain
-    from zero the reverse; with both starts, chosen per pixel at the coarse size, both are right. Breaking the
-    choice (always the first or the last chain) fails one of the two regions."""
+    from zero the reverse; with both starts, chosen per pixel after the last pass, both are right. Breaking the
+    choice (always the first or the last chain) fails one of the two regions. Both chains run through every
+    pass before the choice."""
     h, w, shift = 256, 1024, 150
     background, block = _texture(h, w, seed=3), _texture(h, w, seed=11)
     x1, x2 = background.clone(), torch.roll(background, -shift, -1)
@@ -379,3 +380,15 @@ def test_small_inputs_run_each_start_once_and_old_checkpoints_keep_their_start(t
                            model.state_dict(), estimator={"global_init": True, "coarse_to_fine": [64]})
     assert nccflow.load_estimator(path, device="cpu").settings["starts"] == ["global"]
     assert "dominant translation" in describe_settings({"coarse_to_fine": [192], "starts": "global"})
+
+
+def test_both_starts_run_every_pass_before_the_choice_judged_at_the_final_working_size():
+    """The default's path: with a working size below the input (max_side), each start's chain runs the coarse pass
+    and then the final pass, and only then are the two compared, at the final pass's working size."""
+    est = nccflow.Estimator(ConstantFlow(1.0, -0.5), device="cpu", precision="float32", max_side=384,
+                            coarse_to_fine=(192,), starts=("zero", "global"))
+    x = _texture(436, 1024, seed=2)
+    est.predict_batch(x, x)
+    assert est.network.seen == [(96, 192), (192, 384)] * 2  # 82x192 and 164x384 padded to the multiple of 32
+    final = est.passes(436, 1024)[-1]
+    assert final.working_size == (164, 384) and est._choice_size(final, 436) == (164, 384)

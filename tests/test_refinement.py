@@ -96,5 +96,7 @@ def test_inference_memory_counts_the_refinement():
 
     plain = nccflow.Estimator(ConstantFlow(), device="cpu", max_side=384)
     refined = nccflow.Estimator(ConstantFlow(), device="cpu", max_side=384, refine=True)
-    assert inference_memory(refined, 2000, 3000) - inference_memory(plain, 2000, 3000) == \
-        int(REFINE_BYTES_PER_PIXEL * 2000 * 3000)
+    # one pair is refined at a time: the term does not grow with the batch
+    for batch in (1, 4):
+        assert inference_memory(refined, 2000, 3000, batch) - inference_memory(plain, 2000, 3000, batch) == \
+            int(REFINE_BYTES_PER_PIXEL * 2000 * 3000)

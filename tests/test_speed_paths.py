@@ -86,7 +86,7 @@ def test_bfloat16_inference_follows_float32_at_sintel_size():
     pair = SyntheticFlow(1, seed=5, config=SyntheticConfig(size=(436, 1024)))[0]
     x1, x2 = pair["images"][0:1], pair["images"][1:2]
     # one pass (the default's coarse passes and per-pixel choice are the same code in both precisions)
-    one_pass = {"coarse_to_fine": (), "starts": ("zero",)}
+    one_pass = {"coarse_to_fine": (), "starts": ("zero",), "max_side": None, "refine": False}
     reference = load_estimator("footage-cpu", device="cpu", precision="float32", **one_pass)
     fast = load_estimator("footage-cpu", device="cpu", precision="bfloat16", **one_pass)
     before = {k: v.clone() for k, v in fast.model.state_dict().items()}
@@ -212,14 +212,15 @@ def test_cli_precision_bfloat16_infer_and_eval(tmp_path, capsys):
                      "--precision", precision, "--no-progress"]) == 0
         flows[precision] = read_flow(out / "f_0.flo")[0]
     assert flows["bfloat16"].shape == (436, 1024, 2)
-    # The default path (coarse chains from two starts, a per-pixel choice between them, a full-size pass) carries
+    # The default path (chains from two starts, a per-pixel choice between them, the refinement) carries
     # bfloat16's differences from pass to pass and lets the choice flip where the two starts explain the pair
-    # about equally well: most pixels stay within 0.1 px (one pass: all, on average), about 6 % move by more than
-    # 1 px (0.7 px mean here), and the error against the ground truth moves by a few hundredths of a pixel.
+    # about equally well; the refinement, started from slightly different flows, settles elsewhere in places where
+    # the flow is wrong anyway. Measured here: the median pixel moves by 0.02 px, 13 % of the pixels by more than
+    # 1 px (2 % without the refinement), and the error against the ground truth by 0.02 px (17.84 -> 17.87).
     difference = abs(flows["bfloat16"] - flows["float32"])
     far = float((np.linalg.norm(flows["bfloat16"] - flows["float32"], axis=2) > 1).mean())
     epe = {k: float(np.linalg.norm(v - truth, axis=2).mean()) for k, v in flows.items()}
-    assert np.median(difference) < 0.1 and far < 0.1, (np.median(difference), far)
+    assert np.median(difference) < 0.1 and far < 0.2, (np.median(difference), far)
     assert abs(epe["bfloat16"] - epe["float32"]) < 0.1, epe
     assert main(["eval", "--data", "synthetic:2:5", "--out", str(tmp_path / "eval"), "--precision", "bfloat16",
                  "--no-progress"]) == 0

@@ -259,7 +259,7 @@ def cmd_corpus(args) -> int:
                          occlusion=args.occlusion, label_free=not args.no_label_free, stride=args.stride,
                          max_frames=args.max_frames, batch_size=args.batch_size,
                          device=args.device if args.ray else _device(args),  # on Ray: the workers' devices
-                         precision=args.precision, max_side=args.max_side, verify=args.verify,
+                         precision=args.precision, max_side=args.max_side, refine=args.refine, verify=args.verify,
                          retry_errors=args.retry_errors, overwrite=args.overwrite, progress=not args.no_progress,
                          ray=args.ray, actors=args.actors)
     rate = f" ({summary.pairs / summary.seconds:.2f} pairs/s)" if summary.pairs else ""
@@ -369,12 +369,12 @@ def build_parser() -> argparse.ArgumentParser:
     def inference_flags(p):
         p.add_argument("--fuse", action=argparse.BooleanOptionalAction, default=None,
                        help="also run one pass from zero at the working size and keep per pixel whichever explains the "
-                            "pair better: finer detail on small motion, worse on some large motion; "
+                            "pair better (measured in docs/real-motion.md: worse on large motion for footage-cpu); "
                             "no effect on a single pass from zero (default: the model's setting; "
                             "docs/real-motion.md)")
         p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
                        help="refine the flow at the input resolution by variational refinement (OpenCV; sub-pixel "
-                            "detail, about 0.15 s per 448x1024 pair on a 2-core CPU; default: the model's setting, "
+                            "detail, about 0.18 s per 448x1024 pair on a 2-core CPU; default: the model's setting, "
                             "on for footage-cpu; docs/real-motion.md)")
 
     p = sub.add_parser("train", help="train a model without ground truth")
@@ -457,8 +457,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "half the time")
     p.add_argument("--stride", type=_positive, default=1, help="pair frame t with t + STRIDE")
     p.add_argument("--max-frames", type=_positive, help="read at most this many frames of each clip")
-    p.add_argument("--max-side", type=_positive, help="downsize frames whose longer side exceeds it (flows are "
-                                                      "returned at the frames' size)")
+    p.add_argument("--max-side", type=_positive, help="run the network at a longer side of at most MAX_SIDE (default: "
+                                                      "the model's setting, 384 for footage-cpu); flows are returned "
+                                                      "at the frames' size")
+    p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
+                   help="refine the flow at the frames' size by variational refinement (OpenCV; default: the "
+                        "model's setting, on for footage-cpu; docs/real-motion.md)")
     p.add_argument("--batch-size", type=_positive, default=4)
     p.add_argument("--verify", action="store_true", help="on resume, check every output's sha256, not only its size")
     p.add_argument("--retry-errors", action="store_true", help="redo clips that failed on an earlier run")

@@ -314,8 +314,8 @@ class FlowStatistics:
         stride: pair frame t with t + stride.
         max_frames: read at most this many frames of each clip (None: all).
         batch_size: pairs per network call.
-        device, precision, max_side: the estimator's (:class:`nccflow.Estimator`); ``max_side`` None keeps the
-            checkpoint's recommendation.
+        device, precision, max_side, refine: the estimator's (:class:`nccflow.Estimator`); ``max_side`` and
+            ``refine`` None keep the checkpoint's recommendation.
         num_threads: torch CPU threads of this process (None: leave as is; Ray sets one per CPU of the actor).
         verify: a marker counts only if every listed file's sha256 matches (reads every output).
         retry_errors: redo clips whose marker records an error.
@@ -326,7 +326,7 @@ class FlowStatistics:
                  formats: Iterable[str] = (), occlusion: bool = False, label_free: bool = True, stride: int = 1,
                  max_frames: int | None = None, batch_size: int = 4, device=None, precision: str = "float32",
                  max_side: int | None = None, num_threads: int | None = None, verify: bool = False,
-                 retry_errors: bool = False, estimator=None) -> None:
+                 retry_errors: bool = False, estimator=None, refine: bool | None = None) -> None:
         import torch
 
         formats = list(dict.fromkeys(formats))
@@ -341,7 +341,8 @@ class FlowStatistics:
         if estimator is None:
             from .estimator import load_estimator
 
-            options = {"precision": precision} | ({"max_side": max_side} if max_side else {})
+            options = {"precision": precision} | ({"max_side": max_side} if max_side else {}) | \
+                ({"refine": refine} if refine is not None else {})
             estimator = load_estimator(checkpoint, device=device, **options)
         self.estimator = estimator
         self.out = Path(out_dir)

@@ -7,6 +7,7 @@ import logging
 import os
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -122,7 +123,7 @@ class Estimator:
             with one pass from zero only).
         refine: refine the flow at the input resolution (:func:`~nccflow.inference.refinement.refine_flow` with
             :data:`~nccflow.inference.refinement.VARIATIONAL`).
-        starts: where the coarse chain starts, a non-empty subset of :data:`STARTS` in that order (see above).
+        starts: where the chain of passes starts, a non-empty subset of :data:`STARTS` in that order (see above).
         checkpoint: where the network came from (``path``, ``step``), as :func:`load_estimator` records it.
         recommended: the inference settings its checkpoint or shipped entry recommends.
         adapted: the record of :func:`nccflow.inference.adapt.adapt` when the network is an adapted copy.
@@ -170,9 +171,9 @@ class Estimator:
         starts = (starts,) if isinstance(starts, str) else tuple(starts)
         if not starts or any(x not in STARTS for x in starts) or list(starts) != [x for x in STARTS if x in starts]:
             raise ValueError(f"starts must be a non-empty subset of {list(STARTS)} in that order, got {list(starts)}")
-        if not isinstance(refine, bool):
+        if not isinstance(refine, (bool, np.bool_)):  # not bool(...): refine="none" would turn it on
             raise TypeError(f"refine must be True or False, got {refine!r}")
-        self.coarse_to_fine, self.fuse, self.starts, self.refine = sides, bool(fuse), starts, refine
+        self.coarse_to_fine, self.fuse, self.starts, self.refine = sides, bool(fuse), starts, bool(refine)
         self._records = {"checkpoint": dict(checkpoint or {}), "recommended": dict(recommended or {}),
                          "adapted": dict(adapted) if adapted is not None else None}
         self._master = master
@@ -198,8 +199,8 @@ class Estimator:
     def with_model(self, model: nn.Module, adapted: dict | None = None) -> Estimator:
         """An estimator with the same device, settings and records that runs ``model`` instead (what adaptation
         returns); ``adapted`` is its adaptation record."""
-        return Estimator(model, device=self.device, **self.settings, checkpoint=self.checkpoint,
-                         recommended=self.recommended, adapted=adapted)
+        return type(self)(model, device=self.device, **self.settings, checkpoint=self.checkpoint,
+                          recommended=self.recommended, adapted=adapted)
 
     def _refresh(self) -> None:
         """Re-make the inference copy when the float32 network's weights changed since it was made."""

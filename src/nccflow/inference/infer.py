@@ -78,9 +78,10 @@ class MemoryLimitError(RuntimeError):
 # at 512x512; interpolated linearly in the parameter count, plus 10 %. It overstates the need: footage-cpu
 # inferred a 4000x4000 pair within a 6 GiB address space, which this estimate refuses.
 BYTES_PER_PIXEL_BASE, BYTES_PER_PIXEL_PER_PARAMETER, MEMORY_MARGIN = 260.0, 9e-5, 1.1
-# Peak bytes per input pixel of the variational refinement (``Estimator(refine=True)``), measured the same way:
-# 188, 164 and 148 B/px at 1000, 2000 and 3000 px square, rounded up.
-REFINE_BYTES_PER_PIXEL = 200.0
+# Peak bytes per input pixel of the variational refinement (``Estimator(refine=True)``, one pair at a time, host
+# memory), measured the same way by benchmarks/refine_memory.py: 220 B/px at 448x1024 down to 146 B/px at
+# 3000x3000 (benchmarks/refine_memory.txt); the largest, rounded up.
+REFINE_BYTES_PER_PIXEL = 230.0
 
 
 def _bytes_per_pixel(estimator) -> float:
@@ -96,7 +97,8 @@ def inference_memory(estimator, height: int, width: int, batch: int = 1) -> int:
     """Estimated peak bytes of predicting ``batch`` pairs of ``height`` x ``width`` with ``estimator``: its
     network input size (after ``size`` / ``max_side``, padded to the network's multiple) times the measured bytes
     per pixel of its network's size (see ``BYTES_PER_PIXEL_BASE``); the largest of its coarse-to-fine passes
-    counts, and with ``refine`` the refinement at the input size (``REFINE_BYTES_PER_PIXEL``)."""
+    counts, and with ``refine`` the refinement of one pair at the input size (``REFINE_BYTES_PER_PIXEL``; host
+    memory, counted with the rest even on a GPU)."""
     if hasattr(estimator, "passes"):  # coarse-to-fine: the largest pass counts
         sizes = [tuple(f.network_size) for f in estimator.passes(height, width)]
     elif hasattr(estimator, "working_size"):
@@ -107,8 +109,8 @@ def inference_memory(estimator, height: int, width: int, batch: int = 1) -> int:
         sizes = [(height, width)]
     pixels = max(int(h) * int(w) for h, w in sizes)
     # plus the pair, its flows at the input size and their conversions for writing (about 64 B per input pixel)
-    per_input_pixel = 64 + (REFINE_BYTES_PER_PIXEL if getattr(estimator, "refine", False) else 0)
-    return int((_bytes_per_pixel(estimator) * pixels + per_input_pixel * height * width) * batch)
+    refine = REFINE_BYTES_PER_PIXEL * height * width if getattr(estimator, "refine", False) else 0  # one pair at a time
+    return int((_bytes_per_pixel(estimator) * pixels + 64 * height * width) * batch + refine)
 
 
 def fitting_batch(estimator, height: int, width: int, batch: int, what: str) -> int:

@@ -10,8 +10,9 @@ estimation based on a theory for warping", eq. 5) as DIS does after its patch se
 
 linearised about the current flow and solved by fixed-point iterations with successive over-relaxation inside
 (:class:`cv2.VariationalRefinement`, on grey images). It is not part of the NccFlow paper: the paper's losses
-train the network, and this refines what the trained network outputs. Its parameters and where the estimator
-applies it were chosen on ``experiments/real_motion.py`` (``docs/real-motion.md``: small motion on the Chairs,
+train the network, and this refines what the trained network outputs. The weights of the energy and the SOR
+settings are OpenCV's defaults; the pyramid (levels, ratio), the fixed-point iterations and where the estimator
+applies it were compared in ``experiments/real_motion.py`` (``docs/real-motion.md``: small motion on the Chairs,
 Sintel and KITTI samples, 20-200 px on the synthetic-large and footage-warped splits, label-free figures on
 strided held-out footage).
 """
@@ -94,33 +95,45 @@ def refine_flow(image1: Tensor, image2: Tensor, flow: Tensor, config: Variationa
         config: the energy's weights and the pyramid (:class:`VariationalConfig`).
 
     Returns:
-        (B, 2, H, W) float32 refined flow in px, on ``flow``'s device. Runs on the CPU (OpenCV), one pair at a
-        time, whatever the tensors' device.
+        (B, 2, H, W) float32 refined flow in px, on ``flow``'s device. Runs on the CPU (OpenCV, with as many
+        threads as torch uses), one pair at a time, whatever the tensors' device. An input less than 2 px on a side
+        is returned as it is.
     """
-    import cv2
+    try:
+        import cv2
+    except ImportError as e:  # a broken install, e.g. two OpenCV packages writing one cv2 folder
+        raise ImportError(f"refine_flow needs OpenCV (pip install opencv-python-headless; keep only one OpenCV "
+                          f"package installed), or run without refinement (refine=False, --no-refine): {e}") from e
 
     if image1.shape != image2.shape or image1.ndim != 4 or image1.shape[1] != 3 or \
             flow.shape != (image1.shape[0], 2, *image1.shape[-2:]):
         raise ValueError(f"refine_flow needs (B, 3, H, W) images and a (B, 2, H, W) flow of their size, got "
                          f"{tuple(image1.shape)}, {tuple(image2.shape)} and {tuple(flow.shape)}")
     h, w = image1.shape[-2:]
+    if min(h, w) < 2:
+        return flow.detach().float().clone()
     sizes = refinement_sizes(h, w, config)
     x1, x2, current = image1.detach().float().cpu(), image2.detach().float().cpu(), flow.detach().float().cpu()
-    out = []
-    for i in range(image1.shape[0]):
-        f = current[i:i + 1]
-        for size in sizes:
-            a = F.interpolate(x1[i:i + 1], size=size, mode="area") if size != (h, w) else x1[i:i + 1]
-            b = F.interpolate(x2[i:i + 1], size=size, mode="area") if size != (h, w) else x2[i:i + 1]
-            solver = cv2.VariationalRefinement_create()
-            solver.setAlpha(config.alpha)
-            solver.setGamma(config.gamma)
-            solver.setDelta(config.delta)
-            solver.setFixedPointIterations(config.fixed_point_iterations)
-            solver.setSorIterations(config.sor_iterations)
-            solver.setOmega(config.omega)
-            level = np.ascontiguousarray(resize_flow(f, size)[0].permute(1, 2, 0).numpy(), dtype=np.float32)
-            solver.calc(_grey_u8(a[0]), _grey_u8(b[0]), level)  # refines ``level`` in place
-            f = torch.from_numpy(level).permute(2, 0, 1)[None]
-        out.append(resize_flow(f, (h, w)))
+    solver = cv2.VariationalRefinement_create()
+    solver.setAlpha(config.alpha)
+    solver.setGamma(config.gamma)
+    solver.setDelta(config.delta)
+    solver.setFixedPointIterations(config.fixed_point_iterations)
+    solver.setSorIterations(config.sor_iterations)
+    solver.setOmega(config.omega)
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(torch.get_num_threads())  # a process limited to n threads (a corpus worker) stays within n
+    try:
+        out = []
+        for i in range(image1.shape[0]):
+            f = current[i:i + 1]
+            for size in sizes:
+                a = F.interpolate(x1[i:i + 1], size=size, mode="area") if size != (h, w) else x1[i:i + 1]
+                b = F.interpolate(x2[i:i + 1], size=size, mode="area") if size != (h, w) else x2[i:i + 1]
+                level = np.ascontiguousarray(resize_flow(f, size)[0].permute(1, 2, 0).numpy(), dtype=np.float32)
+                level = solver.calc(_grey_u8(a[0]), _grey_u8(b[0]), level)  # starts from ``level``, returns it refined
+                f = torch.from_numpy(level).permute(2, 0, 1)[None]
+            out.append(resize_flow(f, (h, w)))
+    finally:
+        cv2.setNumThreads(threads)
     return torch.cat(out).to(flow.device)
