@@ -43,7 +43,6 @@ from nccflow import Estimator, load_estimator  # noqa: E402
 from nccflow.data import from_spec  # noqa: E402
 from nccflow.evaluation.evaluate import evaluate, zero_flow_estimator  # noqa: E402
 from nccflow.evaluation.labelfree import fuse_flows  # noqa: E402
-from nccflow.inference.estimator import dominant_translation  # noqa: E402
 from nccflow.inference.refinement import VariationalConfig, refine_flow  # noqa: E402
 from nccflow.training.trainer import find_latest_checkpoint  # noqa: E402
 
@@ -98,14 +97,7 @@ class ChosenBeforeTheLastPass(Estimator):
     def _flow(self, x1, x2):
         h, w = x1.shape[-2:]
         *coarse, final = self.passes(h, w)
-        chains = []
-        for start in self.starts:
-            flow = None
-            if start == "global":
-                flow = dominant_translation(x1, x2)[:, :, None, None].expand(-1, -1, h, w).contiguous()
-            for fit in coarse:
-                flow = self._pass(x1, x2, fit, flow)
-            chains.append(flow)
+        chains = [self._chain(x1, x2, start, coarse) for start in self.starts]
         flow = self._pass(x1, x2, final, fuse_flows(x1, x2, chains, size=self._choice_size(coarse[-1], h)))
         return refine_flow(x1, x2, flow, self.refinement) if self.refine else flow
 

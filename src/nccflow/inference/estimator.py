@@ -261,19 +261,21 @@ class Estimator:
         1024x436 input. ``experiments/real_motion.py`` ("chosen at the input size") compares the two."""
         return fit.working_size if fit.working_size[0] < h else None
 
+    def _chain(self, x1: Tensor, x2: Tensor, start: str, fits: list[Fit]) -> Tensor:
+        """The flow of one start (:data:`STARTS`) carried through the passes ``fits`` in turn."""
+        flow = None
+        if start == "global":
+            flow = dominant_translation(x1, x2)[:, :, None, None].expand(-1, -1, *x1.shape[-2:]).contiguous()
+        for fit in fits:
+            flow = self._pass(x1, x2, fit, flow)
+        return flow
+
     def _flow(self, x1: Tensor, x2: Tensor) -> Tensor:
         """The flow of the class docstring: a chain of passes from each start, their per-pixel choice, with
         ``fuse`` the fusion with a single pass, with ``refine`` the refinement at the input resolution."""
         h, w = x1.shape[-2:]
         passes = self.passes(h, w)
-        chains = []
-        for start in self.starts:
-            flow = None
-            if start == "global":
-                flow = dominant_translation(x1, x2)[:, :, None, None].expand(-1, -1, h, w).contiguous()
-            for fit in passes:
-                flow = self._pass(x1, x2, fit, flow)
-            chains.append(flow)
+        chains = [self._chain(x1, x2, start, passes) for start in self.starts]
         flow = chains[0] if len(chains) == 1 else fuse_flows(x1, x2, chains, size=self._choice_size(passes[-1], h))
         if self.fuse and (len(passes) > 1 or self.starts != ("zero",)):
             # the single pass from zero; with no coarse pass it is the zero start's chain, already run
