@@ -1,5 +1,6 @@
 """End-to-end tests of the nccflow command line on tiny synthetic data."""
 
+import csv
 import json
 import os
 
@@ -105,6 +106,8 @@ def test_flags_are_named_alike_across_commands(trained, tmp_path, capsys):
         assert main(["eval", "--data", "synthetic:1:5", "--out", str(folder), "--no-progress", *flag]) == 0
         settings = json.loads((folder / "results.json").read_text())["synthetic:1:5"]["settings"]
         assert settings["fuse"] is fused and settings["refine"] is refined, settings
+        rows = list(csv.DictReader(open(folder / "results.csv")))
+        assert rows and all(json.loads(r["settings"]) == settings for r in rows)
         assert settings["starts"] == ["zero", "global"] and settings["max_side"] == 384, settings
     with pytest.raises(SystemExit) as done:
         main(["eval", "--checkpoint", ckpt, "--out", str(tmp_path / "e2")])

@@ -69,7 +69,17 @@ def test_refinement_refuses_bad_input():
         refine_flow(x, x, torch.zeros(1, 2, 32, 40))
     with pytest.raises(ValueError, match="refine_flow needs"):
         refine_flow(x, x[:, :2], torch.zeros(1, 2, 32, 48))
-    for bad in ({"levels": 0}, {"ratio": 1.0}, {"omega": 2.0}, {"sor_iterations": 0}):
+    with pytest.raises(ValueError, match="image2 must be RGB in \\[0, 1\\], got values in \\[0, 255\\]"):
+        refine_flow(x, torch.zeros(1, 3, 32, 48).index_fill_(3, torch.tensor([3]), 255.0), torch.zeros(1, 2, 32, 48))
+    nan = torch.zeros(1, 2, 32, 48)
+    nan[0, 0, 5, 5] = float("nan")
+    with pytest.raises(ValueError, match="flow has non-finite values"):
+        refine_flow(x, x, nan)
+    with pytest.raises(ValueError, match="config must be a VariationalConfig"):
+        refine_flow(x, x, torch.zeros(1, 2, 32, 48), {"levels": 3})
+    assert refine_flow(x[:0], x[:0], torch.zeros(0, 2, 32, 48)).shape == (0, 2, 32, 48)
+    for bad in ({"levels": 0}, {"ratio": 1.0}, {"omega": 2.0}, {"sor_iterations": 0}, {"levels": 2.5},
+                {"alpha": -1.0}, {"alpha": float("nan")}, {"alpha": "20"}, {"sor_iterations": 10 ** 10}):
         with pytest.raises(ValueError, match="VariationalConfig"):
             VariationalConfig(**bad)
 

@@ -212,8 +212,8 @@ def format_table(results: dict[str, dict]) -> str:
 def write_results(results: dict[str, dict], json_path: str | Path, csv_path: str | Path,
                   overwrite: bool = True) -> None:
     """Write results as JSON (everything, per-sample included) and CSV (one row per dataset x aggregation,
-    with the resolution and the checkpoint that produced it; label-free results get the aggregation
-    ``label-free`` and their own columns), each atomically."""
+    with the resolution, the checkpoint and the inference settings that produced it; label-free results get the
+    aggregation ``label-free`` and their own columns), each atomically."""
     with OutputFolder(Path(json_path).parent, overwrite, command="eval") as folder:
         json_path, csv_path = folder.claim([Path(json_path).name, Path(csv_path).name])
         folder.write_bytes(json_path, json.dumps(results, indent=2, default=float))
@@ -226,10 +226,12 @@ def _write_csv(f, results: dict[str, dict]) -> None:
 
     writer = csv.writer(f)
     writer.writerow(["dataset", "aggregation", "pairs", *TABLE_KEYS, *LABEL_FREE_KEYS, "resolution", "checkpoint",
-                     "step"])
+                     "step", "settings"])
     for name, res in results.items():
         ckpt = res.get("checkpoint") or {}
-        tail = [res.get("resolution", ""), ckpt.get("path", ""), ckpt.get("step", "")]
+        # the estimator's inference settings (passes, starts, fusion, refinement) as compact JSON, as results.json
+        settings = json.dumps(res["settings"], sort_keys=True, separators=(",", ":")) if res.get("settings") else ""
+        tail = [res.get("resolution", ""), ckpt.get("path", ""), ckpt.get("step", ""), settings]
         if "label_free" in res:
             writer.writerow([name, "label-free", res["count"], *([""] * len(TABLE_KEYS)),
                              *(res["label_free"][k] for k in LABEL_FREE_KEYS), *tail])

@@ -19,6 +19,7 @@ strided held-out footage).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,6 +59,15 @@ class VariationalConfig:
     omega: float = 1.6
 
     def __post_init__(self) -> None:
+        counts = ("levels", "min_side", "fixed_point_iterations", "sor_iterations")
+        for name in counts:
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or not 0 < value < 2 ** 31:
+                raise ValueError(f"VariationalConfig.{name} must be a positive int, got {value!r}")
+        for name in ("ratio", "alpha", "gamma", "delta", "omega"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) or value < 0:
+                raise ValueError(f"VariationalConfig.{name} must be a finite number >= 0, got {value!r}")
         if self.levels < 1 or not 0 < self.ratio < 1 or self.min_side < 1:
             raise ValueError(f"VariationalConfig needs levels >= 1, 0 < ratio < 1 and min_side >= 1, got "
                              f"levels={self.levels}, ratio={self.ratio}, min_side={self.min_side}")
@@ -95,9 +105,14 @@ def refine_flow(image1: Tensor, image2: Tensor, flow: Tensor, config: Variationa
         config: the energy's weights and the pyramid (:class:`VariationalConfig`).
 
     Returns:
-        (B, 2, H, W) float32 refined flow in px, on ``flow``'s device. Runs on the CPU (OpenCV, with as many
-        threads as torch uses), one pair at a time, whatever the tensors' device. An input less than 2 px on a side
-        is returned as it is.
+        (B, 2, H, W) float32 refined flow in px, on ``flow``'s device, without gradient (the solver is not
+        differentiable). Runs on the CPU (OpenCV, with as many threads as torch uses), one pair at a time, whatever
+        the tensors' device; deterministic, but an iterative solver: a start changed by 1e-4 px can move a few
+        pixels by tenths of a pixel. An input less than 2 px on a side, or an empty batch, is returned as it is.
+
+    Raises:
+        ValueError: shapes that do not match, images outside [0, 1] or not finite, a flow that is not finite, a
+        ``config`` that is not a :class:`VariationalConfig`.
     """
     try:
         import cv2
@@ -109,9 +124,17 @@ def refine_flow(image1: Tensor, image2: Tensor, flow: Tensor, config: Variationa
             flow.shape != (image1.shape[0], 2, *image1.shape[-2:]):
         raise ValueError(f"refine_flow needs (B, 3, H, W) images and a (B, 2, H, W) flow of their size, got "
                          f"{tuple(image1.shape)}, {tuple(image2.shape)} and {tuple(flow.shape)}")
+    if not isinstance(config, VariationalConfig):
+        raise ValueError(f"refine_flow: config must be a VariationalConfig, got {type(config).__name__}")
     h, w = image1.shape[-2:]
-    if min(h, w) < 2:
+    if min(h, w) < 2 or image1.shape[0] == 0:
         return flow.detach().float().clone()
+    for name, image in (("image1", image1), ("image2", image2)):
+        low, high = float(image.detach().min()), float(image.detach().max())
+        if not (math.isfinite(low) and math.isfinite(high)) or low < -1e-3 or high > 1 + 1e-3:  # as image_tensor
+            raise ValueError(f"refine_flow: {name} must be RGB in [0, 1], got values in [{low:g}, {high:g}]")
+    if not bool(torch.isfinite(flow.detach()).all()):
+        raise ValueError("refine_flow: flow has non-finite values (NaN or inf)")
     sizes = refinement_sizes(h, w, config)
     x1, x2, current = image1.detach().float().cpu(), image2.detach().float().cpu(), flow.detach().float().cpu()
     solver = cv2.VariationalRefinement_create()
