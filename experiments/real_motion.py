@@ -83,8 +83,8 @@ SETTINGS = {
 
 
 class ChosenAtInputSize(Estimator):
-    """The two-start default with the starts' chains compared at the input size instead of their last pass's size
-    (the evidence for :meth:`nccflow.inference.estimator.Estimator._choice_size`)."""
+    """The starts' chains compared at the input size instead of the final pass's working size (the evidence for
+    :meth:`nccflow.inference.estimator.Estimator._choice_size`)."""
 
     def _choice_size(self, fit, h):
         return None
@@ -265,6 +265,13 @@ def write_tables() -> None:
              "Written by `experiments/real_motion.py` from `docs/real-motion/*.json` (per-image mean EPE in px; "
              "label-free figures where there is no ground truth). Lower is better everywhere.", ""]
     lines += _overview()
+    lines += ["## settings", "", "A row named MODEL, SETTING ran MODEL with these `Estimator` keyword arguments (float32; "
+              "the options not named are the estimator's defaults: one pass at the input size from zero, no "
+              "refinement).",
+              "", "| setting | Estimator arguments |", "|---|---|"]
+    lines += [f"| {label} | `{options}` |" for label, options in SETTINGS.items()]
+    lines += [f"| {label} | `{options}`; {' '.join(cls.__doc__.split())} |" for label, (cls, options) in VARIANTS.items()]
+    lines.append("")
     for part in PARTS:
         path = OUT / f"{part}.json"
         if not path.is_file():
