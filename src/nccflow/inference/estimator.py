@@ -101,8 +101,9 @@ class Estimator:
     pixel by local census error judged at the final pass's working size
     (:func:`nccflow.evaluation.labelfree.fuse_flows`): the pan's start wins on the background, the zero start on
     what moves against it. With ``fuse``, a plain single pass at the working size is run as well and fused with
-    that answer per pixel at the input resolution (finer detail on small motion, one more pass; it also picks the
-    single pass on some large motions it misses: ``docs/real-motion.md``). With ``refine``, the flow is last
+    that answer per pixel at the input resolution (one more pass; with ``footage-cpu`` it helps Chairs and Sintel
+    and loses KITTI and the warped frames, because the single pass wins some pixels whose large motion it misses:
+    ``docs/real-motion.md``). With ``refine``, the flow is last
     refined at the input resolution by :func:`nccflow.inference.refinement.refine_flow` (a variational energy
     minimised from the network's answer on a small pyramid: sub-pixel detail the network at its working size
     cannot give; on the CPU, OpenCV).

@@ -2,8 +2,9 @@
 
 The network finds the motion; this step sharpens it. Each level of a small image pyramid (finest = the input
 size) minimises, from the flow it is given, the energy of Brox et al. (2004, "High accuracy optical flow
-estimation based on a theory for warping", eq. 5) as DIS does after its patch search (Kroeger et al. 2016,
-"Fast optical flow using dense inverse search", Sec. 2.3):
+estimation based on a theory for warping": grey-value and gradient constancy with a smoothness term, each under
+a robust penalty), as DIS does after its patch search (Kroeger et al. 2016, "Fast optical flow using dense
+inverse search", its variational refinement):
 
     E(u) = sum_x  delta * Psi(|I2(x + u) - I1(x)|^2) + gamma * Psi(|grad I2(x + u) - grad I1(x)|^2)
                  + alpha * Psi(|grad u_x|^2 + |grad u_y|^2),          Psi(s^2) = sqrt(s^2 + eps^2),
@@ -11,10 +12,10 @@ estimation based on a theory for warping", eq. 5) as DIS does after its patch se
 linearised about the current flow and solved by fixed-point iterations with successive over-relaxation inside
 (:class:`cv2.VariationalRefinement`, on grey images). It is not part of the NccFlow paper: the paper's losses
 train the network, and this refines what the trained network outputs. The weights of the energy and the SOR
-settings are OpenCV's defaults; the pyramid (levels, ratio), the fixed-point iterations and where the estimator
-applies it were compared in ``experiments/real_motion.py`` (``docs/real-motion.md``: small motion on the Chairs,
-Sintel and KITTI samples, 20-200 px on the synthetic-large and footage-warped splits, label-free figures on
-strided held-out footage).
+settings are OpenCV's defaults, and ``min_side`` is only a floor for tiny inputs; the pyramid (levels, ratio),
+the fixed-point iterations and where the estimator applies it were compared in ``experiments/real_motion.py``
+(``docs/real-motion.md``: small motion on the Chairs, Sintel and KITTI samples, 20-200 px on the synthetic-large
+and footage-warped splits, label-free figures on strided held-out footage).
 """
 
 from __future__ import annotations
@@ -59,8 +60,7 @@ class VariationalConfig:
     omega: float = 1.6
 
     def __post_init__(self) -> None:
-        counts = ("levels", "min_side", "fixed_point_iterations", "sor_iterations")
-        for name in counts:
+        for name in ("levels", "min_side", "fixed_point_iterations", "sor_iterations"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or not 0 < value < 2 ** 31:
                 raise ValueError(f"VariationalConfig.{name} must be a positive int, got {value!r}")
@@ -68,12 +68,9 @@ class VariationalConfig:
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) or value < 0:
                 raise ValueError(f"VariationalConfig.{name} must be a finite number >= 0, got {value!r}")
-        if self.levels < 1 or not 0 < self.ratio < 1 or self.min_side < 1:
-            raise ValueError(f"VariationalConfig needs levels >= 1, 0 < ratio < 1 and min_side >= 1, got "
-                             f"levels={self.levels}, ratio={self.ratio}, min_side={self.min_side}")
-        if min(self.fixed_point_iterations, self.sor_iterations) < 1 or not 0 < self.omega < 2:
-            raise ValueError("VariationalConfig needs at least one fixed-point and one SOR iteration and "
-                             f"0 < omega < 2, got {self.fixed_point_iterations}, {self.sor_iterations}, {self.omega}")
+        if not 0 < self.ratio < 1 or not 0 < self.omega < 2:
+            raise ValueError(f"VariationalConfig needs 0 < ratio < 1 and 0 < omega < 2 (successive over-relaxation), "
+                             f"got ratio={self.ratio}, omega={self.omega}")
 
 
 # The estimator's refinement (``Estimator(refine=True)``); chosen on docs/real-motion.md.
