@@ -124,6 +124,82 @@ def test_estimator_leaves_the_callers_model_alone():
         nccflow.Estimator(torch.nn.Conv2d(3, 2, 1), device="cpu")
 
 
+@pytest.mark.parametrize("options, message", [
+    ({"fuse": "false"}, "fuse must be True or False"),  # bool("false") is True: a string must not turn it on
+    ({"refine": 1}, "refine must be True or False"),
+    ({"max_side": 0}, "max_side must be a positive integer"),
+    ({"max_side": -5}, "max_side must be a positive integer"),
+    ({"max_side": 384.5}, "max_side must be a positive integer"),
+    ({"max_side": "384"}, "max_side must be a positive integer"),
+    ({"max_side": True}, "max_side must be a positive integer"),
+    ({"size": (64.5, 64)}, r"size\[0\] \(H\) must be a positive integer"),
+    ({"size": (64,)}, "size must be two positive integers"),
+    ({"coarse_to_fine": (100.7,)}, "each side of coarse_to_fine must be a positive integer"),
+    ({"coarse_to_fine": 192}, "coarse_to_fine must be a sequence"),
+    ({"coarse_to_fine": None}, "coarse_to_fine must be a sequence"),
+    ({"size": 384}, "size must be two positive integers"),
+    ({"size": (64, 0)}, r"size\[1\] \(W\) must be a positive integer"),
+])
+def test_the_estimator_refuses_options_outside_their_domain(options, message):
+    error = TypeError if set(options) <= {"fuse", "refine"} else ValueError
+    with pytest.raises(error, match=message):
+        nccflow.Estimator(ConstantFlow(), device="cpu", precision="float32", **options)
+
+
+def test_fit_to_network_enforces_its_side_contract():
+    """Where the contract is defined: a max_side of 0 was read as "no limit", a float one silently rounded."""
+    for bad in (0, 2.5, True, "384"):
+        with pytest.raises(ValueError, match="max_side must be a positive integer"):
+            fit_to_network(100, 200, 32, max_side=bad)
+    with pytest.raises(ValueError, match=r"size\[1\] \(W\) must be a positive integer"):
+        fit_to_network(100, 200, 32, size=(64, 0))
+    assert fit_to_network(100, 200, 32, max_side=np.int32(100)).working_size == (50, 100)
+
+
+def test_the_estimator_accepts_numpy_scalars_for_its_options():
+    est = nccflow.Estimator(ConstantFlow(), device="cpu", precision="float32", max_side=np.int64(96),
+                            size=None, coarse_to_fine=np.array([64]), fuse=np.bool_(False), refine=np.bool_(False))
+    assert est.settings["max_side"] == 96 and type(est.settings["max_side"]) is int
+    assert est.settings["coarse_to_fine"] == [64] and type(est.settings["coarse_to_fine"][0]) is int
+    assert est.settings["fuse"] is False
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda: (torch.full((1, 3, 32, 32), 200, dtype=torch.uint8),) * 2, "float tensor in \\[0, 1\\], got torch.uint8"),
+    (lambda: (torch.full((1, 3, 32, 32), 200.0),) * 2, "must be RGB in \\[0, 1\\], got values in \\[200, 200\\]"),
+    (lambda: (torch.full((1, 3, 32, 32), float("nan")), torch.zeros(1, 3, 32, 32)), "image1 must be RGB in"),
+    (lambda: (torch.zeros(1, 3, 32, 32), torch.zeros(1, 3, 32, 48)), "same size"),
+    (lambda: (np.zeros((1, 3, 32, 32), np.float32),) * 2, "must be a torch tensor"),
+])
+def test_predict_batch_refuses_what_is_not_a_batch_of_images_in_0_1(make, message):
+    """uint8 or 0-255 float images would otherwise run as images 255 times too bright (they did, before)."""
+    est = nccflow.Estimator(ConstantFlow(), device="cpu", precision="float32")
+    with pytest.raises(ValueError, match=f"predict_batch: .*{message}"):
+        est.predict_batch(*make())
+    assert est.network.seen == []
+
+
+def test_predict_batch_takes_any_float_batch_within_the_tolerance_of_0_1():
+    from nccflow.models.fitting import IMAGE_TOLERANCE
+
+    est = nccflow.Estimator(ConstantFlow(), device="cpu", precision="float32")
+    near = torch.full((1, 3, 32, 32), 1 + IMAGE_TOLERANCE / 2)
+    for dtype in (torch.float16, torch.bfloat16, torch.float64):
+        assert est.predict_batch(near.to(dtype), torch.zeros(1, 3, 32, 32, dtype=dtype)).flow.dtype == torch.float32
+    with pytest.raises(ValueError, match="image2 must be RGB in"):
+        est.predict_batch(near, near + IMAGE_TOLERANCE)
+
+
+def test_predict_batch_of_an_empty_batch_is_empty():
+    est = nccflow.Estimator(ConstantFlow(), device="cpu", precision="float32", refine=True)
+    empty = torch.zeros(0, 3, 40, 56)
+    out = est.predict_batch(empty, empty)
+    assert out.flow.shape == (0, 2, 40, 56) and out.visible is None
+    out = est.predict_batch(empty, empty, occlusion=True)
+    assert out.flow.shape == (0, 2, 40, 56) and out.visible.shape == (0, 1, 40, 56)
+    assert est.network.seen == []
+
+
 def test_coarse_to_fine_finds_motion_beyond_the_search_range_of_one_pass():
     h, w, shift = 128, 512, 40  # 40 px: beyond the +-16 px the network can see at full size
     x1 = _texture(h, w)
@@ -380,6 +456,19 @@ def test_small_inputs_run_each_start_once_and_old_checkpoints_keep_their_start(t
                            model.state_dict(), estimator={"global_init": True, "coarse_to_fine": [64]})
     assert nccflow.load_estimator(path, device="cpu").settings["starts"] == ["global"]
     assert "dominant translation" in describe_settings({"coarse_to_fine": [192], "starts": "global"})
+
+
+def test_a_checkpoint_recommending_a_bad_setting_is_named_and_can_be_overridden(tmp_path):
+    """A checkpoint from before the side contract may recommend max_side 0 (then "no limit"): loading it names the
+    file and the recommended keys, and the caller's own option wins."""
+    from nccflow.models.checkpoint import save_checkpoint
+
+    options = {"channels": 8, "decoder_widths": [8] * 5, "refine_widths": [8] * 6, "num_levels": 3}
+    model = nccflow.build_model("pwc", **options)
+    path = save_checkpoint(tmp_path / "old.pt", "pwc", options, model.state_dict(), estimator={"max_side": 0})
+    with pytest.raises(ValueError, match=r"old\.pt: max_side must be a positive integer.*\['max_side'\]"):
+        nccflow.load_estimator(path, device="cpu")
+    assert nccflow.load_estimator(path, device="cpu", max_side=None).settings["max_side"] is None
 
 
 def test_both_starts_run_every_pass_before_the_choice_judged_at_the_final_working_size():

@@ -341,7 +341,7 @@ class FlowStatistics:
         if estimator is None:
             from .estimator import load_estimator
 
-            options = {"precision": precision} | ({"max_side": max_side} if max_side else {}) | \
+            options = {"precision": precision} | ({"max_side": max_side} if max_side is not None else {}) | \
                 ({"refine": refine} if refine is not None else {})
             estimator = load_estimator(checkpoint, device=device, **options)
         self.estimator = estimator

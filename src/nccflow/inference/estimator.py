@@ -18,7 +18,16 @@ from ..evaluation.labelfree import fuse_flows
 from ..losses.occlusion import brox_visibility
 from ..losses.photometric import grey255
 from ..models.base import FlowPrediction
-from ..models.fitting import FIT_MODES, Fit, fit_to_network, image_tensor, scaled_size
+from ..models.fitting import (
+    FIT_MODES,
+    Fit,
+    check_images,
+    check_side,
+    check_size,
+    fit_to_network,
+    image_tensor,
+    scaled_size,
+)
 from .adapt import AdaptConfig, adapt
 from .refinement import VARIATIONAL, VariationalConfig, refine_flow
 from .shipped import SHIPPED_MODELS
@@ -71,6 +80,13 @@ def dominant_translation(image1: Tensor, image2: Tensor, side: int = GLOBAL_STAR
     return torch.tensor(out, dtype=torch.float32, device=image1.device)
 
 
+def _flag(value, name: str) -> bool:
+    """An on/off option as a bool; not ``bool(value)``, which would read ``"false"`` or ``"none"`` as on."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be True or False, got {value!r}")
+    return bool(value)
+
+
 def _versions(module: nn.Module) -> tuple[int, ...]:
     """The in-place version counters of a module's tensors: they change whenever an optimiser step or
     ``load_state_dict`` writes into them."""
@@ -113,8 +129,9 @@ class Estimator:
             the estimator's device, channels-last, in eval mode; :func:`~nccflow.core.precision.inference_network`).
         device: torch device; CUDA when available by default.
         mode: ``"pad"`` or ``"resize"`` (see :mod:`nccflow.models.fitting`).
-        max_side: downsize inputs whose longer side exceeds it (ignored with ``size``).
-        size: (H, W) to run the final pass at; None for the input size.
+        max_side: downsize inputs whose longer side exceeds it, a positive int (ignored with ``size``); None for
+            no limit.
+        size: (H, W) positive ints to run the final pass at; None for the input size.
         precision: ``"auto"`` (bfloat16 where the device has it in hardware,
             :func:`~nccflow.core.precision.fast_bfloat16`, else float32), ``"float32"`` (the reference) or
             ``"bfloat16"``; either way the network runs as a channels-last copy made at construction (in bfloat16
@@ -128,6 +145,11 @@ class Estimator:
         checkpoint: where the network came from (``path``, ``step``), as :func:`load_estimator` records it.
         recommended: the inference settings its checkpoint or shipped entry recommends.
         adapted: the record of :func:`nccflow.inference.adapt.adapt` when the network is an adapted copy.
+
+    Raises:
+        ValueError: an option outside its domain (sides by :func:`~nccflow.models.fitting.check_side`), in one
+        line that names it. TypeError: ``fuse`` or ``refine`` not a bool (a string such as ``"false"`` would
+        otherwise read as on), or a model without the flow-network contract.
 
     ``checkpoint``, ``recommended`` and ``adapted`` are read-only records (copies are returned). The
     estimator runs a channels-last copy of the network (in bfloat16 for ``"bfloat16"``); when the network's weights
@@ -160,21 +182,20 @@ class Estimator:
                                                  "expect it to be slower than float32", self.device)
         master = model if _device_of(model) in (None, self.device) else copy.deepcopy(model).to(self.device)
         self.network = inference_network(master, self.precision)
-        self.mode, self.max_side, self.multiple = mode, max_side, multiple
-        if size is not None:
-            size = (int(size[0]), int(size[1]))
-            if min(size) < 1:
-                raise ValueError(f"size must be two positive integers (H, W), got {size}")
-        self.size = size
-        sides = tuple(int(s) for s in coarse_to_fine)
+        self.mode, self.multiple = mode, multiple
+        self.max_side = None if max_side is None else check_side(max_side, "max_side")
+        self.size = None if size is None else check_size(size)
+        if isinstance(coarse_to_fine, (str, bytes)) or not hasattr(coarse_to_fine, "__iter__"):
+            raise ValueError(f"coarse_to_fine must be a sequence of sides in px (() for one pass), got "
+                             f"{coarse_to_fine!r}")
+        sides = tuple(check_side(s, "each side of coarse_to_fine") for s in coarse_to_fine)
         if any(s < multiple for s in sides) or list(sides) != sorted(set(sides)):
             raise ValueError(f"coarse_to_fine must be increasing sides of at least {multiple} px, got {list(sides)}")
         starts = (starts,) if isinstance(starts, str) else tuple(starts)
         if not starts or any(x not in STARTS for x in starts) or list(starts) != [x for x in STARTS if x in starts]:
             raise ValueError(f"starts must be a non-empty subset of {list(STARTS)} in that order, got {list(starts)}")
-        if not isinstance(refine, (bool, np.bool_)):  # not bool(...): refine="none" would turn it on
-            raise TypeError(f"refine must be True or False, got {refine!r}")
-        self.coarse_to_fine, self.fuse, self.starts, self.refine = sides, bool(fuse), starts, bool(refine)
+        self.coarse_to_fine, self.starts = sides, starts
+        self.fuse, self.refine = _flag(fuse, "fuse"), _flag(refine, "refine")
         self._records = {"checkpoint": dict(checkpoint or {}), "recommended": dict(recommended or {}),
                          "adapted": dict(adapted) if adapted is not None else None}
         self._master = master
@@ -291,13 +312,20 @@ class Estimator:
 
         Returns:
             A :class:`FlowPrediction`: ``flow`` (B, 2, H, W) float32 in pixels; with ``occlusion``, ``visible``
-            (B, 1, H, W), the forward-backward check of the two directions (1 = visible), else None.
+            (B, 1, H, W), the forward-backward check of the two directions (1 = visible), else None. An empty
+            batch (B = 0) gives empty tensors.
+
+        Raises:
+            ValueError: images that are not floating (B, 3, H, W) tensors of one shape with finite values in
+            [0, 1] (:func:`~nccflow.models.fitting.check_images`: divide a uint8 batch by 255; :meth:`predict`
+            takes uint8 arrays).
         """
-        if image1.shape != image2.shape or image1.ndim != 4 or image1.shape[1] != 3:
-            raise ValueError(f"image pairs must both be (B, 3, H, W) of the same size, got "
-                             f"{tuple(image1.shape)} and {tuple(image2.shape)}")
+        check_images(image1, image2, "predict_batch")
         x1, x2 = image1.to(self.device, torch.float32), image2.to(self.device, torch.float32)
         b = x1.shape[0]
+        if b == 0:
+            empty = x1.new_zeros(0, 2, *x1.shape[-2:])
+            return FlowPrediction(empty, x1.new_zeros(0, 1, *x1.shape[-2:]) if occlusion else None)
         if occlusion:
             x1, x2 = torch.cat([x1, x2]), torch.cat([x2, x1])
         self._refresh()
@@ -369,5 +397,13 @@ def load_estimator(checkpoint: str | os.PathLike, device=None, resolution: str =
     if resolution == "train" and training_size(data) is not None:
         kwargs["size"] = training_size(data)
     kwargs.update(options)
-    return Estimator(model_from_checkpoint(data, path), device=device, **kwargs,
-                     checkpoint={"path": str(path), "step": data.get("step")}, recommended=recommended)
+    model = model_from_checkpoint(data, path)
+    try:
+        return Estimator(model, device=device, **kwargs, checkpoint={"path": str(path), "step": data.get("step")},
+                         recommended=recommended)
+    except (TypeError, ValueError) as e:
+        from_file = sorted(k for k in kwargs if k not in options and k in recommended)
+        if not from_file:
+            raise
+        raise type(e)(f"{path}: {e} (settings recommended by the checkpoint: {from_file}; pass them to override, "
+                      f"e.g. max_side=None)") from e

@@ -30,6 +30,7 @@ from torch import Tensor
 
 from ..core.warping import resize_flow
 from ..losses.photometric import grey255
+from ..models.fitting import check_images
 
 __all__ = ["VariationalConfig", "VARIATIONAL", "refinement_sizes", "refine_flow"]
 
@@ -105,11 +106,13 @@ def refine_flow(image1: Tensor, image2: Tensor, flow: Tensor, config: Variationa
         (B, 2, H, W) float32 refined flow in px, on ``flow``'s device, without gradient (the solver is not
         differentiable). Runs on the CPU (OpenCV, with as many threads as torch uses), one pair at a time, whatever
         the tensors' device; deterministic, but an iterative solver: a start changed by 1e-4 px can move a few
-        pixels by tenths of a pixel. An input less than 2 px on a side, or an empty batch, is returned as it is.
+        pixels by tenths of a pixel. Valid inputs less than 2 px on a side, or an empty batch, are returned as
+        they are.
 
     Raises:
-        ValueError: shapes that do not match, images outside [0, 1] or not finite, a flow that is not finite, a
-        ``config`` that is not a :class:`VariationalConfig`.
+        ValueError: shapes that do not match, images that are not float tensors with finite values in [0, 1]
+        (:func:`~nccflow.models.fitting.check_images`), a flow that is not finite, a ``config`` that is not a
+        :class:`VariationalConfig`.
     """
     try:
         import cv2
@@ -123,13 +126,10 @@ def refine_flow(image1: Tensor, image2: Tensor, flow: Tensor, config: Variationa
                          f"{tuple(image1.shape)}, {tuple(image2.shape)} and {tuple(flow.shape)}")
     if not isinstance(config, VariationalConfig):
         raise ValueError(f"refine_flow: config must be a VariationalConfig, got {type(config).__name__}")
+    check_images(image1, image2, "refine_flow")
     h, w = image1.shape[-2:]
     if min(h, w) < 2 or image1.shape[0] == 0:
         return flow.detach().float().clone()
-    for name, image in (("image1", image1), ("image2", image2)):
-        low, high = float(image.detach().min()), float(image.detach().max())
-        if not (math.isfinite(low) and math.isfinite(high)) or low < -1e-3 or high > 1 + 1e-3:  # as image_tensor
-            raise ValueError(f"refine_flow: {name} must be RGB in [0, 1], got values in [{low:g}, {high:g}]")
     if not bool(torch.isfinite(flow.detach()).all()):
         raise ValueError("refine_flow: flow has non-finite values (NaN or inf)")
     sizes = refinement_sizes(h, w, config)

@@ -29,15 +29,65 @@ from torch import Tensor
 
 from ..core.warping import resize_flow
 
-__all__ = ["FIT_MODES", "Fit", "fit_to_network", "scaled_size", "image_tensor"]
+__all__ = ["FIT_MODES", "IMAGE_TOLERANCE", "Fit", "fit_to_network", "scaled_size", "image_tensor", "check_images",
+           "check_side", "check_size"]
 
 FIT_MODES = ("pad", "resize")
+# How far outside [0, 1] a float image may stray (rounding of a conversion) before it is refused as not in [0, 1].
+IMAGE_TOLERANCE = 1e-3
+
+
+def check_side(value, name: str) -> int:
+    """``value`` as a side length in pixels: a positive integer (a Python or NumPy int, not a bool or a float).
+
+    Raises:
+        ValueError: anything else, naming ``name``.
+    """
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < 1:
+        hint = " (None for no limit)" if name == "max_side" else ""
+        raise ValueError(f"{name} must be a positive integer number of pixels{hint}, got {value!r}")
+    return int(value)
+
+
+def check_size(size, name: str = "size") -> tuple[int, int]:
+    """``size`` as an (H, W) pair of :func:`check_side` sides.
+
+    Raises:
+        ValueError: anything but two positive integers, naming ``name``.
+    """
+    if isinstance(size, (str, bytes)) or not hasattr(size, "__len__") or len(size) != 2:
+        raise ValueError(f"{name} must be two positive integers (H, W), got {size!r}")
+    return check_side(size[0], f"{name}[0] (H)"), check_side(size[1], f"{name}[1] (W)")
+
+
+def check_images(image1: Tensor, image2: Tensor, name: str) -> None:
+    """Check a batch of image pairs as the network's input: two floating (B, 3, H, W) tensors of one shape with
+    finite values in [0, 1] (within :data:`IMAGE_TOLERANCE`); ``name`` is the caller a ValueError names.
+
+    Raises:
+        ValueError: the first thing that is wrong, in one line.
+    """
+    for arg, image in (("image1", image1), ("image2", image2)):
+        if not isinstance(image, Tensor):
+            raise ValueError(f"{name}: {arg} must be a torch tensor (B, 3, H, W), got {type(image).__name__}")
+    if image1.shape != image2.shape or image1.ndim != 4 or image1.shape[1] != 3:
+        raise ValueError(f"{name}: image pairs must both be (B, 3, H, W) of the same size, got "
+                         f"{tuple(image1.shape)} and {tuple(image2.shape)}")
+    for arg, image in (("image1", image1), ("image2", image2)):
+        if not image.is_floating_point():
+            hint = " (divide uint8 images by 255)" if image.dtype == torch.uint8 else ""
+            raise ValueError(f"{name}: {arg} must be a float tensor in [0, 1], got {image.dtype}{hint}")
+        if image.numel() == 0:
+            continue
+        low, high = (float(v) for v in torch.aminmax(image.detach()))
+        if not (np.isfinite(low) and np.isfinite(high)) or low < -IMAGE_TOLERANCE or high > 1 + IMAGE_TOLERANCE:
+            raise ValueError(f"{name}: {arg} must be RGB in [0, 1], got values in [{low:g}, {high:g}]")
 
 
 def scaled_size(h: int, w: int, max_side: int | None) -> tuple[int, int]:
-    """(h, w) scaled down (aspect kept, rounded) so that the longer side is at most ``max_side``; unchanged
-    when it already is or ``max_side`` is None."""
-    if not max_side or max(h, w) <= max_side:
+    """(h, w) scaled down (aspect kept, rounded) so that the longer side is at most ``max_side`` (a positive int,
+    :func:`check_side`); unchanged when it already is or ``max_side`` is None."""
+    if max_side is None or max(h, w) <= check_side(max_side, "max_side"):
         return h, w
     s = max_side / max(h, w)
     return max(1, round(h * s)), max(1, round(w * s))
@@ -82,11 +132,15 @@ def fit_to_network(h: int, w: int, multiple: int, size: tuple[int, int] | None =
         h, w: input size in pixels.
         multiple: the network's ``multiple`` (output stride), >= 1.
         size: (H, W) working size to resize every input to; None to keep the input's (downsized by ``max_side``).
-        max_side: longest working side; larger inputs are scaled down to it (ignored with ``size``).
+        max_side: longest working side, a positive int or None; larger inputs are scaled down to it (ignored
+            with ``size``).
         mode: ``"pad"`` (replicate-pad up to the next multiples) or ``"resize"`` (resize to the nearest ones).
 
     Returns:
         The :class:`Fit`.
+
+    Raises:
+        ValueError: a mode, multiple, input size, ``size`` or ``max_side`` out of its domain (:func:`check_side`).
     """
     if mode not in FIT_MODES:
         raise ValueError(f"mode must be one of {FIT_MODES}, got {mode!r}")
@@ -95,9 +149,7 @@ def fit_to_network(h: int, w: int, multiple: int, size: tuple[int, int] | None =
     if min(h, w) < 1:
         raise ValueError(f"input size must be positive, got {h}x{w}")
     if size is not None:
-        working = (int(size[0]), int(size[1]))
-        if min(working) < 1:
-            raise ValueError(f"size must be two positive integers (H, W), got {size}")
+        working = check_size(size)
     else:
         working = scaled_size(h, w, max_side)
     m = multiple
@@ -121,7 +173,7 @@ def image_tensor(image, name: str) -> Tensor:
         arr = arr.astype(np.float32) / 255.0
     elif np.issubdtype(arr.dtype, np.floating):
         arr = arr.astype(np.float32)
-        if arr.size and (arr.min() < -1e-3 or arr.max() > 1 + 1e-3):
+        if arr.size and (arr.min() < -IMAGE_TOLERANCE or arr.max() > 1 + IMAGE_TOLERANCE):
             raise ValueError(f"{name}: float images must lie in [0, 1], got [{arr.min():.3g}, {arr.max():.3g}]")
     else:
         raise ValueError(f"{name} must be uint8 or float in [0, 1], got {arr.dtype}")

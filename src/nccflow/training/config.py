@@ -36,7 +36,7 @@ from ..losses.objective import LossConfig
 from ..models.checkpoint import plain_data
 
 __all__ = ["ModelConfig", "DataConfig", "AugmentConfig", "OptimConfig", "TrainConfig", "PRESETS", "ParsedConfig",
-           "preset", "parse_config", "load_config", "apply_overrides", "config_from_dict", "validate",
+           "preset", "parse_config", "load_config", "config_from_dict", "validate",
            "resolve_derived", "dotted_items", "ConfigError"]
 
 
@@ -494,15 +494,6 @@ def _override(item: str) -> tuple[str, object]:
         return key.strip(), yaml.safe_load(raw)
     except yaml.YAMLError as e:
         raise ConfigError(f"override {item!r}: value is not valid YAML ({e})") from e
-
-
-def apply_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
-    """A new configuration: ``config`` with ``section.key=value`` strings applied; values are parsed as YAML
-    (``1e-4``, ``[96, 128]``, ``true``, ``null``), numbers in strings converted by the field's type."""
-    for item in overrides:
-        key, value = _override(item)
-        config = _merge(config, _nested(key, value))
-    return config
 
 
 def _read_yaml(path: str | os.PathLike) -> dict:
