@@ -19,6 +19,11 @@ pass at the input size with the refinement. Parts:
 4. Filling the pixels that fail the forward-backward check from their consistent neighbours before the
    refinement: a confidence-weighted guided filter (He et al. 2010, grey guide, at a quarter of the input size)
    of radius 8, 16 or 32 input px, on every sample group.
+5. The two variants of ``experiments/real_motion.py`` that add a route from a 96 px pass
+   (:class:`real_motion.GlobalAlsoFromACoarserPass`, :class:`real_motion.ThirdChainFromACoarserPass`) on the
+   KITTI and Chairs pairs: EPE beside the label-free figures of the flows both ways
+   (:func:`nccflow.evaluation.labelfree.label_free_metrics`), to see whether ``fb`` and ``photo``, the figures of
+   the strided footage, rank them as the ground truth does.
 
 Minutes on the 2-core CPU.
 """
@@ -37,10 +42,11 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from paths import SAMPLE_GROUPS, SAMPLES  # noqa: E402
+from real_motion import GlobalAlsoFromACoarserPass, ThirdChainFromACoarserPass  # noqa: E402
 
 from nccflow import Estimator, load_estimator  # noqa: E402
 from nccflow.data import from_spec  # noqa: E402
-from nccflow.evaluation.labelfree import fuse_flows  # noqa: E402
+from nccflow.evaluation.labelfree import fuse_flows, label_free_metrics  # noqa: E402
 from nccflow.inference.refinement import VARIATIONAL, grey255, refine_flow  # noqa: E402
 
 BANDS = ((0, 10), (10, 40), (40, float("inf")))
@@ -176,6 +182,23 @@ def main() -> None:
                 filled = fill_inconsistent(x1, p.flow, visible, radius)
                 row.append(f"r{radius} {mean_epe(refine_flow(x1, x2, filled, VARIATIONAL), s):.3f}")
             print(f"{g} #{i}: " + ", ".join(row))
+
+    print("\n## 5. a route from a 96 px pass: EPE against the label-free figures (flows both ways)")
+    variants = {"default": default,
+                "global start also from 96": GlobalAlsoFromACoarserPass(model, device="cpu", precision="float32",
+                                                                        **settings, refine=True),
+                "third chain from 96": ThirdChainFromACoarserPass(model, device="cpu", precision="float32",
+                                                                  **settings, refine=True)}
+    for g in ("kitti 2015 000000", "chairs 00001-00003"):
+        ds = groups[g]
+        for i in range(len(ds)):
+            s = ds[i]
+            x1, x2 = s["images"][0:1], s["images"][1:2]
+            for label, method in variants.items():
+                both = method.predict_batch(torch.cat([x1, x2]), torch.cat([x2, x1])).flow
+                lf = label_free_metrics(x1, x2, both[0:1], both[1:2])[0]
+                print(f"{g} #{i}, {label}: EPE {mean_epe(both[0:1], s):.3f}, photo {lf['photo']:.2f}, "
+                      f"fb {lf['fb']:.2f}, census {lf['census']:.3f}")
 
 
 if __name__ == "__main__":

@@ -44,6 +44,7 @@ from nccflow.data import from_spec  # noqa: E402
 from nccflow.evaluation.evaluate import evaluate, zero_flow_estimator  # noqa: E402
 from nccflow.evaluation.labelfree import fuse_flows  # noqa: E402
 from nccflow.inference.refinement import VariationalConfig, refine_flow  # noqa: E402
+from nccflow.models.fitting import fit_to_network  # noqa: E402
 from nccflow.training.trainer import find_latest_checkpoint  # noqa: E402
 
 OUT = ROOT / "docs" / "real-motion"
@@ -120,13 +121,45 @@ class LightRefinement(Estimator):
     refinement = VariationalConfig(fixed_point_iterations=5)
 
 
+class GlobalAlsoFromACoarserPass(Estimator):
+    """The default, but the global start's chain also runs from a pass at a longer side of 96 px before the coarse
+    pass; the two routes are chosen per pixel at the coarse pass's working size, then the final pass runs from the
+    winner (the zero start's chain as in the default)."""
+
+    def _flow(self, x1, x2):
+        h, w = x1.shape[-2:]
+        *coarse, final = self.passes(h, w)
+        zero = self._chain(x1, x2, "zero", [*coarse, final])
+        coarser = fit_to_network(h, w, self.multiple, max_side=96, mode=self.mode)
+        routes = [self._chain(x1, x2, "global", coarse), self._chain(x1, x2, "global", [coarser, *coarse])]
+        pan = self._pass(x1, x2, final, fuse_flows(x1, x2, routes, size=coarse[-1].working_size))
+        flow = fuse_flows(x1, x2, [zero, pan], size=self._choice_size(final, h))
+        return refine_flow(x1, x2, flow, self.refinement) if self.refine else flow
+
+
+class ThirdChainFromACoarserPass(Estimator):
+    """The default with a third chain: from the global start through a pass at a longer side of 96 px, then the
+    default's passes; the three chains are chosen per pixel at the final pass's working size."""
+
+    def _flow(self, x1, x2):
+        h, w = x1.shape[-2:]
+        passes = self.passes(h, w)
+        coarser = fit_to_network(h, w, self.multiple, max_side=96, mode=self.mode)
+        chains = [self._chain(x1, x2, "zero", passes), self._chain(x1, x2, "global", passes),
+                  self._chain(x1, x2, "global", [coarser, *passes])]
+        flow = fuse_flows(x1, x2, chains, size=self._choice_size(passes[-1], h))
+        return refine_flow(x1, x2, flow, self.refinement) if self.refine else flow
+
+
 # Settings that need another estimator class: label -> (class, keyword arguments).
 _DEFAULT = {"max_side": 384, "coarse_to_fine": (192,), "starts": ("zero", "global"), "refine": True}
 VARIANTS = {"192-384 two starts + refine, chosen at the input size": (ChosenAtInputSize, _DEFAULT),
             "192-384 two starts + refine, chosen before the last pass": (ChosenBeforeTheLastPass, _DEFAULT),
             "192-384 two starts + refine at the input size only": (OneLevelRefinement, _DEFAULT),
             "192-384 two starts + refine, 3 octave levels": (OctaveRefinement, _DEFAULT),
-            "192-384 two starts + refine, 5 fixed-point iterations": (LightRefinement, _DEFAULT)}
+            "192-384 two starts + refine, 5 fixed-point iterations": (LightRefinement, _DEFAULT),
+            "192-384 two starts + refine, global start also from 96": (GlobalAlsoFromACoarserPass, _DEFAULT),
+            "192-384 two starts + refine, third chain from 96": (ThirdChainFromACoarserPass, _DEFAULT)}
 ADAPT_PAIRS_PER_GROUP = 1  # the first pair of each group (an adaptation takes minutes on the 2-core CPU)
 RUNS = {"footage-motion-cpu (run)": ROOT / "runs" / "footage-motion-cpu"}
 
