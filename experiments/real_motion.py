@@ -121,6 +121,12 @@ class LightRefinement(Estimator):
     refinement = VariationalConfig(fixed_point_iterations=5)
 
 
+class StrongerGradientConstancy(Estimator):
+    """The default with the refinement's gradient-constancy weight doubled (gamma 20 instead of OpenCV's 10)."""
+
+    refinement = VariationalConfig(gamma=20.0)
+
+
 class GlobalAlsoFromACoarserPass(Estimator):
     """The default, but the global start's chain also runs from a pass at a longer side of 96 px before the coarse
     pass; the two routes are chosen per pixel at the coarse pass's working size, then the final pass runs from the
@@ -158,6 +164,7 @@ VARIANTS = {"192-384 two starts + refine, chosen at the input size": (ChosenAtIn
             "192-384 two starts + refine at the input size only": (OneLevelRefinement, _DEFAULT),
             "192-384 two starts + refine, 3 octave levels": (OctaveRefinement, _DEFAULT),
             "192-384 two starts + refine, 5 fixed-point iterations": (LightRefinement, _DEFAULT),
+            "192-384 two starts + refine, gamma 20": (StrongerGradientConstancy, _DEFAULT),
             "192-384 two starts + refine, global start also from 96": (GlobalAlsoFromACoarserPass, _DEFAULT),
             "192-384 two starts + refine, third chain from 96": (ThirdChainFromACoarserPass, _DEFAULT)}
 ADAPT_PAIRS_PER_GROUP = 1  # the first pair of each group (an adaptation takes minutes on the 2-core CPU)
