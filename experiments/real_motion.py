@@ -43,13 +43,15 @@ from nccflow import Estimator, load_estimator  # noqa: E402
 from nccflow.data import from_spec  # noqa: E402
 from nccflow.evaluation.evaluate import evaluate, zero_flow_estimator  # noqa: E402
 from nccflow.evaluation.labelfree import fuse_flows  # noqa: E402
-from nccflow.inference.refinement import VariationalConfig, refine_flow  # noqa: E402
+from nccflow.inference.refinement import refine_flow  # noqa: E402
 from nccflow.models.fitting import fit_to_network  # noqa: E402
 from nccflow.training.trainer import find_latest_checkpoint  # noqa: E402
 
 OUT = ROOT / "docs" / "real-motion"
 TABLES = ROOT / "docs" / "real-motion.md"
 PARTS = ("samples", "synthetic", "warped", "strided", "speed", "adapt")
+# footage-cpu's default inference (nccflow.inference.shipped), the base of the variants.
+_DEFAULT = {"max_side": 384, "coarse_to_fine": (192,), "starts": ("zero", "global"), "refine": True}
 # Inference settings compared (Estimator keyword arguments); "native" is one pass at the input size.
 SETTINGS = {
     "native": {},
@@ -80,6 +82,13 @@ SETTINGS = {
     "c2f 192-384 + two starts + refine": {"coarse_to_fine": (192, 384), "starts": ("zero", "global"), "refine": True},
     "c2f 192-384 + fuse + global + refine": {"coarse_to_fine": (192, 384), "fuse": True, "starts": ("global",),
                                              "refine": True},
+    # The default with other refinement parameters (the fields of VariationalConfig that differ from VARIATIONAL):
+    # no pyramid; 3 levels an octave apart (1/4, 1/2, 1) instead of 5 at 1/sqrt(2); half the fixed-point
+    # iterations; the gradient-constancy weight doubled.
+    "192-384 two starts + refine at the input size only": {**_DEFAULT, "refinement": {"levels": 1}},
+    "192-384 two starts + refine, 3 octave levels": {**_DEFAULT, "refinement": {"levels": 3, "ratio": 0.5}},
+    "192-384 two starts + refine, 5 fixed-point iterations": {**_DEFAULT, "refinement": {"fixed_point_iterations": 5}},
+    "192-384 two starts + refine, gamma 20": {**_DEFAULT, "refinement": {"gamma": 20.0}},
 }
 
 
@@ -101,30 +110,6 @@ class ChosenBeforeTheLastPass(Estimator):
         chains = [self._chain(x1, x2, start, coarse) for start in self.starts]
         flow = self._pass(x1, x2, final, fuse_flows(x1, x2, chains, size=self._choice_size(coarse[-1], h)))
         return refine_flow(x1, x2, flow, self.refinement) if self.refine else flow
-
-
-class OneLevelRefinement(Estimator):
-    """The default with its refinement at the input size only (no pyramid)."""
-
-    refinement = VariationalConfig(levels=1)
-
-
-class OctaveRefinement(Estimator):
-    """The default with a refinement pyramid of 3 levels an octave apart (1/4, 1/2, 1) instead of 5 at 1/sqrt(2)."""
-
-    refinement = VariationalConfig(levels=3, ratio=0.5)
-
-
-class LightRefinement(Estimator):
-    """The default with half the fixed-point iterations per level (5)."""
-
-    refinement = VariationalConfig(fixed_point_iterations=5)
-
-
-class StrongerGradientConstancy(Estimator):
-    """The default with the refinement's gradient-constancy weight doubled (gamma 20 instead of OpenCV's 10)."""
-
-    refinement = VariationalConfig(gamma=20.0)
 
 
 class GlobalAlsoFromACoarserPass(Estimator):
@@ -158,13 +143,8 @@ class ThirdChainFromACoarserPass(Estimator):
 
 
 # Settings that need another estimator class: label -> (class, keyword arguments).
-_DEFAULT = {"max_side": 384, "coarse_to_fine": (192,), "starts": ("zero", "global"), "refine": True}
 VARIANTS = {"192-384 two starts + refine, chosen at the input size": (ChosenAtInputSize, _DEFAULT),
             "192-384 two starts + refine, chosen before the last pass": (ChosenBeforeTheLastPass, _DEFAULT),
-            "192-384 two starts + refine at the input size only": (OneLevelRefinement, _DEFAULT),
-            "192-384 two starts + refine, 3 octave levels": (OctaveRefinement, _DEFAULT),
-            "192-384 two starts + refine, 5 fixed-point iterations": (LightRefinement, _DEFAULT),
-            "192-384 two starts + refine, gamma 20": (StrongerGradientConstancy, _DEFAULT),
             "192-384 two starts + refine, global start also from 96": (GlobalAlsoFromACoarserPass, _DEFAULT),
             "192-384 two starts + refine, third chain from 96": (ThirdChainFromACoarserPass, _DEFAULT)}
 ADAPT_PAIRS_PER_GROUP = 1  # the first pair of each group (an adaptation takes minutes on the 2-core CPU)

@@ -101,6 +101,41 @@ def test_the_estimator_refines_its_answer_at_the_input_resolution():
         nccflow.Estimator(ConstantFlow(), device="cpu", refine="yes")
 
 
+def test_the_refinement_parameters_are_an_option_recorded_in_the_settings(tmp_path):
+    """``refinement`` (a VariationalConfig or a dict of its fields) is what the estimator refines with; its fields
+    are in ``settings``, from which an estimator, a copy (``with_model``) or a checkpoint's recommendation makes
+    the same refinement again; a field that is not one, or out of its domain, is named."""
+    from nccflow.models.checkpoint import save_checkpoint
+
+    x1 = _texture(120, 200, seed=4)
+    x2 = torch.roll(x1, 3, -1)
+    one_level = VariationalConfig(levels=1, fixed_point_iterations=3)
+    est = nccflow.Estimator(ConstantFlow(0.5, 0.0), device="cpu", precision="float32", max_side=96, refine=True,
+                            refinement={"levels": 1, "fixed_point_iterations": 3})
+    assert est.refinement == one_level
+    unrefined = nccflow.Estimator(ConstantFlow(0.5, 0.0), device="cpu", precision="float32", max_side=96)
+    expected = refine_flow(x1, x2, unrefined.predict_batch(x1, x2).flow, one_level)
+    assert torch.allclose(est.predict_batch(x1, x2).flow, expected, atol=1e-6)
+    assert not torch.allclose(expected, refine_flow(x1, x2, unrefined.predict_batch(x1, x2).flow, VARIATIONAL),
+                              atol=1e-3)  # the two configs do differ on this pair
+    recorded = est.settings["refinement"]
+    assert recorded["levels"] == 1 and recorded["fixed_point_iterations"] == 3 and recorded["alpha"] == 20.0
+    assert est.with_model(est.model).refinement == one_level
+    assert nccflow.Estimator(ConstantFlow(), device="cpu", **est.settings).refinement == one_level
+    assert unrefined.settings["refinement"] is None and unrefined.refinement == VARIATIONAL
+    model = nccflow.build_model("pwc", channels=8, decoder_widths=[8] * 5, refine_widths=[8] * 6, num_levels=3)
+    path = save_checkpoint(tmp_path / "m.pt", "pwc", {"channels": 8, "decoder_widths": [8] * 5,
+                                                      "refine_widths": [8] * 6, "num_levels": 3},
+                           model.state_dict(), estimator={"refine": True, "refinement": {"gamma": 20.0}})
+    assert nccflow.load_estimator(path, device="cpu").refinement == VariationalConfig(gamma=20.0)
+    with pytest.raises(ValueError, match=r"refinement: unknown VariationalConfig field\(s\) \['level'\]"):
+        nccflow.Estimator(ConstantFlow(), device="cpu", refine=True, refinement={"level": 1})
+    with pytest.raises(ValueError, match="refinement: VariationalConfig.alpha must be a finite number"):
+        nccflow.Estimator(ConstantFlow(), device="cpu", refine=True, refinement={"alpha": -1.0})
+    with pytest.raises(TypeError, match="refinement must be a VariationalConfig"):
+        nccflow.Estimator(ConstantFlow(), device="cpu", refine=True, refinement="fast")
+
+
 def test_inference_memory_counts_the_refinement():
     from nccflow.inference.infer import REFINE_BYTES_PER_PIXEL, inference_memory
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import logging
 import os
 from pathlib import Path
@@ -29,13 +30,13 @@ from ..models.fitting import (
     scaled_size,
 )
 from .adapt import AdaptConfig, adapt
-from .refinement import VARIATIONAL, VariationalConfig, refine_flow
+from .refinement import VariationalConfig, as_variational_config, refine_flow
 from .shipped import SHIPPED_MODELS
 
 __all__ = ["Estimator", "load_estimator", "training_size", "resolve_checkpoint", "FlowPrediction", "SHIPPED_MODELS"]
 
 # The Estimator settings a checkpoint may recommend (its "estimator" entry); the caller's options win.
-INFERENCE_KEYS = ("mode", "max_side", "coarse_to_fine", "fuse", "starts", "refine")
+INFERENCE_KEYS = ("mode", "max_side", "coarse_to_fine", "fuse", "starts", "refine", "refinement")
 # Where a coarse-to-fine chain may start: zero flow, or the pair's dominant translation (:func:`dominant_translation`).
 STARTS = ("zero", "global")
 # The longer side at which the "global" start measures the dominant translation (phase correlation).
@@ -139,8 +140,10 @@ class Estimator:
         coarse_to_fine: longer sides of the coarse passes before the final one, coarsest first; () for one pass.
         fuse: also run a single pass from zero at the working size and fuse it with the final answer (no effect
             with one pass from zero only).
-        refine: refine the flow at the input resolution (:func:`~nccflow.inference.refinement.refine_flow` with
-            :data:`~nccflow.inference.refinement.VARIATIONAL`).
+        refine: refine the flow at the input resolution (:func:`~nccflow.inference.refinement.refine_flow`).
+        refinement: the refinement's parameters: a :class:`~nccflow.inference.refinement.VariationalConfig`, a
+            dict of its fields (as ``settings`` records them), or None for
+            :data:`~nccflow.inference.refinement.VARIATIONAL`.
         starts: where the chain of passes starts, a non-empty subset of :data:`STARTS` in that order (see above).
         checkpoint: where the network came from (``path``, ``step``), as :func:`load_estimator` records it.
         recommended: the inference settings its checkpoint or shipped entry recommends.
@@ -158,13 +161,11 @@ class Estimator:
     version counters that this relies on: make a new estimator after them.
     """
 
-    # The parameters of ``refine`` (a subclass may set others; ``experiments/real_motion.py`` compares some).
-    refinement: VariationalConfig = VARIATIONAL
-
     def __init__(self, model: nn.Module, device=None, mode: str = "pad", max_side: int | None = None,
                  size: tuple[int, int] | None = None, precision: str = "auto",
                  coarse_to_fine: tuple[int, ...] | list[int] = (), fuse: bool = False,
-                 starts: tuple[str, ...] | list[str] = ("zero",), refine: bool = False, *,
+                 starts: tuple[str, ...] | list[str] = ("zero",), refine: bool = False,
+                 refinement: VariationalConfig | dict | None = None, *,
                  checkpoint: dict | None = None, recommended: dict | None = None,
                  adapted: dict | None = None) -> None:
         from ..core.devices import device_from_name
@@ -196,6 +197,7 @@ class Estimator:
             raise ValueError(f"starts must be a non-empty subset of {list(STARTS)} in that order, got {list(starts)}")
         self.coarse_to_fine, self.starts = sides, starts
         self.fuse, self.refine = _flag(fuse, "fuse"), _flag(refine, "refine")
+        self.refinement = as_variational_config(refinement)
         self._records = {"checkpoint": dict(checkpoint or {}), "recommended": dict(recommended or {}),
                          "adapted": dict(adapted) if adapted is not None else None}
         self._master = master
@@ -239,10 +241,13 @@ class Estimator:
     @property
     def settings(self) -> dict:
         """The inference settings, as recorded with results (the keyword arguments of the constructor but the
-        device): mode, max_side, size, precision, coarse_to_fine, fuse, starts, refine."""
+        device): mode, max_side, size, precision, coarse_to_fine, fuse, starts, refine, and with ``refine`` the
+        refinement's parameters (the fields of its :class:`~nccflow.inference.refinement.VariationalConfig`; None
+        without it)."""
         return {"mode": self.mode, "max_side": self.max_side, "size": list(self.size) if self.size else None,
                 "precision": self.precision, "coarse_to_fine": list(self.coarse_to_fine), "fuse": self.fuse,
-                "starts": list(self.starts), "refine": self.refine}
+                "starts": list(self.starts), "refine": self.refine,
+                "refinement": dataclasses.asdict(self.refinement) if self.refine else None}
 
     def fit(self, h: int, w: int) -> Fit:
         """How the final pass fits an (h, w) input to the network (:func:`~nccflow.models.fitting.fit_to_network`

@@ -32,7 +32,7 @@ from ..core.warping import resize_flow
 from ..losses.photometric import grey255
 from ..models.fitting import check_images
 
-__all__ = ["VariationalConfig", "VARIATIONAL", "refinement_sizes", "refine_flow"]
+__all__ = ["as_variational_config", "VariationalConfig", "VARIATIONAL", "refinement_sizes", "refine_flow"]
 
 
 @dataclass(frozen=True)
@@ -76,6 +76,30 @@ class VariationalConfig:
 
 # The estimator's refinement (``Estimator(refine=True)``); chosen on docs/real-motion.md.
 VARIATIONAL = VariationalConfig()
+
+
+def as_variational_config(value, name: str = "refinement") -> VariationalConfig:
+    """``value`` as a :class:`VariationalConfig`: None gives :data:`VARIATIONAL`; a dict gives the config with those
+    fields (the others at their defaults: how settings recorded as JSON come back); a config is returned as is.
+
+    Raises:
+        ValueError: a dict with a field that is not one, or a value out of its domain, naming ``name``.
+        TypeError: anything else.
+    """
+    if value is None:
+        return VARIATIONAL
+    if isinstance(value, VariationalConfig):
+        return value
+    if isinstance(value, dict):
+        unknown = sorted(set(value) - set(VariationalConfig.__dataclass_fields__))
+        if unknown:
+            raise ValueError(f"{name}: unknown VariationalConfig field(s) {unknown}; the fields are "
+                             f"{list(VariationalConfig.__dataclass_fields__)}")
+        try:
+            return VariationalConfig(**value)
+        except ValueError as e:
+            raise ValueError(f"{name}: {e}") from e
+    raise TypeError(f"{name} must be a VariationalConfig, a dict of its fields or None, got {type(value).__name__}")
 
 
 def refinement_sizes(h: int, w: int, config: VariationalConfig = VARIATIONAL) -> list[tuple[int, int]]:
