@@ -139,11 +139,15 @@ def test_estimator_leaves_the_callers_model_alone():
     ({"coarse_to_fine": None}, "coarse_to_fine must be a sequence"),
     ({"size": 384}, "size must be two positive integers"),
     ({"size": (64, 0)}, r"size\[1\] \(W\) must be a positive integer"),
+    ({"size": {"h": 64, "w": 96}}, "size must be two positive integers"),
+    ({"starts": None}, "starts must be a non-empty subset"),
+    ({"starts": 5}, "starts must be a non-empty subset"),
+    ({"precision": "fp32"}, r"precision must be one of \('auto', 'float32', 'bfloat16'\)"),
 ])
 def test_the_estimator_refuses_options_outside_their_domain(options, message):
     error = TypeError if set(options) <= {"fuse", "refine"} else ValueError
     with pytest.raises(error, match=message):
-        nccflow.Estimator(ConstantFlow(), device="cpu", precision="float32", **options)
+        nccflow.Estimator(ConstantFlow(), device="cpu", **{"precision": "float32", **options})
 
 
 def test_fit_to_network_enforces_its_side_contract():
@@ -154,6 +158,11 @@ def test_fit_to_network_enforces_its_side_contract():
     with pytest.raises(ValueError, match=r"size\[1\] \(W\) must be a positive integer"):
         fit_to_network(100, 200, 32, size=(64, 0))
     assert fit_to_network(100, 200, 32, max_side=np.int32(100)).working_size == (50, 100)
+    with pytest.raises(ValueError, match="input size must be two positive integers, got 64.5x96"):
+        fit_to_network(64.5, 96, 32)
+    for bad in (8.0, True, 0):
+        with pytest.raises(ValueError, match="multiple must be a positive integer"):
+            fit_to_network(64, 96, bad)
 
 
 def test_the_estimator_accepts_numpy_scalars_for_its_options():
@@ -177,6 +186,8 @@ def test_predict_batch_refuses_what_is_not_a_batch_of_images_in_0_1(make, messag
     with pytest.raises(ValueError, match=f"predict_batch: .*{message}"):
         est.predict_batch(*make())
     assert est.network.seen == []
+    with pytest.raises(TypeError, match="occlusion must be True or False"):
+        est.predict_batch(torch.zeros(1, 3, 32, 32), torch.zeros(1, 3, 32, 32), occlusion="false")
 
 
 def test_predict_batch_takes_any_float_batch_within_the_tolerance_of_0_1():
@@ -458,17 +469,31 @@ def test_small_inputs_run_each_start_once_and_old_checkpoints_keep_their_start(t
     assert "dominant translation" in describe_settings({"coarse_to_fine": [192], "starts": "global"})
 
 
-def test_a_checkpoint_recommending_a_bad_setting_is_named_and_can_be_overridden(tmp_path):
-    """A checkpoint from before the side contract may recommend max_side 0 (then "no limit"): loading it names the
-    file and the recommended keys, and the caller's own option wins."""
-    from nccflow.models.checkpoint import save_checkpoint
+def test_a_checkpoint_recommending_a_bad_setting_is_named_and_can_be_overridden(tmp_path, capsys):
+    """A checkpoint from before the side contract may recommend max_side 0 (then "no limit"): loading it is a
+    CheckpointError that names the file and the recommended keys (one line on the command line), the caller's own
+    option wins, and a caller's own mistake is not blamed on the file."""
+    from nccflow.cli.main import main
+    from nccflow.core.io import write_image
+    from nccflow.models.checkpoint import CheckpointError, save_checkpoint
 
     options = {"channels": 8, "decoder_widths": [8] * 5, "refine_widths": [8] * 6, "num_levels": 3}
     model = nccflow.build_model("pwc", **options)
     path = save_checkpoint(tmp_path / "old.pt", "pwc", options, model.state_dict(), estimator={"max_side": 0})
-    with pytest.raises(ValueError, match=r"old\.pt: max_side must be a positive integer.*\['max_side'\]"):
+    with pytest.raises(CheckpointError, match=r"old\.pt: its recommended inference setting is invalid: max_side "
+                                              r"must be a positive integer.*\['max_side'\]"):
         nccflow.load_estimator(path, device="cpu")
     assert nccflow.load_estimator(path, device="cpu", max_side=None).settings["max_side"] is None
+    with pytest.raises(TypeError, match="^fuse must be True or False, got 'no'$"):  # the caller's, not the file's
+        nccflow.load_estimator(path, device="cpu", max_side=None, fuse="no")
+    image = tmp_path / "a.png"
+    write_image(image, np.zeros((32, 48, 3), np.uint8))
+    argv = ["infer", str(image), str(image), "--out", str(tmp_path / "o"), "--checkpoint", str(path), "--no-progress"]
+    assert main(argv) == 2
+    assert "old.pt: its recommended inference setting is invalid" in capsys.readouterr().err
+    broken = save_checkpoint(tmp_path / "list.pt", "pwc", options, model.state_dict(), estimator=["max_side", 64])
+    with pytest.raises(CheckpointError, match="'estimator' entry .* must be a mapping, got list"):
+        nccflow.load_estimator(broken, device="cpu")
 
 
 def test_both_starts_run_every_pass_before_the_choice_judged_at_the_final_working_size():

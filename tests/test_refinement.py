@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -84,6 +87,19 @@ def test_refinement_refuses_bad_input():
             VariationalConfig(**bad)
 
 
+def test_refinement_config_edges():
+    """NumPy scalars become Python numbers (settings stay JSON); a level count far beyond what the input allows costs
+    nothing (the levels below min_side are never visited); weights that make the solver overflow are refused after
+    it instead of returning a NaN flow."""
+    config = VariationalConfig(levels=np.int64(3), alpha=np.float32(3.0))
+    assert type(config.levels) is int and type(config.alpha) is float and config.alpha == 3.0
+    assert refinement_sizes(100, 200, VariationalConfig(levels=10 ** 9)) == \
+        refinement_sizes(100, 200, VariationalConfig(levels=7))
+    x = _texture(32, 48, seed=1)
+    with pytest.raises(ValueError, match="the solver diverged"):
+        refine_flow(x, torch.roll(x, 1, -1), torch.zeros(1, 2, 32, 48), VariationalConfig(alpha=1e308))
+
+
 def test_the_estimator_refines_its_answer_at_the_input_resolution():
     """With ``refine``, the estimator's flow is its passes' answer refined at the input size (the working size is
     smaller here: max_side), the setting is recorded, and anything but a bool is refused."""
@@ -122,7 +138,9 @@ def test_the_refinement_parameters_are_an_option_recorded_in_the_settings(tmp_pa
     assert recorded["levels"] == 1 and recorded["fixed_point_iterations"] == 3 and recorded["alpha"] == 20.0
     assert est.with_model(est.model).refinement == one_level
     assert nccflow.Estimator(ConstantFlow(), device="cpu", **est.settings).refinement == one_level
-    assert unrefined.settings["refinement"] is None and unrefined.refinement == VARIATIONAL
+    assert unrefined.settings["refinement"] == dataclasses.asdict(VARIATIONAL) and unrefined.refinement == VARIATIONAL
+    off = nccflow.Estimator(ConstantFlow(), device="cpu", refinement=one_level)  # kept while refine is off
+    assert off.with_model(off.model).refinement == one_level
     model = nccflow.build_model("pwc", channels=8, decoder_widths=[8] * 5, refine_widths=[8] * 6, num_levels=3)
     path = save_checkpoint(tmp_path / "m.pt", "pwc", {"channels": 8, "decoder_widths": [8] * 5,
                                                       "refine_widths": [8] * 6, "num_levels": 3},

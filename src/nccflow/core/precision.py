@@ -39,9 +39,11 @@ def resolve_precision(precision: str, device: torch.device) -> str:
     :func:`fast_bfloat16` holds (its effect on the shipped models' EPE on the real samples: at most 0.005 px on
     chairs and Sintel, up to 0.08 px on the KITTI pair, ``benchmarks/precision_accuracy.txt``) and float32
     elsewhere."""
+    if precision not in PRECISION_CHOICES:
+        raise ValueError(f"precision must be one of {PRECISION_CHOICES}, got {precision!r}")
     if precision == "auto":
         return "bfloat16" if fast_bfloat16(device) else "float32"
-    return check_precision(precision)
+    return precision
 
 
 def fast_bfloat16(device: torch.device) -> bool:

@@ -88,6 +88,35 @@ def _flag(value, name: str) -> bool:
     return bool(value)
 
 
+def checked_options(multiple: int, *, mode: str = "pad", max_side=None, size=None, coarse_to_fine=(), fuse=False,
+                    starts=("zero",), refine=False, refinement=None) -> dict:
+    """The inference options of :class:`Estimator` checked and normalised for a network of output stride
+    ``multiple``: what its constructor keeps, and how :func:`load_estimator` checks a checkpoint's recommendation
+    before it is used. ``size`` becomes an (H, W) tuple of ints, ``coarse_to_fine`` and ``starts`` tuples,
+    ``refinement`` a :class:`~nccflow.inference.refinement.VariationalConfig`.
+
+    Raises:
+        ValueError: an option outside its domain, in one line that names it. TypeError: ``fuse`` or ``refine`` not
+        a bool, ``refinement`` of another type.
+    """
+    if mode not in FIT_MODES:
+        raise ValueError(f"mode must be one of {FIT_MODES}, got {mode!r}")
+    if isinstance(coarse_to_fine, (str, bytes, dict)) or not hasattr(coarse_to_fine, "__iter__"):
+        raise ValueError(f"coarse_to_fine must be a sequence of sides in px (() for one pass), got {coarse_to_fine!r}")
+    sides = tuple(check_side(s, "each side of coarse_to_fine") for s in coarse_to_fine)
+    if any(s < multiple for s in sides) or list(sides) != sorted(set(sides)):
+        raise ValueError(f"coarse_to_fine must be increasing sides of at least {multiple} px, got {list(sides)}")
+    given = starts
+    starts = (starts,) if isinstance(starts, str) else \
+        tuple(starts) if hasattr(starts, "__iter__") and not isinstance(starts, dict) else None
+    if not starts or any(x not in STARTS for x in starts) or list(starts) != [x for x in STARTS if x in starts]:
+        raise ValueError(f"starts must be a non-empty subset of {list(STARTS)} in that order, got {given!r}")
+    return {"mode": mode, "max_side": None if max_side is None else check_side(max_side, "max_side"),
+            "size": None if size is None else check_size(size), "coarse_to_fine": sides, "starts": starts,
+            "fuse": _flag(fuse, "fuse"), "refine": _flag(refine, "refine"),
+            "refinement": as_variational_config(refinement)}
+
+
 def _versions(module: nn.Module) -> tuple[int, ...]:
     """The in-place version counters of a module's tensors: they change whenever an optimiser step or
     ``load_state_dict`` writes into them."""
@@ -170,8 +199,6 @@ class Estimator:
                  adapted: dict | None = None) -> None:
         from ..core.devices import device_from_name
 
-        if mode not in FIT_MODES:
-            raise ValueError(f"mode must be one of {FIT_MODES}, got {mode!r}")
         multiple = getattr(model, "multiple", None)
         if not isinstance(model, nn.Module) or not isinstance(multiple, int) or multiple < 1:
             raise TypeError(f"Estimator needs a flow network with a positive int `multiple` (nccflow.models."
@@ -183,21 +210,12 @@ class Estimator:
                                                  "expect it to be slower than float32", self.device)
         master = model if _device_of(model) in (None, self.device) else copy.deepcopy(model).to(self.device)
         self.network = inference_network(master, self.precision)
-        self.mode, self.multiple = mode, multiple
-        self.max_side = None if max_side is None else check_side(max_side, "max_side")
-        self.size = None if size is None else check_size(size)
-        if isinstance(coarse_to_fine, (str, bytes)) or not hasattr(coarse_to_fine, "__iter__"):
-            raise ValueError(f"coarse_to_fine must be a sequence of sides in px (() for one pass), got "
-                             f"{coarse_to_fine!r}")
-        sides = tuple(check_side(s, "each side of coarse_to_fine") for s in coarse_to_fine)
-        if any(s < multiple for s in sides) or list(sides) != sorted(set(sides)):
-            raise ValueError(f"coarse_to_fine must be increasing sides of at least {multiple} px, got {list(sides)}")
-        starts = (starts,) if isinstance(starts, str) else tuple(starts)
-        if not starts or any(x not in STARTS for x in starts) or list(starts) != [x for x in STARTS if x in starts]:
-            raise ValueError(f"starts must be a non-empty subset of {list(STARTS)} in that order, got {list(starts)}")
-        self.coarse_to_fine, self.starts = sides, starts
-        self.fuse, self.refine = _flag(fuse, "fuse"), _flag(refine, "refine")
-        self.refinement = as_variational_config(refinement)
+        self.multiple = multiple
+        options = checked_options(multiple, mode=mode, max_side=max_side, size=size, coarse_to_fine=coarse_to_fine,
+                                  fuse=fuse, starts=starts, refine=refine, refinement=refinement)
+        self.mode, self.max_side, self.size = options["mode"], options["max_side"], options["size"]
+        self.coarse_to_fine, self.starts = options["coarse_to_fine"], options["starts"]
+        self.fuse, self.refine, self.refinement = options["fuse"], options["refine"], options["refinement"]
         self._records = {"checkpoint": dict(checkpoint or {}), "recommended": dict(recommended or {}),
                          "adapted": dict(adapted) if adapted is not None else None}
         self._master = master
@@ -241,13 +259,12 @@ class Estimator:
     @property
     def settings(self) -> dict:
         """The inference settings, as recorded with results (the keyword arguments of the constructor but the
-        device): mode, max_side, size, precision, coarse_to_fine, fuse, starts, refine, and with ``refine`` the
-        refinement's parameters (the fields of its :class:`~nccflow.inference.refinement.VariationalConfig`; None
-        without it)."""
+        device): mode, max_side, size, precision, coarse_to_fine, fuse, starts, refine, and refinement (the fields
+        of its :class:`~nccflow.inference.refinement.VariationalConfig`, used when ``refine`` is on)."""
         return {"mode": self.mode, "max_side": self.max_side, "size": list(self.size) if self.size else None,
                 "precision": self.precision, "coarse_to_fine": list(self.coarse_to_fine), "fuse": self.fuse,
                 "starts": list(self.starts), "refine": self.refine,
-                "refinement": dataclasses.asdict(self.refinement) if self.refine else None}
+                "refinement": dataclasses.asdict(self.refinement)}
 
     def fit(self, h: int, w: int) -> Fit:
         """How the final pass fits an (h, w) input to the network (:func:`~nccflow.models.fitting.fit_to_network`
@@ -326,6 +343,7 @@ class Estimator:
             takes uint8 arrays).
         """
         check_images(image1, image2, "predict_batch")
+        occlusion = _flag(occlusion, "occlusion")
         x1, x2 = image1.to(self.device, torch.float32), image2.to(self.device, torch.float32)
         b = x1.shape[0]
         if b == 0:
@@ -384,7 +402,7 @@ def load_estimator(checkpoint: str | os.PathLike, device=None, resolution: str =
     :func:`training_size`; the images are resized to it and the flow rescaled back, as UFlow evaluates);
     ``"native"`` runs it at each input's own size (padded to the network's multiple). ``options`` go to
     :class:`Estimator` and win over both."""
-    from ..models.checkpoint import load_checkpoint, model_from_checkpoint
+    from ..models.checkpoint import CheckpointError, load_checkpoint, model_from_checkpoint
 
     if resolution not in ("train", "native"):
         raise ValueError(f"resolution must be 'train' or 'native', got {resolution!r}")
@@ -392,7 +410,11 @@ def load_estimator(checkpoint: str | os.PathLike, device=None, resolution: str =
     data = load_checkpoint(path)
     # A shipped model runs with its entry's settings; another checkpoint with those it recommends (its
     # "estimator" entry); the caller's options win over both.
-    recommended = dict(data.get("estimator", {}))
+    entry = data.get("estimator", {})
+    if not isinstance(entry, dict):
+        raise CheckpointError(f"{path}: its 'estimator' entry (recommended inference settings) must be a mapping, "
+                              f"got {type(entry).__name__}")
+    recommended = dict(entry)
     if str(checkpoint) in SHIPPED_MODELS:
         recommended = {k: v for k, v in recommended.items() if k not in INFERENCE_KEYS}
         recommended.update(SHIPPED_MODELS[str(checkpoint)].inference)
@@ -401,14 +423,13 @@ def load_estimator(checkpoint: str | os.PathLike, device=None, resolution: str =
     kwargs = {k: v for k, v in recommended.items() if k in INFERENCE_KEYS}
     if resolution == "train" and training_size(data) is not None:
         kwargs["size"] = training_size(data)
-    kwargs.update(options)
     model = model_from_checkpoint(data, path)
-    try:
-        return Estimator(model, device=device, **kwargs, checkpoint={"path": str(path), "step": data.get("step")},
-                         recommended=recommended)
+    from_file = {k: v for k, v in kwargs.items() if k not in options and k in recommended}
+    try:  # the file's own recommendation, before the caller's options join it: a bad one is the file's fault
+        checked_options(model.multiple, **from_file)
     except (TypeError, ValueError) as e:
-        from_file = sorted(k for k in kwargs if k not in options and k in recommended)
-        if not from_file:
-            raise
-        raise type(e)(f"{path}: {e} (settings recommended by the checkpoint: {from_file}; pass them to override, "
-                      f"e.g. max_side=None)") from e
+        raise CheckpointError(f"{path}: its recommended inference setting is invalid: {e} (recommended: "
+                              f"{sorted(from_file)}; pass that option to override it)") from e
+    kwargs.update(options)
+    return Estimator(model, device=device, **kwargs, checkpoint={"path": str(path), "step": data.get("step")},
+                     recommended=recommended)

@@ -61,6 +61,11 @@ class VariationalConfig:
     omega: float = 1.6
 
     def __post_init__(self) -> None:
+        for name in ("levels", "min_side", "fixed_point_iterations", "sor_iterations", "ratio", "alpha", "gamma",
+                     "delta", "omega"):  # NumPy scalars (a config read from arrays) as Python numbers
+            value = getattr(self, name)
+            if isinstance(value, (np.integer, np.floating)):
+                object.__setattr__(self, name, value.item())
         for name in ("levels", "min_side", "fixed_point_iterations", "sor_iterations"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or not 0 < value < 2 ** 31:
@@ -105,7 +110,10 @@ def as_variational_config(value, name: str = "refinement") -> VariationalConfig:
 def refinement_sizes(h: int, w: int, config: VariationalConfig = VARIATIONAL) -> list[tuple[int, int]]:
     """The (H, W) of each pyramid level :func:`refine_flow` runs for an (h, w) input, coarsest first, (h, w) last."""
     sizes = []
-    for k in range(config.levels - 1, -1, -1):
+    shorter = min(h, w)
+    # levels below min_side are skipped: start at the coarsest that can reach it (one more for the rounding)
+    reach = 0 if shorter <= config.min_side else int(math.log(config.min_side / shorter) / math.log(config.ratio)) + 1
+    for k in range(min(config.levels - 1, reach), -1, -1):
         s = config.ratio ** k
         size = (max(1, round(h * s)), max(1, round(w * s)))
         if k == 0 or min(size) >= config.min_side:
@@ -136,7 +144,7 @@ def refine_flow(image1: Tensor, image2: Tensor, flow: Tensor, config: Variationa
     Raises:
         ValueError: shapes that do not match, images that are not float tensors with finite values in [0, 1]
         (:func:`~nccflow.models.fitting.check_images`), a flow that is not finite, a ``config`` that is not a
-        :class:`VariationalConfig`.
+        :class:`VariationalConfig`, or a solver that diverged (weights far beyond OpenCV's).
     """
     try:
         import cv2
@@ -180,4 +188,7 @@ def refine_flow(image1: Tensor, image2: Tensor, flow: Tensor, config: Variationa
             out.append(resize_flow(f, (h, w)))
     finally:
         cv2.setNumThreads(threads)
-    return torch.cat(out).to(flow.device)
+    refined = torch.cat(out)
+    if not bool(torch.isfinite(refined).all()):  # e.g. weights so large that the solver overflows
+        raise ValueError(f"refine_flow: the solver diverged (non-finite flow) with {config}")
+    return refined.to(flow.device)

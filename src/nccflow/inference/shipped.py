@@ -12,8 +12,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .refinement import as_variational_config
-
 __all__ = ["ShippedModel", "SHIPPED_MODELS", "DEFAULT_MODEL", "describe_settings"]
 
 _WEIGHTS = Path(__file__).parents[1] / "weights"
@@ -70,6 +68,8 @@ def describe_settings(settings: dict) -> str:
     if settings.get("fuse") and (coarse or starts != ["zero"]):
         parts.append("fused per pixel with a single pass by local census error")
     if settings.get("refine"):
+        from .refinement import as_variational_config  # not at import: the command line's --help stays torch-free
+
         levels = as_variational_config(settings.get("refinement")).levels
         parts.append(f"refined at the input resolution by variational refinement (a {levels}-level pyramid, OpenCV)")
     return "; ".join(parts)

@@ -55,7 +55,7 @@ def check_size(size, name: str = "size") -> tuple[int, int]:
     Raises:
         ValueError: anything but two positive integers, naming ``name``.
     """
-    if isinstance(size, (str, bytes)) or not hasattr(size, "__len__") or len(size) != 2:
+    if not isinstance(size, (tuple, list, np.ndarray, torch.Size)) or len(size) != 2:
         raise ValueError(f"{name} must be two positive integers (H, W), got {size!r}")
     return check_side(size[0], f"{name}[0] (H)"), check_side(size[1], f"{name}[1] (W)")
 
@@ -87,6 +87,7 @@ def check_images(image1: Tensor, image2: Tensor, name: str) -> None:
 def scaled_size(h: int, w: int, max_side: int | None) -> tuple[int, int]:
     """(h, w) scaled down (aspect kept, rounded) so that the longer side is at most ``max_side`` (a positive int,
     :func:`check_side`); unchanged when it already is or ``max_side`` is None."""
+    h, w = check_side(h, "h"), check_side(w, "w")
     if max_side is None or max(h, w) <= check_side(max_side, "max_side"):
         return h, w
     s = max_side / max(h, w)
@@ -144,15 +145,17 @@ def fit_to_network(h: int, w: int, multiple: int, size: tuple[int, int] | None =
     """
     if mode not in FIT_MODES:
         raise ValueError(f"mode must be one of {FIT_MODES}, got {mode!r}")
-    if multiple < 1:
-        raise ValueError(f"multiple must be a positive integer, got {multiple}")
-    if min(h, w) < 1:
-        raise ValueError(f"input size must be positive, got {h}x{w}")
+    m = check_side(multiple, "multiple")
+    if not all(isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_)) for v in (h, w)) or \
+            min(h, w) < 1:
+        raise ValueError(f"input size must be two positive integers, got {h!r}x{w!r}")
+    h, w = int(h), int(w)
+    if max_side is not None:
+        check_side(max_side, "max_side")
     if size is not None:
         working = check_size(size)
     else:
         working = scaled_size(h, w, max_side)
-    m = multiple
     if mode == "resize":
         working = (max(m, round(working[0] / m) * m), max(m, round(working[1] / m) * m))
     network = (-(-working[0] // m) * m, -(-working[1] // m) * m)
@@ -173,8 +176,12 @@ def image_tensor(image, name: str) -> Tensor:
         arr = arr.astype(np.float32) / 255.0
     elif np.issubdtype(arr.dtype, np.floating):
         arr = arr.astype(np.float32)
+        if arr.size and not np.isfinite(arr).all():
+            raise ValueError(f"{name}: float image has non-finite values (NaN or inf)")
         if arr.size and (arr.min() < -IMAGE_TOLERANCE or arr.max() > 1 + IMAGE_TOLERANCE):
-            raise ValueError(f"{name}: float images must lie in [0, 1], got [{arr.min():.3g}, {arr.max():.3g}]")
+            hint = " (divide 0-255 values by 255, or pass uint8)" if arr.max() <= 255 + IMAGE_TOLERANCE else ""
+            raise ValueError(f"{name}: float images must lie in [0, 1], got [{arr.min():.3g}, {arr.max():.3g}]"
+                             f"{hint}")
     else:
         raise ValueError(f"{name} must be uint8 or float in [0, 1], got {arr.dtype}")
     return torch.from_numpy(np.ascontiguousarray(arr)).permute(2, 0, 1).unsqueeze(0)
