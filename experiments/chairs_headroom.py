@@ -90,6 +90,15 @@ def mean_epe(flow, sample):
     return epe_map(flow, sample)[sample["valid"]].mean().item()
 
 
+def pairs(groups: dict, names=None):
+    """(group, index, sample, image1, image2) of every pair of ``groups`` (of those named), in order."""
+    for g, ds in groups.items():
+        if names is None or g in names:
+            for i in range(len(ds)):
+                s = ds[i]
+                yield g, i, s, s["images"][0:1], s["images"][1:2]
+
+
 def main() -> None:
     torch.manual_seed(0)
     print(f"# machine: {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
@@ -102,29 +111,24 @@ def main() -> None:
     chairs = groups["chairs 00001-00003"]
 
     print("\n## 1. the default per pair")
-    for g, ds in groups.items():
-        for i in range(len(ds)):
-            s = ds[i]
-            x1, x2 = s["images"][0:1], s["images"][1:2]
-            p = default.predict_batch(x1, x2, occlusion=True)
-            e, v = epe_map(p.flow, s), s["valid"]
-            mag = s["flow"].norm(dim=0)
-            bands = []
-            for lo, hi in BANDS:
-                sel = v & (mag >= lo) & (mag < hi)
-                if sel.any():
-                    bands.append(f"s{lo}-{'' if hi == float('inf') else hi}: {sel[v].float().mean():.3f} of px, "
-                                 f"EPE {e[sel].mean():.2f}, {e[sel].sum() / e[v].sum():.2f} of error")
-            fail = v & (p.visible[0, 0] <= 0.5)
-            print(f"{g} #{i}: EPE {e[v].mean():.3f}; " + "; ".join(bands) +
-                  f"; fb-inconsistent {fail[v].float().mean():.3f} of px, EPE {e[fail].mean():.2f}, "
-                  f"{e[fail].sum() / e[v].sum():.2f} of error")
+    for g, i, s, x1, x2 in pairs(groups):
+        p = default.predict_batch(x1, x2, occlusion=True)
+        e, v = epe_map(p.flow, s), s["valid"]
+        mag = s["flow"].norm(dim=0)
+        bands = []
+        for lo, hi in BANDS:
+            sel = v & (mag >= lo) & (mag < hi)
+            if sel.any():
+                bands.append(f"s{lo}-{'' if hi == float('inf') else hi}: {sel[v].float().mean():.3f} of px, "
+                             f"EPE {e[sel].mean():.2f}, {e[sel].sum() / e[v].sum():.2f} of error")
+        fail = v & (p.visible[0, 0] <= 0.5)
+        print(f"{g} #{i}: EPE {e[v].mean():.3f}; " + "; ".join(bands) +
+              f"; fb-inconsistent {fail[v].float().mean():.3f} of px, EPE {e[fail].mean():.2f}, "
+              f"{e[fail].sum() / e[v].sum():.2f} of error")
 
     print("\n## 2. default or native chosen per pair by an oracle (chairs)")
     best = []
-    for i in range(len(chairs)):
-        s = chairs[i]
-        x1, x2 = s["images"][0:1], s["images"][1:2]
+    for _, i, s, x1, x2 in pairs(groups, ("chairs 00001-00003",)):
         a, b = (mean_epe(m.predict_batch(x1, x2).flow, s) for m in (default, native))
         best.append(min(a, b))
         print(f"chairs #{i}: default {a:.3f}, native {b:.3f}")
@@ -171,17 +175,14 @@ def main() -> None:
           f"(distances {sorted(round(d) for d in off)})")
 
     print("\n## 4. the forward-backward-inconsistent pixels filled before the refinement")
-    for g, ds in groups.items():
-        for i in range(len(ds)):
-            s = ds[i]
-            x1, x2 = s["images"][0:1], s["images"][1:2]
-            p = plain.predict_batch(x1, x2, occlusion=True)
-            visible = (p.visible > 0.5).float()
-            row = [f"none {mean_epe(refine_flow(x1, x2, p.flow, VARIATIONAL), s):.3f}"]
-            for radius in (8, 16, 32):
-                filled = fill_inconsistent(x1, p.flow, visible, radius)
-                row.append(f"r{radius} {mean_epe(refine_flow(x1, x2, filled, VARIATIONAL), s):.3f}")
-            print(f"{g} #{i}: " + ", ".join(row))
+    for g, i, s, x1, x2 in pairs(groups):
+        p = plain.predict_batch(x1, x2, occlusion=True)
+        visible = (p.visible > 0.5).float()
+        row = [f"none {mean_epe(refine_flow(x1, x2, p.flow, VARIATIONAL), s):.3f}"]
+        for radius in (8, 16, 32):
+            filled = fill_inconsistent(x1, p.flow, visible, radius)
+            row.append(f"r{radius} {mean_epe(refine_flow(x1, x2, filled, VARIATIONAL), s):.3f}")
+        print(f"{g} #{i}: " + ", ".join(row))
 
     print("\n## 5. a route from a 96 px pass: EPE against the label-free figures (flows both ways)")
     variants = {"default": default,
@@ -189,16 +190,12 @@ def main() -> None:
                                                                         **settings, refine=True),
                 "third chain from 96": ThirdChainFromACoarserPass(model, device="cpu", precision="float32",
                                                                   **settings, refine=True)}
-    for g in ("kitti 2015 000000", "chairs 00001-00003"):
-        ds = groups[g]
-        for i in range(len(ds)):
-            s = ds[i]
-            x1, x2 = s["images"][0:1], s["images"][1:2]
-            for label, method in variants.items():
-                both = method.predict_batch(torch.cat([x1, x2]), torch.cat([x2, x1])).flow
-                lf = label_free_metrics(x1, x2, both[0:1], both[1:2])[0]
-                print(f"{g} #{i}, {label}: EPE {mean_epe(both[0:1], s):.3f}, photo {lf['photo']:.2f}, "
-                      f"fb {lf['fb']:.2f}, census {lf['census']:.3f}")
+    for g, i, s, x1, x2 in pairs(groups, ("kitti 2015 000000", "chairs 00001-00003")):
+        for label, method in variants.items():
+            both = method.predict_batch(torch.cat([x1, x2]), torch.cat([x2, x1])).flow
+            lf = label_free_metrics(x1, x2, both[0:1], both[1:2])[0]
+            print(f"{g} #{i}, {label}: EPE {mean_epe(both[0:1], s):.3f}, photo {lf['photo']:.2f}, "
+                  f"fb {lf['fb']:.2f}, census {lf['census']:.3f}")
 
 
 if __name__ == "__main__":
