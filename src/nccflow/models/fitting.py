@@ -87,7 +87,8 @@ def check_images(image1: Tensor, image2: Tensor, name: str) -> None:
 def scaled_size(h: int, w: int, max_side: int | None) -> tuple[int, int]:
     """(h, w) scaled down (aspect kept, rounded) so that the longer side is at most ``max_side`` (a positive int,
     :func:`check_side`); unchanged when it already is or ``max_side`` is None."""
-    h, w = check_side(h, "h"), check_side(w, "w")
+    if isinstance(h, (float, bool)) or isinstance(w, (float, bool)) or min(h, w) < 1:  # traced sizes pass
+        raise ValueError(f"scaled_size needs two positive integer sides, got {h!r}x{w!r}")
     if max_side is None or max(h, w) <= check_side(max_side, "max_side"):
         return h, w
     s = max_side / max(h, w)
@@ -146,10 +147,9 @@ def fit_to_network(h: int, w: int, multiple: int, size: tuple[int, int] | None =
     if mode not in FIT_MODES:
         raise ValueError(f"mode must be one of {FIT_MODES}, got {mode!r}")
     m = check_side(multiple, "multiple")
-    if not all(isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_)) for v in (h, w)) or \
-            min(h, w) < 1:
+    # h and w are not type-checked: while a network is exported they are traced sizes (tensors, SymInts)
+    if isinstance(h, (float, bool)) or isinstance(w, (float, bool)) or min(h, w) < 1:
         raise ValueError(f"input size must be two positive integers, got {h!r}x{w!r}")
-    h, w = int(h), int(w)
     if max_side is not None:
         check_side(max_side, "max_side")
     if size is not None:
