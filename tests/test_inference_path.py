@@ -158,8 +158,9 @@ def test_fit_to_network_enforces_its_side_contract():
     with pytest.raises(ValueError, match=r"size\[1\] \(W\) must be a positive integer"):
         fit_to_network(100, 200, 32, size=(64, 0))
     assert fit_to_network(100, 200, 32, max_side=np.int32(100)).working_size == (50, 100)
-    with pytest.raises(ValueError, match="input size must be two positive integers, got 64.5x96"):
-        fit_to_network(64.5, 96, 32)
+    for h in (64.5, np.float32(64), True):
+        with pytest.raises(ValueError, match="input size must be two positive integers"):
+            fit_to_network(h, 96, 32)
     for bad in (8.0, True, 0):
         with pytest.raises(ValueError, match="multiple must be a positive integer"):
             fit_to_network(64, 96, bad)

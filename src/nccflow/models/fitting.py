@@ -35,6 +35,8 @@ __all__ = ["FIT_MODES", "IMAGE_TOLERANCE", "Fit", "fit_to_network", "scaled_size
 FIT_MODES = ("pad", "resize")
 # How far outside [0, 1] a float image may stray (rounding of a conversion) before it is refused as not in [0, 1].
 IMAGE_TOLERANCE = 1e-3
+# Input sides are not type-checked beyond this (the exporters trace them as tensors), but these are never sides.
+_NOT_SIDES = (float, bool, np.floating, np.bool_)
 
 
 def check_side(value, name: str) -> int:
@@ -87,7 +89,7 @@ def check_images(image1: Tensor, image2: Tensor, name: str) -> None:
 def scaled_size(h: int, w: int, max_side: int | None) -> tuple[int, int]:
     """(h, w) scaled down (aspect kept, rounded) so that the longer side is at most ``max_side`` (a positive int,
     :func:`check_side`); unchanged when it already is or ``max_side`` is None."""
-    if isinstance(h, (float, bool)) or isinstance(w, (float, bool)) or min(h, w) < 1:  # traced sizes pass
+    if isinstance(h, _NOT_SIDES) or isinstance(w, _NOT_SIDES) or min(h, w) < 1:  # traced sizes pass
         raise ValueError(f"scaled_size needs two positive integer sides, got {h!r}x{w!r}")
     if max_side is None or max(h, w) <= check_side(max_side, "max_side"):
         return h, w
@@ -148,7 +150,7 @@ def fit_to_network(h: int, w: int, multiple: int, size: tuple[int, int] | None =
         raise ValueError(f"mode must be one of {FIT_MODES}, got {mode!r}")
     m = check_side(multiple, "multiple")
     # h and w are not type-checked: while a network is exported they are traced sizes (tensors, SymInts)
-    if isinstance(h, (float, bool)) or isinstance(w, (float, bool)) or min(h, w) < 1:
+    if isinstance(h, _NOT_SIDES) or isinstance(w, _NOT_SIDES) or min(h, w) < 1:
         raise ValueError(f"input size must be two positive integers, got {h!r}x{w!r}")
     if max_side is not None:
         check_side(max_side, "max_side")
