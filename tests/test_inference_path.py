@@ -143,6 +143,14 @@ def test_estimator_leaves_the_callers_model_alone():
     ({"starts": None}, "starts must be a non-empty subset"),
     ({"starts": 5}, "starts must be a non-empty subset"),
     ({"precision": "fp32"}, r"precision must be one of \('auto', 'float32', 'bfloat16'\)"),
+    ({"global_pass": 0}, "global_pass must be a positive integer"),
+    ({"global_pass": 96.0}, "global_pass must be a positive integer"),
+    ({"global_pass": "96"}, "global_pass must be a positive integer"),
+    ({"global_pass": 16}, "global_pass must be a side of at least 32 px"),
+    ({"classical": "sift"}, "classical must name distinct candidates of \\['dis'\\]"),
+    ({"classical": ("dis", "dis")}, "classical must name distinct candidates"),
+    ({"classical": None}, "classical must name distinct candidates"),
+    ({"classical": 5}, "classical must name distinct candidates"),
 ])
 def test_the_estimator_refuses_options_outside_their_domain(options, message):
     error = TypeError if set(options) <= {"fuse", "refine"} else ValueError
@@ -507,3 +515,66 @@ def test_both_starts_run_every_pass_before_the_choice_judged_at_the_final_workin
     assert est.network.seen == [(96, 192), (192, 384)] * 2  # 82x192 and 164x384 padded to the multiple of 32
     final = est.passes(436, 1024)[-1]
     assert final.working_size == (164, 384) and est._choice_size(final, 436) == (164, 384)
+
+
+def test_the_global_pass_runs_first_on_the_global_chain_only():
+    """``global_pass``: one more pass, at that longer side, at the head of the translation's chain; none on the zero
+    start's chain, and none where it is not coarser than the first pass."""
+    x = torch.rand(1, 3, 256, 512)
+    for global_pass, starts, expect in ((64, ("zero", "global"), 1), (64, ("zero",), 0), (128, ("zero", "global"), 0),
+                                        (None, ("zero", "global"), 0)):
+        est = nccflow.Estimator(ConstantFlow(), device="cpu", precision="float32", coarse_to_fine=(128,),
+                                starts=starts, global_pass=global_pass)
+        est.predict_batch(x, x)
+        seen = [max(s) for s in est.network.seen]  # the estimator runs its copy of the network
+        assert seen.count(64) == expect, (global_pass, starts, seen)
+        assert seen.count(128) == len(starts)
+    assert est.route("global", 256, 512) == est.passes(256, 512)
+    est = nccflow.Estimator(ConstantFlow(), device="cpu", precision="float32", coarse_to_fine=(128,),
+                            starts=("zero", "global"), global_pass=64)
+    assert [max(f.working_size) for f in est.route("global", 256, 512)] == [64, 128, 512]
+    assert est.settings["global_pass"] == 64 and nccflow.Estimator(ConstantFlow(), device="cpu",
+                                                                   **est.settings).global_pass == 64
+
+
+def test_a_classical_candidate_wins_where_the_network_is_wrong():
+    """``classical=("dis",)``: OpenCV DIS's flow competes per pixel with the network's chains. A network that
+    reports no motion on a pair shifted by 6 px gives 0 px alone and DIS's 6 px with the candidate."""
+    grid = torch.rand(1, 3, 24, 32, generator=torch.Generator().manual_seed(3))
+    frame = F.interpolate(grid, size=(192, 256), mode="bicubic", align_corners=False).clamp(0, 1)
+    x1, x2 = frame[..., 8:-8, 8:-8], torch.roll(frame, 6, -1)[..., 8:-8, 8:-8]  # x2(p) = x1(p - 6): flow +6 px
+    inner = (slice(None), slice(16, -16), slice(16, -16))
+    for classical, expect in (((), 0.0), (("dis",), 6.0)):
+        est = nccflow.Estimator(ConstantFlow(0.0, 0.0), device="cpu", precision="float32", classical=classical)
+        flow = est.predict_batch(x1, x2).flow[0][inner]
+        assert flow[0].median().item() == pytest.approx(expect, abs=0.3), classical
+        assert flow[1].abs().median().item() < 0.3
+    assert est.settings["classical"] == ["dis"]
+
+
+def test_the_driving_split_has_the_flow_of_its_frames():
+    """``synthetic-driving``'s flow is exact: frame 2 sampled at p + flow(p) gives frame 1 back on the valid pixels
+    (bar the few that frame 2 occludes); zero flow, the flow's inverse and the flow 5 % too long do not."""
+    from large_motion import driving_pair
+
+    from nccflow.core.warping import backward_warp
+
+    rng = np.random.default_rng(0)
+    textures = tuple(cv2_blur(rng.random((256, 256, 3)).astype(np.float32)) for _ in range(4))
+    sample = driving_pair(5, textures, size=(160, 480))
+    x1, x2 = sample["images"][0:1], sample["images"][1:2]
+    valid = sample["valid"]
+    assert valid.float().mean() > 0.5 and sample["flow"].norm(dim=0)[valid].max() > 20
+
+    def error(flow):
+        return (backward_warp(x2, flow[None]) - x1).abs().mean(1)[0][valid].median().item()
+
+    right, zero, inverse = error(sample["flow"]), error(torch.zeros_like(sample["flow"])), error(-sample["flow"])
+    scaled = error(1.05 * sample["flow"])  # 5 % too long
+    assert right < 0.005 and min(zero, inverse) > 4 * right and scaled > 2 * right, (right, zero, inverse, scaled)
+
+
+def cv2_blur(image: np.ndarray) -> np.ndarray:
+    import cv2
+
+    return cv2.GaussianBlur(image, (0, 0), 1.5)

@@ -105,6 +105,8 @@ def _estimator(args):
     from ..inference.estimator import load_estimator
 
     options = {k: getattr(args, k) for k in ("fuse", "refine") if getattr(args, k, None) is not None}
+    if getattr(args, "dis", None) is not None:
+        options["classical"] = ("dis",) if args.dis else ()
     return load_estimator(args.checkpoint, device=_device(args), resolution=getattr(args, "resolution", "train"),
                           precision=args.precision, **options)
 
@@ -375,6 +377,10 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
                        help="refine the flow at the input resolution by variational refinement (OpenCV; sub-pixel "
                             "detail, about 0.18 s per 448x1024 pair on a 2-core CPU; default: the model's setting, "
+                            "on for footage-cpu; docs/real-motion.md)")
+        p.add_argument("--dis", action=argparse.BooleanOptionalAction, default=None,
+                       help="add OpenCV's DIS flow as a candidate of the per-pixel choice (strong expansion, a camera "
+                            "driving; about 0.06 s per 448x1024 pair on a 2-core CPU; default: the model's setting, "
                             "on for footage-cpu; docs/real-motion.md)")
 
     p = sub.add_parser("train", help="train a model without ground truth")

@@ -165,7 +165,10 @@ def fuse_flows(image1: Tensor, image2: Tensor, flows: list[Tensor], window: int 
         b = F.interpolate(image2.float(), size=(sh, sw), mode="area")
         judged = [resize_flow(f.float(), (sh, sw)) for f in flows]
         window = max(3, (window * sh // h) | 1)
-    costs = torch.cat([local_census_error(a, b, f, window) for f in judged], 1)
+    k, n = len(judged), a.shape[0]
+    # every candidate in one batch (K B, ...): one pass over the census offsets instead of K
+    costs = local_census_error(a.repeat(k, 1, 1, 1), b.repeat(k, 1, 1, 1), torch.cat(judged), window)
+    costs = costs.view(k, n, *costs.shape[-2:]).transpose(0, 1)  # (B, K, h, w)
     pick = costs.argmin(1, keepdim=True)  # (B, 1, h, w)
     if pick.shape[-2:] != (h, w):
         pick = F.interpolate(pick.float(), size=(h, w), mode="nearest").long()

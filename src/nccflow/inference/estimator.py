@@ -30,13 +30,15 @@ from ..models.fitting import (
     scaled_size,
 )
 from .adapt import AdaptConfig, adapt
+from .classical import CLASSICAL, classical_flow
 from .refinement import VariationalConfig, as_variational_config, refine_flow
 from .shipped import SHIPPED_MODELS
 
 __all__ = ["Estimator", "load_estimator", "training_size", "resolve_checkpoint", "FlowPrediction", "SHIPPED_MODELS"]
 
 # The Estimator settings a checkpoint may recommend (its "estimator" entry); the caller's options win.
-INFERENCE_KEYS = ("mode", "max_side", "coarse_to_fine", "fuse", "starts", "refine", "refinement")
+INFERENCE_KEYS = ("mode", "max_side", "coarse_to_fine", "fuse", "starts", "global_pass", "classical", "refine",
+                  "refinement")
 # Where a coarse-to-fine chain may start: zero flow, or the pair's dominant translation (:func:`dominant_translation`).
 STARTS = ("zero", "global")
 # The longer side at which the "global" start measures the dominant translation (phase correlation).
@@ -89,11 +91,11 @@ def _flag(value, name: str) -> bool:
 
 
 def checked_options(multiple: int, *, mode: str = "pad", max_side=None, size=None, coarse_to_fine=(), fuse=False,
-                    starts=("zero",), refine=False, refinement=None) -> dict:
+                    starts=("zero",), global_pass=None, classical=(), refine=False, refinement=None) -> dict:
     """The inference options of :class:`Estimator` checked and normalised for a network of output stride
     ``multiple``: what its constructor keeps, and how :func:`load_estimator` checks a checkpoint's recommendation
-    before it is used. ``size`` becomes an (H, W) tuple of ints, ``coarse_to_fine`` and ``starts`` tuples,
-    ``refinement`` a :class:`~nccflow.inference.refinement.VariationalConfig`.
+    before it is used. ``size`` becomes an (H, W) tuple of ints, ``coarse_to_fine``, ``starts`` and ``classical``
+    tuples, ``refinement`` a :class:`~nccflow.inference.refinement.VariationalConfig`.
 
     Raises:
         ValueError: an option outside its domain, in one line that names it. TypeError: ``fuse`` or ``refine`` not
@@ -111,8 +113,16 @@ def checked_options(multiple: int, *, mode: str = "pad", max_side=None, size=Non
         tuple(starts) if hasattr(starts, "__iter__") and not isinstance(starts, dict) else None
     if not starts or any(x not in STARTS for x in starts) or list(starts) != [x for x in STARTS if x in starts]:
         raise ValueError(f"starts must be a non-empty subset of {list(STARTS)} in that order, got {given!r}")
+    if global_pass is not None and check_side(global_pass, "global_pass") < multiple:
+        raise ValueError(f"global_pass must be a side of at least {multiple} px or None, got {global_pass!r}")
+    given = classical
+    classical = (classical,) if isinstance(classical, str) else \
+        tuple(classical) if hasattr(classical, "__iter__") and not isinstance(classical, dict) else None
+    if classical is None or any(x not in CLASSICAL for x in classical) or len(set(classical)) < len(classical):
+        raise ValueError(f"classical must name distinct candidates of {list(CLASSICAL)} (() for none), got {given!r}")
     return {"mode": mode, "max_side": None if max_side is None else check_side(max_side, "max_side"),
             "size": None if size is None else check_size(size), "coarse_to_fine": sides, "starts": starts,
+            "global_pass": None if global_pass is None else int(global_pass), "classical": classical,
             "fuse": _flag(fuse, "fuse"), "refine": _flag(refine, "refine"),
             "refinement": as_variational_config(refinement)}
 
@@ -146,8 +156,13 @@ class Estimator:
     size is found). With both, one chain runs from each through every pass, and the two answers compete per
     pixel by local census error judged at the final pass's working size
     (:func:`nccflow.evaluation.labelfree.fuse_flows`): the pan's start wins on the background, the zero start on
-    what moves against it. With ``fuse``, a plain single pass at the working size is run as well and fused with
-    that answer per pixel at the input resolution (one more pass; with ``footage-cpu`` it helps Chairs and Sintel
+    what moves against it. With ``global_pass``, the global start's chain begins with one more pass, at that
+    longer side (coarser than the first of ``coarse_to_fine``), which reaches motion the translation does not
+    explain, such as the expansion of a camera driving forward. ``classical`` adds flows that need no network
+    (:mod:`nccflow.inference.classical`: ``"dis"``, OpenCV's DIS at the input size) as candidates of that
+    choice; DIS wins where the scene expands or shears faster than the network at its working size follows.
+    With ``fuse``, a plain single pass at the working size is run as well and fused with that answer per pixel
+    at the input resolution (one more pass; with ``footage-cpu`` it helps Chairs and Sintel
     and loses KITTI and the warped frames, because the single pass wins some pixels whose large motion it misses:
     ``docs/real-motion.md``). With ``refine``, the flow is last
     refined at the input resolution by :func:`nccflow.inference.refinement.refine_flow` (a variational energy
@@ -174,6 +189,10 @@ class Estimator:
             dict of its fields (as ``settings`` records them), or None for
             :data:`~nccflow.inference.refinement.VARIATIONAL`.
         starts: where the chain of passes starts, a non-empty subset of :data:`STARTS` in that order (see above).
+        global_pass: the longer side (px) of an extra first pass of the ``"global"`` start's chain, None for
+            none; skipped where it is not below the first pass's longer side.
+        classical: names of :data:`~nccflow.inference.classical.CLASSICAL` candidates chosen among per pixel with
+            the chains (see above); () for none.
         checkpoint: where the network came from (``path``, ``step``), as :func:`load_estimator` records it.
         recommended: the inference settings its checkpoint or shipped entry recommends.
         adapted: the record of :func:`nccflow.inference.adapt.adapt` when the network is an adapted copy.
@@ -193,7 +212,8 @@ class Estimator:
     def __init__(self, model: nn.Module, device=None, mode: str = "pad", max_side: int | None = None,
                  size: tuple[int, int] | None = None, precision: str = "auto",
                  coarse_to_fine: tuple[int, ...] | list[int] = (), fuse: bool = False,
-                 starts: tuple[str, ...] | list[str] = ("zero",), refine: bool = False,
+                 starts: tuple[str, ...] | list[str] = ("zero",), global_pass: int | None = None,
+                 classical: tuple[str, ...] | list[str] = (), refine: bool = False,
                  refinement: VariationalConfig | dict | None = None, *,
                  checkpoint: dict | None = None, recommended: dict | None = None,
                  adapted: dict | None = None) -> None:
@@ -212,9 +232,11 @@ class Estimator:
         self.network = inference_network(master, self.precision)
         self.multiple = multiple
         options = checked_options(multiple, mode=mode, max_side=max_side, size=size, coarse_to_fine=coarse_to_fine,
-                                  fuse=fuse, starts=starts, refine=refine, refinement=refinement)
+                                  fuse=fuse, starts=starts, global_pass=global_pass, classical=classical,
+                                  refine=refine, refinement=refinement)
         self.mode, self.max_side, self.size = options["mode"], options["max_side"], options["size"]
         self.coarse_to_fine, self.starts = options["coarse_to_fine"], options["starts"]
+        self.global_pass, self.classical = options["global_pass"], options["classical"]
         self.fuse, self.refine, self.refinement = options["fuse"], options["refine"], options["refinement"]
         self._records = {"checkpoint": dict(checkpoint or {}), "recommended": dict(recommended or {}),
                          "adapted": dict(adapted) if adapted is not None else None}
@@ -259,11 +281,13 @@ class Estimator:
     @property
     def settings(self) -> dict:
         """The inference settings, as recorded with results (the keyword arguments of the constructor but the
-        device): mode, max_side, size, precision, coarse_to_fine, fuse, starts, refine, and refinement (the fields
+        device): mode, max_side, size, precision, coarse_to_fine, fuse, starts, global_pass, classical, refine, and
+        refinement (the fields
         of its :class:`~nccflow.inference.refinement.VariationalConfig`, used when ``refine`` is on)."""
         return {"mode": self.mode, "max_side": self.max_side, "size": list(self.size) if self.size else None,
                 "precision": self.precision, "coarse_to_fine": list(self.coarse_to_fine), "fuse": self.fuse,
-                "starts": list(self.starts), "refine": self.refine,
+                "starts": list(self.starts), "global_pass": self.global_pass, "classical": list(self.classical),
+                "refine": self.refine,
                 "refinement": dataclasses.asdict(self.refinement)}
 
     def fit(self, h: int, w: int) -> Fit:
@@ -314,12 +338,22 @@ class Estimator:
             flow = self._pass(x1, x2, fit, flow)
         return flow
 
+    def route(self, start: str, h: int, w: int) -> list[Fit]:
+        """The fits of the chain of passes from ``start`` for an (h, w) input: :meth:`passes`, after the
+        ``global_pass`` for the ``"global"`` start when it is coarser than their first."""
+        passes = self.passes(h, w)
+        if start == "global" and self.global_pass is not None and self.global_pass < max(passes[0].working_size):
+            return [fit_to_network(h, w, self.multiple, max_side=self.global_pass, mode=self.mode), *passes]
+        return passes
+
     def _flow(self, x1: Tensor, x2: Tensor) -> Tensor:
-        """The flow of the class docstring: a chain of passes from each start, their per-pixel choice, with
-        ``fuse`` the fusion with a single pass, with ``refine`` the refinement at the input resolution."""
+        """The flow of the class docstring: a chain of passes from each start and the classical candidates, their
+        per-pixel choice, with ``fuse`` the fusion with a single pass, with ``refine`` the refinement at the input
+        resolution."""
         h, w = x1.shape[-2:]
         passes = self.passes(h, w)
-        chains = [self._chain(x1, x2, start, passes) for start in self.starts]
+        chains = [self._chain(x1, x2, start, self.route(start, h, w)) for start in self.starts]
+        chains += [classical_flow(name, x1, x2).float() for name in self.classical]
         flow = chains[0] if len(chains) == 1 else fuse_flows(x1, x2, chains, size=self._choice_size(passes[-1], h))
         if self.fuse and (len(passes) > 1 or self.starts != ("zero",)):
             # the single pass from zero; with no coarse pass it is the zero start's chain, already run
