@@ -9,9 +9,12 @@ Each part writes ``docs/real-motion/PART.json``; ``docs/real-motion.md`` is then
 - ``synthetic``: the ``synthetic-large`` part of :mod:`large_motion` (436x1024, motions up to ~200 px): EPE, also
   per speed band (s0-10, s10-40, s40+).
 - ``warped``: ``footage-warped`` (real held-out frames under known homographies, 20-200 px): EPE.
+- ``driving``: ``synthetic-driving`` (8 streets at the KITTI size and calibration, the camera driving 0.8-2.8 m
+  per frame, cars moving on their own; flow expanding from the horizon, up to ~200 px): EPE, also per speed band.
 - ``strided``: ``footage-strided`` (held-out clips at strides 4 and 8, no ground truth): label-free figures;
   compare methods by ``photo`` and ``fb`` (``census`` favours the networks, trained on it).
-- ``speed``: seconds per 448x1024 pair of the settings asked for (median of 3 after a warm-up), in one run.
+- ``speed``: seconds per 448x1024 pair (:func:`speed_pair`) of the settings asked for (median of 3 after a warm-up),
+  in one run.
 - ``adapt``: the first real sample pair of each group adapted on itself (the default :class:`nccflow.inference.adapt.AdaptConfig`, guarded)
   with the shipped default model and its default settings: EPE before / after, whether the guard kept the copy,
   seconds; DIS medium beside it.
@@ -35,7 +38,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from large_motion import WarpedFootage, footage_strided, synthetic_large  # noqa: E402
+from large_motion import SyntheticDriving, WarpedFootage, footage_strided, synthetic_large  # noqa: E402
 from model_card import OpenCVFlow  # noqa: E402
 from paths import ROOT, SAMPLE_GROUPS, SAMPLES  # noqa: E402
 
@@ -49,8 +52,9 @@ from nccflow.training.trainer import find_latest_checkpoint  # noqa: E402
 
 OUT = ROOT / "docs" / "real-motion"
 TABLES = ROOT / "docs" / "real-motion.md"
-PARTS = ("samples", "synthetic", "warped", "strided", "speed", "adapt")
-# footage-cpu's default inference (nccflow.inference.shipped), the base of the variants.
+GROUND_TRUTH_PARTS = ("samples", "synthetic", "warped", "driving")
+PARTS = ("samples", "synthetic", "warped", "driving", "strided", "speed", "adapt")
+# footage-cpu's default inference before 0.4.0 (nccflow.inference.shipped), the base of the variants.
 _DEFAULT = {"max_side": 384, "coarse_to_fine": (192,), "starts": ("zero", "global"), "refine": True}
 # Inference settings compared (Estimator keyword arguments); "native" is one pass at the input size.
 SETTINGS = {
@@ -89,6 +93,11 @@ SETTINGS = {
     "192-384 two starts + refine, 3 octave levels": {**_DEFAULT, "refinement": {"levels": 3, "ratio": 0.5}},
     "192-384 two starts + refine, 5 fixed-point iterations": {**_DEFAULT, "refinement": {"fixed_point_iterations": 5}},
     "192-384 two starts + refine, gamma 20": {**_DEFAULT, "refinement": {"gamma": 20.0}},
+    # "global from 96": the global start's chain begins with a pass at 96 px; "+ DIS": OpenCV DIS medium at the
+    # input size is a third candidate of the per-pixel choice ("+ DIS" is footage-cpu's default since 0.4.0).
+    "192-384 two starts + refine, global from 96": {**_DEFAULT, "global_pass": 96},
+    "192-384 two starts + refine, + DIS": {**_DEFAULT, "classical": ("dis",)},
+    "192-384 two starts + refine, global from 96 + DIS": {**_DEFAULT, "global_pass": 96, "classical": ("dis",)},
 }
 
 
@@ -205,12 +214,24 @@ def part_warped(methods: dict) -> dict:
     return _evaluate_all(methods, {"footage-warped (12 pairs, 6 clips)": WarpedFootage(per_clip=2)})
 
 
+def part_driving(methods: dict) -> dict:
+    return _evaluate_all(methods, {"synthetic-driving (8 pairs, 375x1242)": SyntheticDriving(8)})
+
+
 def part_strided(methods: dict) -> dict:
     return _evaluate_all(methods, footage_strided(pairs_per_clip=1))
 
 
+def speed_pair() -> tuple[torch.Tensor, torch.Tensor]:
+    """The pair every setting is timed on: Sintel alley_1 (clean) resized to 448x1024, real content (DIS's time
+    depends on it; the network's does not)."""
+    images = from_spec(SAMPLE_GROUPS["sintel clean alley_1"].format(SAMPLES))[0]["images"]
+    pair = torch.nn.functional.interpolate(images, size=(448, 1024), mode="bilinear", align_corners=False).clamp(0, 1)
+    return pair[0:1], pair[1:2]
+
+
 def part_speed(methods: dict) -> dict:
-    x1, x2 = torch.rand(1, 3, 448, 1024), torch.rand(1, 3, 448, 1024)
+    x1, x2 = speed_pair()
     nets = {k: m for k, m in methods.items() if isinstance(m, Estimator)}  # classical methods and zero flow: not timed
     times = {k: [] for k in nets}
     for m in nets.values():
@@ -260,23 +281,26 @@ def _cell(name: str) -> str:
 
 
 def _overview() -> list[str]:
-    """Every method measured on all the ground-truth parts (samples, synthetic, warped): its EPE per group side by
-    side, their mean (each group counts once), and its seconds per pair where the speed part has it."""
-    parts = [json.loads((OUT / f"{p}.json").read_text())["table"] for p in ("samples", "synthetic", "warped")
+    """Every method of the samples part with its EPE on each group of the ground-truth parts
+    (:data:`GROUND_TRUTH_PARTS`) side by side ("-" where a part did not measure it), their mean (each group counts
+    once; only for the methods measured on all), and its seconds per pair where the speed part has it."""
+    parts = [json.loads((OUT / f"{p}.json").read_text())["table"] for p in GROUND_TRUTH_PARTS
              if (OUT / f"{p}.json").is_file()]
-    if len(parts) < 3:
+    if len(parts) < len(GROUND_TRUTH_PARTS):
         return []
     speed = json.loads((OUT / "speed.json").read_text())["table"] if (OUT / "speed.json").is_file() else {}
-    groups = [g for t in parts for g in next(iter(t.values()))]
-    lines = ["## overview", "", "EPE of every method measured on all three parts with ground truth; `mean` counts each "
-             "group once; seconds from the speed part (one run, when it timed the method).", "",
-             f"| method | {' | '.join(groups)} | mean | s per 448x1024 pair |", "|---|" + "---|" * (len(groups) + 2)]
+    groups = [(i, g) for i, t in enumerate(parts) for g in next(iter(t.values()))]
+    lines = ["## overview", "", f"EPE of every method on the {len(parts)} parts with ground truth; `mean` counts each "
+             "group once (only for the methods measured on all); seconds from the speed part (one run, when it timed "
+             "the method).", "",
+             f"| method | {' | '.join(g for _, g in groups)} | mean | s per 448x1024 pair |",
+             "|---|" + "---|" * (len(groups) + 2)]
     for name in parts[0]:
-        if not all(name in t for t in parts):
-            continue
-        values = [t[name][g]["epe"] for t in parts for g in t[name]]
+        values = [parts[i][name][g]["epe"] if name in parts[i] else None for i, g in groups]
+        cells = ["-" if v is None else f"{v:.3f}" for v in values]
+        mean = "-" if None in values else f"{np.mean(values):.3f}"
         seconds = f"{speed[name]['seconds']:.3f}" if name in speed else "-"
-        lines.append(f"| {_cell(name)} | {' | '.join(f'{v:.3f}' for v in values)} | {np.mean(values):.3f} | {seconds} |")
+        lines.append(f"| {_cell(name)} | {' | '.join(cells)} | {mean} | {seconds} |")
     return lines + [""]
 
 

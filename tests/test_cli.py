@@ -99,13 +99,15 @@ def test_flags_are_named_alike_across_commands(trained, tmp_path, capsys):
     assert main(["eval", "--checkpoint", ckpt, "--dataset", "synthetic:1:5", "--out", str(tmp_path / "e"),
                  "--no-progress"]) == 0
     assert "--dataset is now --data" in capsys.readouterr().err
-    # footage-cpu's settings: no fusion, refined; the flags change them
-    for flag, fused, refined in ((["--fuse"], True, True), (["--no-fuse", "--no-refine"], False, False),
-                                 ([], False, True)):
+    # footage-cpu's settings: no fusion, refined, DIS a candidate; the flags change them
+    for flag, fused, refined, dis in ((["--fuse"], True, True, ["dis"]),
+                                      (["--no-fuse", "--no-refine", "--no-dis"], False, False, []),
+                                      ([], False, True, ["dis"])):
         folder = tmp_path / f"fuse{len(flag)}{fused}{refined}"
         assert main(["eval", "--data", "synthetic:1:5", "--out", str(folder), "--no-progress", *flag]) == 0
         settings = json.loads((folder / "results.json").read_text())["synthetic:1:5"]["settings"]
         assert settings["fuse"] is fused and settings["refine"] is refined, settings
+        assert settings["classical"] == dis, settings
         rows = list(csv.DictReader(open(folder / "results.csv")))
         assert rows and all(json.loads(r["settings"]) == settings for r in rows)
         assert settings["starts"] == ["zero", "global"] and settings["max_side"] == 384, settings

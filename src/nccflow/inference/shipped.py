@@ -59,11 +59,21 @@ def describe_settings(settings: dict) -> str:
     final = f"a longer side of at most {settings['max_side']} px" if settings.get("max_side") else "the input size"
     chain = (f"coarse-to-fine passes at {', '.join(str(s) for s in coarse)} px, then at {final}" if coarse
              else f"one pass at {final}")
+    classical = settings.get("classical") or []
+    classical = [classical] if isinstance(classical, str) else list(classical)
+    names = {"dis": "OpenCV's DIS flow at the input size"}
+    others = " and ".join(names.get(c, c) for c in classical)
     if starts == ["zero", "global"]:
-        chain += (", from zero and from the pair's dominant translation (phase correlation), the two chosen per "
-                  "pixel by local census error")
+        chain += ", from zero and from the pair's dominant translation (phase correlation)"
     elif starts == ["global"]:
         chain += ", started from the pair's dominant translation (phase correlation)"
+    if settings.get("global_pass") and "global" in starts:
+        chain += f", the translation's chain from a first pass at {settings['global_pass']} px"
+    if classical:
+        chain += f"; {'the two chains' if len(starts) == 2 else 'the chain'} and {others} chosen per pixel by local " \
+                 "census error"
+    elif len(starts) == 2:
+        chain += ", the two chosen per pixel by local census error"
     parts = [chain]
     if settings.get("fuse") and (coarse or starts != ["zero"]):
         parts.append("fused per pixel with a single pass by local census error")
@@ -85,11 +95,12 @@ SHIPPED_MODELS: dict[str, ShippedModel] = {
         data="5 clips of ../shared/data/footage/permissive (strides 1 and 2-3) + 2000 built-in synthetic pairs",
         licence="footage MIT / Apache-2.0 / CC BY 3.0; synthetic textures from scikit-image's bundled photographs",
         train_size=(256, 384),
-        inference={"max_side": 384, "coarse_to_fine": [192], "starts": ["zero", "global"], "refine": True},
+        inference={"max_side": 384, "coarse_to_fine": [192], "starts": ["zero", "global"], "classical": ["dis"],
+                   "refine": True},
         parameters=679_334,
-        metrics={"chairs 00001-00003": 3.388, "sintel clean alley_1": 0.323, "sintel final alley_1": 0.316,
-                 "kitti 2015 000000": 32.802},
-        evidence="docs/real-motion/samples.json", evidence_row="footage-cpu | 192-384 two starts + refine",
+        metrics={"chairs 00001-00003": 3.783, "sintel clean alley_1": 0.249, "sintel final alley_1": 0.259,
+                 "kitti 2015 000000": 24.767},
+        evidence="docs/real-motion/samples.json", evidence_row="footage-cpu | 192-384 two starts + refine, + DIS",
         card="docs/model_card_footage.md"),
     "synthetic-cpu": ShippedModel(
         name="synthetic-cpu", file=_WEIGHTS / "synthetic-cpu.pt",

@@ -1,0 +1,68 @@
+"""Time of footage-cpu's default inference at 448x1024 against the 0.3.0 default (the same without the DIS
+candidate) and its parts, measured interleaved in one run so that the ratios are fair on a shared, noisy machine.
+
+    python benchmarks/default_inference.py [--rounds 15]
+
+Every round times each case once, in turn; the table gives the median over the rounds and the ratio to the
+0.3.0 default. The pair is Sintel alley_1 (clean) resized to 448x1024 (``real_motion.speed_pair``): DIS's time
+depends on the content, the network's does not. Float32, this machine's torch threads. Output committed beside
+it: ``benchmarks/default_inference.txt``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "experiments"))
+from real_motion import _DEFAULT, speed_pair  # noqa: E402
+
+from nccflow import Estimator, load_estimator  # noqa: E402
+from nccflow.inference.classical import dis_flow  # noqa: E402
+from nccflow.inference.refinement import refine_flow  # noqa: E402
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--rounds", type=int, default=15)
+    args = parser.parse_args()
+    x1, x2 = speed_pair()
+    default = load_estimator("footage-cpu", device="cpu", precision="float32")
+    old = Estimator(default.model, device="cpu", precision="float32", **_DEFAULT)
+    network_only = Estimator(default.model, device="cpu", precision="float32", **{**_DEFAULT, "refine": False})
+    flow = network_only.predict_batch(x1, x2).flow
+    cases = {"default (0.4.0)": lambda: default.predict_batch(x1, x2),
+             "0.3.0 default (no DIS candidate)": lambda: old.predict_batch(x1, x2),
+             "  its network chains and choice, no refinement": lambda: network_only.predict_batch(x1, x2),
+             "  the refinement alone": lambda: refine_flow(x1, x2, flow, default.refinement),
+             "  DIS medium alone (the candidate)": lambda: dis_flow(x1, x2)}
+    times = {k: [] for k in cases}
+    for fn in cases.values():
+        fn()  # warm-up
+    for _ in range(args.rounds):
+        for name, fn in cases.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    base = statistics.median(times["0.3.0 default (no DIS candidate)"])
+    print(f"# python benchmarks/default_inference.py --rounds {args.rounds}; {time.strftime('%Y-%m-%d %H:%M')}; "
+          f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, {torch.get_num_threads()} torch "
+          f"threads, torch {torch.__version__}; load average {os.getloadavg()[0]:.2f} at the end")
+    print(f"# default settings: {default.settings}")
+    print(f"# 448x1024 Sintel alley_1 pair, float32; median over {args.rounds} interleaved rounds (min - max)")
+    print(f"{'case':50s} {'median s':>9s} {'min':>7s} {'max':>7s} {'/ 0.3.0':>8s}")
+    for name, values in times.items():
+        m = statistics.median(values)
+        print(f"{name:50s} {m:9.3f} {min(values):7.3f} {max(values):7.3f} {m / base:8.2f}")
+
+
+if __name__ == "__main__":
+    main()
