@@ -369,8 +369,11 @@ def test_the_command_over_a_folder_a_manifest_and_a_glob(small, tmp_path, capsys
     assert main(["corpus", str(small / "list.txt"), "--out", str(tmp_path / "m"), "--no-progress"]) == 0
     settings = json.loads((out / "corpus.json").read_text())["settings"]
     assert settings["refine"] is True and settings["max_side"] == 384, settings  # footage-cpu's default
-    assert main(["corpus", str(small / "list.txt"), "--out", str(tmp_path / "n"), "--no-progress", "--no-refine"]) == 0
-    assert json.loads((tmp_path / "n" / "corpus.json").read_text())["settings"]["refine"] is False
+    assert settings["classical"] == ["dis"], settings
+    assert main(["corpus", str(small / "list.txt"), "--out", str(tmp_path / "n"), "--no-progress", "--no-refine",
+                 "--no-dis"]) == 0
+    settings = json.loads((tmp_path / "n" / "corpus.json").read_text())["settings"]
+    assert settings["refine"] is False and settings["classical"] == [], settings
     rows = read_table(tmp_path / "m" / "results.csv")
     assert [r["id"] for r in rows] == ["clip1", "frames", "missing"]
     assert rows[2]["status"] == "error" and "no such video" in rows[2]["error"] and rows[0]["outputs"] == 0

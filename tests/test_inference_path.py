@@ -578,3 +578,37 @@ def cv2_blur(image: np.ndarray) -> np.ndarray:
     import cv2
 
     return cv2.GaussianBlur(image, (0, 0), 1.5)
+
+
+def test_the_dis_candidate_is_left_out_where_dis_cannot_run_and_checks_its_inputs():
+    """DIS refuses frames below 8 px a side (or 12 px both): the estimator leaves the candidate out there instead of
+    failing; ``dis_flow`` itself names what is wrong and runs on torch's thread count."""
+    import cv2
+
+    from nccflow.inference.classical import classical_applies, dis_flow
+    from nccflow.inference.refinement import opencv_threads
+
+    est = nccflow.Estimator(ConstantFlow(0.0, 0.0), device="cpu", precision="float32", classical=("dis",))
+    for h, w in ((8, 8), (5, 300), (11, 11), (1, 40)):
+        assert not classical_applies("dis", h, w)
+        flow = est.predict_batch(torch.rand(1, 3, h, w), torch.rand(1, 3, h, w)).flow
+        assert flow.shape == (1, 2, h, w) and torch.isfinite(flow).all()
+    assert classical_applies("dis", 8, 12) and dis_flow(torch.rand(2, 3, 8, 12), torch.rand(2, 3, 8, 12)).shape == (
+        2, 2, 8, 12)
+    assert dis_flow(torch.rand(0, 3, 32, 32), torch.rand(0, 3, 32, 32)).shape == (0, 2, 32, 32)
+    for a, b, message in ((torch.rand(3, 32, 32), torch.rand(3, 32, 32), r"\(B, 3, H, W\)"),
+                          (torch.rand(3, 3, 32, 32), torch.rand(2, 3, 32, 32), "same size"),
+                          (torch.rand(1, 3, 32, 32) * 255, torch.rand(1, 3, 32, 32), r"in \[0, 1\]"),
+                          (torch.rand(1, 3, 9, 9), torch.rand(1, 3, 9, 9), "DIS needs frames")):
+        with pytest.raises(ValueError, match=message):
+            dis_flow(a, b)
+    threads, torch_threads = cv2.getNumThreads(), torch.get_num_threads()
+    try:  # a process limited to one torch thread (a corpus worker) runs OpenCV on one, then gets its count back
+        torch.set_num_threads(1)
+        cv2.setNumThreads(2)
+        with opencv_threads():
+            assert cv2.getNumThreads() == 1
+        assert cv2.getNumThreads() == 2
+    finally:
+        torch.set_num_threads(torch_threads)
+        cv2.setNumThreads(threads)

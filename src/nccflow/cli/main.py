@@ -261,7 +261,8 @@ def cmd_corpus(args) -> int:
                          occlusion=args.occlusion, label_free=not args.no_label_free, stride=args.stride,
                          max_frames=args.max_frames, batch_size=args.batch_size,
                          device=args.device if args.ray else _device(args),  # on Ray: the workers' devices
-                         precision=args.precision, max_side=args.max_side, refine=args.refine, verify=args.verify,
+                         precision=args.precision, max_side=args.max_side, refine=args.refine, dis=args.dis,
+                         verify=args.verify,
                          retry_errors=args.retry_errors, overwrite=args.overwrite, progress=not args.no_progress,
                          ray=args.ray, actors=args.actors)
     rate = f" ({summary.pairs / summary.seconds:.2f} pairs/s)" if summary.pairs else ""
@@ -469,6 +470,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
                    help="refine the flow at the frames' size by variational refinement (OpenCV; default: the "
                         "model's setting, on for footage-cpu; docs/real-motion.md)")
+    p.add_argument("--dis", action=argparse.BooleanOptionalAction, default=None,
+                   help="add OpenCV's DIS flow as a candidate of the per-pixel choice (default: the model's setting, "
+                        "on for footage-cpu; docs/real-motion.md)")
     p.add_argument("--batch-size", type=_positive, default=4)
     p.add_argument("--verify", action="store_true", help="on resume, check every output's sha256, not only its size")
     p.add_argument("--retry-errors", action="store_true", help="redo clips that failed on an earlier run")

@@ -149,8 +149,8 @@ def fuse_flows(image1: Tensor, image2: Tensor, flows: list[Tensor], window: int 
         size: (h, w) to judge at instead of (H, W), normally smaller: the images are area-resized and the flows
             bilinearly resized (their values scaled) to it, the window keeps about its extent in input pixels
             (``window * h // H``, made odd, at least 3), and the choice is brought back to (H, W) by
-            nearest-neighbour upsampling; it costs (h w) / (H W) as much. The estimator judges its two starts so
-            (:class:`nccflow.inference.Estimator`).
+            nearest-neighbour upsampling; it costs (h w) / (H W) as much. The estimator judges its candidates (the
+            starts' chains and the classical flows) so (:class:`nccflow.inference.Estimator`).
 
     Returns:
         (B, 2, H, W) float32 flow; with one candidate, that candidate.

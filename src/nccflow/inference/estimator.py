@@ -30,7 +30,7 @@ from ..models.fitting import (
     scaled_size,
 )
 from .adapt import AdaptConfig, adapt
-from .classical import CLASSICAL, classical_flow
+from .classical import CLASSICAL, classical_applies, classical_flow
 from .refinement import VariationalConfig, as_variational_config, refine_flow
 from .shipped import SHIPPED_MODELS
 
@@ -120,6 +120,7 @@ def checked_options(multiple: int, *, mode: str = "pad", max_side=None, size=Non
         tuple(classical) if hasattr(classical, "__iter__") and not isinstance(classical, dict) else None
     if classical is None or any(x not in CLASSICAL for x in classical) or len(set(classical)) < len(classical):
         raise ValueError(f"classical must name distinct candidates of {list(CLASSICAL)} (() for none), got {given!r}")
+    classical = tuple(str(x) for x in classical)  # NumPy strings as str, as settings are written to JSON and YAML
     return {"mode": mode, "max_side": None if max_side is None else check_side(max_side, "max_side"),
             "size": None if size is None else check_size(size), "coarse_to_fine": sides, "starts": starts,
             "global_pass": None if global_pass is None else int(global_pass), "classical": classical,
@@ -192,7 +193,8 @@ class Estimator:
         global_pass: the longer side (px) of an extra first pass of the ``"global"`` start's chain, None for
             none; skipped where it is not below the first pass's longer side.
         classical: names of :data:`~nccflow.inference.classical.CLASSICAL` candidates chosen among per pixel with
-            the chains (see above); () for none.
+            the chains (see above); () for none. A candidate is left out on frames it cannot run on (DIS: both
+            sides at least 8 px and one at least 12 px, :func:`~nccflow.inference.classical.classical_applies`).
         checkpoint: where the network came from (``path``, ``step``), as :func:`load_estimator` records it.
         recommended: the inference settings its checkpoint or shipped entry recommends.
         adapted: the record of :func:`nccflow.inference.adapt.adapt` when the network is an adapted copy.
@@ -324,9 +326,10 @@ class Estimator:
         return residual if flow is None else residual + backward_warp(flow, residual)
 
     def _choice_size(self, fit: Fit, h: int) -> tuple[int, int] | None:
-        """The (H, W) at which the starts' chains are compared: the working size of their final pass, None for the
-        input size itself. Judging costs (h w) / (H W) of judging at the input size: 0.14 for a 384 px pass of a
-        1024x436 input. ``experiments/real_motion.py`` ("chosen at the input size") compares the two."""
+        """The (H, W) at which the candidates (the starts' chains, the classical flows) are compared: the working
+        size of the chains' final pass, None for the input size itself. Judging costs (h w) / (H W) of judging at
+        the input size: 0.14 for a 384 px pass of a 1024x436 input. ``experiments/real_motion.py`` ("chosen at the
+        input size") compares the two."""
         return fit.working_size if fit.working_size[0] < h else None
 
     def _chain(self, x1: Tensor, x2: Tensor, start: str, fits: list[Fit]) -> Tensor:
@@ -353,7 +356,7 @@ class Estimator:
         h, w = x1.shape[-2:]
         passes = self.passes(h, w)
         chains = [self._chain(x1, x2, start, self.route(start, h, w)) for start in self.starts]
-        chains += [classical_flow(name, x1, x2).float() for name in self.classical]
+        chains += [classical_flow(name, x1, x2).float() for name in self.classical if classical_applies(name, h, w)]
         flow = chains[0] if len(chains) == 1 else fuse_flows(x1, x2, chains, size=self._choice_size(passes[-1], h))
         if self.fuse and (len(passes) > 1 or self.starts != ("zero",)):
             # the single pass from zero; with no coarse pass it is the zero start's chain, already run

@@ -20,6 +20,7 @@ and footage-warped splits, label-free figures on strided held-out footage).
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 
@@ -126,6 +127,20 @@ def _grey_u8(image: Tensor) -> np.ndarray:
     return grey255(image[None].float())[0, 0].round().clamp(0, 255).to(torch.uint8).cpu().numpy()
 
 
+@contextlib.contextmanager
+def opencv_threads():
+    """OpenCV's thread count set to torch's for the block, then restored: a process limited to n threads (a
+    corpus worker) stays within n while OpenCV runs (the refinement, DIS)."""
+    import cv2
+
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(torch.get_num_threads())
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(threads)
+
+
 def refine_flow(image1: Tensor, image2: Tensor, flow: Tensor, config: VariationalConfig = VARIATIONAL) -> Tensor:
     """Refine ``flow`` by minimising the variational energy of the module docstring on each pyramid level.
 
@@ -173,9 +188,7 @@ def refine_flow(image1: Tensor, image2: Tensor, flow: Tensor, config: Variationa
     solver.setFixedPointIterations(config.fixed_point_iterations)
     solver.setSorIterations(config.sor_iterations)
     solver.setOmega(config.omega)
-    threads = cv2.getNumThreads()
-    cv2.setNumThreads(torch.get_num_threads())  # a process limited to n threads (a corpus worker) stays within n
-    try:
+    with opencv_threads():
         out = []
         for i in range(image1.shape[0]):
             f = current[i:i + 1]
@@ -186,8 +199,6 @@ def refine_flow(image1: Tensor, image2: Tensor, flow: Tensor, config: Variationa
                 level = solver.calc(_grey_u8(a[0]), _grey_u8(b[0]), level)  # starts from ``level``, returns it refined
                 f = torch.from_numpy(level).permute(2, 0, 1)[None]
             out.append(resize_flow(f, (h, w)))
-    finally:
-        cv2.setNumThreads(threads)
     refined = torch.cat(out)
     if not bool(torch.isfinite(refined).all()):  # e.g. weights so large that the solver overflows
         raise ValueError(f"refine_flow: the solver diverged (non-finite flow) with {config}")

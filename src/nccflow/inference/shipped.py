@@ -67,7 +67,8 @@ def describe_settings(settings: dict) -> str:
         chain += ", from zero and from the pair's dominant translation (phase correlation)"
     elif starts == ["global"]:
         chain += ", started from the pair's dominant translation (phase correlation)"
-    if settings.get("global_pass") and "global" in starts:
+    first = coarse[0] if coarse else settings.get("max_side")  # the first pass's longer side, where it is known
+    if settings.get("global_pass") and "global" in starts and (first is None or settings["global_pass"] < first):
         chain += f", the translation's chain from a first pass at {settings['global_pass']} px"
     if classical:
         chain += f"; {'the two chains' if len(starts) == 2 else 'the chain'} and {others} chosen per pixel by local " \
