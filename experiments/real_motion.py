@@ -34,6 +34,7 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -43,10 +44,13 @@ from model_card import OpenCVFlow  # noqa: E402
 from paths import ROOT, SAMPLE_GROUPS, SAMPLES  # noqa: E402
 
 from nccflow import Estimator, load_estimator  # noqa: E402
+from nccflow.core.warping import in_frame_mask  # noqa: E402
 from nccflow.data import from_spec  # noqa: E402
 from nccflow.evaluation.evaluate import evaluate, zero_flow_estimator  # noqa: E402
 from nccflow.evaluation.labelfree import fuse_flows  # noqa: E402
+from nccflow.inference.classical import dis_flow  # noqa: E402
 from nccflow.inference.refinement import refine_flow  # noqa: E402
+from nccflow.losses.occlusion import brox_visibility  # noqa: E402
 from nccflow.models.fitting import fit_to_network  # noqa: E402
 from nccflow.training.trainer import find_latest_checkpoint  # noqa: E402
 
@@ -151,11 +155,61 @@ class ThirdChainFromACoarserPass(Estimator):
         return refine_flow(x1, x2, flow, self.refinement) if self.refine else flow
 
 
+class WithDISFast(Estimator):
+    """The default, with DIS's fast preset as the classical candidate instead of its medium one."""
+
+    def _flow(self, x1, x2):
+        h, w = x1.shape[-2:]
+        passes = self.passes(h, w)
+        chains = [self._chain(x1, x2, start, passes) for start in self.starts]
+        chains.append(_dis(x1, x2, cv2.DISOPTICAL_FLOW_PRESET_FAST))
+        flow = fuse_flows(x1, x2, chains, size=self._choice_size(passes[-1], h))
+        return refine_flow(x1, x2, flow, self.refinement)
+
+
+class WithConsistentDIS(Estimator):
+    """The default, but DIS's candidate only where DIS passes its own forward-backward check
+    (:func:`nccflow.losses.occlusion.brox_visibility`, DIS run both ways; elsewhere the zero start's chain stands
+    in for it); with ``keep_leaving``, also where DIS's flow leaves the frame (no backward flow can confirm it)."""
+
+    keep_leaving = False
+
+    def _flow(self, x1, x2):
+        h, w = x1.shape[-2:]
+        passes = self.passes(h, w)
+        chains = [self._chain(x1, x2, start, passes) for start in self.starts]
+        forward, backward = dis_flow(x1, x2), dis_flow(x2, x1)
+        consistent = brox_visibility(forward, backward)
+        if self.keep_leaving:
+            consistent = torch.maximum(consistent, 1 - in_frame_mask(forward))
+        chains.append(torch.where(consistent > 0, forward, chains[0]))
+        flow = fuse_flows(x1, x2, chains, size=self._choice_size(passes[-1], h))
+        return refine_flow(x1, x2, flow, self.refinement)
+
+
+class WithConsistentOrLeavingDIS(WithConsistentDIS):
+    """As "+ DIS where consistent", and also where DIS's flow leaves the frame (no backward flow can confirm it)."""
+
+    keep_leaving = True
+
+
+def _dis(x1, x2, preset):
+    """DIS with ``preset`` as :func:`nccflow.inference.classical.dis_flow` runs its medium one."""
+    from nccflow.inference.classical import _grey_u8
+
+    dis = cv2.DISOpticalFlow_create(preset)
+    return torch.stack([torch.from_numpy(dis.calc(_grey_u8(a), _grey_u8(b), None)).permute(2, 0, 1)
+                        for a, b in zip(x1, x2)])
+
+
 # Settings that need another estimator class: label -> (class, keyword arguments).
 VARIANTS = {"192-384 two starts + refine, chosen at the input size": (ChosenAtInputSize, _DEFAULT),
             "192-384 two starts + refine, chosen before the last pass": (ChosenBeforeTheLastPass, _DEFAULT),
             "192-384 two starts + refine, global start also from 96": (GlobalAlsoFromACoarserPass, _DEFAULT),
-            "192-384 two starts + refine, third chain from 96": (ThirdChainFromACoarserPass, _DEFAULT)}
+            "192-384 two starts + refine, third chain from 96": (ThirdChainFromACoarserPass, _DEFAULT),
+            "192-384 two starts + refine, + DIS fast": (WithDISFast, _DEFAULT),
+            "192-384 two starts + refine, + DIS where consistent": (WithConsistentDIS, _DEFAULT),
+            "192-384 two starts + refine, + DIS where consistent or leaving": (WithConsistentOrLeavingDIS, _DEFAULT)}
 ADAPT_PAIRS_PER_GROUP = 1  # the first pair of each group (an adaptation takes minutes on the 2-core CPU)
 RUNS = {"footage-motion-cpu (run)": ROOT / "runs" / "footage-motion-cpu"}
 
