@@ -86,7 +86,7 @@ def test_bfloat16_inference_follows_float32_at_sintel_size():
     pair = SyntheticFlow(1, seed=5, config=SyntheticConfig(size=(436, 1024)))[0]
     x1, x2 = pair["images"][0:1], pair["images"][1:2]
     # one pass (the default's coarse passes and per-pixel choice are the same code in both precisions)
-    one_pass = {"coarse_to_fine": (), "starts": ("zero",), "max_side": None, "refine": False}
+    one_pass = {"coarse_to_fine": (), "starts": ("zero",), "classical": (), "max_side": None, "refine": False}
     reference = load_estimator("footage-cpu", device="cpu", precision="float32", **one_pass)
     fast = load_estimator("footage-cpu", device="cpu", precision="bfloat16", **one_pass)
     before = {k: v.clone() for k, v in fast.model.state_dict().items()}
