@@ -1,6 +1,8 @@
 """The large-motion validation split: pairs that move 20-200 px, with known answers where they can be known.
 
-Three parts, each deterministic (seeded) and built from what this repository and ``../shared`` hold; nothing is
+    python experiments/large_motion.py > experiments/large_motion.txt   # the motion each part holds
+
+Four parts, each deterministic (seeded) and built from what this repository and ``../shared`` hold; nothing is
 downloaded and no data file is committed, only this definition:
 
 - ``synthetic-large``: :class:`nccflow.data.SyntheticFlow` scenes at the Sintel size (436x1024) whose objects
@@ -17,8 +19,8 @@ downloaded and no data file is committed, only this definition:
   focal 721 px, 1.65 m above the road), textured with frames of the held-out clips: road, building fronts in
   segments at their own setbacks, a far backdrop, and 2-5 cars (back and side faces) with their own forward
   motion, oncoming or ahead. The camera moves 0.8-2.8 m forward per frame (30-100 km/h at KITTI's 10 Hz) and
-  turns up to 1.5 degrees, so the flow expands from the horizon with parallax, up to ~200 px at the frame's
-  lower corners, as KITTI's does. Exact flow by ray casting both frames; pixels that leave the frame are invalid,
+  turns up to 1.5 degrees, so the flow expands from the horizon with parallax, fastest at the frame's sides and
+  lower corners, as KITTI's does (median 27 px, 99th percentile 166 px, at most 333 px: ``large_motion.txt``). Exact flow by ray casting both frames; pixels that leave the frame are invalid,
   occluded ones keep their flow (as in KITTI's ``flow_occ``). Textures are mip-mapped (no minification aliasing).
 """
 
@@ -270,3 +272,22 @@ class SyntheticDriving(Dataset):
         sample = dict(self._pairs[i])
         sample["meta"] = {"dataset": "synthetic-driving", "name": f"street-{self.seed + i}", "index": i}
         return sample
+
+
+def motion_ranges() -> None:
+    """Print the motion each ground-truth part holds: percentiles of |flow| (px) over the valid pixels of all its
+    pairs, and each part's largest pair-wise 99th percentile."""
+    parts = {"synthetic-large (8 pairs)": synthetic_large(8), "footage-warped (12 pairs)": WarpedFootage(per_clip=2),
+             "synthetic-driving (8 pairs)": SyntheticDriving(8)}
+    print("part: |flow| px over valid pixels, percentiles 10 / 50 / 90 / 99, max; share above 40 px; "
+          "largest per-pair 99th percentile")
+    for name, ds in parts.items():
+        per_pair = [ds[i]["flow"].norm(dim=0)[ds[i]["valid"]].numpy() for i in range(len(ds))]
+        every = np.concatenate(per_pair)
+        q = np.percentile(every, [10, 50, 90, 99])
+        print(f"{name}: {' / '.join(f'{v:.1f}' for v in q)}, max {every.max():.1f}; {np.mean(every > 40):.2f} above "
+              f"40 px; {max(np.percentile(p, 99) for p in per_pair):.1f}", flush=True)
+
+
+if __name__ == "__main__":  # python experiments/large_motion.py > experiments/large_motion.txt
+    motion_ranges()

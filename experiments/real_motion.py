@@ -10,7 +10,8 @@ Each part writes ``docs/real-motion/PART.json``; ``docs/real-motion.md`` is then
   per speed band (s0-10, s10-40, s40+).
 - ``warped``: ``footage-warped`` (real held-out frames under known homographies, 20-200 px): EPE.
 - ``driving``: ``synthetic-driving`` (8 streets at the KITTI size and calibration, the camera driving 0.8-2.8 m
-  per frame, cars moving on their own; flow expanding from the horizon, up to ~200 px): EPE, also per speed band.
+  per frame, cars moving on their own; flow expanding from the horizon, 99th percentile 166 px, at most 333 px:
+  ``experiments/large_motion.txt``): EPE, also per speed band.
 - ``strided``: ``footage-strided`` (held-out clips at strides 4 and 8, no ground truth): label-free figures;
   compare methods by ``photo`` and ``fb`` (``census`` favours the networks, trained on it).
 - ``speed``: seconds per 448x1024 pair (:func:`speed_pair`) of the settings asked for (median of 3 after a warm-up),

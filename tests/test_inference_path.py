@@ -272,6 +272,25 @@ def test_fusion_takes_the_better_candidate_per_region(size):
     assert float((inner[0, :, 24:-24] + 6).abs().mean()) < 0.5  # and mostly also at the seam
 
 
+@pytest.mark.parametrize("size", [None, (48, 96)])
+def test_fusion_of_a_batch_chooses_per_pair_as_each_pair_alone(size):
+    """All candidates are judged in one batch (K B pairs): each pair of a batch of two still gets its own
+    candidate, the one that explains it, among three, exactly as when it is fused alone."""
+    from nccflow.evaluation.labelfree import fuse_flows
+
+    h, w = 96, 192
+    x1 = torch.cat([_texture(h, w, seed=3), _texture(h, w, seed=4)])
+    x2 = torch.cat([torch.roll(x1[0:1], (4, -6), (-2, -1)), torch.roll(x1[1:2], (-2, 3), (-2, -1))])
+    truth = torch.tensor([[-6.0, 4.0], [3.0, -2.0]]).view(2, 2, 1, 1).expand(2, 2, h, w)
+    candidates = [torch.cat([truth[0:1], -truth[1:2]]), torch.cat([-truth[0:1], truth[1:2]]), torch.zeros(2, 2, h, w)]
+    fused = fuse_flows(x1, x2, candidates, window=9, size=size)
+    alone = torch.cat([fuse_flows(x1[i:i + 1], x2[i:i + 1], [c[i:i + 1] for c in candidates], window=9, size=size)
+                       for i in range(2)])
+    assert torch.equal(fused, alone)
+    inner = (slice(None), slice(None), slice(12, -12), slice(24, -24))
+    assert torch.equal(fused[inner], truth[inner])
+
+
 def test_adapt_trains_at_the_size_and_on_the_fit_inference_uses():
     net = nccflow.load_estimator("footage-cpu", device="cpu", precision="float32").model
     seen = []
@@ -572,6 +591,28 @@ def test_the_driving_split_has_the_flow_of_its_frames():
     right, zero, inverse = error(sample["flow"]), error(torch.zeros_like(sample["flow"])), error(-sample["flow"])
     scaled = error(1.05 * sample["flow"])  # 5 % too long
     assert right < 0.005 and min(zero, inverse) > 4 * right and scaled > 2 * right, (right, zero, inverse, scaled)
+
+
+def test_the_driving_split_as_the_experiments_build_it():
+    """The first street of ``SyntheticDriving`` at its real size with its real textures (frames of the held-out
+    clips): KITTI's 375x1242, motion beyond 100 px, and the same exactness as above."""
+    from large_motion import SyntheticDriving
+    from paths import FOOTAGE
+
+    from nccflow.core.warping import backward_warp
+
+    if not FOOTAGE.is_dir():
+        pytest.skip(f"footage not found at {FOOTAGE}")
+    sample = SyntheticDriving(1)[0]
+    assert sample["images"].shape == (2, 3, 375, 1242) and sample["meta"]["dataset"] == "synthetic-driving"
+    valid, flow = sample["valid"], sample["flow"]
+    assert valid.float().mean() > 0.5 and flow.norm(dim=0)[valid].max() > 100
+    x1, x2 = sample["images"][0:1], sample["images"][1:2]
+
+    def error(f):
+        return (backward_warp(x2, f[None]) - x1).abs().mean(1)[0][valid].median().item()
+
+    assert error(flow) < 0.5 * min(error(torch.zeros_like(flow)), error(1.05 * flow))
 
 
 def cv2_blur(image: np.ndarray) -> np.ndarray:
