@@ -99,10 +99,14 @@ SETTINGS = {
     "192-384 two starts + refine, 5 fixed-point iterations": {**_DEFAULT, "refinement": {"fixed_point_iterations": 5}},
     "192-384 two starts + refine, gamma 20": {**_DEFAULT, "refinement": {"gamma": 20.0}},
     # "global from 96": the global start's chain begins with a pass at 96 px; "+ DIS": OpenCV DIS medium at the
-    # input size is a third candidate of the per-pixel choice ("+ DIS" is footage-cpu's default since 0.4.0).
+    # input size is a third candidate of the per-pixel choice ("+ DIS" was footage-cpu's default in 0.4.0).
     "192-384 two starts + refine, global from 96": {**_DEFAULT, "global_pass": 96},
     "192-384 two starts + refine, + DIS": {**_DEFAULT, "classical": ("dis",)},
     "192-384 two starts + refine, global from 96 + DIS": {**_DEFAULT, "global_pass": 96, "classical": ("dis",)},
+    # "colour L": the per-pixel choices judge census plus L times the colour difference (Estimator colour_weight;
+    # "+ DIS, colour 0.03" is footage-cpu's default since 0.5.0).
+    **{f"192-384 two starts + refine, + DIS, colour {w}": {**_DEFAULT, "classical": ("dis",), "colour_weight": w}
+       for w in (0.03, 0.05, 0.07, 0.1)},
 }
 
 

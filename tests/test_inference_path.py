@@ -151,6 +151,10 @@ def test_estimator_leaves_the_callers_model_alone():
     ({"classical": ("dis", "dis")}, "classical must name distinct candidates"),
     ({"classical": None}, "classical must name distinct candidates"),
     ({"classical": 5}, "classical must name distinct candidates"),
+    ({"colour_weight": -0.1}, "colour_weight must be a finite number >= 0"),
+    ({"colour_weight": float("nan")}, "colour_weight must be a finite number >= 0"),
+    ({"colour_weight": True}, "colour_weight must be a finite number >= 0"),
+    ({"colour_weight": "0.05"}, "colour_weight must be a finite number >= 0"),
 ])
 def test_the_estimator_refuses_options_outside_their_domain(options, message):
     error = TypeError if set(options) <= {"fuse", "refine"} else ValueError
@@ -248,6 +252,66 @@ def test_local_census_error_is_eq1s_distance_box_averaged():
     assert torch.allclose(local_census_error(x1, x2, zero, window=5), reference, atol=1e-4)
     away = torch.full((1, 2, 40, 56), 100.0)  # every pixel leaves the frame
     assert torch.allclose(local_census_error(x1, x2, away, window=5), torch.full((1, 1, 40, 56), OUT_OF_FRAME_COST))
+
+
+def test_the_colour_term_adds_lambda_times_the_rgb_difference():
+    """``colour_weight`` = lambda adds lambda times the mean absolute RGB difference in 0-255 levels (255 where the
+    flow leaves the frame) to the census distance before the box average."""
+    from nccflow.evaluation.labelfree import OUT_OF_FRAME_COST, local_census_error
+
+    g = torch.Generator().manual_seed(0)
+    x1, x2 = torch.rand(1, 3, 40, 56, generator=g), torch.rand(1, 3, 40, 56, generator=g)
+    zero = torch.zeros(1, 2, 40, 56)
+    colour = F.avg_pool2d((x1 - x2).abs().mean(1, keepdim=True) * 255, 5, 1, 2, count_include_pad=False)
+    assert torch.allclose(local_census_error(x1, x2, zero, window=5, colour_weight=0.2),
+                          local_census_error(x1, x2, zero, window=5) + 0.2 * colour, atol=1e-3)
+    away = torch.full((1, 2, 40, 56), 100.0)
+    assert torch.allclose(local_census_error(x1, x2, away, window=5, colour_weight=0.2),
+                          torch.full((1, 1, 40, 56), OUT_OF_FRAME_COST + 0.2 * 255))
+
+
+def test_the_colour_term_judges_what_census_cannot():
+    """On a smooth ramp every shift has the same census descriptors, so census alone cannot tell the true flow from
+    no flow (their costs differ by rounding only); with the colour term the choice takes the true one."""
+    from nccflow.evaluation.labelfree import fuse_flows, local_census_error
+
+    h, w = 48, 96
+    ramp = torch.linspace(0.1, 0.9, w).view(1, 1, 1, w).expand(1, 3, h, w).contiguous()
+    x1, x2 = ramp, torch.roll(ramp, 5, -1)  # true flow (5, 0); the roll's wrap-around seam lies at x < 5
+    true = torch.tensor([5.0, 0.0]).view(1, 2, 1, 1).expand(1, 2, h, w)
+    still = torch.zeros(1, 2, h, w)
+    inner = (slice(None), slice(None), slice(None), slice(20, w - 20))
+    census = [local_census_error(x1, x2, f, window=9)[inner] for f in (still, true)]
+    assert float((census[0] - census[1]).abs().max()) < 1e-6
+    assert torch.equal(fuse_flows(x1, x2, [still, true], window=9, colour_weight=0.05)[inner], true[inner])
+    est = nccflow.Estimator(ConstantFlow(0.0, 0.0), device="cpu", precision="float32", colour_weight=0.05)
+    assert est.settings["colour_weight"] == 0.05 and nccflow.Estimator(ConstantFlow(), device="cpu",
+                                                                       **est.settings).colour_weight == 0.05
+
+
+def test_the_estimator_judges_its_choice_with_its_colour_weight(samples):
+    """The estimator's per-pixel choice uses its ``colour_weight``: on Chairs 00001 (flat chair backs) the default's
+    candidates chosen with the weight 0.1 differ from census alone, and each answer is
+    :func:`~nccflow.evaluation.labelfree.fuse_flows` of the same candidates with that weight."""
+    from paths import SAMPLE_GROUPS
+
+    from nccflow.data import from_spec
+    from nccflow.evaluation.labelfree import fuse_flows
+    from nccflow.inference.classical import classical_flow
+
+    pair = from_spec(SAMPLE_GROUPS["chairs 00001-00003"].format(samples))[0]["images"]
+    x1, x2 = pair[0:1], pair[1:2]
+    h, w = x1.shape[-2:]
+    base = nccflow.load_estimator("footage-cpu", device="cpu", precision="float32", refine=False)
+    chains = [base._chain(x1, x2, s, base.route(s, h, w)) for s in base.starts] + [classical_flow("dis", x1, x2)]
+    size = base._choice_size(base.passes(h, w)[-1], h)
+    settings = {k: v for k, v in base.settings.items() if k != "precision"}
+    flows = {}
+    for weight in (0.0, 0.1):
+        est = nccflow.Estimator(base.model, device="cpu", precision="float32", **{**settings, "colour_weight": weight})
+        flows[weight] = est.predict_batch(x1, x2).flow
+        assert torch.allclose(flows[weight], fuse_flows(x1, x2, chains, size=size, colour_weight=weight), atol=1e-4)
+    assert float((flows[0.0] - flows[0.1]).norm(dim=1).gt(1).float().mean()) > 0.01
 
 
 @pytest.mark.parametrize("size", [None, (48, 96), (48, 64)])

@@ -117,29 +117,39 @@ def _box_mean(x: Tensor, window: int) -> Tensor:
 
 
 @torch.no_grad()
-def local_census_error(image1: Tensor, image2: Tensor, flow: Tensor, window: int = 21) -> Tensor:
+def local_census_error(image1: Tensor, image2: Tensor, flow: Tensor, window: int = 21,
+                       colour_weight: float = 0.0) -> Tensor:
     """Per-pixel census error of a flow: the soft Hamming distance of eq. (1) between the 7x7 census
     descriptors of I1 and of I2 warped back by ``flow`` (:func:`~nccflow.losses.photometric.census_distance`,
     before the robust penalty), :data:`OUT_OF_FRAME_COST` where p + flow(p) leaves the frame, averaged over a
     ``window`` x ``window`` box (edges: over the pixels inside).
 
+    With ``colour_weight`` = lambda > 0, lambda times the mean absolute RGB difference |I1(p) - I2(p + flow(p))|
+    (0-255 levels; 255 where p + flow(p) leaves the frame) is added before the averaging. Census compares only
+    the order of neighbouring grey levels, so on flat, untextured surfaces it cannot tell a right flow from a
+    wrong one; the colour term can (the weight the estimator uses was chosen in ``experiments/real_motion.py``).
+
     Args:
         image1, image2: (B, 3, H, W) RGB in [0, 1]. flow: (B, 2, H, W) px from image1 to image2.
         window: odd side of the averaging box, px.
+        colour_weight: lambda >= 0, census units per grey level of colour difference.
 
     Returns:
         (B, 1, H, W) float32, lower is better.
     """
-    g1 = grey255(image1.float())
-    g2 = grey255(backward_warp(image2.float(), flow.float()))
-    cost = census_distance(g1, g2)
-    cost = torch.where(in_frame_mask(flow.float()) > 0, cost, torch.full_like(cost, OUT_OF_FRAME_COST))
+    warped = backward_warp(image2.float(), flow.float())
+    cost = census_distance(grey255(image1.float()), grey255(warped))
+    inside = in_frame_mask(flow.float()) > 0
+    cost = torch.where(inside, cost, torch.full_like(cost, OUT_OF_FRAME_COST))
+    if colour_weight:
+        colour = (warped - image1.float()).abs().mean(1, keepdim=True) * 255
+        cost = cost + colour_weight * torch.where(inside, colour, torch.full_like(colour, 255.0))
     return _box_mean(cost, window)
 
 
 @torch.no_grad()
 def fuse_flows(image1: Tensor, image2: Tensor, flows: list[Tensor], window: int = 21,
-               size: tuple[int, int] | None = None) -> Tensor:
+               size: tuple[int, int] | None = None, colour_weight: float = 0.0) -> Tensor:
     """Per pixel, the candidate flow with the lowest :func:`local_census_error` (a label-free choice made at one
     resolution, so candidates found at different scales are judged alike).
 
@@ -151,6 +161,7 @@ def fuse_flows(image1: Tensor, image2: Tensor, flows: list[Tensor], window: int 
             (``window * h // H``, made odd, at least 3), and the choice is brought back to (H, W) by
             nearest-neighbour upsampling; it costs (h w) / (H W) as much. The estimator judges its candidates (the
             starts' chains and the classical flows) so (:class:`nccflow.inference.Estimator`).
+        colour_weight: weight of the colour term of :func:`local_census_error` (0: census alone).
 
     Returns:
         (B, 2, H, W) float32 flow; with one candidate, that candidate.
@@ -167,7 +178,8 @@ def fuse_flows(image1: Tensor, image2: Tensor, flows: list[Tensor], window: int 
         window = max(3, (window * sh // h) | 1)
     k, n = len(judged), a.shape[0]
     # every candidate in one batch (K B, ...): one pass over the census offsets instead of K
-    costs = local_census_error(a.repeat(k, 1, 1, 1), b.repeat(k, 1, 1, 1), torch.cat(judged), window)
+    costs = local_census_error(a.repeat(k, 1, 1, 1), b.repeat(k, 1, 1, 1), torch.cat(judged), window,
+                               colour_weight)
     costs = costs.view(k, n, *costs.shape[-2:]).transpose(0, 1)  # (B, K, h, w)
     pick = costs.argmin(1, keepdim=True)  # (B, 1, h, w)
     if pick.shape[-2:] != (h, w):

@@ -37,8 +37,8 @@ from .shipped import SHIPPED_MODELS
 __all__ = ["Estimator", "load_estimator", "training_size", "resolve_checkpoint", "FlowPrediction", "SHIPPED_MODELS"]
 
 # The Estimator settings a checkpoint may recommend (its "estimator" entry); the caller's options win.
-INFERENCE_KEYS = ("mode", "max_side", "coarse_to_fine", "fuse", "starts", "global_pass", "classical", "refine",
-                  "refinement")
+INFERENCE_KEYS = ("mode", "max_side", "coarse_to_fine", "fuse", "starts", "global_pass", "classical",
+                  "colour_weight", "refine", "refinement")
 # Where a coarse-to-fine chain may start: zero flow, or the pair's dominant translation (:func:`dominant_translation`).
 STARTS = ("zero", "global")
 # The longer side at which the "global" start measures the dominant translation (phase correlation).
@@ -91,7 +91,8 @@ def _flag(value, name: str) -> bool:
 
 
 def checked_options(multiple: int, *, mode: str = "pad", max_side=None, size=None, coarse_to_fine=(), fuse=False,
-                    starts=("zero",), global_pass=None, classical=(), refine=False, refinement=None) -> dict:
+                    starts=("zero",), global_pass=None, classical=(), colour_weight=0.0, refine=False,
+                    refinement=None) -> dict:
     """The inference options of :class:`Estimator` checked and normalised for a network of output stride
     ``multiple``: what its constructor keeps, and how :func:`load_estimator` checks a checkpoint's recommendation
     before it is used. ``size`` becomes an (H, W) tuple of ints, ``coarse_to_fine``, ``starts`` and ``classical``
@@ -121,9 +122,14 @@ def checked_options(multiple: int, *, mode: str = "pad", max_side=None, size=Non
     if classical is None or any(x not in CLASSICAL for x in classical) or len(set(classical)) < len(classical):
         raise ValueError(f"classical must name distinct candidates of {list(CLASSICAL)} (() for none), got {given!r}")
     classical = tuple(str(x) for x in classical)  # NumPy strings as str, as settings are written to JSON and YAML
+    number = isinstance(colour_weight, (int, float, np.integer, np.floating)) and \
+        not isinstance(colour_weight, (bool, np.bool_))
+    if not number or not (np.isfinite(colour_weight) and colour_weight >= 0):
+        raise ValueError(f"colour_weight must be a finite number >= 0 (0 for census alone), got {colour_weight!r}")
     return {"mode": mode, "max_side": None if max_side is None else check_side(max_side, "max_side"),
             "size": None if size is None else check_size(size), "coarse_to_fine": sides, "starts": starts,
             "global_pass": None if global_pass is None else int(global_pass), "classical": classical,
+            "colour_weight": float(colour_weight),
             "fuse": _flag(fuse, "fuse"), "refine": _flag(refine, "refine"),
             "refinement": as_variational_config(refinement)}
 
@@ -162,6 +168,8 @@ class Estimator:
     explain, such as the expansion of a camera driving forward. ``classical`` adds flows that need no network
     (:mod:`nccflow.inference.classical`: ``"dis"``, OpenCV's DIS at the input size) as candidates of that
     choice; DIS wins where the scene expands or shears faster than the network at its working size follows.
+    ``colour_weight`` adds a colour term to the census error of every such choice
+    (:func:`~nccflow.evaluation.labelfree.local_census_error`): census cannot judge flat surfaces, colour can.
     With ``fuse``, a plain single pass at the working size is run as well and fused with that answer per pixel
     at the input resolution (one more pass; with ``footage-cpu`` it helps Chairs and Sintel
     and loses KITTI and the warped frames, because the single pass wins some pixels whose large motion it misses:
@@ -195,6 +203,7 @@ class Estimator:
         classical: names of :data:`~nccflow.inference.classical.CLASSICAL` candidates chosen among per pixel with
             the chains (see above); () for none. A candidate is left out on frames it cannot run on (DIS: both
             sides at least 8 px and one at least 12 px, :func:`~nccflow.inference.classical.classical_applies`).
+        colour_weight: weight (>= 0) of the colour term in the per-pixel choices (see above); 0 for census alone.
         checkpoint: where the network came from (``path``, ``step``), as :func:`load_estimator` records it.
         recommended: the inference settings its checkpoint or shipped entry recommends.
         adapted: the record of :func:`nccflow.inference.adapt.adapt` when the network is an adapted copy.
@@ -215,7 +224,7 @@ class Estimator:
                  size: tuple[int, int] | None = None, precision: str = "auto",
                  coarse_to_fine: tuple[int, ...] | list[int] = (), fuse: bool = False,
                  starts: tuple[str, ...] | list[str] = ("zero",), global_pass: int | None = None,
-                 classical: tuple[str, ...] | list[str] = (), refine: bool = False,
+                 classical: tuple[str, ...] | list[str] = (), colour_weight: float = 0.0, refine: bool = False,
                  refinement: VariationalConfig | dict | None = None, *,
                  checkpoint: dict | None = None, recommended: dict | None = None,
                  adapted: dict | None = None) -> None:
@@ -235,10 +244,11 @@ class Estimator:
         self.multiple = multiple
         options = checked_options(multiple, mode=mode, max_side=max_side, size=size, coarse_to_fine=coarse_to_fine,
                                   fuse=fuse, starts=starts, global_pass=global_pass, classical=classical,
-                                  refine=refine, refinement=refinement)
+                                  colour_weight=colour_weight, refine=refine, refinement=refinement)
         self.mode, self.max_side, self.size = options["mode"], options["max_side"], options["size"]
         self.coarse_to_fine, self.starts = options["coarse_to_fine"], options["starts"]
         self.global_pass, self.classical = options["global_pass"], options["classical"]
+        self.colour_weight = options["colour_weight"]
         self.fuse, self.refine, self.refinement = options["fuse"], options["refine"], options["refinement"]
         self._records = {"checkpoint": dict(checkpoint or {}), "recommended": dict(recommended or {}),
                          "adapted": dict(adapted) if adapted is not None else None}
@@ -283,13 +293,13 @@ class Estimator:
     @property
     def settings(self) -> dict:
         """The inference settings, as recorded with results (the keyword arguments of the constructor but the
-        device): mode, max_side, size, precision, coarse_to_fine, fuse, starts, global_pass, classical, refine, and
-        refinement (the fields
+        device): mode, max_side, size, precision, coarse_to_fine, fuse, starts, global_pass, classical,
+        colour_weight, refine, and refinement (the fields
         of its :class:`~nccflow.inference.refinement.VariationalConfig`, used when ``refine`` is on)."""
         return {"mode": self.mode, "max_side": self.max_side, "size": list(self.size) if self.size else None,
                 "precision": self.precision, "coarse_to_fine": list(self.coarse_to_fine), "fuse": self.fuse,
                 "starts": list(self.starts), "global_pass": self.global_pass, "classical": list(self.classical),
-                "refine": self.refine,
+                "colour_weight": self.colour_weight, "refine": self.refine,
                 "refinement": dataclasses.asdict(self.refinement)}
 
     def fit(self, h: int, w: int) -> Fit:
@@ -357,12 +367,13 @@ class Estimator:
         passes = self.passes(h, w)
         chains = [self._chain(x1, x2, start, self.route(start, h, w)) for start in self.starts]
         chains += [classical_flow(name, x1, x2).float() for name in self.classical if classical_applies(name, h, w)]
-        flow = chains[0] if len(chains) == 1 else fuse_flows(x1, x2, chains, size=self._choice_size(passes[-1], h))
+        flow = chains[0] if len(chains) == 1 else fuse_flows(x1, x2, chains, size=self._choice_size(passes[-1], h),
+                                                             colour_weight=self.colour_weight)
         if self.fuse and (len(passes) > 1 or self.starts != ("zero",)):
             # the single pass from zero; with no coarse pass it is the zero start's chain, already run
             single = chains[0] if len(passes) == 1 and self.starts[0] == "zero" else \
                 self._pass(x1, x2, passes[-1], None)
-            flow = fuse_flows(x1, x2, [single, flow])
+            flow = fuse_flows(x1, x2, [single, flow], colour_weight=self.colour_weight)
         return refine_flow(x1, x2, flow, self.refinement) if self.refine else flow
 
     @torch.no_grad()

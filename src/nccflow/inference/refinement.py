@@ -124,7 +124,12 @@ def refinement_sizes(h: int, w: int, config: VariationalConfig = VARIATIONAL) ->
 
 def _grey_u8(image: Tensor) -> np.ndarray:
     """(3, H, W) RGB in [0, 1] -> (H, W) uint8 grey (BT.601 luma, as the census loss uses)."""
-    return grey255(image[None].float())[0, 0].round().clamp(0, 255).to(torch.uint8).cpu().numpy()
+    return _u8(grey255(image[None].float()))
+
+
+def _u8(grey: Tensor) -> np.ndarray:
+    """(1, 1, H, W) grey levels 0-255 -> (H, W) uint8, rounded."""
+    return grey[0, 0].round().clamp(0, 255).to(torch.uint8).cpu().numpy()
 
 
 @contextlib.contextmanager
@@ -192,11 +197,13 @@ def refine_flow(image1: Tensor, image2: Tensor, flow: Tensor, config: Variationa
         out = []
         for i in range(image1.shape[0]):
             f = current[i:i + 1]
+            # grey first: the area average of the luma is the luma of the area average, at a third of the cost
+            g1, g2 = grey255(x1[i:i + 1]), grey255(x2[i:i + 1])
             for size in sizes:
-                a = F.interpolate(x1[i:i + 1], size=size, mode="area") if size != (h, w) else x1[i:i + 1]
-                b = F.interpolate(x2[i:i + 1], size=size, mode="area") if size != (h, w) else x2[i:i + 1]
+                a = F.interpolate(g1, size=size, mode="area") if size != (h, w) else g1
+                b = F.interpolate(g2, size=size, mode="area") if size != (h, w) else g2
                 level = np.ascontiguousarray(resize_flow(f, size)[0].permute(1, 2, 0).numpy(), dtype=np.float32)
-                level = solver.calc(_grey_u8(a[0]), _grey_u8(b[0]), level)  # starts from ``level``, returns it refined
+                level = solver.calc(_u8(a), _u8(b), level)  # starts from ``level``, returns it refined
                 f = torch.from_numpy(level).permute(2, 0, 1)[None]
             out.append(resize_flow(f, (h, w)))
     refined = torch.cat(out)
