@@ -1,5 +1,6 @@
-"""Time of footage-cpu's default inference at 448x1024 against the 0.3.0 default (the same without the DIS
-candidate) and its parts, measured interleaved in one run so that the ratios are fair on a shared, noisy machine.
+"""Time of footage-cpu's default inference at 448x1024 against the 0.4.0 default (the same with census alone
+judging the choice), the 0.3.0 default (the same without the DIS candidate) and its parts, measured interleaved in
+one run so that the ratios are fair on a shared, noisy machine.
 
     python benchmarks/default_inference.py [--rounds 15]
 
@@ -39,7 +40,10 @@ def main() -> None:
     old = Estimator(default.model, device="cpu", precision="float32", **_DEFAULT)
     network_only = Estimator(default.model, device="cpu", precision="float32", **{**_DEFAULT, "refine": False})
     flow = network_only.predict_batch(x1, x2).flow
-    cases = {"default (0.4.0)": lambda: default.predict_batch(x1, x2),
+    census_alone = Estimator(default.model, device="cpu", precision="float32",
+                             **{**_DEFAULT, "classical": ("dis",)})
+    cases = {"default (0.5.0)": lambda: default.predict_batch(x1, x2),
+             "0.4.0 default (census alone judges)": lambda: census_alone.predict_batch(x1, x2),
              "0.3.0 default (no DIS candidate)": lambda: old.predict_batch(x1, x2),
              "  its network chains and choice, no refinement": lambda: network_only.predict_batch(x1, x2),
              "  the refinement alone": lambda: refine_flow(x1, x2, flow, default.refinement),

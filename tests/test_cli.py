@@ -111,6 +111,7 @@ def test_flags_are_named_alike_across_commands(trained, tmp_path, capsys):
         rows = list(csv.DictReader(open(folder / "results.csv")))
         assert rows and all(json.loads(r["settings"]) == settings for r in rows)
         assert settings["starts"] == ["zero", "global"] and settings["max_side"] == 384, settings
+        assert settings["colour_weight"] == 0.03, settings
     with pytest.raises(SystemExit) as done:
         main(["eval", "--checkpoint", ckpt, "--out", str(tmp_path / "e2")])
     assert done.value.code == 2

@@ -70,14 +70,16 @@ def describe_settings(settings: dict) -> str:
     first = coarse[0] if coarse else settings.get("max_side")  # the first pass's longer side, where it is known
     if settings.get("global_pass") and "global" in starts and (first is None or settings["global_pass"] < first):
         chain += f", the translation's chain from a first pass at {settings['global_pass']} px"
+    judge = "local census error"
+    if settings.get("colour_weight"):
+        judge += f" plus {settings['colour_weight']:g} x the colour difference"
     if classical:
-        chain += f"; {'the two chains' if len(starts) == 2 else 'the chain'} and {others} chosen per pixel by local " \
-                 "census error"
+        chain += f"; {'the two chains' if len(starts) == 2 else 'the chain'} and {others} chosen per pixel by {judge}"
     elif len(starts) == 2:
-        chain += ", the two chosen per pixel by local census error"
+        chain += f", the two chosen per pixel by {judge}"
     parts = [chain]
     if settings.get("fuse") and (coarse or starts != ["zero"]):
-        parts.append("fused per pixel with a single pass by local census error")
+        parts.append(f"fused per pixel with a single pass by {judge}")
     if settings.get("refine"):
         from .refinement import as_variational_config  # not at import: the command line's --help stays torch-free
 
@@ -97,11 +99,12 @@ SHIPPED_MODELS: dict[str, ShippedModel] = {
         licence="footage MIT / Apache-2.0 / CC BY 3.0; synthetic textures from scikit-image's bundled photographs",
         train_size=(256, 384),
         inference={"max_side": 384, "coarse_to_fine": [192], "starts": ["zero", "global"], "classical": ["dis"],
-                   "refine": True},
+                   "colour_weight": 0.03, "refine": True},
         parameters=679_334,
-        metrics={"chairs 00001-00003": 3.783, "sintel clean alley_1": 0.249, "sintel final alley_1": 0.259,
-                 "kitti 2015 000000": 24.767},
-        evidence="docs/real-motion/samples.json", evidence_row="footage-cpu | 192-384 two starts + refine, + DIS",
+        metrics={"chairs 00001-00003": 3.762, "sintel clean alley_1": 0.249, "sintel final alley_1": 0.259,
+                 "kitti 2015 000000": 24.772},
+        evidence="docs/real-motion/samples.json",
+        evidence_row="footage-cpu | 192-384 two starts + refine, + DIS, colour 0.03",
         card="docs/model_card_footage.md"),
     "synthetic-cpu": ShippedModel(
         name="synthetic-cpu", file=_WEIGHTS / "synthetic-cpu.pt",
