@@ -100,9 +100,10 @@ def test_flags_are_named_alike_across_commands(trained, tmp_path, capsys):
                  "--no-progress"]) == 0
     assert "--dataset is now --data" in capsys.readouterr().err
     # footage-cpu's settings: no fusion, refined, DIS a candidate; the flags change them
-    for flag, fused, refined, dis in ((["--fuse"], True, True, ["dis"]),
-                                      (["--no-fuse", "--no-refine", "--no-dis"], False, False, []),
-                                      ([], False, True, ["dis"])):
+    for flag, fused, refined, dis, colour in ((["--fuse"], True, True, ["dis"], 0.03),
+                                              (["--no-fuse", "--no-refine", "--no-dis", "--colour-weight", "0"], False,
+                                               False, [], 0.0),
+                                              ([], False, True, ["dis"], 0.03)):
         folder = tmp_path / f"fuse{len(flag)}{fused}{refined}"
         assert main(["eval", "--data", "synthetic:1:5", "--out", str(folder), "--no-progress", *flag]) == 0
         settings = json.loads((folder / "results.json").read_text())["synthetic:1:5"]["settings"]
@@ -111,7 +112,7 @@ def test_flags_are_named_alike_across_commands(trained, tmp_path, capsys):
         rows = list(csv.DictReader(open(folder / "results.csv")))
         assert rows and all(json.loads(r["settings"]) == settings for r in rows)
         assert settings["starts"] == ["zero", "global"] and settings["max_side"] == 384, settings
-        assert settings["colour_weight"] == 0.03, settings
+        assert settings["colour_weight"] == colour, settings
     with pytest.raises(SystemExit) as done:
         main(["eval", "--checkpoint", ckpt, "--out", str(tmp_path / "e2")])
     assert done.value.code == 2

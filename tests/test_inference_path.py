@@ -3,6 +3,8 @@ coarse-to-fine passes and their fusion, adaptation at the size inference runs, a
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -151,10 +153,12 @@ def test_estimator_leaves_the_callers_model_alone():
     ({"classical": ("dis", "dis")}, "classical must name distinct candidates"),
     ({"classical": None}, "classical must name distinct candidates"),
     ({"classical": 5}, "classical must name distinct candidates"),
-    ({"colour_weight": -0.1}, "colour_weight must be a finite number >= 0"),
-    ({"colour_weight": float("nan")}, "colour_weight must be a finite number >= 0"),
-    ({"colour_weight": True}, "colour_weight must be a finite number >= 0"),
-    ({"colour_weight": "0.05"}, "colour_weight must be a finite number >= 0"),
+    ({"colour_weight": -0.1}, "colour_weight must be a number from 0 \\(census alone\\) to 1000"),
+    ({"colour_weight": float("nan")}, "colour_weight must be a number from 0"),
+    ({"colour_weight": True}, "colour_weight must be a number from 0"),
+    ({"colour_weight": "0.05"}, "colour_weight must be a number from 0"),
+    ({"colour_weight": 1e300}, "colour_weight must be a number from 0"),
+    ({"colour_weight": 10 ** 400}, "colour_weight must be a number from 0"),
 ])
 def test_the_estimator_refuses_options_outside_their_domain(options, message):
     error = TypeError if set(options) <= {"fuse", "refine"} else ValueError
@@ -287,6 +291,18 @@ def test_the_colour_term_judges_what_census_cannot():
     est = nccflow.Estimator(ConstantFlow(0.0, 0.0), device="cpu", precision="float32", colour_weight=0.05)
     assert est.settings["colour_weight"] == 0.05 and nccflow.Estimator(ConstantFlow(), device="cpu",
                                                                        **est.settings).colour_weight == 0.05
+    with pytest.raises(ValueError, match="colour_weight must be a number from 0"):
+        fuse_flows(x1, x2, [still, true], colour_weight=-1.0)  # the public function checks it too
+
+
+def test_a_colour_weight_is_recorded_so_that_equal_weights_compare_equal():
+    """NumPy scalars are stored as their shortest decimal and -0.0 as 0.0: settings (and so a corpus folder's
+    digest) do not change with the type a weight was given in."""
+    recorded = {nccflow.Estimator(ConstantFlow(), device="cpu", colour_weight=w).settings["colour_weight"]
+                for w in (0.03, np.float32(0.03), np.float64(0.03))}
+    assert recorded == {0.03}
+    zero = nccflow.Estimator(ConstantFlow(), device="cpu", colour_weight=-0.0).settings["colour_weight"]
+    assert json.dumps(zero) == "0.0"
 
 
 def test_the_estimator_judges_its_choice_with_its_colour_weight(samples):

@@ -55,6 +55,17 @@ _positive = _integer(1, "a positive integer")
 _non_negative = _integer(0, "a whole number >= 0")
 
 
+def _colour_weight(text: str) -> float:
+    """An argparse type: a colour weight (:func:`nccflow.evaluation.labelfree.check_colour_weight`; imported only
+    when the flag is given, so that ``--help`` stays torch-free), else one line saying what was expected."""
+    from ..evaluation.labelfree import MAX_COLOUR_WEIGHT, check_colour_weight
+
+    try:
+        return check_colour_weight(float(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number from 0 to {MAX_COLOUR_WEIGHT:g}, got {text!r}") from None
+
+
 def _choices_list(allowed: tuple[str, ...]):
     """``a,b`` (or the flag repeated) -> a list of names from ``allowed``."""
 
@@ -107,6 +118,8 @@ def _estimator(args):
     options = {k: getattr(args, k) for k in ("fuse", "refine") if getattr(args, k, None) is not None}
     if getattr(args, "dis", None) is not None:
         options["classical"] = ("dis",) if args.dis else ()
+    if getattr(args, "colour_weight", None) is not None:
+        options["colour_weight"] = args.colour_weight
     return load_estimator(args.checkpoint, device=_device(args), resolution=getattr(args, "resolution", "train"),
                           precision=args.precision, **options)
 
@@ -262,7 +275,7 @@ def cmd_corpus(args) -> int:
                          max_frames=args.max_frames, batch_size=args.batch_size,
                          device=args.device if args.ray else _device(args),  # on Ray: the workers' devices
                          precision=args.precision, max_side=args.max_side, refine=args.refine, dis=args.dis,
-                         verify=args.verify,
+                         colour_weight=args.colour_weight, verify=args.verify,
                          retry_errors=args.retry_errors, overwrite=args.overwrite, progress=not args.no_progress,
                          ray=args.ray, actors=args.actors)
     rate = f" ({summary.pairs / summary.seconds:.2f} pairs/s)" if summary.pairs else ""
@@ -383,6 +396,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="add OpenCV's DIS flow as a candidate of the per-pixel choice (strong expansion, a camera "
                             "driving; about 0.06 s per 448x1024 pair on a 2-core CPU; default: the model's setting, "
                             "on for footage-cpu; docs/real-motion.md)")
+        p.add_argument("--colour-weight", type=_colour_weight, default=None, metavar="W",
+                       help="weight of the colour difference beside census in the per-pixel choice, 0-1000 (0: census "
+                            "alone, the 0.4.0 default; default: the model's setting, 0.03 for footage-cpu; "
+                            "docs/evidence.md)")
 
     p = sub.add_parser("train", help="train a model without ground truth")
     p.add_argument("--preset", default="synthetic", help="chairs, sintel, kitti, footage (your own clips: --train-data "
@@ -473,6 +490,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dis", action=argparse.BooleanOptionalAction, default=None,
                    help="add OpenCV's DIS flow as a candidate of the per-pixel choice (default: the model's setting, "
                         "on for footage-cpu; docs/real-motion.md)")
+    p.add_argument("--colour-weight", type=_colour_weight, default=None, metavar="W",
+                   help="weight of the colour difference beside census in the per-pixel choice, 0-1000 (default: the "
+                        "model's setting, 0.03 for footage-cpu; docs/evidence.md)")
     p.add_argument("--batch-size", type=_positive, default=4)
     p.add_argument("--verify", action="store_true", help="on resume, check every output's sha256, not only its size")
     p.add_argument("--retry-errors", action="store_true", help="redo clips that failed on an earlier run")

@@ -21,6 +21,7 @@ between models and adaptations of this package, and a biased one against classic
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -30,7 +31,8 @@ from ..losses.geometric import geometry_violations
 from ..losses.occlusion import brox_visibility
 from ..losses.photometric import census_distance, census_loss, grey255
 
-__all__ = ["LABEL_FREE_KEYS", "label_free_metrics", "compare_label_free", "local_census_error", "fuse_flows"]
+__all__ = ["LABEL_FREE_KEYS", "label_free_metrics", "compare_label_free", "local_census_error", "fuse_flows",
+           "check_colour_weight", "MAX_COLOUR_WEIGHT"]
 
 LABEL_FREE_KEYS = ("census", "photo", "fb", "occluded", "crossings", "blocked")
 
@@ -104,9 +106,31 @@ def compare_label_free(image1: Tensor, image2: Tensor, flows_a: tuple[Tensor, Te
     return rows[0], rows[1]
 
 
-# Cost of a pixel whose flow leaves the frame in the per-pixel comparison of flows: a fifth of the largest soft
-# Hamming distance of 7x7 descriptors (49), so that a candidate keeps in-frame answers unless they match badly.
+# Census cost of a pixel whose flow leaves the frame in the per-pixel comparison of flows: a fifth of the largest
+# soft Hamming distance of 7x7 descriptors (49), so that a candidate keeps in-frame answers unless they match badly
+# (with a colour term of weight lambda, 255 lambda more: the largest colour difference).
 OUT_OF_FRAME_COST = 10.0
+# The largest colour weight accepted: beyond it the census term no longer counts in the choice.
+MAX_COLOUR_WEIGHT = 1000.0
+
+
+def check_colour_weight(value, name: str = "colour_weight") -> float:
+    """``value`` as the weight of the colour term of :func:`local_census_error`: a float in [0, 1000]
+    (:data:`MAX_COLOUR_WEIGHT`), NumPy scalars as their shortest decimal (``np.float32(0.03)`` is 0.03) and -0.0
+    as 0.0, so that settings that record it compare equal.
+
+    Raises:
+        ValueError: anything else (a bool, a string, None, NaN, a negative or larger number), in one line naming
+        ``name``.
+    """
+    number = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+    try:
+        weight = float(str(value)) if isinstance(value, np.floating) else float(value) if number else None
+    except OverflowError:
+        weight = None
+    if weight is None or not 0 <= weight <= MAX_COLOUR_WEIGHT:
+        raise ValueError(f"{name} must be a number from 0 (census alone) to {MAX_COLOUR_WEIGHT:g}, got {value!r}")
+    return weight + 0.0  # -0.0 -> 0.0
 
 
 def _box_mean(x: Tensor, window: int) -> Tensor:
@@ -125,18 +149,24 @@ def local_census_error(image1: Tensor, image2: Tensor, flow: Tensor, window: int
     ``window`` x ``window`` box (edges: over the pixels inside).
 
     With ``colour_weight`` = lambda > 0, lambda times the mean absolute RGB difference |I1(p) - I2(p + flow(p))|
-    (0-255 levels; 255 where p + flow(p) leaves the frame) is added before the averaging. Census compares only
-    the order of neighbouring grey levels, so on flat, untextured surfaces it cannot tell a right flow from a
-    wrong one; the colour term can (the weight the estimator uses was chosen in ``experiments/real_motion.py``).
+    (the mean over R, G and B, 0-255 levels; 255 where p + flow(p) leaves the frame) is added before the averaging.
+    Census compares only the order of neighbouring grey levels, so on flat, untextured surfaces it cannot tell a
+    right flow from a wrong one; the colour term can. ``Estimator(colour_weight=...)`` uses it in its per-pixel
+    choices; the weight footage-cpu's default inference uses (0.03) was chosen in ``experiments/real_motion.py``.
 
     Args:
         image1, image2: (B, 3, H, W) RGB in [0, 1]. flow: (B, 2, H, W) px from image1 to image2.
         window: odd side of the averaging box, px.
-        colour_weight: lambda >= 0, census units per grey level of colour difference.
+        colour_weight: lambda in [0, 1000] (:func:`check_colour_weight`), census units per level (0-255) of the
+            colour difference (the mean over R, G and B of the absolute differences).
+
+    Raises:
+        ValueError: a ``colour_weight`` outside that range, or not a number.
 
     Returns:
         (B, 1, H, W) float32, lower is better.
     """
+    colour_weight = check_colour_weight(colour_weight)
     warped = backward_warp(image2.float(), flow.float())
     cost = census_distance(grey255(image1.float()), grey255(warped))
     inside = in_frame_mask(flow.float()) > 0
@@ -161,11 +191,13 @@ def fuse_flows(image1: Tensor, image2: Tensor, flows: list[Tensor], window: int 
             (``window * h // H``, made odd, at least 3), and the choice is brought back to (H, W) by
             nearest-neighbour upsampling; it costs (h w) / (H W) as much. The estimator judges its candidates (the
             starts' chains and the classical flows) so (:class:`nccflow.inference.Estimator`).
-        colour_weight: weight of the colour term of :func:`local_census_error` (0: census alone).
+        colour_weight: weight of the colour term of :func:`local_census_error` (0: census alone; checked by
+            :func:`check_colour_weight`, a ValueError otherwise).
 
     Returns:
         (B, 2, H, W) float32 flow; with one candidate, that candidate.
     """
+    colour_weight = check_colour_weight(colour_weight)
     if len(flows) == 1:
         return flows[0].float()
     h, w = image1.shape[-2:]

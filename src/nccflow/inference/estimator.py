@@ -15,7 +15,7 @@ from torch import Tensor, nn
 
 from ..core.precision import fast_bfloat16, inference_network, network_input, resolve_precision
 from ..core.warping import backward_warp
-from ..evaluation.labelfree import fuse_flows
+from ..evaluation.labelfree import check_colour_weight, fuse_flows
 from ..losses.occlusion import brox_visibility
 from ..losses.photometric import grey255
 from ..models.base import FlowPrediction
@@ -122,14 +122,10 @@ def checked_options(multiple: int, *, mode: str = "pad", max_side=None, size=Non
     if classical is None or any(x not in CLASSICAL for x in classical) or len(set(classical)) < len(classical):
         raise ValueError(f"classical must name distinct candidates of {list(CLASSICAL)} (() for none), got {given!r}")
     classical = tuple(str(x) for x in classical)  # NumPy strings as str, as settings are written to JSON and YAML
-    number = isinstance(colour_weight, (int, float, np.integer, np.floating)) and \
-        not isinstance(colour_weight, (bool, np.bool_))
-    if not number or not (np.isfinite(colour_weight) and colour_weight >= 0):
-        raise ValueError(f"colour_weight must be a finite number >= 0 (0 for census alone), got {colour_weight!r}")
     return {"mode": mode, "max_side": None if max_side is None else check_side(max_side, "max_side"),
             "size": None if size is None else check_size(size), "coarse_to_fine": sides, "starts": starts,
             "global_pass": None if global_pass is None else int(global_pass), "classical": classical,
-            "colour_weight": float(colour_weight),
+            "colour_weight": check_colour_weight(colour_weight),
             "fuse": _flag(fuse, "fuse"), "refine": _flag(refine, "refine"),
             "refinement": as_variational_config(refinement)}
 
@@ -203,7 +199,7 @@ class Estimator:
         classical: names of :data:`~nccflow.inference.classical.CLASSICAL` candidates chosen among per pixel with
             the chains (see above); () for none. A candidate is left out on frames it cannot run on (DIS: both
             sides at least 8 px and one at least 12 px, :func:`~nccflow.inference.classical.classical_applies`).
-        colour_weight: weight (>= 0) of the colour term in the per-pixel choices (see above); 0 for census alone.
+        colour_weight: weight (0-1000) of the colour term in the per-pixel choices (see above); 0 for census alone.
         checkpoint: where the network came from (``path``, ``step``), as :func:`load_estimator` records it.
         recommended: the inference settings its checkpoint or shipped entry recommends.
         adapted: the record of :func:`nccflow.inference.adapt.adapt` when the network is an adapted copy.

@@ -72,7 +72,7 @@ def describe_settings(settings: dict) -> str:
         chain += f", the translation's chain from a first pass at {settings['global_pass']} px"
     judge = "local census error"
     if settings.get("colour_weight"):
-        judge += f" plus {settings['colour_weight']:g} x the colour difference"
+        judge += f" plus {float(settings['colour_weight']):g} x the colour difference"
     if classical:
         chain += f"; {'the two chains' if len(starts) == 2 else 'the chain'} and {others} chosen per pixel by {judge}"
     elif len(starts) == 2:
