@@ -14,7 +14,7 @@ from torch import Tensor
 
 from ..losses.photometric import grey255
 from ..models.fitting import check_images
-from .refinement import opencv_threads
+from .refinement import grey_u8, opencv_threads
 
 __all__ = ["CLASSICAL", "classical_applies", "classical_flow", "dis_flow"]
 
@@ -31,8 +31,8 @@ def classical_applies(name: str, h: int, w: int) -> bool:
 
 
 def _grey_u8(image: Tensor) -> np.ndarray:
-    """(3, H, W) RGB in [0, 1] -> (H, W) uint8 grey (BT.601 luma, as the census uses)."""
-    return grey255(image[None].float().cpu())[0, 0].round().clamp(0, 255).to(torch.uint8).numpy()
+    """(3, H, W) RGB in [0, 1] -> (H, W) uint8 grey (BT.601 luma, as the census uses), rounded."""
+    return grey_u8(grey255(image[None].float().cpu()))
 
 
 def dis_flow(image1: Tensor, image2: Tensor) -> Tensor:

@@ -122,13 +122,9 @@ def refinement_sizes(h: int, w: int, config: VariationalConfig = VARIATIONAL) ->
     return sizes
 
 
-def _grey_u8(image: Tensor) -> np.ndarray:
-    """(3, H, W) RGB in [0, 1] -> (H, W) uint8 grey (BT.601 luma, as the census loss uses)."""
-    return _u8(grey255(image[None].float()))
-
-
-def _u8(grey: Tensor) -> np.ndarray:
-    """(1, 1, H, W) grey levels 0-255 -> (H, W) uint8, rounded."""
+def grey_u8(grey: Tensor) -> np.ndarray:
+    """(1, 1, H, W) grey levels 0-255 (:func:`~nccflow.losses.photometric.grey255`, BT.601 luma as the census
+    uses) -> (H, W) uint8 on the CPU, rounded: the 8-bit grey OpenCV's solvers take (the refinement, DIS)."""
     return grey[0, 0].round().clamp(0, 255).to(torch.uint8).cpu().numpy()
 
 
@@ -203,7 +199,7 @@ def refine_flow(image1: Tensor, image2: Tensor, flow: Tensor, config: Variationa
                 a = F.interpolate(g1, size=size, mode="area") if size != (h, w) else g1
                 b = F.interpolate(g2, size=size, mode="area") if size != (h, w) else g2
                 level = np.ascontiguousarray(resize_flow(f, size)[0].permute(1, 2, 0).numpy(), dtype=np.float32)
-                level = solver.calc(_u8(a), _u8(b), level)  # starts from ``level``, returns it refined
+                level = solver.calc(grey_u8(a), grey_u8(b), level)  # starts from ``level``, returns it refined
                 f = torch.from_numpy(level).permute(2, 0, 1)[None]
             out.append(resize_flow(f, (h, w)))
     refined = torch.cat(out)
