@@ -1,6 +1,6 @@
-"""Time of footage-cpu's default inference at 448x1024 against the 0.4.0 default (the same with census alone
-judging the choice), the 0.3.0 default (the same without the DIS candidate) and its parts, measured interleaved in
-one run so that the ratios are fair on a shared, noisy machine.
+"""Time of footage-cpu's default inference at 448x1024 against the 0.5.0 default (the same without the homography
+candidate), the 0.4.0 default (that with census alone judging the choice), the 0.3.0 default (that without the DIS
+candidate) and its parts, measured interleaved in one run so that the ratios are fair on a shared, noisy machine.
 
     python benchmarks/default_inference.py [--rounds 15]
 
@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT / "experiments"))
 from real_motion import _DEFAULT, speed_pair  # noqa: E402
 
 from nccflow import Estimator, load_estimator  # noqa: E402
-from nccflow.inference.classical import dis_flow  # noqa: E402
+from nccflow.inference.classical import dis_flow, homography_flow  # noqa: E402
 from nccflow.inference.refinement import refine_flow  # noqa: E402
 
 
@@ -42,12 +42,17 @@ def main() -> None:
     flow = network_only.predict_batch(x1, x2).flow
     census_alone = Estimator(default.model, device="cpu", precision="float32",
                              **{**_DEFAULT, "classical": ("dis",)})
-    cases = {"default (0.5.0)": lambda: default.predict_batch(x1, x2),
+    no_plane = Estimator(default.model, device="cpu", precision="float32",
+                         **{**_DEFAULT, "classical": ("dis",), "colour_weight": default.colour_weight})
+    dis = dis_flow(x1, x2)
+    cases = {"default (0.6.0)": lambda: default.predict_batch(x1, x2),
+             "0.5.0 default (no homography candidate)": lambda: no_plane.predict_batch(x1, x2),
              "0.4.0 default (census alone judges)": lambda: census_alone.predict_batch(x1, x2),
              "0.3.0 default (no DIS candidate)": lambda: old.predict_batch(x1, x2),
              "  its network chains and choice, no refinement": lambda: network_only.predict_batch(x1, x2),
              "  the refinement alone": lambda: refine_flow(x1, x2, flow, default.refinement),
-             "  DIS medium alone (the candidate)": lambda: dis_flow(x1, x2)}
+             "  DIS medium alone (the candidate)": lambda: dis_flow(x1, x2),
+             "  the homography of DIS's flow alone": lambda: homography_flow(dis)}
     times = {k: [] for k in cases}
     for fn in cases.values():
         fn()  # warm-up

@@ -6,15 +6,18 @@ Chairs <= 3.0 px target): the choice the default makes against the choice the gr
 For each Chairs pair, with the shipped ``footage-cpu`` model and its default inference (float32):
 
 - the EPE of each candidate the default chooses among per pixel: the chain from zero, the chain from the
-  dominant translation (192 then 384 px) and OpenCV DIS at the input size;
+  dominant translation (192 then 384 px), OpenCV DIS at the input size and the dominant homography of DIS's flow
+  (since 0.6.0; :func:`nccflow.inference.classical.homography_flow`, DIS's flow itself where no homography
+  explains half of it);
 - the default's choice (local census error plus ``colour_weight`` times the colour difference,
-  :func:`nccflow.evaluation.labelfree.fuse_flows`) at colour weights 0 (census alone), the default's, and 0.1;
+  :func:`nccflow.evaluation.labelfree.fuse_flows`) at colour weights 0 (census alone), the default's, and 0.1,
+  and the 0.5.0 default's choice (the same without the homography);
 - the oracle: per pixel the candidate nearest the ground truth, a bound for every label-free choice among them;
 - the oracle with three more network chains at a 512 px working size (the Chairs frames' own size): from zero
   and from the translation through 192, 384 and 512 px, and from zero through 256 and 512 px.
 
 Every flow is then refined as the default refines its choice (:func:`nccflow.inference.refinement.refine_flow`);
-both figures are given. About a minute on the 2-core CPU.
+both figures are given. About two minutes on the 2-core CPU.
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ from paths import SAMPLE_GROUPS, SAMPLES  # noqa: E402
 from nccflow import Estimator, load_estimator  # noqa: E402
 from nccflow.data import from_spec  # noqa: E402
 from nccflow.evaluation.labelfree import fuse_flows  # noqa: E402
-from nccflow.inference.classical import classical_flow  # noqa: E402
+from nccflow.inference.classical import classical_flows  # noqa: E402
 from nccflow.inference.refinement import refine_flow  # noqa: E402
 
 
@@ -63,9 +66,10 @@ def main() -> None:
     for sample in from_spec(SAMPLE_GROUPS["chairs 00001-00003"].format(SAMPLES)):
         x1, x2, truth = sample["images"][0:1], sample["images"][1:2], sample["flow"][None]
         h, w = x1.shape[-2:]
+        dis, plane = classical_flows(["dis", "homography"], x1, x2)
         names = {"zero chain": default._chain(x1, x2, "zero", default.route("zero", h, w)),
                  "translation chain": default._chain(x1, x2, "global", default.route("global", h, w)),
-                 "DIS": classical_flow("dis", x1, x2).float()}
+                 "DIS": dis, "homography of DIS": plane}
         size = default._choice_size(default.passes(h, w)[-1], h)
         more = [wide._chain(x1, x2, "zero", wide.route("zero", h, w)),
                 wide._chain(x1, x2, "global", wide.route("global", h, w)),
@@ -74,6 +78,8 @@ def main() -> None:
         for weight in weights:
             flows[f"choice, colour {weight:g}"] = fuse_flows(x1, x2, list(names.values()), size=size,
                                                              colour_weight=weight)
+        flows["0.5.0 choice (no homography)"] = fuse_flows(x1, x2, list(names.values())[:3], size=size,
+                                                           colour_weight=default.colour_weight)
         flows["oracle"] = oracle(list(names.values()), truth)
         flows["oracle with the 512 px chains"] = oracle([*names.values(), *more], truth)
         row = {k: (epe(f, truth), epe(refine_flow(x1, x2, f, default.refinement), truth)) for k, f in flows.items()}

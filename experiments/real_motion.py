@@ -104,9 +104,14 @@ SETTINGS = {
     "192-384 two starts + refine, + DIS": {**_DEFAULT, "classical": ("dis",)},
     "192-384 two starts + refine, global from 96 + DIS": {**_DEFAULT, "global_pass": 96, "classical": ("dis",)},
     # "colour L": the per-pixel choices judge census plus L times the colour difference (Estimator colour_weight;
-    # "+ DIS, colour 0.03" is footage-cpu's default since 0.5.0).
+    # "+ DIS, colour 0.03" was footage-cpu's default in 0.5.0).
     **{f"192-384 two starts + refine, + DIS, colour {w}": {**_DEFAULT, "classical": ("dis",), "colour_weight": w}
        for w in (0.03, 0.05, 0.07, 0.1)},
+    # "+ homography": the dominant homography of DIS's flow is a fourth candidate (Estimator classical "homography";
+    # "+ DIS + homography, colour 0.03" is footage-cpu's default since 0.6.0).
+    **{f"192-384 two starts + refine, + DIS + homography, colour {w}": {**_DEFAULT, "classical": ("dis", "homography"),
+                                                                         "colour_weight": w}
+       for w in (0.03, 0.05)},
 }
 
 

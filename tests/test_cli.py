@@ -100,12 +100,16 @@ def test_flags_are_named_alike_across_commands(trained, tmp_path, capsys):
                  "--no-progress"]) == 0
     assert "--dataset is now --data" in capsys.readouterr().err
     # footage-cpu's settings: no fusion, refined, DIS a candidate; the flags change them
-    for flag, fused, refined, dis, colour in ((["--fuse"], True, True, ["dis"], 0.03),
-                                              (["--no-fuse", "--no-refine", "--no-dis", "--colour-weight", "0"], False,
-                                               False, [], 0.0),
-                                              ([], False, True, ["dis"], 0.03)):
-        folder = tmp_path / f"fuse{len(flag)}{fused}{refined}"
+    both = ["dis", "homography"]
+    for flag, fused, refined, dis, colour in ((["--fuse"], True, True, both, 0.03),
+                                              (["--no-fuse", "--no-refine", "--classical", "none", "--colour-weight",
+                                                "0"], False, False, [], 0.0),
+                                              (["--classical", " dis"], False, True, ["dis"], 0.03),
+                                              (["--no-dis"], False, True, [], 0.03),  # 0.5.0's spelling
+                                              ([], False, True, both, 0.03)):
+        folder = tmp_path / f"fuse{len(flag)}{fused}{refined}{len(dis)}"
         assert main(["eval", "--data", "synthetic:1:5", "--out", str(folder), "--no-progress", *flag]) == 0
+        assert ("nccflow: note: --no-dis is now --classical none" in capsys.readouterr().err) == (flag == ["--no-dis"])
         settings = json.loads((folder / "results.json").read_text())["synthetic:1:5"]["settings"]
         assert settings["fuse"] is fused and settings["refine"] is refined, settings
         assert settings["classical"] == dis, settings

@@ -369,9 +369,9 @@ def test_the_command_over_a_folder_a_manifest_and_a_glob(small, tmp_path, capsys
     assert main(["corpus", str(small / "list.txt"), "--out", str(tmp_path / "m"), "--no-progress"]) == 0
     settings = json.loads((out / "corpus.json").read_text())["settings"]
     assert settings["refine"] is True and settings["max_side"] == 384, settings  # footage-cpu's default
-    assert settings["classical"] == ["dis"] and settings["colour_weight"] == 0.03, settings
+    assert settings["classical"] == ["dis", "homography"] and settings["colour_weight"] == 0.03, settings
     assert main(["corpus", str(small / "list.txt"), "--out", str(tmp_path / "n"), "--no-progress", "--no-refine",
-                 "--no-dis", "--colour-weight", "0"]) == 0
+                 "--classical", "none", "--colour-weight", "0"]) == 0
     settings = json.loads((tmp_path / "n" / "corpus.json").read_text())["settings"]
     assert settings["refine"] is False and settings["classical"] == [] and settings["colour_weight"] == 0, settings
     rows = read_table(tmp_path / "m" / "results.csv")
@@ -397,11 +397,17 @@ def test_mistakes_are_one_line_naming_the_argument(small, tmp_path, capsys):
         assert main(["corpus", *args, "--out", str(tmp_path / "o"), "--no-progress"]) == 2, args
         err = capsys.readouterr().err
         assert message in err and err.count("\n") == 1, (args, err)
-    with pytest.raises(SystemExit) as done:  # refused by argparse, before any work
-        main(["corpus", str(small), "--colour-weight", "-1", "--out", str(tmp_path / "o"), "--no-progress"])
-    err = capsys.readouterr().err
-    assert done.value.code == 2 and "argument --colour-weight: expected a number from 0 to 1000, got '-1'" in err
-    assert err.count("\n") == 1, err
+    for flag, value, message in (("--colour-weight", "-1", "expected a number from 0 to 1000, got '-1'"),
+                                 ("--classical", "sift", "expected 'none' or distinct names from dis, homography "
+                                                         "separated by commas, got 'sift'"),
+                                 ("--classical", "dis,dis", "got 'dis,dis'"), ("--classical", "none,dis", "got"),
+                                 ("--classical", "homography", "needs 'dis' too (dis,homography), got 'homography'"),
+                                 ("--classical", ",", "got ','")):
+        with pytest.raises(SystemExit) as done:  # refused by argparse, before any work
+            main(["corpus", str(small), flag, value, "--out", str(tmp_path / "o"), "--no-progress"])
+        err = capsys.readouterr().err
+        assert done.value.code == 2 and f"argument {flag}: " in err and message in err, err
+        assert err.count("\n") == 1, err
 
 
 def test_an_output_folder_holding_other_settings_or_other_files_is_refused(small, tmp_path, capsys, one_thread):

@@ -66,6 +66,24 @@ def _colour_weight(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a number from 0 to {MAX_COLOUR_WEIGHT:g}, got {text!r}") from None
 
 
+def _classical(text: str) -> tuple[str, ...]:
+    """An argparse type: ``none`` or distinct names of :data:`nccflow.inference.classical.CLASSICAL` separated by
+    commas (imported only when the flag is given, so that ``--help`` stays torch-free), else one line saying what
+    was expected."""
+    from ..inference.classical import CLASSICAL
+
+    names = tuple(t.strip() for t in text.split(",") if t.strip())
+    if names == ("none",):
+        return ()
+    if not names or any(n not in CLASSICAL for n in names) or len(set(names)) < len(names):
+        raise argparse.ArgumentTypeError(f"expected 'none' or distinct names from {', '.join(CLASSICAL)} separated "
+                                         f"by commas, got {text!r}")
+    if "homography" in names and "dis" not in names:
+        raise argparse.ArgumentTypeError(f"'homography' is fitted to DIS's flow and needs 'dis' too "
+                                         f"(dis,homography), got {text!r}")
+    return names
+
+
 def _choices_list(allowed: tuple[str, ...]):
     """``a,b`` (or the flag repeated) -> a list of names from ``allowed``."""
 
@@ -89,6 +107,8 @@ class _Renamed(argparse.Action):
 
     def __call__(self, parser, namespace, values, option_string=None) -> None:
         print(f"nccflow: note: {option_string} is now {self.current}", file=sys.stderr)
+        if self.nargs == 0:  # a flag: it stands for a value of the current option
+            values = self.const
         if self.append:
             values = [*(getattr(namespace, self.dest) or []), values]
         setattr(namespace, self.dest, values)
@@ -97,6 +117,13 @@ class _Renamed(argparse.Action):
 def _alias(p, old: str, dest: str, append: bool = False) -> None:
     p.add_argument(old, dest=dest, action=_Renamed, current="--" + dest.replace("_", "-"), append=append,
                    help=argparse.SUPPRESS)
+
+
+def _dis_aliases(p) -> None:
+    """0.5.0's ``--dis`` / ``--no-dis``: still accepted as ``--classical dis`` / ``--classical none``."""
+    for old, value in (("--dis", ("dis",)), ("--no-dis", ())):
+        p.add_argument(old, dest="classical", action=_Renamed, nargs=0, const=value,
+                       current=f"--classical {','.join(value) or 'none'}", help=argparse.SUPPRESS)
 
 
 def _setup_logging(verbose: bool) -> None:
@@ -116,8 +143,8 @@ def _estimator(args):
     from ..inference.estimator import load_estimator
 
     options = {k: getattr(args, k) for k in ("fuse", "refine") if getattr(args, k, None) is not None}
-    if getattr(args, "dis", None) is not None:
-        options["classical"] = ("dis",) if args.dis else ()
+    if getattr(args, "classical", None) is not None:
+        options["classical"] = args.classical
     if getattr(args, "colour_weight", None) is not None:
         options["colour_weight"] = args.colour_weight
     return load_estimator(args.checkpoint, device=_device(args), resolution=getattr(args, "resolution", "train"),
@@ -274,7 +301,7 @@ def cmd_corpus(args) -> int:
                          occlusion=args.occlusion, label_free=not args.no_label_free, stride=args.stride,
                          max_frames=args.max_frames, batch_size=args.batch_size,
                          device=args.device if args.ray else _device(args),  # on Ray: the workers' devices
-                         precision=args.precision, max_side=args.max_side, refine=args.refine, dis=args.dis,
+                         precision=args.precision, max_side=args.max_side, refine=args.refine, classical=args.classical,
                          colour_weight=args.colour_weight, verify=args.verify,
                          retry_errors=args.retry_errors, overwrite=args.overwrite, progress=not args.no_progress,
                          ray=args.ray, actors=args.actors)
@@ -392,10 +419,12 @@ def build_parser() -> argparse.ArgumentParser:
                        help="refine the flow at the input resolution by variational refinement (OpenCV; sub-pixel "
                             "detail, about 0.18 s per 448x1024 pair on a 2-core CPU; default: the model's setting, "
                             "on for footage-cpu; docs/real-motion.md)")
-        p.add_argument("--dis", action=argparse.BooleanOptionalAction, default=None,
-                       help="add OpenCV's DIS flow as a candidate of the per-pixel choice (strong expansion, a camera "
-                            "driving; about 0.06 s per 448x1024 pair on a 2-core CPU; default: the model's setting, "
-                            "on for footage-cpu; docs/real-motion.md)")
+        p.add_argument("--classical", type=_classical, default=None, metavar="NAMES",
+                       help="classical candidates of the per-pixel choice, comma-separated, or 'none': 'dis' (OpenCV's "
+                            "DIS flow: strong expansion, a camera driving) and 'homography' (the dominant homography "
+                            "of DIS's flow: flat and covered background); default: the model's setting, "
+                            "dis,homography for footage-cpu; docs/real-motion.md")
+        _dis_aliases(p)
         p.add_argument("--colour-weight", type=_colour_weight, default=None, metavar="W",
                        help="weight of the colour difference beside census in the per-pixel choice, 0-1000 (0: census "
                             "alone, the 0.4.0 default; default: the model's setting, 0.03 for footage-cpu; "
@@ -487,9 +516,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
                    help="refine the flow at the frames' size by variational refinement (OpenCV; default: the "
                         "model's setting, on for footage-cpu; docs/real-motion.md)")
-    p.add_argument("--dis", action=argparse.BooleanOptionalAction, default=None,
-                   help="add OpenCV's DIS flow as a candidate of the per-pixel choice (default: the model's setting, "
-                        "on for footage-cpu; docs/real-motion.md)")
+    p.add_argument("--classical", type=_classical, default=None, metavar="NAMES",
+                   help="classical candidates of the per-pixel choice, comma-separated, or 'none' (dis, homography; "
+                        "default: the model's setting, dis,homography for footage-cpu; docs/real-motion.md)")
+    _dis_aliases(p)
     p.add_argument("--colour-weight", type=_colour_weight, default=None, metavar="W",
                    help="weight of the colour difference beside census in the per-pixel choice, 0-1000 (default: the "
                         "model's setting, 0.03 for footage-cpu; docs/evidence.md)")

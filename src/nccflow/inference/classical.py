@@ -3,7 +3,10 @@
 The estimator's option ``classical`` names them (:data:`CLASSICAL`); each candidate competes per pixel with the
 network's chains by local census error (:func:`nccflow.evaluation.labelfree.fuse_flows`), then the refinement
 runs on the winner. DIS (Kroeger et al. 2016) finds strong expansion and shear that the small network misses at
-its working size: a camera driving forward, walls beside it (``docs/real-motion.md``, ``synthetic-driving``).
+its working size: a camera driving forward, walls beside it (``docs/real-motion.md``, ``synthetic-driving``). The
+dominant homography of DIS's flow (the plane or the camera rotation that explains most of the frame, fitted by
+RANSAC) covers what neither judges well alone: flat background, and background a moving object covers in the
+second frame, where census cannot tell a right flow from a wrong one and a patch search finds false matches.
 """
 
 from __future__ import annotations
@@ -16,18 +19,28 @@ from ..losses.photometric import grey255
 from ..models.fitting import check_images
 from .refinement import grey_u8, opencv_threads
 
-__all__ = ["CLASSICAL", "classical_applies", "classical_flow", "dis_flow"]
+__all__ = ["CLASSICAL", "classical_applies", "classical_flow", "classical_flows", "dis_flow", "homography_flow"]
 
-# The classical candidates the estimator knows, by the name its ``classical`` option takes.
-CLASSICAL = ("dis",)
+# The classical candidates the estimator knows, by the name its ``classical`` option takes: OpenCV's DIS, and the
+# dominant homography of DIS's flow (:func:`homography_flow`).
+CLASSICAL = ("dis", "homography")
 # OpenCV's DIS refuses smaller frames: both sides at least 8 px and one at least 12 px.
 DIS_MIN_SIDES = (8, 12)
+# The homography is fitted to about this many flow vectors on a regular grid, inliers within this distance (px);
+# chosen on the samples and the large-motion split (``experiments/real_motion.py``, variants "+ homography"):
+# 2,000-12,000 points and 0.5-2 px move the Chairs mean by at most 0.02 px.
+HOMOGRAPHY_POINTS = 4000
+HOMOGRAPHY_THRESHOLD = 1.0
+# The homography is a candidate only where it is dominant: its inliers at least this fraction of the points. A
+# camera driving forward past walls and cars gives 0.10-0.29 on synthetic-driving and 0.16 on KITTI 000000, where
+# one plane is wrong on most of the frame; the Chairs and Sintel samples give 0.54-0.84.
+HOMOGRAPHY_MIN_INLIERS = 0.5
 
 
 def classical_applies(name: str, h: int, w: int) -> bool:
-    """Whether the candidate ``name`` can run on an (h, w) frame (DIS: :data:`DIS_MIN_SIDES`); the estimator
-    leaves it out of the choice where it cannot."""
-    return name == "dis" and min(h, w) >= DIS_MIN_SIDES[0] and max(h, w) >= DIS_MIN_SIDES[1]
+    """Whether the candidate ``name`` can run on an (h, w) frame (both need DIS: :data:`DIS_MIN_SIDES`); the
+    estimator leaves it out of the choice where it cannot."""
+    return name in CLASSICAL and min(h, w) >= DIS_MIN_SIDES[0] and max(h, w) >= DIS_MIN_SIDES[1]
 
 
 def _grey_u8(image: Tensor) -> np.ndarray:
@@ -67,8 +80,87 @@ def dis_flow(image1: Tensor, image2: Tensor) -> Tensor:
     return torch.stack(flows).to(image1.device)
 
 
+def homography_flow(flow: Tensor, points: int = HOMOGRAPHY_POINTS, threshold: float = HOMOGRAPHY_THRESHOLD,
+                    min_inliers: float = HOMOGRAPHY_MIN_INLIERS) -> Tensor:
+    """The flow of the dominant homography of ``flow``: the 3x3 H that maps the most pixels p to p + flow(p)
+    within ``threshold`` px, fitted by RANSAC (OpenCV's ``findHomography``, deterministic) to the flow at about
+    ``points`` pixels of a regular grid, then applied to every pixel: H p - p, in px.
+
+    A plane seen by a moving camera, or any scene seen by a rotating one, moves by a homography; so does the
+    background of a panning shot. Where such a candidate is right it is right everywhere, also on flat surfaces and
+    in regions covered in the second frame, where the per-pixel choice has no photometric evidence. It is offered
+    only where it is dominant (``min_inliers``, :data:`HOMOGRAPHY_MIN_INLIERS`): where the flow is far from one
+    homography (a camera driving forward), a plane fitted to part of it is wrong elsewhere, and on flat surfaces
+    the choice cannot tell.
+
+    Args:
+        flow: (B, 2, H, W) floating px, from image1 to image2 (normally DIS's); not differentiated through.
+        points: number of grid points the fit uses, at least 4.
+        threshold: RANSAC inlier distance, px, > 0.
+        min_inliers: the fraction of the points the homography must explain, in [0, 1]; a pair where it explains
+            fewer gets ``flow`` itself (beside ``flow`` as a candidate, one that changes no choice: the choice keeps
+            the first of equal costs).
+
+    Returns:
+        (B, 2, H, W) float32 px on ``flow``'s device: the homography's flow, or ``flow`` where there is no
+        dominant homography (also where none can be fitted: fewer than 4 grid points, a non-finite flow at one of
+        them). Pixels that H maps through the line at infinity keep ``flow``; displacements are clipped to four
+        times the frame's longer side (they leave the frame either way).
+
+    Raises:
+        ValueError: ``flow`` not a floating (B, 2, H, W) tensor, or an argument out of its range, in one line.
+    """
+    import cv2
+
+    if not isinstance(flow, Tensor) or flow.ndim != 4 or flow.shape[1] != 2 or not flow.is_floating_point():
+        raise ValueError(f"homography_flow: flow must be a floating (B, 2, H, W) tensor, got "
+                         f"{tuple(flow.shape) if isinstance(flow, Tensor) else type(flow).__name__}")
+    if not (points >= 4 and threshold > 0 and 0 <= min_inliers <= 1):
+        raise ValueError(f"homography_flow: need points >= 4, threshold > 0 and min_inliers in [0, 1], got "
+                         f"{points}, {threshold}, {min_inliers}")
+    b, _, h, w = flow.shape
+    if b == 0:
+        return torch.zeros(0, 2, h, w, device=flow.device)
+    step = max(1, round((h * w / points) ** 0.5))
+    ys, xs = np.mgrid[step // 2:h:step, step // 2:w:step]
+    src = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
+    x = torch.arange(w, dtype=torch.float32)[None, :]  # (1, W), broadcast against y (H, 1)
+    y = torch.arange(h, dtype=torch.float32)[:, None]
+    limit = 4.0 * max(h, w)
+    out = []
+    for f in flow.detach().float().cpu():
+        dst = src + f[:, ys, xs].numpy().reshape(2, -1).T
+        matrix, inliers = None, None
+        if len(src) >= 4 and np.isfinite(dst).all():
+            matrix, inliers = cv2.findHomography(src, dst, cv2.RANSAC, float(threshold))
+        if matrix is None or inliers.mean() < min_inliers:
+            out.append(f)
+            continue
+        m = matrix.tolist()
+        z = m[2][0] * x + m[2][1] * y + m[2][2]
+        u = (m[0][0] * x + m[0][1] * y + m[0][2]).div_(z).sub_(x)
+        v = (m[1][0] * x + m[1][1] * y + m[1][2]).div_(z).sub_(y)
+        defined = (z > 0) & torch.isfinite(u) & torch.isfinite(v)
+        moved = torch.stack([u.clamp_(-limit, limit), v.clamp_(-limit, limit)])
+        out.append(torch.where(defined, moved, f))
+    return torch.stack(out).to(flow.device)
+
+
+def classical_flows(names, image1: Tensor, image2: Tensor) -> list[Tensor]:
+    """The candidates ``names`` (a name or names of :data:`CLASSICAL`) for (B, 3, H, W) pairs in [0, 1]: a list of
+    (B, 2, H, W) float32 flows in px, in the order of ``names``; DIS runs once for both.
+
+    Raises:
+        ValueError: a name not in :data:`CLASSICAL`, or the images :func:`dis_flow` refuses.
+    """
+    names = (names,) if isinstance(names, str) else tuple(names)
+    bad = [n for n in names if n not in CLASSICAL]
+    if bad:
+        raise ValueError(f"classical must name candidates of {list(CLASSICAL)}, got {bad[0]!r}")
+    dis = dis_flow(image1, image2).float() if names else None
+    return [dis if name == "dis" else homography_flow(dis) for name in names]
+
+
 def classical_flow(name: str, image1: Tensor, image2: Tensor) -> Tensor:
     """The candidate ``name`` (one of :data:`CLASSICAL`) for (B, 3, H, W) pairs in [0, 1]: (B, 2, H, W) px."""
-    if name == "dis":
-        return dis_flow(image1, image2)
-    raise ValueError(f"classical must name candidates of {list(CLASSICAL)}, got {name!r}")
+    return classical_flows([name], image1, image2)[0]

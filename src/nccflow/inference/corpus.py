@@ -316,8 +316,8 @@ class FlowStatistics:
         batch_size: pairs per network call.
         device, precision, max_side, refine: the estimator's (:class:`nccflow.Estimator`); ``max_side`` and
             ``refine`` None keep the checkpoint's recommendation.
-        dis: OpenCV's DIS as a candidate of the estimator's choice (``classical=("dis",)``) or not; None keeps the
-            checkpoint's recommendation.
+        classical: the classical candidates of the estimator's choice (``Estimator(classical=...)``, names of
+            :data:`nccflow.inference.classical.CLASSICAL`; () for none); None keeps the checkpoint's recommendation.
         colour_weight: the weight of the colour term in the estimator's choice (``Estimator(colour_weight=)``); None
             keeps the checkpoint's recommendation.
         num_threads: torch CPU threads of this process (None: leave as is; Ray sets one per CPU of the actor).
@@ -331,7 +331,7 @@ class FlowStatistics:
                  max_frames: int | None = None, batch_size: int = 4, device=None, precision: str = "float32",
                  max_side: int | None = None, num_threads: int | None = None, verify: bool = False,
                  retry_errors: bool = False, estimator=None, refine: bool | None = None,
-                 dis: bool | None = None, colour_weight: float | None = None) -> None:
+                 classical: Iterable[str] | None = None, colour_weight: float | None = None) -> None:
         import torch
 
         formats = list(dict.fromkeys(formats))
@@ -348,7 +348,7 @@ class FlowStatistics:
 
             options = {"precision": precision} | ({"max_side": max_side} if max_side is not None else {}) | \
                 ({"refine": refine} if refine is not None else {}) | \
-                ({"classical": ("dis",) if dis else ()} if dis is not None else {}) | \
+                ({"classical": classical} if classical is not None else {}) | \
                 ({"colour_weight": colour_weight} if colour_weight is not None else {})
             estimator = load_estimator(checkpoint, device=device, **options)
         self.estimator = estimator

@@ -30,7 +30,7 @@ from ..models.fitting import (
     scaled_size,
 )
 from .adapt import AdaptConfig, adapt
-from .classical import CLASSICAL, classical_applies, classical_flow
+from .classical import CLASSICAL, classical_applies, classical_flows
 from .refinement import VariationalConfig, as_variational_config, refine_flow
 from .shipped import SHIPPED_MODELS
 
@@ -121,7 +121,12 @@ def checked_options(multiple: int, *, mode: str = "pad", max_side=None, size=Non
         tuple(classical) if hasattr(classical, "__iter__") and not isinstance(classical, dict) else None
     if classical is None or any(x not in CLASSICAL for x in classical) or len(set(classical)) < len(classical):
         raise ValueError(f"classical must name distinct candidates of {list(CLASSICAL)} (() for none), got {given!r}")
-    classical = tuple(str(x) for x in classical)  # NumPy strings as str, as settings are written to JSON and YAML
+    if "homography" in classical and "dis" not in classical:
+        raise ValueError(f"classical: 'homography' is fitted to DIS's flow and stands in for it where no homography "
+                         f"dominates, so it needs 'dis' too, got {given!r}")
+    # in CLASSICAL's order whatever the order given (the choice does not depend on it), as str (NumPy strings too)
+    # since settings are written to JSON and YAML and compared
+    classical = tuple(str(x) for x in CLASSICAL if x in classical)
     return {"mode": mode, "max_side": None if max_side is None else check_side(max_side, "max_side"),
             "size": None if size is None else check_size(size), "coarse_to_fine": sides, "starts": starts,
             "global_pass": None if global_pass is None else int(global_pass), "classical": classical,
@@ -162,8 +167,10 @@ class Estimator:
     what moves against it. With ``global_pass``, the global start's chain begins with one more pass, at that
     longer side (coarser than the first of ``coarse_to_fine``), which reaches motion the translation does not
     explain, such as the expansion of a camera driving forward. ``classical`` adds flows that need no network
-    (:mod:`nccflow.inference.classical`: ``"dis"``, OpenCV's DIS at the input size) as candidates of that
-    choice; DIS wins where the scene expands or shears faster than the network at its working size follows.
+    (:mod:`nccflow.inference.classical`: ``"dis"``, OpenCV's DIS at the input size; ``"homography"``, the
+    dominant homography of DIS's flow) as candidates of that choice; DIS wins where the scene expands or shears
+    faster than the network at its working size follows, the homography on flat background and on background
+    covered in the second frame.
     ``colour_weight`` adds a colour term to the census error of every such choice
     (:func:`~nccflow.evaluation.labelfree.local_census_error`): census cannot judge flat surfaces, colour can.
     With ``fuse``, a plain single pass at the working size is run as well and fused with that answer per pixel
@@ -197,8 +204,9 @@ class Estimator:
         global_pass: the longer side (px) of an extra first pass of the ``"global"`` start's chain, None for
             none; skipped where it is not below the first pass's longer side.
         classical: names of :data:`~nccflow.inference.classical.CLASSICAL` candidates chosen among per pixel with
-            the chains (see above); () for none. A candidate is left out on frames it cannot run on (DIS: both
-            sides at least 8 px and one at least 12 px, :func:`~nccflow.inference.classical.classical_applies`).
+            the chains (see above), kept in that order; () for none; ``"homography"`` only with ``"dis"``. A
+            candidate is left out on frames it cannot run on (DIS: both sides at least 8 px and one at least 12 px,
+            as the homography needs DIS's flow, :func:`~nccflow.inference.classical.classical_applies`).
         colour_weight: weight (0-1000) of the colour term in the per-pixel choices (see above); 0 for census alone.
         checkpoint: where the network came from (``path``, ``step``), as :func:`load_estimator` records it.
         recommended: the inference settings its checkpoint or shipped entry recommends.
@@ -362,7 +370,7 @@ class Estimator:
         h, w = x1.shape[-2:]
         passes = self.passes(h, w)
         chains = [self._chain(x1, x2, start, self.route(start, h, w)) for start in self.starts]
-        chains += [classical_flow(name, x1, x2).float() for name in self.classical if classical_applies(name, h, w)]
+        chains += classical_flows([name for name in self.classical if classical_applies(name, h, w)], x1, x2)
         flow = chains[0] if len(chains) == 1 else fuse_flows(x1, x2, chains, size=self._choice_size(passes[-1], h),
                                                              colour_weight=self.colour_weight)
         if self.fuse and (len(passes) > 1 or self.starts != ("zero",)):

@@ -99,8 +99,9 @@ def inference_memory(estimator, height: int, width: int, batch: int = 1) -> int:
     per pixel of its network's size (see ``BYTES_PER_PIXEL_BASE``); the largest of its coarse-to-fine passes
     counts, and with ``refine`` the refinement of one pair at the input size (``REFINE_BYTES_PER_PIXEL``; host
     memory, counted with the rest even on a GPU). Against the measured peak of footage-cpu's default inference
-    (its two chains, the DIS candidate, the choice and the refinement; ``benchmarks/inference_memory.txt``) it is
-    1.27-1.46 times as much, at 448x1024 to 2160x3840 and for a batch of four."""
+    (its two chains, the DIS candidate and its homography, the choice and the refinement;
+    ``benchmarks/inference_memory.txt``) it is 1.13-1.43 times as much, at 448x1024 to 2160x3840 and for a batch
+    of four."""
     if hasattr(estimator, "passes"):  # coarse-to-fine: the largest pass counts
         sizes = [tuple(f.network_size) for f in estimator.passes(height, width)]
     elif hasattr(estimator, "working_size"):

@@ -61,8 +61,8 @@ def describe_settings(settings: dict) -> str:
              else f"one pass at {final}")
     classical = settings.get("classical") or []
     classical = [classical] if isinstance(classical, str) else list(classical)
-    names = {"dis": "OpenCV's DIS flow at the input size"}
-    others = " and ".join(names.get(c, c) for c in classical)
+    names = {"dis": "OpenCV's DIS flow at the input size",
+             "homography": "the dominant homography of DIS's flow (RANSAC)"}
     if starts == ["zero", "global"]:
         chain += ", from zero and from the pair's dominant translation (phase correlation)"
     elif starts == ["global"]:
@@ -74,7 +74,8 @@ def describe_settings(settings: dict) -> str:
     if settings.get("colour_weight"):
         judge += f" plus {float(settings['colour_weight']):g} x the colour difference"
     if classical:
-        chain += f"; {'the two chains' if len(starts) == 2 else 'the chain'} and {others} chosen per pixel by {judge}"
+        chosen = ["the two chains" if len(starts) == 2 else "the chain", *(names.get(c, c) for c in classical)]
+        chain += f"; {', '.join(chosen[:-1])} and {chosen[-1]} chosen per pixel by {judge}"
     elif len(starts) == 2:
         chain += f", the two chosen per pixel by {judge}"
     parts = [chain]
@@ -98,13 +99,13 @@ SHIPPED_MODELS: dict[str, ShippedModel] = {
         data="5 clips of ../shared/data/footage/permissive (strides 1 and 2-3) + 2000 built-in synthetic pairs",
         licence="footage MIT / Apache-2.0 / CC BY 3.0; synthetic textures from scikit-image's bundled photographs",
         train_size=(256, 384),
-        inference={"max_side": 384, "coarse_to_fine": [192], "starts": ["zero", "global"], "classical": ["dis"],
-                   "colour_weight": 0.03, "refine": True},
+        inference={"max_side": 384, "coarse_to_fine": [192], "starts": ["zero", "global"],
+                   "classical": ["dis", "homography"], "colour_weight": 0.03, "refine": True},
         parameters=679_334,
-        metrics={"chairs 00001-00003": 3.762, "sintel clean alley_1": 0.249, "sintel final alley_1": 0.259,
+        metrics={"chairs 00001-00003": 3.433, "sintel clean alley_1": 0.248, "sintel final alley_1": 0.258,
                  "kitti 2015 000000": 24.772},
         evidence="docs/real-motion/samples.json",
-        evidence_row="footage-cpu | 192-384 two starts + refine, + DIS, colour 0.03",
+        evidence_row="footage-cpu | 192-384 two starts + refine, + DIS + homography, colour 0.03",
         card="docs/model_card_footage.md"),
     "synthetic-cpu": ShippedModel(
         name="synthetic-cpu", file=_WEIGHTS / "synthetic-cpu.pt",
