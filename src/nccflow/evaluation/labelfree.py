@@ -32,7 +32,7 @@ from ..losses.occlusion import brox_visibility
 from ..losses.photometric import census_distance, census_loss, grey255
 
 __all__ = ["LABEL_FREE_KEYS", "label_free_metrics", "compare_label_free", "local_census_error", "fuse_flows",
-           "check_colour_weight", "MAX_COLOUR_WEIGHT"]
+           "first_lowest", "check_colour_weight", "MAX_COLOUR_WEIGHT"]
 
 LABEL_FREE_KEYS = ("census", "photo", "fb", "occluded", "crossings", "blocked")
 
@@ -177,6 +177,18 @@ def local_census_error(image1: Tensor, image2: Tensor, flow: Tensor, window: int
     return _box_mean(cost, window)
 
 
+def first_lowest(costs: Tensor) -> Tensor:
+    """Index of the lowest of K costs per element, the first of equal ones: ``costs.argmin(0)`` for (K, ...)
+    ``costs``, by K - 1 comparisons, since on the CPU argmin over a short leading dimension is many times slower
+    (``benchmarks/choice_argmin.txt``). Returns (...) int64."""
+    best, pick = costs[0], torch.zeros(costs.shape[1:], dtype=torch.long, device=costs.device)
+    for i in range(1, costs.shape[0]):
+        better = costs[i] < best
+        pick = torch.where(better, i, pick)
+        best = torch.where(better, costs[i], best)
+    return pick
+
+
 @torch.no_grad()
 def fuse_flows(image1: Tensor, image2: Tensor, flows: list[Tensor], window: int = 21,
                size: tuple[int, int] | None = None, colour_weight: float = 0.0) -> Tensor:
@@ -212,9 +224,10 @@ def fuse_flows(image1: Tensor, image2: Tensor, flows: list[Tensor], window: int 
     # every candidate in one batch (K B, ...): one pass over the census offsets instead of K
     costs = local_census_error(a.repeat(k, 1, 1, 1), b.repeat(k, 1, 1, 1), torch.cat(judged), window,
                                colour_weight)
-    costs = costs.view(k, n, *costs.shape[-2:]).transpose(0, 1)  # (B, K, h, w)
-    pick = costs.argmin(1, keepdim=True)  # (B, 1, h, w)
+    pick = first_lowest(costs.view(k, n, 1, *costs.shape[-2:]))  # (B, 1, h, w)
     if pick.shape[-2:] != (h, w):
         pick = F.interpolate(pick.float(), size=(h, w), mode="nearest").long()
-    stack = torch.stack([f.float() for f in flows], 1)  # (B, K, 2, H, W)
-    return torch.gather(stack, 1, pick[:, :, None].expand(-1, -1, 2, -1, -1))[:, 0]
+    out = flows[0].float()
+    for i in range(1, k):  # each candidate where it was picked, without stacking K full-size flows
+        out = torch.where(pick == i, flows[i].float(), out)
+    return out
