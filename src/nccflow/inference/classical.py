@@ -19,7 +19,8 @@ from ..losses.photometric import grey255
 from ..models.fitting import check_images
 from .refinement import grey_u8, opencv_threads
 
-__all__ = ["CLASSICAL", "classical_applies", "classical_flow", "classical_flows", "dis_flow", "homography_flow"]
+__all__ = ["CLASSICAL", "classical_applies", "classical_flow", "classical_flows", "dis_flow", "fit_homography",
+           "homography_flow"]
 
 # The classical candidates the estimator knows, by the name its ``classical`` option takes: OpenCV's DIS, and the
 # dominant homography of DIS's flow (:func:`homography_flow`).
@@ -27,13 +28,13 @@ CLASSICAL = ("dis", "homography")
 # OpenCV's DIS refuses smaller frames: both sides at least 8 px and one at least 12 px.
 DIS_MIN_SIDES = (8, 12)
 # The homography is fitted to about this many flow vectors on a regular grid, inliers within this distance (px);
-# chosen on the samples and the large-motion split (``experiments/real_motion.py``, variants "+ homography"):
-# 2,000-12,000 points and 0.5-2 px move the Chairs mean by at most 0.02 px.
+# ``experiments/homography_candidate.txt`` shows the default's figures on the real samples for 2,000-12,000 points
+# and 0.5-2 px.
 HOMOGRAPHY_POINTS = 4000
 HOMOGRAPHY_THRESHOLD = 1.0
 # The homography is a candidate only where it is dominant: its inliers at least this fraction of the points. A
-# camera driving forward past walls and cars gives 0.10-0.29 on synthetic-driving and 0.16 on KITTI 000000, where
-# one plane is wrong on most of the frame; the Chairs and Sintel samples give 0.54-0.84.
+# camera driving forward past walls and cars explains far less on synthetic-driving and KITTI 000000, where one
+# plane is wrong on most of the frame, than the Chairs and Sintel samples (``experiments/homography_candidate.txt``).
 HOMOGRAPHY_MIN_INLIERS = 0.5
 
 
@@ -80,6 +81,28 @@ def dis_flow(image1: Tensor, image2: Tensor) -> Tensor:
     return torch.stack(flows).to(image1.device)
 
 
+def fit_homography(flow: Tensor, points: int = HOMOGRAPHY_POINTS,
+                   threshold: float = HOMOGRAPHY_THRESHOLD) -> tuple[np.ndarray | None, float]:
+    """The RANSAC fit of :func:`homography_flow` for one flow: the 3x3 homography (float64, pixels; None where none
+    can be fitted: fewer than 4 grid points, a non-finite flow at one of them) and the fraction of the grid points
+    within ``threshold`` px of it (0.0 without a fit).
+
+    Args:
+        flow: (2, H, W) px on the CPU. points, threshold: as in :func:`homography_flow`.
+    """
+    import cv2
+
+    h, w = flow.shape[-2:]
+    step = max(1, round((h * w / points) ** 0.5))
+    ys, xs = np.mgrid[step // 2:h:step, step // 2:w:step]
+    src = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
+    dst = src + flow[:, ys, xs].numpy().reshape(2, -1).T
+    if len(src) < 4 or not np.isfinite(dst).all():
+        return None, 0.0
+    matrix, inliers = cv2.findHomography(src, dst, cv2.RANSAC, float(threshold))
+    return (matrix, float(inliers.mean())) if matrix is not None else (None, 0.0)
+
+
 def homography_flow(flow: Tensor, points: int = HOMOGRAPHY_POINTS, threshold: float = HOMOGRAPHY_THRESHOLD,
                     min_inliers: float = HOMOGRAPHY_MIN_INLIERS) -> Tensor:
     """The flow of the dominant homography of ``flow``: the 3x3 H that maps the most pixels p to p + flow(p)
@@ -110,8 +133,6 @@ def homography_flow(flow: Tensor, points: int = HOMOGRAPHY_POINTS, threshold: fl
     Raises:
         ValueError: ``flow`` not a floating (B, 2, H, W) tensor, or an argument out of its range, in one line.
     """
-    import cv2
-
     if not isinstance(flow, Tensor) or flow.ndim != 4 or flow.shape[1] != 2 or not flow.is_floating_point():
         raise ValueError(f"homography_flow: flow must be a floating (B, 2, H, W) tensor, got "
                          f"{tuple(flow.shape) if isinstance(flow, Tensor) else type(flow).__name__}")
@@ -121,19 +142,13 @@ def homography_flow(flow: Tensor, points: int = HOMOGRAPHY_POINTS, threshold: fl
     b, _, h, w = flow.shape
     if b == 0:
         return torch.zeros(0, 2, h, w, device=flow.device)
-    step = max(1, round((h * w / points) ** 0.5))
-    ys, xs = np.mgrid[step // 2:h:step, step // 2:w:step]
-    src = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
     x = torch.arange(w, dtype=torch.float32)[None, :]  # (1, W), broadcast against y (H, 1)
     y = torch.arange(h, dtype=torch.float32)[:, None]
     limit = 4.0 * max(h, w)
     out = []
     for f in flow.detach().float().cpu():
-        dst = src + f[:, ys, xs].numpy().reshape(2, -1).T
-        matrix, inliers = None, None
-        if len(src) >= 4 and np.isfinite(dst).all():
-            matrix, inliers = cv2.findHomography(src, dst, cv2.RANSAC, float(threshold))
-        if matrix is None or inliers.mean() < min_inliers:
+        matrix, inliers = fit_homography(f, points, threshold)
+        if matrix is None or inliers < min_inliers:
             out.append(f)
             continue
         m = matrix.tolist()
