@@ -370,7 +370,13 @@ class Estimator:
         h, w = x1.shape[-2:]
         passes = self.passes(h, w)
         chains = [self._chain(x1, x2, start, self.route(start, h, w)) for start in self.starts]
-        chains += classical_flows([name for name in self.classical if classical_applies(name, h, w)], x1, x2)
+        names = [name for name in self.classical if classical_applies(name, h, w)]
+        classical = classical_flows(names, x1, x2)
+        if "homography" in names and torch.equal(classical[names.index("homography")], classical[0]):
+            # no pair has a dominant homography: the candidate is DIS's flow itself, which changes no choice (ties
+            # keep the first), so it is not judged again (a camera driving forward, KITTI)
+            classical.pop(names.index("homography"))
+        chains += classical
         flow = chains[0] if len(chains) == 1 else fuse_flows(x1, x2, chains, size=self._choice_size(passes[-1], h),
                                                              colour_weight=self.colour_weight)
         if self.fuse and (len(passes) > 1 or self.starts != ("zero",)):
