@@ -1,6 +1,7 @@
-"""Time of footage-cpu's default inference at 448x1024 against the 0.5.0 default (the same without the homography
-candidate), the 0.4.0 default (that with census alone judging the choice), the 0.3.0 default (that without the DIS
-candidate) and its parts, measured interleaved in one run so that the ratios are fair on a shared, noisy machine.
+"""Time of footage-cpu's default inference at 448x1024 against the 0.6.0 default (the same with the plain
+choice, no margins for the homography), the 0.5.0 default (that without the homography candidate), the 0.4.0
+default (that with census alone judging the choice), the 0.3.0 default (that without the DIS candidate) and its
+parts, measured interleaved in one run so that the ratios are fair on a shared, noisy machine.
 
     python benchmarks/default_inference.py [--rounds 15]
 
@@ -44,8 +45,10 @@ def main() -> None:
                              **{**_DEFAULT, "classical": ("dis",)})
     no_plane = Estimator(default.model, device="cpu", precision="float32",
                          **{**_DEFAULT, "classical": ("dis",), "colour_weight": default.colour_weight})
+    plain = Estimator(default.model, device="cpu", **{**default.settings, "homography_margins": (0.0, 0.0)})
     dis = dis_flow(x1, x2)
-    cases = {"default (0.6.0)": lambda: default.predict_batch(x1, x2),
+    cases = {"default (0.7.0)": lambda: default.predict_batch(x1, x2),
+             "0.6.0 default (no homography margins)": lambda: plain.predict_batch(x1, x2),
              "0.5.0 default (no homography candidate)": lambda: no_plane.predict_batch(x1, x2),
              "0.4.0 default (census alone judges)": lambda: census_alone.predict_batch(x1, x2),
              "0.3.0 default (no DIS candidate)": lambda: old.predict_batch(x1, x2),

@@ -9,9 +9,11 @@ For each Chairs pair, with the shipped ``footage-cpu`` model and its default inf
   dominant translation (192 then 384 px), OpenCV DIS at the input size and the dominant homography of DIS's flow
   (since 0.6.0; :func:`nccflow.inference.classical.homography_flow`, DIS's flow itself where no homography
   explains half of it);
-- the default's choice (local census error plus ``colour_weight`` times the colour difference,
-  :func:`nccflow.evaluation.labelfree.fuse_flows`) at colour weights 0 (census alone), the default's, and 0.1,
-  and the 0.5.0 default's choice (the same without the homography);
+- the plain choice (the lowest local census error plus ``colour_weight`` times the colour difference,
+  :func:`nccflow.evaluation.labelfree.fuse_flows`; the 0.6.0 default's) at colour weights 0 (census alone), the
+  default's, and 0.1, the 0.5.0 default's choice (the same without the homography), and the default's choice
+  since 0.7.0, which keeps the homography unless another candidate beats it by its margin
+  (``homography_margins``; :func:`nccflow.evaluation.labelfree.preferred_lowest`);
 - the oracle: per pixel the candidate nearest the ground truth, a bound for every label-free choice among them;
 - the oracle with three more network chains at a 512 px working size (the Chairs frames' own size): from zero
   and from the translation through 192, 384 and 512 px, and from zero through 256 and 512 px.
@@ -57,6 +59,7 @@ def main() -> None:
     default = load_estimator("footage-cpu", device="cpu", precision="float32")
     wide = Estimator(default.model, device="cpu", precision="float32", max_side=512, coarse_to_fine=(192, 384))
     wide2 = Estimator(default.model, device="cpu", precision="float32", max_side=512, coarse_to_fine=(256,))
+    unrefined = Estimator(default.model, device="cpu", **{**default.settings, "refine": False})
     print(f"# python experiments/chairs_oracle.py; {platform.processor() or platform.machine()}, {os.cpu_count()} "
           f"cores, torch {torch.__version__}, OpenCV {cv2.__version__}, python {platform.python_version()}")
     print(f"# default settings: {default.settings}")
@@ -80,6 +83,8 @@ def main() -> None:
                                                              colour_weight=weight)
         flows["0.5.0 choice (no homography)"] = fuse_flows(x1, x2, list(names.values())[:3], size=size,
                                                            colour_weight=default.colour_weight)
+        flows[f"choice, margins {' / '.join(f'{m:g}' for m in default.homography_margins)}"] = \
+            unrefined.predict_batch(x1, x2).flow  # the default's own choice, before its refinement
         flows["oracle"] = oracle(list(names.values()), truth)
         flows["oracle with the 512 px chains"] = oracle([*names.values(), *more], truth)
         row = {k: (epe(f, truth), epe(refine_flow(x1, x2, f, default.refinement), truth)) for k, f in flows.items()}

@@ -112,6 +112,11 @@ SETTINGS = {
     **{f"192-384 two starts + refine, + DIS + homography, colour {w}": {**_DEFAULT, "classical": ("dis", "homography"),
                                                                          "colour_weight": w}
        for w in (0.03, 0.05)},
+    # "margins D / N": on the pairs it dominates, the homography is kept at a pixel unless DIS costs less than (1 - D)
+    # x its cost or a chain less than (1 - N) x (Estimator homography_margins, chosen in
+    # experiments/homography_margins.txt; footage-cpu's default since 0.7.0).
+    "192-384 two starts + refine, + DIS + homography, colour 0.03, margins 0.4 / 0.15": {
+        **_DEFAULT, "classical": ("dis", "homography"), "colour_weight": 0.03, "homography_margins": (0.4, 0.15)},
 }
 
 

@@ -100,16 +100,18 @@ def test_flags_are_named_alike_across_commands(trained, tmp_path, capsys):
                  "--no-progress"]) == 0
     assert "--dataset is now --data" in capsys.readouterr().err
     # footage-cpu's settings: no fusion, refined, DIS a candidate; the flags change them
-    both = ["dis", "homography"]
+    both, margins = ["dis", "homography"], [0.4, 0.15]
     for flag, fused, refined, dis, colour in ((["--fuse"], True, True, both, 0.03),
                                               (["--no-fuse", "--no-refine", "--classical", "none", "--colour-weight",
                                                 "0"], False, False, [], 0.0),
-                                              (["--classical", " dis"], False, True, ["dis"], 0.03),
-                                              (["--no-dis"], False, True, [], 0.03),  # 0.5.0's spelling
+                                              (["--classical", " dis", "--homography-margins", "0,0"], False, True,
+                                               ["dis"], 0.03),
+                                              (["--no-dis", "--homography-margins", "0.5, 0.1"], False, True, [],
+                                               0.03),  # --no-dis: 0.5.0's spelling
                                               ([], False, True, both, 0.03)):
         folder = tmp_path / f"fuse{len(flag)}{fused}{refined}{len(dis)}"
         assert main(["eval", "--data", "synthetic:1:5", "--out", str(folder), "--no-progress", *flag]) == 0
-        assert ("nccflow: note: --no-dis is now --classical none" in capsys.readouterr().err) == (flag == ["--no-dis"])
+        assert ("nccflow: note: --no-dis is now --classical none" in capsys.readouterr().err) == ("--no-dis" in flag)
         settings = json.loads((folder / "results.json").read_text())["synthetic:1:5"]["settings"]
         assert settings["fuse"] is fused and settings["refine"] is refined, settings
         assert settings["classical"] == dis, settings
@@ -117,6 +119,8 @@ def test_flags_are_named_alike_across_commands(trained, tmp_path, capsys):
         assert rows and all(json.loads(r["settings"]) == settings for r in rows)
         assert settings["starts"] == ["zero", "global"] and settings["max_side"] == 384, settings
         assert settings["colour_weight"] == colour, settings
+        given = flag[flag.index("--homography-margins") + 1] if "--homography-margins" in flag else None
+        assert settings["homography_margins"] == ([float(t) for t in given.split(",")] if given else margins)
     with pytest.raises(SystemExit) as done:
         main(["eval", "--checkpoint", ckpt, "--out", str(tmp_path / "e2")])
     assert done.value.code == 2

@@ -370,10 +370,12 @@ def test_the_command_over_a_folder_a_manifest_and_a_glob(small, tmp_path, capsys
     settings = json.loads((out / "corpus.json").read_text())["settings"]
     assert settings["refine"] is True and settings["max_side"] == 384, settings  # footage-cpu's default
     assert settings["classical"] == ["dis", "homography"] and settings["colour_weight"] == 0.03, settings
+    assert settings["homography_margins"] == [0.4, 0.15], settings
     assert main(["corpus", str(small / "list.txt"), "--out", str(tmp_path / "n"), "--no-progress", "--no-refine",
-                 "--classical", "none", "--colour-weight", "0"]) == 0
+                 "--classical", "none", "--colour-weight", "0", "--homography-margins", "0,0"]) == 0
     settings = json.loads((tmp_path / "n" / "corpus.json").read_text())["settings"]
     assert settings["refine"] is False and settings["classical"] == [] and settings["colour_weight"] == 0, settings
+    assert settings["homography_margins"] == [0.0, 0.0], settings
     rows = read_table(tmp_path / "m" / "results.csv")
     assert [r["id"] for r in rows] == ["clip1", "frames", "missing"]
     assert rows[2]["status"] == "error" and "no such video" in rows[2]["error"] and rows[0]["outputs"] == 0
@@ -402,7 +404,10 @@ def test_mistakes_are_one_line_naming_the_argument(small, tmp_path, capsys):
                                                          "separated by commas, got 'sift'"),
                                  ("--classical", "dis,dis", "got 'dis,dis'"), ("--classical", "none,dis", "got"),
                                  ("--classical", "homography", "needs 'dis' too (dis,homography), got 'homography'"),
-                                 ("--classical", ",", "got ','")):
+                                 ("--classical", ",", "got ','"),
+                                 ("--homography-margins", "0.4", "expected two numbers in [0, 1) as D,N"),
+                                 ("--homography-margins", "0.4,1", "got '0.4,1'"),
+                                 ("--homography-margins", "a,b", "got 'a,b'")):
         with pytest.raises(SystemExit) as done:  # refused by argparse, before any work
             main(["corpus", str(small), flag, value, "--out", str(tmp_path / "o"), "--no-progress"])
         err = capsys.readouterr().err

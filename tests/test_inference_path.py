@@ -160,6 +160,14 @@ def test_estimator_leaves_the_callers_model_alone():
     ({"colour_weight": "0.05"}, "colour_weight must be a number from 0"),
     ({"colour_weight": 1e300}, "colour_weight must be a number from 0"),
     ({"colour_weight": 10 ** 400}, "colour_weight must be a number from 0"),
+    ({"homography_margins": (0.5,)}, r"homography_margins must be \(m_dis, m_chain\), two numbers in \[0, 1\)"),
+    ({"homography_margins": (0.5, 1.0)}, "homography_margins must be \\(m_dis, m_chain\\)"),
+    ({"homography_margins": (-0.1, 0.1)}, "homography_margins must be \\(m_dis, m_chain\\)"),
+    ({"homography_margins": (True, 0.1)}, "homography_margins must be \\(m_dis, m_chain\\)"),
+    ({"homography_margins": "0.5,0.1"}, "homography_margins must be \\(m_dis, m_chain\\)"),
+    ({"homography_margins": 0.5}, "homography_margins must be \\(m_dis, m_chain\\)"),
+    ({"homography_margins": (float("nan"), 0.1)}, "homography_margins must be \\(m_dis, m_chain\\)"),
+    ({"homography_margins": {0.4, 0.15}}, "homography_margins must be \\(m_dis, m_chain\\)"),  # no order
 ])
 def test_the_estimator_refuses_options_outside_their_domain(options, message):
     error = TypeError if set(options) <= {"fuse", "refine"} else ValueError
@@ -371,6 +379,86 @@ def test_fusion_of_a_batch_chooses_per_pair_as_each_pair_alone(size):
     assert torch.equal(fused, alone)
     inner = (slice(None), slice(None), slice(12, -12), slice(24, -24))
     assert torch.equal(fused[inner], truth[inner])
+
+
+def test_the_preferred_candidate_is_kept_unless_another_beats_it_by_its_margin():
+    """``preferred_lowest``: the last of K costs is taken unless another costs less than (1 - its margin) times its
+    cost, and then the lowest of those that do; margins 0 give the lowest cost with ties to the preferred one; where
+    ``where`` is False the plain lowest (ties to the first); bad margins are refused in one line."""
+    from nccflow.evaluation.labelfree import check_margins, first_lowest, preferred_lowest
+
+    # columns: (chain, dis, homography) costs of one element each
+    costs = torch.tensor([[9.0, 5.0, 8.0, 4.0, 10.0, 6.0, 10.0],
+                          [9.0, 4.0, 6.0, 5.0, 10.0, 5.0, 4.0],
+                          [10.0, 10.0, 10.0, 10.0, 10.0, 5.0, 10.0]])
+    # against 10, the chain needs < 9 (margin 0.1), DIS < 5 (margin 0.5); at exactly the margin it does not win;
+    # of two winners the lower; DIS lower than the chain but not by its margin: the chain
+    pick = preferred_lowest(costs, (0.1, 0.5))
+    assert pick.tolist() == [2, 1, 0, 0, 2, 2, 1]
+    assert first_lowest(costs).tolist() == [0, 1, 1, 0, 0, 1, 1]
+    assert preferred_lowest(costs, (0.0, 0.0)).tolist() == [0, 1, 1, 0, 2, 2, 1]  # ties: the preferred one
+    where = torch.tensor([True, False, True, False, True, False, True])
+    assert preferred_lowest(costs, (0.1, 0.5), where).tolist() == [2, 1, 0, 0, 2, 1, 1]
+    assert check_margins([np.float64(0.5), np.float32(0.1)], 3) == (0.5, 0.1)
+    for bad in ((0.1,), (0.1, 1.0), (0.1, -0.2), (0.1, True), "ab", None, (0.1, float("nan")), iter((0.1, 0.5))):
+        with pytest.raises(ValueError, match=r"margins must be 2 numbers in \[0, 1\)"):
+            preferred_lowest(costs, bad)
+    assert preferred_lowest(costs[2:], ()).tolist() == [0] * 7  # one candidate: itself
+
+
+def test_fuse_flows_checks_which_pairs_prefer_the_last_candidate():
+    from nccflow.evaluation.labelfree import fuse_flows
+
+    x = _texture(32, 32)
+    flows = [torch.zeros(1, 2, 32, 32), torch.ones(1, 2, 32, 32)]
+    for bad in (torch.ones(1), torch.tensor([True, False]), [True]):
+        with pytest.raises(ValueError, match=r"fuse_flows: preferred must be None or a \(1,\) bool tensor"):
+            fuse_flows(x, x, flows, margins=(0.2,), preferred=bad)
+
+
+def test_the_estimators_homography_margins_choose_per_pair_as_each_pair_alone(samples):
+    """With ``homography_margins`` the homography is preferred on the pairs where it dominates and only there: in
+    a batch of a real Chairs frame under a known homography (the candidate offered) and the same frame with three
+    bands moving apart (no homography explains half of DIS's flow: plain choice), each pair gets exactly its answer
+    alone; the margins change the first pair's answer towards the truth and leave the second's as with (0, 0)."""
+    from large_motion import warp_pair
+    from paths import SAMPLE_GROUPS
+
+    from nccflow.data import from_spec
+
+    frame = from_spec(SAMPLE_GROUPS["chairs 00001-00003"].format(samples))[1]["images"][0]
+    m = np.array([[1.02, 0.01, 30.0], [-0.01, 1.02, -20.0], [2e-5, 0.0, 1.0]])
+    pair = warp_pair(frame, m)
+    x1 = torch.cat([pair["images"][0:1], frame[None]])
+    bands = frame[None].clone()
+    for i, shift in enumerate((-12, 0, 12)):
+        rows = slice(i * frame.shape[1] // 3, (i + 1) * frame.shape[1] // 3)
+        bands[..., rows, :] = torch.roll(frame[None][..., rows, :], shift, -1)
+    x2 = torch.cat([pair["images"][1:2], bands])
+
+    def estimate(margins, a, b):
+        est = nccflow.Estimator(ConstantFlow(0.0, 0.0), device="cpu", precision="float32",
+                                classical=("dis", "homography"), colour_weight=0.03, homography_margins=margins)
+        return est.predict_batch(a, b).flow
+
+    both = estimate((0.5, 0.1), x1, x2)
+    alone = torch.cat([estimate((0.5, 0.1), x1[i:i + 1], x2[i:i + 1]) for i in range(2)])
+    assert torch.equal(both, alone)
+    plain = estimate((0.0, 0.0), x1, x2)
+    assert torch.equal(both[1], plain[1])  # no dominant homography on the bands: the margins do not apply
+    valid = pair["valid"]
+    errors = [float((f[0] - pair["flow"]).norm(dim=0)[valid].mean()) for f in (both[0:1], plain[0:1])]
+    assert errors[0] < 0.9 * errors[1], errors
+    # which margin is whose: (m_dis, m_chain) reach fuse_flows as the chain's margin, then DIS's (its candidates'
+    # order), so swapping them changes the answer
+    from nccflow.evaluation.labelfree import fuse_flows
+    from nccflow.inference.classical import classical_flows
+
+    a, b = x1[0:1], x2[0:1]
+    candidates = [torch.zeros(1, 2, *a.shape[-2:]), *classical_flows(["dis", "homography"], a, b)]
+    expected = {m: fuse_flows(a, b, candidates, colour_weight=0.03, margins=m) for m in ((0.1, 0.5), (0.5, 0.1))}
+    assert not torch.equal(*expected.values())
+    assert torch.equal(both[0:1], expected[(0.1, 0.5)])
 
 
 def test_adapt_trains_at_the_size_and_on_the_fit_inference_uses():

@@ -33,7 +33,8 @@ def test_default_inference_path_is_the_documented_setting(name):
     entry = SHIPPED_MODELS[name]
     est = nccflow.load_estimator(name, device="cpu")
     for key, default in (("coarse_to_fine", []), ("fuse", False), ("max_side", None), ("starts", ["zero"]),
-                         ("global_pass", None), ("classical", []), ("colour_weight", 0.0), ("refine", False)):
+                         ("global_pass", None), ("classical", []), ("colour_weight", 0.0),
+                         ("homography_margins", [0.0, 0.0]), ("refine", False)):
         expected = entry.inference.get(key, default)
         assert est.settings[key] == expected, (name, key)
     assert describe_settings(entry.inference) in (ROOT / entry.card).read_text(), \

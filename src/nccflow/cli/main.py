@@ -66,6 +66,18 @@ def _colour_weight(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a number from 0 to {MAX_COLOUR_WEIGHT:g}, got {text!r}") from None
 
 
+def _homography_margins(text: str) -> tuple[float, float]:
+    """An argparse type: two margins ``D,N`` (:func:`nccflow.evaluation.labelfree.check_margins`; imported only when
+    the flag is given, so that ``--help`` stays torch-free), else one line saying what was expected."""
+    from ..evaluation.labelfree import check_margins
+
+    try:
+        return check_margins([float(t) for t in text.split(",")], 3)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected two numbers in [0, 1) as D,N (e.g. 0.4,0.15; 0,0 for the plain "
+                                         f"lowest cost), got {text!r}") from None
+
+
 def _classical(text: str) -> tuple[str, ...]:
     """An argparse type: ``none`` or distinct names of :data:`nccflow.inference.classical.CLASSICAL` separated by
     commas (imported only when the flag is given, so that ``--help`` stays torch-free), else one line saying what
@@ -147,6 +159,8 @@ def _estimator(args):
         options["classical"] = args.classical
     if getattr(args, "colour_weight", None) is not None:
         options["colour_weight"] = args.colour_weight
+    if getattr(args, "homography_margins", None) is not None:
+        options["homography_margins"] = args.homography_margins
     return load_estimator(args.checkpoint, device=_device(args), resolution=getattr(args, "resolution", "train"),
                           precision=args.precision, **options)
 
@@ -302,7 +316,8 @@ def cmd_corpus(args) -> int:
                          max_frames=args.max_frames, batch_size=args.batch_size,
                          device=args.device if args.ray else _device(args),  # on Ray: the workers' devices
                          precision=args.precision, max_side=args.max_side, refine=args.refine, classical=args.classical,
-                         colour_weight=args.colour_weight, verify=args.verify,
+                         colour_weight=args.colour_weight, homography_margins=args.homography_margins,
+                         verify=args.verify,
                          retry_errors=args.retry_errors, overwrite=args.overwrite, progress=not args.no_progress,
                          ray=args.ray, actors=args.actors)
     rate = f" ({summary.pairs / summary.seconds:.2f} pairs/s)" if summary.pairs else ""
@@ -429,6 +444,11 @@ def build_parser() -> argparse.ArgumentParser:
                        help="weight of the colour difference beside census in the per-pixel choice, 0-1000 (0: census "
                             "alone, the 0.4.0 default; default: the model's setting, 0.03 for footage-cpu; "
                             "docs/evidence.md)")
+        p.add_argument("--homography-margins", type=_homography_margins, default=None, metavar="D,N",
+                       help="keep the homography at a pixel unless DIS's cost there is below 1 - D times its "
+                            "own or a chain's below 1 - N times ('0,0': the plain lowest cost, the 0.6.0 default; "
+                            "default: the model's setting, 0.4,0.15 for footage-cpu; "
+                            "experiments/homography_margins.txt)")
 
     p = sub.add_parser("train", help="train a model without ground truth")
     p.add_argument("--preset", default="synthetic", help="chairs, sintel, kitti, footage (your own clips: --train-data "
@@ -523,6 +543,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--colour-weight", type=_colour_weight, default=None, metavar="W",
                    help="weight of the colour difference beside census in the per-pixel choice, 0-1000 (default: the "
                         "model's setting, 0.03 for footage-cpu; docs/evidence.md)")
+    p.add_argument("--homography-margins", type=_homography_margins, default=None, metavar="D,N",
+                   help="keep the homography at a pixel unless DIS's cost there is below 1 - D times its own or "
+                        "a chain's below 1 - N times ('0,0': the plain lowest cost, the 0.6.0 default; default: the "
+                        "model's setting, 0.4,0.15 for footage-cpu; experiments/homography_margins.txt)")
     p.add_argument("--batch-size", type=_positive, default=4)
     p.add_argument("--verify", action="store_true", help="on resume, check every output's sha256, not only its size")
     p.add_argument("--retry-errors", action="store_true", help="redo clips that failed on an earlier run")

@@ -32,7 +32,7 @@ from ..losses.occlusion import brox_visibility
 from ..losses.photometric import census_distance, census_loss, grey255
 
 __all__ = ["LABEL_FREE_KEYS", "label_free_metrics", "compare_label_free", "local_census_error", "fuse_flows",
-           "first_lowest", "check_colour_weight", "MAX_COLOUR_WEIGHT"]
+           "first_lowest", "preferred_lowest", "check_margins", "check_colour_weight", "MAX_COLOUR_WEIGHT"]
 
 LABEL_FREE_KEYS = ("census", "photo", "fb", "occluded", "crossings", "blocked")
 
@@ -189,11 +189,65 @@ def first_lowest(costs: Tensor) -> Tensor:
     return pick
 
 
+def check_margins(margins, count: int, name: str = "margins", what: str | None = None) -> tuple[float, ...]:
+    """``margins`` as the K - 1 margins of :func:`preferred_lowest` for ``count`` = K candidates: a tuple of floats,
+    each in [0, 1), from a list, tuple or 1-D array (an ordered sequence: the order says which margin is whose).
+
+    Raises:
+        ValueError: anything else (another length, a value that is not a number in [0, 1)), in one line naming
+        ``name`` and saying ``what`` it must be (by default: K - 1 numbers, one per candidate but the last).
+    """
+    given = margins
+    margins = tuple(margins) if isinstance(margins, (list, tuple)) or (
+        isinstance(margins, np.ndarray) and margins.ndim == 1) else None
+    ok = margins is not None and len(margins) == count - 1 and all(
+        isinstance(m, (int, float, np.integer, np.floating)) and not isinstance(m, (bool, np.bool_)) and 0 <= m < 1
+        for m in margins)
+    if not ok:
+        what = what or f"{count - 1} numbers in [0, 1), one per candidate but the preferred last"
+        raise ValueError(f"{name} must be {what}, got {given!r}")
+    return tuple(float(str(m)) if isinstance(m, np.floating) else float(m) for m in margins)
+
+
+def preferred_lowest(costs: Tensor, margins, where: Tensor | None = None) -> Tensor:
+    """Index per element of K costs where the last candidate is preferred: it is kept unless some other candidate i
+    costs less than (1 - margins[i]) times its cost, and then the lowest of those is taken (the first of equal
+    ones). With every margin 0 it is the lowest cost, ties going to the preferred candidate.
+
+    A candidate that is a global model of the whole frame (the dominant homography,
+    :func:`nccflow.inference.classical.homography_flow`) needs less evidence at a pixel than a per-pixel answer:
+    on flat surfaces and on background covered in the second frame every flow costs about the same, and a patch
+    search or a network finds a false match that costs a little less than the true motion.
+
+    Args:
+        costs: (K, ...) non-negative float costs, lower is better, the preferred candidate last (K >= 1; NaN is not
+            expected: :func:`local_census_error` gives finite costs). margins: K - 1 numbers in [0, 1)
+            (:func:`check_margins`), the relative margin by which each other candidate must beat the preferred one.
+        where: None, or a bool tensor broadcastable to costs[0]: the elements the preference applies to; elsewhere
+            the lowest cost, the first of equal ones (:func:`first_lowest`).
+
+    Returns:
+        (...) int64.
+    """
+    margins = check_margins(margins, costs.shape[0])
+    if costs.shape[0] == 1:
+        return torch.zeros(costs.shape[1:], dtype=torch.long, device=costs.device)
+    preferred = costs[-1]
+    rivals = torch.stack([torch.where(c < (1 - m) * preferred, c, torch.full_like(c, float("inf")))
+                          for c, m in zip(costs[:-1], margins)])
+    pick = first_lowest(rivals)
+    beaten = torch.isfinite(rivals.gather(0, pick[None]))[0]
+    pick = torch.where(beaten, pick, costs.shape[0] - 1)
+    return pick if where is None else torch.where(where, pick, first_lowest(costs))
+
+
 @torch.no_grad()
 def fuse_flows(image1: Tensor, image2: Tensor, flows: list[Tensor], window: int = 21,
-               size: tuple[int, int] | None = None, colour_weight: float = 0.0) -> Tensor:
+               size: tuple[int, int] | None = None, colour_weight: float = 0.0, margins=None,
+               preferred: Tensor | None = None) -> Tensor:
     """Per pixel, the candidate flow with the lowest :func:`local_census_error` (a label-free choice made at one
-    resolution, so candidates found at different scales are judged alike).
+    resolution, so candidates found at different scales are judged alike); with ``margins``, the last candidate
+    unless another beats it by its margin (:func:`preferred_lowest`).
 
     Args:
         image1, image2: (B, 3, H, W) RGB in [0, 1]. flows: candidate (B, 2, H, W) flows in px, same size.
@@ -205,11 +259,22 @@ def fuse_flows(image1: Tensor, image2: Tensor, flows: list[Tensor], window: int 
             starts' chains and the classical flows) so (:class:`nccflow.inference.Estimator`).
         colour_weight: weight of the colour term of :func:`local_census_error` (0: census alone; checked by
             :func:`check_colour_weight`, a ValueError otherwise).
+        margins: None for the lowest cost (ties to the first candidate), or K - 1 numbers in [0, 1): the margin by
+            which each candidate but the last must beat the last (:func:`preferred_lowest`; a ValueError otherwise).
+        preferred: with ``margins``, None (every pair) or a (B,) bool tensor: the pairs on which the last
+            candidate is preferred; the others take the lowest cost, as without ``margins``.
 
     Returns:
         (B, 2, H, W) float32 flow; with one candidate, that candidate.
     """
     colour_weight = check_colour_weight(colour_weight)
+    if margins is not None:
+        margins = check_margins(margins, len(flows))
+        n = image1.shape[0]
+        if preferred is not None and not (isinstance(preferred, Tensor) and preferred.dtype == torch.bool
+                                          and tuple(preferred.shape) == (n,)):
+            raise ValueError(f"fuse_flows: preferred must be None or a ({n},) bool tensor, one per pair, got "
+                             f"{type(preferred).__name__} {tuple(getattr(preferred, 'shape', ()))}")
     if len(flows) == 1:
         return flows[0].float()
     h, w = image1.shape[-2:]
@@ -224,7 +289,12 @@ def fuse_flows(image1: Tensor, image2: Tensor, flows: list[Tensor], window: int 
     # every candidate in one batch (K B, ...): one pass over the census offsets instead of K
     costs = local_census_error(a.repeat(k, 1, 1, 1), b.repeat(k, 1, 1, 1), torch.cat(judged), window,
                                colour_weight)
-    pick = first_lowest(costs.view(k, n, 1, *costs.shape[-2:]))  # (B, 1, h, w)
+    costs = costs.view(k, n, 1, *costs.shape[-2:])
+    if margins is None:
+        pick = first_lowest(costs)  # (B, 1, h, w)
+    else:
+        where = None if preferred is None else preferred.to(costs.device, torch.bool).view(n, 1, 1, 1)
+        pick = preferred_lowest(costs, margins, where)
     if pick.shape[-2:] != (h, w):
         pick = F.interpolate(pick.float(), size=(h, w), mode="nearest").long()
     out = flows[0].float()

@@ -320,6 +320,8 @@ class FlowStatistics:
             :data:`nccflow.inference.classical.CLASSICAL`; () for none); None keeps the checkpoint's recommendation.
         colour_weight: the weight of the colour term in the estimator's choice (``Estimator(colour_weight=)``); None
             keeps the checkpoint's recommendation.
+        homography_margins: the margins by which DIS and a chain must beat the homography in the estimator's choice
+            (``Estimator(homography_margins=)``); None keeps the checkpoint's recommendation.
         num_threads: torch CPU threads of this process (None: leave as is; Ray sets one per CPU of the actor).
         verify: a marker counts only if every listed file's sha256 matches (reads every output).
         retry_errors: redo clips whose marker records an error.
@@ -331,7 +333,8 @@ class FlowStatistics:
                  max_frames: int | None = None, batch_size: int = 4, device=None, precision: str = "float32",
                  max_side: int | None = None, num_threads: int | None = None, verify: bool = False,
                  retry_errors: bool = False, estimator=None, refine: bool | None = None,
-                 classical: Iterable[str] | None = None, colour_weight: float | None = None) -> None:
+                 classical: Iterable[str] | None = None, colour_weight: float | None = None,
+                 homography_margins: Iterable[float] | None = None) -> None:
         import torch
 
         formats = list(dict.fromkeys(formats))
@@ -349,7 +352,8 @@ class FlowStatistics:
             options = {"precision": precision} | ({"max_side": max_side} if max_side is not None else {}) | \
                 ({"refine": refine} if refine is not None else {}) | \
                 ({"classical": classical} if classical is not None else {}) | \
-                ({"colour_weight": colour_weight} if colour_weight is not None else {})
+                ({"colour_weight": colour_weight} if colour_weight is not None else {}) | \
+                ({"homography_margins": homography_margins} if homography_margins is not None else {})
             estimator = load_estimator(checkpoint, device=device, **options)
         self.estimator = estimator
         self.out = Path(out_dir)

@@ -15,7 +15,7 @@ from torch import Tensor, nn
 
 from ..core.precision import fast_bfloat16, inference_network, network_input, resolve_precision
 from ..core.warping import backward_warp
-from ..evaluation.labelfree import check_colour_weight, fuse_flows
+from ..evaluation.labelfree import check_colour_weight, check_margins, fuse_flows
 from ..losses.occlusion import brox_visibility
 from ..losses.photometric import grey255
 from ..models.base import FlowPrediction
@@ -38,7 +38,7 @@ __all__ = ["Estimator", "load_estimator", "training_size", "resolve_checkpoint",
 
 # The Estimator settings a checkpoint may recommend (its "estimator" entry); the caller's options win.
 INFERENCE_KEYS = ("mode", "max_side", "coarse_to_fine", "fuse", "starts", "global_pass", "classical",
-                  "colour_weight", "refine", "refinement")
+                  "colour_weight", "homography_margins", "refine", "refinement")
 # Where a coarse-to-fine chain may start: zero flow, or the pair's dominant translation (:func:`dominant_translation`).
 STARTS = ("zero", "global")
 # The longer side at which the "global" start measures the dominant translation (phase correlation).
@@ -91,12 +91,12 @@ def _flag(value, name: str) -> bool:
 
 
 def checked_options(multiple: int, *, mode: str = "pad", max_side=None, size=None, coarse_to_fine=(), fuse=False,
-                    starts=("zero",), global_pass=None, classical=(), colour_weight=0.0, refine=False,
-                    refinement=None) -> dict:
+                    starts=("zero",), global_pass=None, classical=(), colour_weight=0.0,
+                    homography_margins=(0.0, 0.0), refine=False, refinement=None) -> dict:
     """The inference options of :class:`Estimator` checked and normalised for a network of output stride
     ``multiple``: what its constructor keeps, and how :func:`load_estimator` checks a checkpoint's recommendation
-    before it is used. ``size`` becomes an (H, W) tuple of ints, ``coarse_to_fine``, ``starts`` and ``classical``
-    tuples, ``refinement`` a :class:`~nccflow.inference.refinement.VariationalConfig`.
+    before it is used. ``size`` becomes an (H, W) tuple of ints, ``coarse_to_fine``, ``starts``, ``classical`` and
+    ``homography_margins`` tuples, ``refinement`` a :class:`~nccflow.inference.refinement.VariationalConfig`.
 
     Raises:
         ValueError: an option outside its domain, in one line that names it. TypeError: ``fuse`` or ``refine`` not
@@ -131,6 +131,8 @@ def checked_options(multiple: int, *, mode: str = "pad", max_side=None, size=Non
             "size": None if size is None else check_size(size), "coarse_to_fine": sides, "starts": starts,
             "global_pass": None if global_pass is None else int(global_pass), "classical": classical,
             "colour_weight": check_colour_weight(colour_weight),
+            "homography_margins": check_margins(homography_margins, 3, "homography_margins",
+                                                "(m_dis, m_chain), two numbers in [0, 1)"),
             "fuse": _flag(fuse, "fuse"), "refine": _flag(refine, "refine"),
             "refinement": as_variational_config(refinement)}
 
@@ -173,6 +175,11 @@ class Estimator:
     covered in the second frame.
     ``colour_weight`` adds a colour term to the census error of every such choice
     (:func:`~nccflow.evaluation.labelfree.local_census_error`): census cannot judge flat surfaces, colour can.
+    With ``homography_margins`` = (m_dis, m_chain), the homography is the preferred candidate on the pairs where it
+    dominates: DIS replaces it at a pixel only where it costs less than (1 - m_dis) times the homography's cost, a
+    chain only where it costs less than (1 - m_chain) times it (:func:`~nccflow.evaluation.labelfree.preferred_lowest`);
+    a model of the whole frame needs less evidence at a pixel than an answer found for that pixel alone, where
+    every flow costs about the same (flat surfaces, background covered in the second frame).
     With ``fuse``, a plain single pass at the working size is run as well and fused with that answer per pixel
     at the input resolution (one more pass; with ``footage-cpu`` it helps Chairs and Sintel
     and loses KITTI and the warped frames, because the single pass wins some pixels whose large motion it misses:
@@ -208,6 +215,8 @@ class Estimator:
             candidate is left out on frames it cannot run on (DIS: both sides at least 8 px and one at least 12 px,
             as the homography needs DIS's flow, :func:`~nccflow.inference.classical.classical_applies`).
         colour_weight: weight (0-1000) of the colour term in the per-pixel choices (see above); 0 for census alone.
+        homography_margins: (m_dis, m_chain), each in [0, 1): the relative margins by which DIS and each chain must
+            beat the homography's cost to replace it (see above); (0, 0) for the plain lowest cost.
         checkpoint: where the network came from (``path``, ``step``), as :func:`load_estimator` records it.
         recommended: the inference settings its checkpoint or shipped entry recommends.
         adapted: the record of :func:`nccflow.inference.adapt.adapt` when the network is an adapted copy.
@@ -229,7 +238,8 @@ class Estimator:
                  coarse_to_fine: tuple[int, ...] | list[int] = (), fuse: bool = False,
                  starts: tuple[str, ...] | list[str] = ("zero",), global_pass: int | None = None,
                  classical: tuple[str, ...] | list[str] = (), colour_weight: float = 0.0, refine: bool = False,
-                 refinement: VariationalConfig | dict | None = None, *,
+                 refinement: VariationalConfig | dict | None = None,
+                 homography_margins: tuple[float, float] | list[float] = (0.0, 0.0), *,
                  checkpoint: dict | None = None, recommended: dict | None = None,
                  adapted: dict | None = None) -> None:
         from ..core.devices import device_from_name
@@ -248,11 +258,12 @@ class Estimator:
         self.multiple = multiple
         options = checked_options(multiple, mode=mode, max_side=max_side, size=size, coarse_to_fine=coarse_to_fine,
                                   fuse=fuse, starts=starts, global_pass=global_pass, classical=classical,
-                                  colour_weight=colour_weight, refine=refine, refinement=refinement)
+                                  colour_weight=colour_weight, homography_margins=homography_margins,
+                                  refine=refine, refinement=refinement)
         self.mode, self.max_side, self.size = options["mode"], options["max_side"], options["size"]
         self.coarse_to_fine, self.starts = options["coarse_to_fine"], options["starts"]
         self.global_pass, self.classical = options["global_pass"], options["classical"]
-        self.colour_weight = options["colour_weight"]
+        self.colour_weight, self.homography_margins = options["colour_weight"], options["homography_margins"]
         self.fuse, self.refine, self.refinement = options["fuse"], options["refine"], options["refinement"]
         self._records = {"checkpoint": dict(checkpoint or {}), "recommended": dict(recommended or {}),
                          "adapted": dict(adapted) if adapted is not None else None}
@@ -298,12 +309,13 @@ class Estimator:
     def settings(self) -> dict:
         """The inference settings, as recorded with results (the keyword arguments of the constructor but the
         device): mode, max_side, size, precision, coarse_to_fine, fuse, starts, global_pass, classical,
-        colour_weight, refine, and refinement (the fields
+        colour_weight, homography_margins, refine, and refinement (the fields
         of its :class:`~nccflow.inference.refinement.VariationalConfig`, used when ``refine`` is on)."""
         return {"mode": self.mode, "max_side": self.max_side, "size": list(self.size) if self.size else None,
                 "precision": self.precision, "coarse_to_fine": list(self.coarse_to_fine), "fuse": self.fuse,
                 "starts": list(self.starts), "global_pass": self.global_pass, "classical": list(self.classical),
-                "colour_weight": self.colour_weight, "refine": self.refine,
+                "colour_weight": self.colour_weight, "homography_margins": list(self.homography_margins),
+                "refine": self.refine,
                 "refinement": dataclasses.asdict(self.refinement)}
 
     def fit(self, h: int, w: int) -> Fit:
@@ -363,25 +375,41 @@ class Estimator:
             return [fit_to_network(h, w, self.multiple, max_side=self.global_pass, mode=self.mode), *passes]
         return passes
 
-    def _flow(self, x1: Tensor, x2: Tensor) -> Tensor:
-        """The flow of the class docstring: a chain of passes from each start and the classical candidates, their
-        per-pixel choice, with ``fuse`` the fusion with a single pass, with ``refine`` the refinement at the input
-        resolution."""
+    def _candidates(self, x1: Tensor, x2: Tensor) -> tuple[list[Tensor], Tensor | None]:
+        """The candidates of the per-pixel choice: the chain of passes from each start, then the classical flows
+        that apply, each (B, 2, H, W) px; and, where the homography is among them (last, in CLASSICAL's order), a
+        (B,) bool of the pairs where it dominates (elsewhere it is DIS's flow itself), else None."""
         h, w = x1.shape[-2:]
-        passes = self.passes(h, w)
         chains = [self._chain(x1, x2, start, self.route(start, h, w)) for start in self.starts]
         names = [name for name in self.classical if classical_applies(name, h, w)]
         classical = classical_flows(names, x1, x2)
-        if "homography" in names and torch.equal(classical[names.index("homography")], classical[0]):
-            # no pair has a dominant homography: the candidate is DIS's flow itself, which changes no choice (ties
-            # keep the first), so it is not judged again (a camera driving forward, KITTI)
-            classical.pop(names.index("homography"))
-        chains += classical
-        flow = chains[0] if len(chains) == 1 else fuse_flows(x1, x2, chains, size=self._choice_size(passes[-1], h),
-                                                             colour_weight=self.colour_weight)
+        offered = None
+        if "homography" in names:
+            offered = (classical[-1] != classical[0]).flatten(1).any(1)
+            if not offered.any():
+                # the candidate is DIS's flow itself, which changes no choice (ties keep the first), so it is not
+                # judged again (a camera driving forward, KITTI)
+                classical.pop()
+                offered = None
+        return chains + classical, offered
+
+    def _flow(self, x1: Tensor, x2: Tensor) -> Tensor:
+        """The flow of the class docstring: a chain of passes from each start and the classical candidates, their
+        per-pixel choice (the homography preferred by ``homography_margins`` on the pairs it dominates), with
+        ``fuse`` the fusion with a single pass, with ``refine`` the refinement at the input resolution."""
+        h, w = x1.shape[-2:]
+        passes = self.passes(h, w)
+        flows, offered = self._candidates(x1, x2)
+        margins = None
+        if offered is not None and any(self.homography_margins):
+            against_dis, against_chain = self.homography_margins
+            margins = [against_chain] * (len(flows) - 2) + [against_dis]  # the chains, then DIS
+        flow = flows[0] if len(flows) == 1 else fuse_flows(x1, x2, flows, size=self._choice_size(passes[-1], h),
+                                                           colour_weight=self.colour_weight, margins=margins,
+                                                           preferred=offered)
         if self.fuse and (len(passes) > 1 or self.starts != ("zero",)):
             # the single pass from zero; with no coarse pass it is the zero start's chain, already run
-            single = chains[0] if len(passes) == 1 and self.starts[0] == "zero" else \
+            single = flows[0] if len(passes) == 1 and self.starts[0] == "zero" else \
                 self._pass(x1, x2, passes[-1], None)
             flow = fuse_flows(x1, x2, [single, flow], colour_weight=self.colour_weight)
         return refine_flow(x1, x2, flow, self.refinement) if self.refine else flow

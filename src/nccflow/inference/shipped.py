@@ -76,6 +76,10 @@ def describe_settings(settings: dict) -> str:
     if classical:
         chosen = ["the two chains" if len(starts) == 2 else "the chain", *(names.get(c, c) for c in classical)]
         chain += f"; {', '.join(chosen[:-1])} and {chosen[-1]} chosen per pixel by {judge}"
+        margins = settings.get("homography_margins") or (0, 0)
+        if "homography" in classical and any(margins):
+            chain += (f", the homography kept at a pixel unless DIS's cost there is below {1 - float(margins[0]):g} "
+                      f"times its own or a chain's below {1 - float(margins[1]):g} times")
     elif len(starts) == 2:
         chain += f", the two chosen per pixel by {judge}"
     parts = [chain]
@@ -100,12 +104,13 @@ SHIPPED_MODELS: dict[str, ShippedModel] = {
         licence="footage MIT / Apache-2.0 / CC BY 3.0; synthetic textures from scikit-image's bundled photographs",
         train_size=(256, 384),
         inference={"max_side": 384, "coarse_to_fine": [192], "starts": ["zero", "global"],
-                   "classical": ["dis", "homography"], "colour_weight": 0.03, "refine": True},
+                   "classical": ["dis", "homography"], "colour_weight": 0.03, "homography_margins": [0.4, 0.15],
+                   "refine": True},
         parameters=679_334,
-        metrics={"chairs 00001-00003": 3.433, "sintel clean alley_1": 0.248, "sintel final alley_1": 0.258,
+        metrics={"chairs 00001-00003": 2.828, "sintel clean alley_1": 0.249, "sintel final alley_1": 0.256,
                  "kitti 2015 000000": 24.772},
         evidence="docs/real-motion/samples.json",
-        evidence_row="footage-cpu | 192-384 two starts + refine, + DIS + homography, colour 0.03",
+        evidence_row="footage-cpu | 192-384 two starts + refine, + DIS + homography, colour 0.03, margins 0.4 / 0.15",
         card="docs/model_card_footage.md"),
     "synthetic-cpu": ShippedModel(
         name="synthetic-cpu", file=_WEIGHTS / "synthetic-cpu.pt",
