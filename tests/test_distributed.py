@@ -65,12 +65,14 @@ def test_ddp_two_processes_equal_one_process_on_the_joint_batch(tmp_path):
     assert weights.keys() == reference.keys()
     # One process on batch 2 and two on batch 1 round differently (other convolution batch sizes), and Adam
     # turns the gradients' last bits into visible changes where a gradient is near its epsilon: the typical
-    # element agrees to 1e-6, none differs by half a step. A layer whose gradient were rank 0's alone would
-    # move by about a step (lr) in most of its elements, the two samples being different.
+    # element agrees to a twentieth of a step (below 1e-6 on a 2-core CPU without AVX-512, up to 2.3e-6 with it;
+    # lr 2e-4). Adam moves an element by at most about lr per step, so after 3 steps two runs differ nowhere by more
+    # than 6 lr (1.2 lr seen with AVX-512, where those last bits differ more). A layer whose gradient were rank 0's
+    # alone would move by about a step in most of its elements, the two samples being different: the median says so.
     lr = config.optim.lr
     for name, value in weights.items():
         diff = (value - reference[name]).abs()
-        assert diff.median() < 1e-6 and diff.max() < 0.5 * lr, (name, diff.median().item(), diff.max().item())
+        assert diff.median() < 0.05 * lr and diff.max() < 6 * lr, (name, diff.median().item(), diff.max().item())
     # The shared validation of the final weights equals one process evaluating the same weights on all 3 pairs.
     (shared,) = _validation(ddp)
     model = model_from_checkpoint(saved)

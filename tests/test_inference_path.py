@@ -336,7 +336,11 @@ def test_the_estimator_judges_its_choice_with_its_colour_weight(samples):
     for weight in (0.0, 0.1):
         est = nccflow.Estimator(base.model, device="cpu", precision="float32", **{**settings, "colour_weight": weight})
         flows[weight] = est.predict_batch(x1, x2).flow
-        assert torch.allclose(flows[weight], fuse_flows(x1, x2, chains, size=size, colour_weight=weight), atol=1e-4)
+        # the homography (offered on this pair) preferred by the default's margins: the chains', then DIS's
+        against_dis, against_chain = base.homography_margins
+        margins = [against_chain] * len(base.starts) + [against_dis]
+        expected = fuse_flows(x1, x2, chains, size=size, colour_weight=weight, margins=margins)
+        assert torch.allclose(flows[weight], expected, atol=1e-4)
     assert float((flows[0.0] - flows[0.1]).norm(dim=1).gt(1).float().mean()) > 0.01
 
 

@@ -46,14 +46,38 @@ def resolve_precision(precision: str, device: torch.device) -> str:
     return precision
 
 
+# The CPU feature flags of bfloat16 arithmetic in hardware, as Linux's /proc/cpuinfo names them: x86 AVX-512-BF16
+# and AMX, Arm's BF16 extension.
+BF16_CPU_FLAGS = frozenset({"avx512_bf16", "amx_bf16", "bf16"})
+
+
+def _cpu_flags() -> frozenset[str] | None:
+    """The feature flags the CPU reports (the ``flags`` or ``Features`` line of /proc/cpuinfo), None where that
+    file cannot be read (not Linux)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() in ("flags", "Features"):
+                    return frozenset(value.split())
+    except OSError:
+        return None
+    return None
+
+
 def fast_bfloat16(device: torch.device) -> bool:
-    """Whether ``device`` has bfloat16 arithmetic in hardware (CUDA with bf16 support, or an x86 CPU with
-    AVX-512-BF16 / AMX as oneDNN reports it); elsewhere bfloat16 is emulated and slower than float32."""
+    """Whether ``device`` has bfloat16 arithmetic in hardware: CUDA with bf16 support, or a CPU whose feature flags
+    name AVX-512-BF16, AMX-BF16 or Arm BF16 (:data:`BF16_CPU_FLAGS`; where the flags cannot be read, oneDNN's
+    answer). Elsewhere bfloat16 is emulated and slower than float32. oneDNN alone is not asked on Linux because
+    it reports bfloat16 as supported on any AVX-512 CPU, where it emulates it."""
     import torch
 
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
     if device.type == "cpu":
+        flags = _cpu_flags()
+        if flags is not None:
+            return bool(flags & BF16_CPU_FLAGS)
         try:
             return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
         except (AttributeError, RuntimeError):  # a torch build without that (private) query
