@@ -61,6 +61,20 @@ def test_banded_cost_volume_in_bfloat16_is_close_to_float32():
     assert (low.float() - ref).abs().max() < 0.02 * ref.abs().max()
 
 
+def test_bfloat16_counts_as_fast_only_with_its_own_cpu_instructions():
+    """On Linux the CPU's own feature flags decide: an AVX-512 CPU without AVX-512-BF16 or AMX (oneDNN calls bf16
+    supported there, and emulates it) runs ``precision="auto"`` in float32."""
+    from nccflow.core.precision import BF16_CPU_FLAGS, _cpu_flags
+
+    flags = _cpu_flags()
+    if flags is None:
+        pytest.skip("no /proc/cpuinfo")
+    cpu = torch.device("cpu")
+    assert fast_bfloat16(cpu) == bool(flags & BF16_CPU_FLAGS)
+    if "avx512f" in flags and not flags & BF16_CPU_FLAGS:
+        assert resolve_precision("auto", cpu) == "float32"
+
+
 def test_precision_choices_agree_and_are_checked():
     infer = build_parser()._subparsers._group_actions[0].choices["infer"]
     (option,) = [a for a in infer._actions if "--precision" in a.option_strings]
