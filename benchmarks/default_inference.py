@@ -28,6 +28,7 @@ sys.path.insert(0, str(ROOT / "experiments"))
 from real_motion import _DEFAULT, speed_pair  # noqa: E402
 
 from nccflow import Estimator, load_estimator  # noqa: E402
+from nccflow.core.precision import BF16_CPU_FLAGS, cpu_flags  # noqa: E402
 from nccflow.inference.classical import dis_flow, homography_flow  # noqa: E402
 from nccflow.inference.refinement import refine_flow  # noqa: E402
 
@@ -68,6 +69,11 @@ def main() -> None:
     print(f"# python benchmarks/default_inference.py --rounds {args.rounds}; {time.strftime('%Y-%m-%d %H:%M')}; "
           f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, {torch.get_num_threads()} torch "
           f"threads, torch {torch.__version__}; load average {os.getloadavg()[0]:.2f} at the end")
+    flags = cpu_flags() or frozenset()
+    model = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")),
+                 platform.processor()) if flags else platform.processor()
+    print(f"# CPU: {model}; AVX-512 {'yes' if 'avx512f' in flags else 'no'}, bfloat16 instructions "
+          f"{sorted(flags & BF16_CPU_FLAGS) or 'none'}")
     print(f"# default settings: {default.settings}")
     print(f"# 448x1024 Sintel alley_1 pair, float32; median over {args.rounds} interleaved rounds (min - max)")
     print(f"{'case':50s} {'median s':>9s} {'min':>7s} {'max':>7s} {'/ 0.3.0':>8s}")

@@ -18,6 +18,10 @@ For each Chairs pair, with the shipped ``footage-cpu`` model and its default inf
 - the oracle with three more network chains at a 512 px working size (the Chairs frames' own size): from zero
   and from the translation through 192, 384 and 512 px, and from zero through 256 and 512 px.
 
+Per pair, where the plain choice (0.6.0's) leaves a right homography: the share of pixels where the homography is
+within 1 px of the truth, the share where the plain choice also takes it, and, where it is right but not taken,
+the median ratio of the winner's local census cost to the homography's (costs at the input size).
+
 Every flow is then refined as the default refines its choice (:func:`nccflow.inference.refinement.refine_flow`);
 both figures are given. About two minutes on the 2-core CPU.
 """
@@ -38,7 +42,7 @@ from paths import SAMPLE_GROUPS, SAMPLES  # noqa: E402
 
 from nccflow import Estimator, load_estimator  # noqa: E402
 from nccflow.data import from_spec  # noqa: E402
-from nccflow.evaluation.labelfree import fuse_flows  # noqa: E402
+from nccflow.evaluation.labelfree import fuse_flows, local_census_error  # noqa: E402
 from nccflow.inference.classical import classical_flows  # noqa: E402
 from nccflow.inference.refinement import refine_flow  # noqa: E402
 
@@ -87,11 +91,21 @@ def main() -> None:
             unrefined.predict_batch(x1, x2).flow  # the default's own choice, before its refinement
         flows["oracle"] = oracle(list(names.values()), truth)
         flows["oracle with the 512 px chains"] = oracle([*names.values(), *more], truth)
+        plain = fuse_flows(x1, x2, list(names.values()), size=size, colour_weight=default.colour_weight)
+        right = torch.linalg.norm(plane - truth, dim=1) < 1  # (1, H, W): where the homography is within 1 px
+        taken = torch.linalg.norm(plain - plane, dim=1) < 1e-6
+        lost = right & ~taken
+        costs = [local_census_error(x1, x2, f, 21, default.colour_weight) for f in names.values()]
+        ratio = (torch.stack(costs[:3]).min(0).values / costs[3].clamp(min=1e-6))[:, 0][lost]
+        where = (f"homography within 1 px on {float(right.float().mean()):.2f} of the pixels, taken by the plain "
+                 f"choice on {float((right & taken).float().mean()):.2f}; where right but not taken, the winner's "
+                 f"cost / the homography's (at the input size, window 21): median {float(ratio.median()):.3f}")
         row = {k: (epe(f, truth), epe(refine_flow(x1, x2, f, default.refinement), truth)) for k, f in flows.items()}
         rows.append(row)
         print(f"\n## pair {sample['meta']['name']} ({h}x{w})")
         for k, (chosen, refined) in row.items():
             print(f"{k:32s} {chosen:7.3f} -> {refined:7.3f}")
+        print(f"# {where}")
     print(f"\n## mean over the {len(rows)} pairs")
     for k in rows[0]:
         chosen, refined = (float(np.mean([r[k][j] for r in rows])) for j in (0, 1))

@@ -64,9 +64,9 @@ def test_banded_cost_volume_in_bfloat16_is_close_to_float32():
 def test_bfloat16_counts_as_fast_only_with_its_own_cpu_instructions():
     """On Linux the CPU's own feature flags decide: an AVX-512 CPU without AVX-512-BF16 or AMX (oneDNN calls bf16
     supported there, and emulates it) runs ``precision="auto"`` in float32."""
-    from nccflow.core.precision import BF16_CPU_FLAGS, _cpu_flags
+    from nccflow.core.precision import BF16_CPU_FLAGS, cpu_flags
 
-    flags = _cpu_flags()
+    flags = cpu_flags()
     if flags is None:
         pytest.skip("no /proc/cpuinfo")
     cpu = torch.device("cpu")

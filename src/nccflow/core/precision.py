@@ -51,7 +51,7 @@ def resolve_precision(precision: str, device: torch.device) -> str:
 BF16_CPU_FLAGS = frozenset({"avx512_bf16", "amx_bf16", "bf16"})
 
 
-def _cpu_flags() -> frozenset[str] | None:
+def cpu_flags() -> frozenset[str] | None:
     """The feature flags the CPU reports (the ``flags`` or ``Features`` line of /proc/cpuinfo), None where that
     file cannot be read (not Linux)."""
     try:
@@ -75,7 +75,7 @@ def fast_bfloat16(device: torch.device) -> bool:
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
     if device.type == "cpu":
-        flags = _cpu_flags()
+        flags = cpu_flags()
         if flags is not None:
             return bool(flags & BF16_CPU_FLAGS)
         try:

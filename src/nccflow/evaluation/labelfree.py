@@ -238,7 +238,7 @@ def preferred_lowest(costs: Tensor, margins, where: Tensor | None = None) -> Ten
     pick = first_lowest(rivals)
     beaten = torch.isfinite(rivals.gather(0, pick[None]))[0]
     pick = torch.where(beaten, pick, costs.shape[0] - 1)
-    return pick if where is None else torch.where(where, pick, first_lowest(costs))
+    return pick if where is None or bool(where.all()) else torch.where(where, pick, first_lowest(costs))
 
 
 @torch.no_grad()
