@@ -1,7 +1,10 @@
 """Time of footage-cpu's default inference at 448x1024 against the 0.6.0 default (the same with the plain
 choice, no margins for the homography), the 0.5.0 default (that without the homography candidate), the 0.4.0
 default (that with census alone judging the choice), the 0.3.0 default (that without the DIS candidate) and its
-parts, measured interleaved in one run so that the ratios are fair on a shared, noisy machine.
+parts, measured interleaved in one run so that the ratios are fair on a shared, noisy machine. The earlier
+defaults run on this version's code; the two speed-ups of 0.7.1 are timed against their 0.7.0 code beside it: the
+two chains as one batch against each start apart, and the choice's census from half the patch offsets against
+every offset (the flows of the second are bit for bit equal; the first differs by the rounding of a batch of two).
 
     python benchmarks/default_inference.py [--rounds 15]
 
@@ -22,6 +25,7 @@ import time
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "experiments"))
@@ -29,10 +33,14 @@ from real_motion import _DEFAULT, speed_pair  # noqa: E402
 
 from nccflow import Estimator, load_estimator  # noqa: E402
 from nccflow.core.precision import BF16_CPU_FLAGS, cpu_flags  # noqa: E402
+from nccflow.core.warping import resize_flow  # noqa: E402
+from nccflow.evaluation.labelfree import local_census_error  # noqa: E402
 from nccflow.inference.classical import dis_flow, homography_flow  # noqa: E402
 from nccflow.inference.refinement import refine_flow  # noqa: E402
+from nccflow.losses.photometric import census_distance, census_distance_naive, grey255  # noqa: E402
 
 
+@torch.no_grad()
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rounds", type=int, default=15)
@@ -48,7 +56,13 @@ def main() -> None:
                          **{**_DEFAULT, "classical": ("dis",), "colour_weight": default.colour_weight})
     plain = Estimator(default.model, device="cpu", **{**default.settings, "homography_margins": (0.0, 0.0)})
     dis = dis_flow(x1, x2)
-    cases = {"default (0.7.0)": lambda: default.predict_batch(x1, x2),
+    h, w = x1.shape[-2:]
+    routes = [default.route(start, h, w) for start in default.starts]
+    small = default._choice_size(routes[0][-1], h)
+    a, b = F.interpolate(x1, size=small, mode="area"), F.interpolate(x2, size=small, mode="area")
+    grey1, grey2 = grey255(a), grey255(b).repeat(4, 1, 1, 1)
+    candidates = torch.stack([resize_flow(flow, small)] * 4)
+    cases = {"default (0.7.1)": lambda: default.predict_batch(x1, x2),
              "0.6.0 default (no homography margins)": lambda: plain.predict_batch(x1, x2),
              "0.5.0 default (no homography candidate)": lambda: no_plane.predict_batch(x1, x2),
              "0.4.0 default (census alone judges)": lambda: census_alone.predict_batch(x1, x2),
@@ -56,7 +70,16 @@ def main() -> None:
              "  its network chains and choice, no refinement": lambda: network_only.predict_batch(x1, x2),
              "  the refinement alone": lambda: refine_flow(x1, x2, flow, default.refinement),
              "  DIS medium alone (the candidate)": lambda: dis_flow(x1, x2),
-             "  the homography of DIS's flow alone": lambda: homography_flow(dis)}
+             "  the homography of DIS's flow alone": lambda: homography_flow(dis),
+             "  its two chains as one batch (0.7.1)": lambda: default._chains(x1, x2),
+             "  its two chains, each start apart (0.7.0)":
+                 lambda: [default._chain(x1, x2, s, r) for s, r in zip(default.starts, routes)],
+             f"  the choice's cost of 4 candidates at {small[0]}x{small[1]} (0.7.1)":
+                 lambda: local_census_error(a, b, candidates, 9, 0.03),
+             f"  census of 4 candidates at {small[0]}x{small[1]}, half the offsets (0.7.1)":
+                 lambda: census_distance(grey1, grey2.view(4, 1, 1, *small)),
+             f"  census of 4 candidates at {small[0]}x{small[1]}, every offset (0.7.0)":
+                 lambda: census_distance_naive(grey1.repeat(4, 1, 1, 1), grey2)}
     times = {k: [] for k in cases}
     for fn in cases.values():
         fn()  # warm-up
@@ -76,10 +99,10 @@ def main() -> None:
           f"{sorted(flags & BF16_CPU_FLAGS) or 'none'}")
     print(f"# default settings: {default.settings}")
     print(f"# 448x1024 Sintel alley_1 pair, float32; median over {args.rounds} interleaved rounds (min - max)")
-    print(f"{'case':50s} {'median s':>9s} {'min':>7s} {'max':>7s} {'/ 0.3.0':>8s}")
+    print(f"{'case':66s} {'median s':>9s} {'min':>7s} {'max':>7s} {'/ 0.3.0':>8s}")
     for name, values in times.items():
         m = statistics.median(values)
-        print(f"{name:50s} {m:9.3f} {min(values):7.3f} {max(values):7.3f} {m / base:8.2f}")
+        print(f"{name:66s} {m:9.3f} {min(values):7.3f} {max(values):7.3f} {m / base:8.2f}")
 
 
 if __name__ == "__main__":

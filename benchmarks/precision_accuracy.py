@@ -22,6 +22,7 @@ sys.path.insert(0, str(ROOT / "experiments"))
 from paths import SAMPLE_GROUPS, SAMPLES  # noqa: E402
 
 from nccflow import load_estimator  # noqa: E402
+from nccflow.core.precision import BF16_CPU_FLAGS, cpu_flags  # noqa: E402
 from nccflow.data import SyntheticFlow, from_spec  # noqa: E402
 from nccflow.evaluation.evaluate import evaluate  # noqa: E402
 
@@ -44,7 +45,8 @@ def main() -> None:
             if Path(spec.split(":")[1].format(SAMPLES)).exists()}
     sets["synthetic test (64 pairs)"] = SyntheticFlow(64, seed=2000, size=(96, 128))
     print(f"# python benchmarks/precision_accuracy.py; {time.strftime('%Y-%m-%d')}; torch {torch.__version__}, "
-          f"CPU, oneDNN bf16 {torch.ops.mkldnn._is_mkldnn_bf16_supported()}")
+          f"CPU, oneDNN bf16 {torch.ops.mkldnn._is_mkldnn_bf16_supported()}, the CPU's bfloat16 instructions "
+          f"{sorted((cpu_flags() or frozenset()) & BF16_CPU_FLAGS) or 'none'} (none: emulated)")
     print("# EPE px (per-image mean) at float32 and bfloat16; |diff|: mean distance between the two flows, px")
     print(f"{'model':<15} {'set':<28} {'pairs':>5} {'EPE f32':>8} {'EPE bf16':>9} {'|diff|':>7}")
     for model in MODELS:

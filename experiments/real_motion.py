@@ -45,7 +45,8 @@ from model_card import OpenCVFlow  # noqa: E402
 from paths import ROOT, SAMPLE_GROUPS, SAMPLES  # noqa: E402
 
 from nccflow import Estimator, load_estimator  # noqa: E402
-from nccflow.core.warping import in_frame_mask  # noqa: E402
+from nccflow.core.precision import network_input  # noqa: E402
+from nccflow.core.warping import backward_warp, in_frame_mask, resize_flow  # noqa: E402
 from nccflow.data import from_spec  # noqa: E402
 from nccflow.evaluation.evaluate import evaluate, zero_flow_estimator  # noqa: E402
 from nccflow.evaluation.labelfree import fuse_flows  # noqa: E402
@@ -118,6 +119,7 @@ SETTINGS = {
     "192-384 two starts + refine, + DIS + homography, colour 0.03, margins 0.4 / 0.15": {
         **_DEFAULT, "classical": ("dis", "homography"), "colour_weight": 0.03, "homography_margins": (0.4, 0.15)},
 }
+DEFAULT_LABEL = "192-384 two starts + refine, + DIS + homography, colour 0.03, margins 0.4 / 0.15"  # footage-cpu's
 
 
 class ChosenAtInputSize(Estimator):
@@ -208,6 +210,24 @@ class WithConsistentOrLeavingDIS(WithConsistentDIS):
     keep_leaving = True
 
 
+class WarpedAtThePassSize(Estimator):
+    """The default, but each pass warps the second image at its working size (the image resized to it as the pass
+    fits it, then warped by the flow resized to it) instead of at the input size before the fitting: a seventh of
+    the pixels of a 448x1024 pair warped in the 384 px pass."""
+
+    def _passes(self, x1, x2, fit, flows):
+        n, net = x1.shape[0], self.network
+        (h, w), (ph, pw) = fit.working_size, fit.network_size
+        small = x2 if (h, w) == fit.input_size else \
+            torch.nn.functional.interpolate(x2, size=(h, w), mode="bilinear", align_corners=False)
+        targets = [small if f is None else backward_warp(small, resize_flow(f, (h, w))) for f in flows]
+        second = torch.nn.functional.pad(torch.cat(targets), (0, pw - w, 0, ph - h), mode="replicate")
+        first = network_input(fit.images(x1), net)
+        out = net(first.repeat(len(flows), 1, 1, 1), network_input(second, net))[0].float()
+        residuals = fit.flow(out).split(n)
+        return [r if f is None else r + backward_warp(f, r) for r, f in zip(residuals, flows)]
+
+
 def _dis(x1, x2, preset):
     """DIS with ``preset`` as :func:`nccflow.inference.classical.dis_flow` runs its medium one."""
     from nccflow.inference.classical import _grey_u8
@@ -224,7 +244,8 @@ VARIANTS = {"192-384 two starts + refine, chosen at the input size": (ChosenAtIn
             "192-384 two starts + refine, third chain from 96": (ThirdChainFromACoarserPass, _DEFAULT),
             "192-384 two starts + refine, + DIS fast": (WithDISFast, _DEFAULT),
             "192-384 two starts + refine, + DIS where consistent": (WithConsistentDIS, _DEFAULT),
-            "192-384 two starts + refine, + DIS where consistent or leaving": (WithConsistentOrLeavingDIS, _DEFAULT)}
+            "192-384 two starts + refine, + DIS where consistent or leaving": (WithConsistentOrLeavingDIS, _DEFAULT),
+            f"{DEFAULT_LABEL}, warped at the pass's size": (WarpedAtThePassSize, SETTINGS[DEFAULT_LABEL])}
 ADAPT_PAIRS_PER_GROUP = 1  # the first pair of each group (an adaptation takes minutes on the 2-core CPU)
 RUNS = {"footage-motion-cpu (run)": ROOT / "runs" / "footage-motion-cpu"}
 

@@ -191,8 +191,9 @@ def test_evaluation_at_the_training_size_matches_a_hand_resized_reference(tmp_pa
         by_hand = resize_flow(resize_flow(small, (64, 96)), (50, 70))[0]
         unscaled = F.interpolate(resize_flow(small, (64, 96)), size=(50, 70), mode="bilinear")[0]
     epe = lambda f: float(((f - gt) ** 2).sum(0).sqrt().mean())  # noqa: E731
-    at_train = evaluate(load_estimator(path, device="cpu"), Pairs(), progress=False)
-    native = evaluate(load_estimator(path, device="cpu", resolution="native"), Pairs(), progress=False)
+    at_train = evaluate(load_estimator(path, device="cpu", precision="float32"), Pairs(), progress=False)
+    native = evaluate(load_estimator(path, device="cpu", precision="float32", resolution="native"), Pairs(),
+                      progress=False)
     assert at_train["resolution"] == "64x96" and native["resolution"] == "native"
     assert at_train["checkpoint"]["step"] == 7
     assert at_train["image"]["epe"] == pytest.approx(epe(by_hand), rel=1e-5)

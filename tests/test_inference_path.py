@@ -465,6 +465,43 @@ def test_the_estimators_homography_margins_choose_per_pair_as_each_pair_alone(sa
     assert torch.equal(both[0:1], expected[(0.1, 0.5)])
 
 
+def test_starts_with_one_route_run_each_pass_as_one_batch(samples):
+    """The shipped default's two starts (zero, the pair's translation) share their route of passes (192 then 384
+    px longer sides): on a real 384x512 Chairs pair each pass runs once, the two chains as a batch of two, and each chain is its
+    chain run alone to within the rounding of a batch of two (oneDNN's kernels differ from a batch of one by up to
+    about 5e-4 px); with a ``global_pass`` coarser than the first pass, the translation's chain takes its own
+    route, and each chain runs apart."""
+    from paths import SAMPLE_GROUPS
+
+    from nccflow.data import from_spec
+
+    pair = from_spec(SAMPLE_GROUPS["chairs 00001-00003"].format(samples))[0]
+    x1, x2 = pair["images"][0:1], pair["images"][1:2]
+    default = nccflow.load_estimator("footage-cpu", device="cpu", precision="float32")
+    own = nccflow.Estimator(default.model, device="cpu", **{**default.settings, "global_pass": 96})
+    batches = []
+
+    def record(module, inputs, output):
+        batches.append((inputs[0].shape[0], *inputs[0].shape[2:]))
+
+    hooks = [est.network.register_forward_hook(record) for est in (default, own)]
+    try:
+        with torch.no_grad():
+            chains = default._chains(x1, x2)
+            assert batches == [(2, 160, 192), (2, 288, 384)]
+            apart = [default._chain(x1, x2, start, default.route(start, 384, 512)) for start in default.starts]
+            assert len(chains) == 2 and not torch.equal(chains[0], chains[1])
+            for together, alone in zip(chains, apart):
+                assert float((together - alone).abs().max()) < 2e-3
+            batches.clear()
+            chains = own._chains(x1, x2)
+            assert batches == [(1, 160, 192), (1, 288, 384), (1, 96, 96), (1, 160, 192), (1, 288, 384)]
+            assert torch.equal(chains[1], own._chain(x1, x2, "global", own.route("global", 384, 512)))
+    finally:
+        for hook in hooks:
+            hook.remove()
+
+
 def test_adapt_trains_at_the_size_and_on_the_fit_inference_uses():
     net = nccflow.load_estimator("footage-cpu", device="cpu", precision="float32").model
     seen = []
@@ -651,8 +688,8 @@ def test_starts_are_checked():
 
 
 def test_small_inputs_run_each_start_once_and_old_checkpoints_keep_their_start(tmp_path):
-    """Without coarse passes, each start's chain is the full-size pass itself, and ``fuse`` reuses the zero
-    start's pass as its single pass (two network calls, not three); a checkpoint that recommends the earlier key
+    """Without coarse passes, each start's chain is the full-size pass itself (the two as one batch: one network
+    call), and ``fuse`` reuses the zero start's pass as its single pass (no second call); a checkpoint that recommends the earlier key
     ``global_init`` runs from the translation; the settings' description takes ``starts`` as a string too."""
     from nccflow.inference.shipped import describe_settings
     from nccflow.models.checkpoint import save_checkpoint
@@ -662,7 +699,7 @@ def test_small_inputs_run_each_start_once_and_old_checkpoints_keep_their_start(t
                             fuse=True)
     x = _texture(64, 96, seed=2)  # a static pair: the translation is zero, both chains give the network's flow
     flow = est.predict_batch(x, x).flow
-    assert est.network.seen == [(64, 96)] * 2 and torch.allclose(flow, torch.tensor([4.0, -2.0]).view(1, 2, 1, 1))
+    assert est.network.seen == [(64, 96)] and torch.allclose(flow, torch.tensor([4.0, -2.0]).view(1, 2, 1, 1))
     model = nccflow.build_model("pwc", channels=8, decoder_widths=[8] * 5, refine_widths=[8] * 6, num_levels=3)
     path = save_checkpoint(tmp_path / "old.pt", "pwc", {"channels": 8, "decoder_widths": [8] * 5,
                                                         "refine_widths": [8] * 6, "num_levels": 3},
@@ -700,12 +737,13 @@ def test_a_checkpoint_recommending_a_bad_setting_is_named_and_can_be_overridden(
 
 def test_both_starts_run_every_pass_before_the_choice_judged_at_the_final_working_size():
     """The default's path: with a working size below the input (max_side), each start's chain runs the coarse pass
-    and then the final pass, and only then are the two compared, at the final pass's working size."""
+    and then the final pass (the two chains as one batch per pass), and only then are the two compared, at the
+    final pass's working size."""
     est = nccflow.Estimator(ConstantFlow(1.0, -0.5), device="cpu", precision="float32", max_side=384,
                             coarse_to_fine=(192,), starts=("zero", "global"))
     x = _texture(436, 1024, seed=2)
     est.predict_batch(x, x)
-    assert est.network.seen == [(96, 192), (192, 384)] * 2  # 82x192 and 164x384 padded to the multiple of 32
+    assert est.network.seen == [(96, 192), (192, 384)]  # 82x192 and 164x384 padded to the multiple of 32
     final = est.passes(436, 1024)[-1]
     assert final.working_size == (164, 384) and est._choice_size(final, 436) == (164, 384)
 
@@ -721,7 +759,7 @@ def test_the_global_pass_runs_first_on_the_global_chain_only():
         est.predict_batch(x, x)
         seen = [max(s) for s in est.network.seen]  # the estimator runs its copy of the network
         assert seen.count(64) == expect, (global_pass, starts, seen)
-        assert seen.count(128) == len(starts)
+        assert seen.count(128) == 1 + expect  # one batch of both chains unless their routes differ
     assert est.route("global", 256, 512) == est.passes(256, 512)
     est = nccflow.Estimator(ConstantFlow(), device="cpu", precision="float32", coarse_to_fine=(128,),
                             starts=("zero", "global"), global_pass=64)

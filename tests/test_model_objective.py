@@ -155,7 +155,7 @@ def test_estimator_gives_the_network_flow_brought_back_to_the_input(size, mode, 
     by hand from the same network (identical and different pairs, grey input too)."""
     torch.manual_seed(0)
     model = build_model("pwc", **TINY)
-    est = nccflow.Estimator(model, device="cpu", mode=mode, max_side=max_side)
+    est = nccflow.Estimator(model, device="cpu", precision="float32", mode=mode, max_side=max_side)
     rng = np.random.default_rng(0)
     a = (rng.random((*size, 3)) * 255).astype(np.uint8)
     b = np.roll(a, 2, axis=1)
@@ -394,6 +394,40 @@ def test_fused_census_equals_composed_definition():
     (gb,) = torch.autograd.grad(fused, b)
     assert torch.allclose(ga, gb, rtol=1e-8, atol=1e-12)
     assert torch.autograd.gradcheck(lambda x: census_loss(a, x, mask), (b,))
+
+
+@pytest.mark.parametrize("patch", [3, 5, 7])
+def test_census_distance_from_half_the_offsets_is_bit_for_bit_every_offset(patch, monkeypatch):
+    """The opposite offsets' terms read from half of them give exactly the per-offset sum, at a real choice size
+    (168x384, four candidates against one first image), at the frame's edge (zero padding) and when split into
+    chunks."""
+    import nccflow.losses.photometric as photometric
+    from nccflow.losses.photometric import census_distance, census_distance_naive
+
+    g = torch.Generator().manual_seed(patch)
+    grey1 = torch.rand(1, 1, 168, 384, generator=g) * 255
+    grey2 = torch.rand(4, 1, 1, 168, 384, generator=g) * 255
+    grey2[0, 0, 0, :40, :40] = 0.0  # a dark corner: the padding's zeros equal the image there
+    plain = census_distance_naive(grey1.expand(4, 1, 1, 168, 384).reshape(4, 1, 168, 384),
+                                 grey2.view(4, 1, 168, 384), patch)
+    assert torch.equal(census_distance(grey1, grey2, patch), plain.view(4, 1, 1, 168, 384))
+    small1, small2 = torch.rand(3, 1, 5, 9, generator=g) * 255, torch.rand(3, 1, 5, 9, generator=g) * 255
+    assert torch.equal(census_distance(small1, small2, patch), census_distance_naive(small1, small2, patch))
+    monkeypatch.setattr(photometric, "_CENSUS_CHUNK", 1)  # one item at a time
+    assert torch.equal(census_distance(small1, small2, patch), census_distance_naive(small1, small2, patch))
+    assert torch.equal(census_distance(grey1, grey2, patch), plain.view(4, 1, 1, 168, 384))
+
+
+def test_local_census_error_of_k_flows_is_each_flows_error():
+    from nccflow.evaluation.labelfree import local_census_error
+
+    g = torch.Generator().manual_seed(1)
+    x1, x2 = torch.rand(2, 3, 40, 56, generator=g), torch.rand(2, 3, 40, 56, generator=g)
+    flows = torch.randn(3, 2, 2, 40, 56, generator=g) * 4
+    together = local_census_error(x1, x2, flows, window=7, colour_weight=0.03)
+    assert together.shape == (3, 2, 1, 40, 56)
+    for k in range(3):
+        assert torch.equal(together[k], local_census_error(x1, x2, flows[k], window=7, colour_weight=0.03))
 
 
 def test_shipped_model_loads_and_beats_zero_flow():

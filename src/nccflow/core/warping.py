@@ -36,10 +36,12 @@ def backward_warp(image: Tensor, flow: Tensor) -> Tensor:
     # The sampling positions stay float32 whatever the dtype of the image (mixed precision): in bfloat16 a
     # coordinate of 255 has a resolution of 1 px. The sampling itself runs in float32, outside autocast.
     flow32 = flow.float()
-    coords = pixel_grid(b, h, w, flow32) + flow32
-    # align_corners=True maps -1 and 1 to the centres of the first and last pixels.
-    gx = 2.0 * coords[:, 0] / max(w - 1, 1) - 1.0
-    gy = 2.0 * coords[:, 1] / max(h - 1, 1) - 1.0
+    xs = torch.arange(w, dtype=torch.float32, device=flow.device).view(1, 1, w)
+    ys = torch.arange(h, dtype=torch.float32, device=flow.device).view(1, h, 1)
+    # align_corners=True maps -1 and 1 to the centres of the first and last pixels; the pixel's coordinate is
+    # broadcast, not stacked into a (B, 2, H, W) grid first (the same sums, a quarter less memory traffic)
+    gx = 2.0 * (flow32[:, 0] + xs) / max(w - 1, 1) - 1.0
+    gy = 2.0 * (flow32[:, 1] + ys) / max(h - 1, 1) - 1.0
     grid = torch.stack([gx, gy], dim=-1)
     with torch.autocast(image.device.type, enabled=False):
         out = F.grid_sample(image.float(), grid, mode="bilinear", padding_mode="zeros", align_corners=True)

@@ -155,7 +155,9 @@ def local_census_error(image1: Tensor, image2: Tensor, flow: Tensor, window: int
     choices; the weight footage-cpu's default inference uses (0.03) was chosen in ``experiments/real_motion.py``.
 
     Args:
-        image1, image2: (B, 3, H, W) RGB in [0, 1]. flow: (B, 2, H, W) px from image1 to image2.
+        image1, image2: (B, 3, H, W) RGB in [0, 1].
+        flow: (B, 2, H, W) px from image1 to image2, or (K, B, 2, H, W): K candidate flows judged at once
+            (image1's census terms computed once; :func:`fuse_flows` judges its candidates so).
         window: odd side of the averaging box, px.
         colour_weight: lambda in [0, 1000] (:func:`check_colour_weight`), census units per level (0-255) of the
             colour difference (the mean over R, G and B of the absolute differences).
@@ -164,17 +166,21 @@ def local_census_error(image1: Tensor, image2: Tensor, flow: Tensor, window: int
         ValueError: a ``colour_weight`` outside that range, or not a number.
 
     Returns:
-        (B, 1, H, W) float32, lower is better.
+        (B, 1, H, W) float32, or (K, B, 1, H, W) for K flows; lower is better.
     """
     colour_weight = check_colour_weight(colour_weight)
-    warped = backward_warp(image2.float(), flow.float())
-    cost = census_distance(grey255(image1.float()), grey255(warped))
-    inside = in_frame_mask(flow.float()) > 0
+    lead = flow.shape[:-3]  # (B,) or (K, B)
+    flows = flow.float().reshape(-1, *flow.shape[-3:])
+    k = flows.shape[0] // max(1, image1.shape[0])
+    warped = backward_warp(image2.float().repeat(k, 1, 1, 1), flows)
+    cost = census_distance(grey255(image1.float()), grey255(warped).view(*lead, 1, *flow.shape[-2:]))
+    cost = cost.reshape(-1, 1, *flow.shape[-2:])
+    inside = in_frame_mask(flows) > 0
     cost = torch.where(inside, cost, torch.full_like(cost, OUT_OF_FRAME_COST))
     if colour_weight:
-        colour = (warped - image1.float()).abs().mean(1, keepdim=True) * 255
+        colour = (warped - image1.float().repeat(k, 1, 1, 1)).abs().mean(1, keepdim=True) * 255
         cost = cost + colour_weight * torch.where(inside, colour, torch.full_like(colour, 255.0))
-    return _box_mean(cost, window)
+    return _box_mean(cost, window).view(*lead, 1, *flow.shape[-2:])
 
 
 def first_lowest(costs: Tensor) -> Tensor:
@@ -286,10 +292,8 @@ def fuse_flows(image1: Tensor, image2: Tensor, flows: list[Tensor], window: int 
         judged = [resize_flow(f.float(), (sh, sw)) for f in flows]
         window = max(3, (window * sh // h) | 1)
     k, n = len(judged), a.shape[0]
-    # every candidate in one batch (K B, ...): one pass over the census offsets instead of K
-    costs = local_census_error(a.repeat(k, 1, 1, 1), b.repeat(k, 1, 1, 1), torch.cat(judged), window,
-                               colour_weight)
-    costs = costs.view(k, n, 1, *costs.shape[-2:])
+    # every candidate at once (K, B, ...): one pass over the census offsets, image1's terms computed once
+    costs = local_census_error(a, b, torch.stack([f.float() for f in judged]), window, colour_weight)
     if margins is None:
         pick = first_lowest(costs)  # (B, 1, h, w)
     else:

@@ -345,11 +345,18 @@ class Estimator:
 
     def _pass(self, x1: Tensor, x2: Tensor, fit: Fit, flow: Tensor | None) -> Tensor:
         """One pass: the flow of (x1, x2) (x2 warped by ``flow`` when given, the residual composed onto it)."""
-        target = x2 if flow is None else backward_warp(x2, flow)
-        net = self.network
-        out = net(network_input(fit.images(x1), net), network_input(fit.images(target), net))[0].float()
-        residual = fit.flow(out)
-        return residual if flow is None else residual + backward_warp(flow, residual)
+        return self._passes(x1, x2, fit, [flow])[0]
+
+    def _passes(self, x1: Tensor, x2: Tensor, fit: Fit, flows: list[Tensor | None]) -> list[Tensor]:
+        """One pass of several chains over the same pair, their network inputs in one batch: :meth:`_pass` for
+        each of ``flows``."""
+        n, net = x1.shape[0], self.network
+        targets = [x2 if flow is None else backward_warp(x2, flow) for flow in flows]
+        first = network_input(fit.images(x1), net)
+        second = network_input(fit.images(torch.cat(targets)), net)
+        out = net(first.repeat(len(flows), 1, 1, 1), second)[0].float()
+        residuals = fit.flow(out).split(n)
+        return [r if flow is None else r + backward_warp(flow, r) for r, flow in zip(residuals, flows)]
 
     def _choice_size(self, fit: Fit, h: int) -> tuple[int, int] | None:
         """The (H, W) at which the candidates (the starts' chains, the classical flows) are compared: the working
@@ -358,14 +365,38 @@ class Estimator:
         input size") compares the two."""
         return fit.working_size if fit.working_size[0] < h else None
 
+    def _chains(self, x1: Tensor, x2: Tensor) -> list[Tensor]:
+        """The flow of each start (:data:`STARTS`, in ``starts``' order) carried through its :meth:`route` of
+        passes in turn; starts whose routes are equal run each pass together, as one batch through the network
+        (footage-cpu's two chains: about 0.15 of the default's time at 448x1024, against 0.2 run apart;
+        ``benchmarks/default_inference.txt``)."""
+        h, w = x1.shape[-2:]
+        routes = {start: self.route(start, h, w) for start in self.starts}
+        done: dict[str, Tensor] = {}
+        for start in self.starts:
+            if start in done:
+                continue
+            group = [s for s in self.starts if routes[s] == routes[start]]
+            flows = [self._start(x1, x2, s) for s in group]
+            for fit in routes[start]:
+                flows = self._passes(x1, x2, fit, flows)
+            done.update(zip(group, flows))
+        return [done[start] for start in self.starts]
+
     def _chain(self, x1: Tensor, x2: Tensor, start: str, fits: list[Fit]) -> Tensor:
-        """The flow of one start (:data:`STARTS`) carried through the passes ``fits`` in turn."""
-        flow = None
-        if start == "global":
-            flow = dominant_translation(x1, x2)[:, :, None, None].expand(-1, -1, *x1.shape[-2:]).contiguous()
+        """The flow of one start carried through the passes ``fits`` in turn (:meth:`_chains` for one)."""
+        flow = self._start(x1, x2, start)
         for fit in fits:
             flow = self._pass(x1, x2, fit, flow)
         return flow
+
+    @staticmethod
+    def _start(x1: Tensor, x2: Tensor, start: str) -> Tensor | None:
+        """Where a chain from ``start`` begins: None (no motion) for ``"zero"``; for ``"global"`` the pair's
+        dominant translation at every pixel, (B, 2, H, W) px."""
+        if start != "global":
+            return None
+        return dominant_translation(x1, x2)[:, :, None, None].expand(-1, -1, *x1.shape[-2:]).contiguous()
 
     def route(self, start: str, h: int, w: int) -> list[Fit]:
         """The fits of the chain of passes from ``start`` for an (h, w) input: :meth:`passes`, after the
@@ -380,7 +411,7 @@ class Estimator:
         that apply, each (B, 2, H, W) px; and, where the homography is among them (last, in CLASSICAL's order), a
         (B,) bool of the pairs where it dominates (elsewhere it is DIS's flow itself), else None."""
         h, w = x1.shape[-2:]
-        chains = [self._chain(x1, x2, start, self.route(start, h, w)) for start in self.starts]
+        chains = self._chains(x1, x2)
         names = [name for name in self.classical if classical_applies(name, h, w)]
         classical = classical_flows(names, x1, x2)
         offered = None

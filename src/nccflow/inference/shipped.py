@@ -108,7 +108,7 @@ SHIPPED_MODELS: dict[str, ShippedModel] = {
                    "refine": True},
         parameters=679_334,
         metrics={"chairs 00001-00003": 2.828, "sintel clean alley_1": 0.249, "sintel final alley_1": 0.256,
-                 "kitti 2015 000000": 24.772},
+                 "kitti 2015 000000": 24.773},
         evidence="docs/real-motion/samples.json",
         evidence_row="footage-cpu | 192-384 two starts + refine, + DIS + homography, colour 0.03, margins 0.4 / 0.15",
         card="docs/model_card_footage.md"),

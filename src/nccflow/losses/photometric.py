@@ -7,14 +7,18 @@ sum d^2 / (0.1 + d^2); the robust penalty rho(x) = (|x| + 0.01)^0.4 is averaged 
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["census_transform", "soft_hamming", "census_loss", "census_distance", "grey255", "robust_l1", "zero_border"]
+__all__ = ["census_transform", "soft_hamming", "census_loss", "census_distance", "census_distance_naive", "grey255",
+           "robust_l1", "zero_border"]
 
 _GREY = (0.2989, 0.5870, 0.1140)  # ITU-R BT.601 luma, as tf.image.rgb_to_grayscale
 _kernels: dict[tuple, Tensor] = {}
+_CENSUS_CHUNK = 1 << 24  # elements of the half of the terms census_distance stores at once (64 MB in float32)
 
 
 def robust_l1(x: Tensor, eps: float = 0.01, q: float = 0.4) -> Tensor:
@@ -73,21 +77,67 @@ def census_distance(grey1: Tensor, grey2: Tensor, patch: int = 7) -> Tensor:
     before the robust penalty: equal to ``soft_hamming(census_transform(I1), census_transform(I2))`` for the RGB
     images of these grey levels, computed one patch offset at a time (no (B, patch^2, H, W) tensor).
 
+    Each offset o and its opposite -o give the same term, shifted: the difference to the centre at p for -o is
+    minus the one at p - o for o, the descriptor d / sqrt(0.81 + d^2) is odd and the term depends on the
+    difference of two descriptors squared. So the terms of half the offsets are computed, on the frame grown by
+    the patch radius, and the other half read from them; the sum runs over the offsets in the order of the patch
+    (row by row), so the result is bit for bit that of computing every offset. ``grey2`` may carry leading
+    dimensions that ``grey1`` lacks (K candidates judged against one first image): ``grey1``'s differences are
+    then computed once.
+
     Args:
-        grey1, grey2: (B, 1, H, W) grey levels in 0-255 (zero padding outside the frame).
-        patch: side of the census patch.
+        grey1: (B, 1, H, W) grey levels in 0-255 (zero padding outside the frame).
+        grey2: (B, 1, H, W), or (K, B, 1, H, W), grey levels in 0-255; any shape that broadcasts with ``grey1``.
+        patch: odd side of the census patch.
 
     Returns:
-        (B, 1, H, W) distances in [0, patch^2).
+        The broadcast shape of the two ((B, 1, H, W) or (K, B, 1, H, W)), distances in [0, patch^2).
     """
     r = patch // 2
     h, w = grey1.shape[-2:]
+    shape = torch.broadcast_shapes(grey1.shape, grey2.shape)
+    if r == 0 or 0 in shape:
+        return torch.zeros(shape, dtype=grey1.dtype, device=grey1.device)
+    # the stored half of the terms stays under _CENSUS_CHUNK elements: split along the first dimension
+    stored = (patch * patch // 2) * math.prod(shape[1:-2]) * (h + r) * (w + 2 * r)
+    step = max(1, _CENSUS_CHUNK // stored)
+    if shape[0] > step:
+        def part(x: Tensor, i: int) -> Tensor:
+            return x[i:i + step] if x.ndim == len(shape) and x.shape[0] == shape[0] else x
+
+        return torch.cat([census_distance(part(grey1, i), part(grey2, i), patch) for i in range(0, shape[0], step)])
+    # rows padded by r and columns by 2r: the centres q run over rows [-r, h) and columns [-r, w + r) of the frame,
+    # every p - o that the opposite offsets read, and q + o stays inside the padding
+    p1, p2 = F.pad(grey1, (2 * r, 2 * r, r, r)), F.pad(grey2, (2 * r, 2 * r, r, r))
+    centre = (..., slice(0, h + r), slice(r, w + 3 * r))
+    c1, c2 = p1[centre], p2[centre]
+    half = {}
+    for oy in range(r + 1):
+        for ox in range(-r, r + 1):
+            if oy > 0 or ox > 0:
+                at = (..., slice(oy, oy + h + r), slice(r + ox, r + ox + w + 2 * r))
+                d1, d2 = p1[at] - c1, p2[at] - c2
+                e = (d1 * torch.rsqrt(0.81 + d1 * d1) - d2 * torch.rsqrt(0.81 + d2 * d2)) ** 2
+                half[oy, ox] = e / (0.1 + e)  # at centre q: index (q_y + r, q_x + r)
+    ham = torch.zeros(shape, dtype=grey1.dtype, device=grey1.device)
+    for oy in range(-r, r + 1):
+        for ox in range(-r, r + 1):
+            if (oy, ox) in half:  # the term at p itself
+                ham += half[oy, ox][..., r:r + h, r:r + w]
+            elif (oy, ox) != (0, 0):  # the opposite offset's term at p + (oy, ox); the centre's term is 0
+                ham += half[-oy, -ox][..., r + oy:r + oy + h, r + ox:r + ox + w]
+    return ham
+
+
+def census_distance_naive(grey1: Tensor, grey2: Tensor, patch: int = 7) -> Tensor:
+    """The same distance as :func:`census_distance` computed the plain way, every offset of the patch in turn on
+    (B, 1, H, W) grey levels (the reference of the tests and the benchmark baseline; bit for bit equal)."""
+    r, (h, w) = patch // 2, grey1.shape[-2:]
     p1, p2 = F.pad(grey1, (r, r, r, r)), F.pad(grey2, (r, r, r, r))
     ham = torch.zeros_like(grey1)
     for dy in range(patch):
         for dx in range(patch):
-            d1 = p1[..., dy:dy + h, dx:dx + w] - grey1
-            d2 = p2[..., dy:dy + h, dx:dx + w] - grey2
+            d1, d2 = p1[..., dy:dy + h, dx:dx + w] - grey1, p2[..., dy:dy + h, dx:dx + w] - grey2
             e = (d1 * torch.rsqrt(0.81 + d1 * d1) - d2 * torch.rsqrt(0.81 + d2 * d2)) ** 2
             ham += e / (0.1 + e)
     return ham
