@@ -328,8 +328,8 @@ def test_the_estimator_judges_its_choice_with_its_colour_weight(samples):
     x1, x2 = pair[0:1], pair[1:2]
     h, w = x1.shape[-2:]
     base = nccflow.load_estimator("footage-cpu", device="cpu", precision="float32", refine=False)
-    chains = [base._chain(x1, x2, s, base.route(s, h, w)) for s in base.starts] + classical_flows(base.classical, x1,
-                                                                                                    x2)
+    with torch.no_grad():  # the chains as the estimator runs them (one batch of two)
+        chains = base._chains(x1, x2) + classical_flows(base.classical, x1, x2)
     size = base._choice_size(base.passes(h, w)[-1], h)
     settings = {k: v for k, v in base.settings.items() if k != "precision"}
     flows = {}
@@ -497,9 +497,25 @@ def test_starts_with_one_route_run_each_pass_as_one_batch(samples):
             chains = own._chains(x1, x2)
             assert batches == [(1, 160, 192), (1, 288, 384), (1, 96, 96), (1, 160, 192), (1, 288, 384)]
             assert torch.equal(chains[1], own._chain(x1, x2, "global", own.route("global", 384, 512)))
+            # a network whose feature normalisation pools over the batch runs each chain apart: its answer would
+            # otherwise depend on the other chain's
+            pooled = nccflow.build_model("pwc", channels=8, decoder_widths=[8] * 5, refine_widths=[8] * 6,
+                                         feature_norm="batch")
+            apart_est = nccflow.Estimator(pooled, device="cpu", precision="float32", max_side=256,
+                                          coarse_to_fine=(128,), starts=("zero", "global"))
+            assert not apart_est.batches_chains and default.batches_chains
+            small1, small2 = F.interpolate(x1, size=(96, 128)), F.interpolate(x2, size=(96, 128))
+            for got, start in zip(apart_est._chains(small1, small2), apart_est.starts):
+                assert torch.equal(got, apart_est._chain(small1, small2, start, apart_est.route(start, 96, 128)))
     finally:
         for hook in hooks:
             hook.remove()
+    # the memory estimate counts the network once per start that shares a route
+    from nccflow.inference.infer import inference_memory
+
+    assert inference_memory(default, 448, 1024) > inference_memory(own, 448, 1024)
+    assert inference_memory(apart_est, 448, 1024) == inference_memory(
+        nccflow.Estimator(pooled, device="cpu", precision="float32", max_side=256, coarse_to_fine=(128,)), 448, 1024)
 
 
 def test_adapt_trains_at_the_size_and_on_the_fit_inference_uses():

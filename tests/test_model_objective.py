@@ -400,7 +400,7 @@ def test_fused_census_equals_composed_definition():
 def test_census_distance_from_half_the_offsets_is_bit_for_bit_every_offset(patch, monkeypatch):
     """The opposite offsets' terms read from half of them give exactly the per-offset sum, at a real choice size
     (168x384, four candidates against one first image), at the frame's edge (zero padding) and when split into
-    chunks."""
+    chunks or bands of rows; an even patch (whose offsets are not symmetric) and mismatched sizes are refused."""
     import nccflow.losses.photometric as photometric
     from nccflow.losses.photometric import census_distance, census_distance_naive
 
@@ -416,6 +416,14 @@ def test_census_distance_from_half_the_offsets_is_bit_for_bit_every_offset(patch
     monkeypatch.setattr(photometric, "_CENSUS_CHUNK", 1)  # one item at a time
     assert torch.equal(census_distance(small1, small2, patch), census_distance_naive(small1, small2, patch))
     assert torch.equal(census_distance(grey1, grey2, patch), plain.view(4, 1, 1, 168, 384))
+    r = patch // 2  # one candidate at a time, in bands of 10 rows (each read with r rows of its neighbours)
+    monkeypatch.setattr(photometric, "_CENSUS_CHUNK", (patch * patch // 2) * (384 + 2 * r) * (10 + r))
+    assert torch.equal(census_distance(grey1, grey2, patch), plain.view(4, 1, 1, 168, 384))
+    for bad in (4, 0, 7.0, True):
+        with pytest.raises(ValueError, match="odd positive int"):
+            census_distance(small1, small2, bad)
+    with pytest.raises(ValueError, match="one H and W"):
+        census_distance(small1[..., :4, :], small2, patch)
 
 
 def test_local_census_error_of_k_flows_is_each_flows_error():

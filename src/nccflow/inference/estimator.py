@@ -352,9 +352,9 @@ class Estimator:
         each of ``flows``."""
         n, net = x1.shape[0], self.network
         targets = [x2 if flow is None else backward_warp(x2, flow) for flow in flows]
-        first = network_input(fit.images(x1), net)
+        first = network_input(fit.images(x1).repeat(len(flows), 1, 1, 1), net)
         second = network_input(fit.images(torch.cat(targets)), net)
-        out = net(first.repeat(len(flows), 1, 1, 1), second)[0].float()
+        out = net(first, second)[0].float()
         residuals = fit.flow(out).split(n)
         return [r if flow is None else r + backward_warp(flow, r) for r, flow in zip(residuals, flows)]
 
@@ -365,18 +365,26 @@ class Estimator:
         input size") compares the two."""
         return fit.working_size if fit.working_size[0] < h else None
 
+    @property
+    def batches_chains(self) -> bool:
+        """Whether starts with one route run as one batch: not for a network whose feature normalisation pools
+        over the batch (``PWCFlow(feature_norm="batch")``), where a chain's answer would depend on the others'."""
+        return not getattr(self.network, "pool_batch", False)
+
     def _chains(self, x1: Tensor, x2: Tensor) -> list[Tensor]:
         """The flow of each start (:data:`STARTS`, in ``starts``' order) carried through its :meth:`route` of
         passes in turn; starts whose routes are equal run each pass together, as one batch through the network
-        (footage-cpu's two chains: about 0.15 of the default's time at 448x1024, against 0.2 run apart;
-        ``benchmarks/default_inference.txt``)."""
+        (unless :attr:`batches_chains` is False). footage-cpu's two chains at 448x1024 take about 0.9 of their
+        time run apart on a 2-core CPU (``benchmarks/default_inference.txt``); a batch of two rounds differently
+        from a batch of one, by up to about 5e-4 px."""
         h, w = x1.shape[-2:]
         routes = {start: self.route(start, h, w) for start in self.starts}
+        together = self.batches_chains
         done: dict[str, Tensor] = {}
         for start in self.starts:
             if start in done:
                 continue
-            group = [s for s in self.starts if routes[s] == routes[start]]
+            group = [s for s in self.starts if s == start or (together and routes[s] == routes[start])]
             flows = [self._start(x1, x2, s) for s in group]
             for fit in routes[start]:
                 flows = self._passes(x1, x2, fit, flows)

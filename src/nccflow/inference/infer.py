@@ -97,11 +97,11 @@ def inference_memory(estimator, height: int, width: int, batch: int = 1) -> int:
     """Estimated peak bytes of predicting ``batch`` pairs of ``height`` x ``width`` with ``estimator``: its
     network input size (after ``size`` / ``max_side``, padded to the network's multiple) times the measured bytes
     per pixel of its network's size (see ``BYTES_PER_PIXEL_BASE``); the largest of its coarse-to-fine passes
-    counts, once per start (the starts' chains pass through the network as one batch), and with ``refine`` the
-    refinement of one pair at the input size (``REFINE_BYTES_PER_PIXEL``; host memory, counted with the rest even
-    on a GPU). Against the measured peak of footage-cpu's default inference (its two chains, the DIS candidate and
-    its homography, the choice and the refinement; ``benchmarks/inference_memory.txt``) it is 1.16-1.55 times as
-    much, at 448x1024 to 2160x3840 and for a batch of four."""
+    counts, once per start that shares its route (those chains pass through the network as one batch), and with
+    ``refine`` the refinement of one pair at the input size (``REFINE_BYTES_PER_PIXEL``; host memory, counted with
+    the rest even on a GPU). Against the measured peak of footage-cpu's default inference (its two chains, the DIS
+    candidate and its homography, the choice and the refinement; ``benchmarks/inference_memory.txt``) it is
+    1.16-1.55 times as much, at 448x1024 to 2160x3840 and for a batch of four."""
     if hasattr(estimator, "passes"):  # coarse-to-fine: the largest pass counts
         sizes = [tuple(f.network_size) for f in estimator.passes(height, width)]
     elif hasattr(estimator, "working_size"):
@@ -110,8 +110,12 @@ def inference_memory(estimator, height: int, width: int, batch: int = 1) -> int:
         sizes = [(-(-h // m) * m, -(-w // m) * m)]
     else:
         sizes = [(height, width)]
-    # the starts' chains run each pass as one batch (Estimator._chains): the network sees len(starts) x the pairs
-    chains = len(getattr(estimator, "starts", None) or ("zero",))
+    # starts that share a route of passes run each pass as one batch (Estimator._chains): the network sees as many
+    # times the pairs as the largest such group has starts
+    chains = 1
+    if getattr(estimator, "batches_chains", False) and hasattr(estimator, "route"):
+        routes = [estimator.route(start, height, width) for start in estimator.starts]
+        chains = max(routes.count(route) for route in routes)
     pixels = max(int(h) * int(w) for h, w in sizes) * chains
     # plus the pair, its flows at the input size and their conversions for writing (about 64 B per input pixel)
     refine = REFINE_BYTES_PER_PIXEL * height * width if getattr(estimator, "refine", False) else 0  # one pair at a time

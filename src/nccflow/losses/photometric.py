@@ -75,37 +75,64 @@ def grey255(image: Tensor) -> Tensor:
 def census_distance(grey1: Tensor, grey2: Tensor, patch: int = 7) -> Tensor:
     """Per-pixel soft Hamming distance of the soft census descriptors of two grey images, the inside of eq. (1)
     before the robust penalty: equal to ``soft_hamming(census_transform(I1), census_transform(I2))`` for the RGB
-    images of these grey levels, computed one patch offset at a time (no (B, patch^2, H, W) tensor).
+    images of these grey levels, without a (B, patch^2, H, W) descriptor tensor.
 
     Each offset o and its opposite -o give the same term, shifted: the difference to the centre at p for -o is
     minus the one at p - o for o, the descriptor d / sqrt(0.81 + d^2) is odd and the term depends on the
     difference of two descriptors squared. So the terms of half the offsets are computed, on the frame grown by
     the patch radius, and the other half read from them; the sum runs over the offsets in the order of the patch
-    (row by row), so the result is bit for bit that of computing every offset. ``grey2`` may carry leading
-    dimensions that ``grey1`` lacks (K candidates judged against one first image): ``grey1``'s differences are
-    then computed once.
+    (row by row), so in float32 and float64 the result is bit for bit that of computing every offset
+    (:func:`census_distance_naive`; in bfloat16 a vectorised and a scalar square root may differ by one unit in
+    the last place). The stored half stays under ``_CENSUS_CHUNK`` elements (64 MB in float32): larger inputs
+    are split along their first dimension, then into bands of rows with the patch radius of overlap. ``grey2``
+    may carry leading dimensions that ``grey1`` lacks (K candidates judged against one first image): ``grey1``'s
+    differences are then computed once.
 
     Args:
         grey1: (B, 1, H, W) grey levels in 0-255 (zero padding outside the frame).
-        grey2: (B, 1, H, W), or (K, B, 1, H, W), grey levels in 0-255; any shape that broadcasts with ``grey1``.
+        grey2: (B, 1, H, W), or (K, B, 1, H, W), grey levels in 0-255: the same H and W, leading dimensions that
+            broadcast with ``grey1``'s.
         patch: odd side of the census patch.
 
     Returns:
         The broadcast shape of the two ((B, 1, H, W) or (K, B, 1, H, W)), distances in [0, patch^2).
+
+    Raises:
+        ValueError: an even or non-positive ``patch``, or inputs that are not at least 4-D with equal H and W.
     """
+    if isinstance(patch, bool) or not isinstance(patch, int) or patch < 1 or patch % 2 == 0:
+        raise ValueError(f"census_distance: patch must be an odd positive int, got {patch!r}")
+    if grey1.ndim < 4 or grey2.ndim < 4 or grey1.shape[-2:] != grey2.shape[-2:]:
+        raise ValueError(f"census_distance needs (..., B, 1, H, W) grey images of one H and W, got "
+                         f"{tuple(grey1.shape)} and {tuple(grey2.shape)}")
     r = patch // 2
     h, w = grey1.shape[-2:]
     shape = torch.broadcast_shapes(grey1.shape, grey2.shape)
     if r == 0 or 0 in shape:
-        return torch.zeros(shape, dtype=grey1.dtype, device=grey1.device)
-    # the stored half of the terms stays under _CENSUS_CHUNK elements: split along the first dimension
-    stored = (patch * patch // 2) * math.prod(shape[1:-2]) * (h + r) * (w + 2 * r)
-    step = max(1, _CENSUS_CHUNK // stored)
-    if shape[0] > step:
+        return torch.zeros(shape, dtype=torch.promote_types(grey1.dtype, grey2.dtype), device=grey1.device)
+    per_row = (patch * patch // 2) * math.prod(shape[1:-2]) * (w + 2 * r)  # stored elements per row of one item
+    step = max(1, _CENSUS_CHUNK // (per_row * (h + r)))
+    if shape[0] > step:  # split along the first dimension
         def part(x: Tensor, i: int) -> Tensor:
             return x[i:i + step] if x.ndim == len(shape) and x.shape[0] == shape[0] else x
 
         return torch.cat([census_distance(part(grey1, i), part(grey2, i), patch) for i in range(0, shape[0], step)])
+    rows = _CENSUS_CHUNK // per_row - r
+    if not r < rows < h:
+        return _census_from_half_the_offsets(grey1, grey2, r, shape)
+    # one item is too large: bands of ``rows`` rows, each computed with r rows of its neighbours above and below
+    bands = []
+    for y in range(0, h, rows):
+        top, bottom = max(0, y - r), min(h, y + rows + r)
+        band = _census_from_half_the_offsets(grey1[..., top:bottom, :], grey2[..., top:bottom, :], r,
+                                             (*shape[:-2], bottom - top, w))
+        bands.append(band[..., y - top:y - top + min(rows, h - y), :])
+    return torch.cat(bands, -2)
+
+
+def _census_from_half_the_offsets(grey1: Tensor, grey2: Tensor, r: int, shape: tuple[int, ...]) -> Tensor:
+    """:func:`census_distance` of a patch of radius r >= 1 for inputs of broadcast ``shape``, in one piece."""
+    h, w = grey1.shape[-2:]
     # rows padded by r and columns by 2r: the centres q run over rows [-r, h) and columns [-r, w + r) of the frame,
     # every p - o that the opposite offsets read, and q + o stays inside the padding
     p1, p2 = F.pad(grey1, (2 * r, 2 * r, r, r)), F.pad(grey2, (2 * r, 2 * r, r, r))
@@ -119,7 +146,7 @@ def census_distance(grey1: Tensor, grey2: Tensor, patch: int = 7) -> Tensor:
                 d1, d2 = p1[at] - c1, p2[at] - c2
                 e = (d1 * torch.rsqrt(0.81 + d1 * d1) - d2 * torch.rsqrt(0.81 + d2 * d2)) ** 2
                 half[oy, ox] = e / (0.1 + e)  # at centre q: index (q_y + r, q_x + r)
-    ham = torch.zeros(shape, dtype=grey1.dtype, device=grey1.device)
+    ham = torch.zeros(shape, dtype=half[0, 1].dtype, device=grey1.device)
     for oy in range(-r, r + 1):
         for ox in range(-r, r + 1):
             if (oy, ox) in half:  # the term at p itself
@@ -146,9 +173,10 @@ def census_distance_naive(grey1: Tensor, grey2: Tensor, patch: int = 7) -> Tenso
 class _CensusLoss(torch.autograd.Function):
     """sum(rho(soft Hamming(census(g1), census(g2))) * weight), fused over the patch offsets.
 
-    The forward loops over the patch offsets accumulating the Hamming distance, so no (B, patch^2, H, W)
-    tensor is ever stored; the backward recomputes each offset's descriptors and scatters the gradient of
-    ``g2`` in place. Several times faster and lighter than autograd through :func:`census_transform`.
+    The forward is :func:`census_distance` (half the offsets' terms stored at a time, within ``_CENSUS_CHUNK``),
+    so no (B, patch^2, H, W) descriptor tensor is ever stored; the backward recomputes each offset's descriptors
+    and scatters the gradient of ``g2`` in place. Several times faster and lighter than autograd through
+    :func:`census_transform`.
     """
 
     @staticmethod
