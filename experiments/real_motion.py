@@ -120,6 +120,12 @@ SETTINGS = {
         **_DEFAULT, "classical": ("dis", "homography"), "colour_weight": 0.03, "homography_margins": (0.4, 0.15)},
 }
 DEFAULT_LABEL = "192-384 two starts + refine, + DIS + homography, colour 0.03, margins 0.4 / 0.15"  # footage-cpu's
+# cheaper refinements of the default: a pyramid of 3 octaves (1.31 the input's pixels against 1.94) or half the
+# fixed-point iterations
+SETTINGS[f"{DEFAULT_LABEL}, refined on 3 octave levels"] = {**SETTINGS[DEFAULT_LABEL],
+                                                            "refinement": {"levels": 3, "ratio": 0.5}}
+SETTINGS[f"{DEFAULT_LABEL}, refined with 5 fixed-point iterations"] = {**SETTINGS[DEFAULT_LABEL],
+                                                                       "refinement": {"fixed_point_iterations": 5}}
 
 
 class ChosenAtInputSize(Estimator):
