@@ -2,9 +2,11 @@
 choice, no margins for the homography), the 0.5.0 default (that without the homography candidate), the 0.4.0
 default (that with census alone judging the choice), the 0.3.0 default (that without the DIS candidate) and its
 parts, measured interleaved in one run so that the ratios are fair on a shared, noisy machine. The earlier
-defaults run on this version's code; the two speed-ups of 0.7.1 are timed against their 0.7.0 code beside it: the
+defaults run on this version's code. The two speed-ups of 0.7.1 are timed against their 0.7.0 code beside it: the
 two chains as one batch against each start apart, and the choice's census from half the patch offsets against
-every offset (the flows of the second are bit for bit equal; the first differs by the rounding of a batch of two).
+every offset (the flows of the second are bit for bit equal; the first differs by the rounding of a batch of two);
+and the whole default against itself run as 0.7.0 ran it (``As070``: both parts as in 0.7.0), so that their
+ratio is measured in one run whatever the machine's speed.
 
     python benchmarks/default_inference.py [--rounds 15]
 
@@ -34,10 +36,33 @@ from real_motion import _DEFAULT, speed_pair  # noqa: E402
 from nccflow import Estimator, load_estimator  # noqa: E402
 from nccflow.core.precision import BF16_CPU_FLAGS, cpu_flags  # noqa: E402
 from nccflow.core.warping import resize_flow  # noqa: E402
+from nccflow.evaluation import labelfree  # noqa: E402
 from nccflow.evaluation.labelfree import local_census_error  # noqa: E402
 from nccflow.inference.classical import dis_flow, homography_flow  # noqa: E402
 from nccflow.inference.refinement import refine_flow  # noqa: E402
 from nccflow.losses.photometric import census_distance, census_distance_naive, grey255  # noqa: E402
+
+
+class As070(Estimator):
+    """An estimator run as 0.7.0 ran it: each start's chain apart, and the choice's census computed from every
+    patch offset, the first image's terms once per candidate (``labelfree.census_distance`` replaced for the call
+    by :func:`census_distance_naive` on the candidates stacked as one batch, 0.7.0's local_census_error). Its flow
+    of the benchmark's pair equals that of the 0.7.0 checkout (05e1d8b) bit for bit."""
+
+    def _chains(self, x1, x2):
+        h, w = x1.shape[-2:]
+        return [self._chain(x1, x2, start, self.route(start, h, w)) for start in self.starts]
+
+    def _flow(self, x1, x2):
+        def every_offset(grey1, grey2):
+            flat = grey2.reshape(-1, *grey2.shape[-3:])
+            return census_distance_naive(grey1.expand(grey2.shape).reshape(flat.shape), flat).view(grey2.shape)
+
+        labelfree.census_distance = every_offset
+        try:
+            return super()._flow(x1, x2)
+        finally:
+            labelfree.census_distance = census_distance
 
 
 @torch.no_grad()
@@ -55,6 +80,7 @@ def main() -> None:
     no_plane = Estimator(default.model, device="cpu", precision="float32",
                          **{**_DEFAULT, "classical": ("dis",), "colour_weight": default.colour_weight})
     plain = Estimator(default.model, device="cpu", **{**default.settings, "homography_margins": (0.0, 0.0)})
+    as070 = As070(default.model, device="cpu", **default.settings)
     dis = dis_flow(x1, x2)
     h, w = x1.shape[-2:]
     routes = [default.route(start, h, w) for start in default.starts]
@@ -63,6 +89,7 @@ def main() -> None:
     grey1, grey2 = grey255(a), grey255(b).repeat(4, 1, 1, 1)
     candidates = torch.stack([resize_flow(flow, small)] * 4)
     cases = {"default (0.7.1)": lambda: default.predict_batch(x1, x2),
+             "the same default run as 0.7.0 ran it": lambda: as070.predict_batch(x1, x2),
              "0.6.0 default (no homography margins)": lambda: plain.predict_batch(x1, x2),
              "0.5.0 default (no homography candidate)": lambda: no_plane.predict_batch(x1, x2),
              "0.4.0 default (census alone judges)": lambda: census_alone.predict_batch(x1, x2),
