@@ -467,10 +467,10 @@ def test_the_estimators_homography_margins_choose_per_pair_as_each_pair_alone(sa
 
 def test_starts_with_one_route_run_each_pass_as_one_batch(samples):
     """The shipped default's two starts (zero, the pair's translation) share their route of passes (192 then 384
-    px longer sides): on a real 384x512 Chairs pair each pass runs once, the two chains as a batch of two, and each chain is its
-    chain run alone to within the rounding of a batch of two (oneDNN's kernels differ from a batch of one by up to
-    about 5e-4 px); with a ``global_pass`` coarser than the first pass, the translation's chain takes its own
-    route, and each chain runs apart."""
+    px longer sides): on a real 384x512 Chairs pair each pass runs once, the two chains as a batch of two, and
+    each chain is its chain run alone to within the rounding of a batch of two (oneDNN's kernels differ from a
+    batch of one by up to about 2e-3 px: experiments/batched_chains.txt); with a ``global_pass`` coarser than
+    the first pass, the translation's chain takes its own route, and each chain runs apart."""
     from paths import SAMPLE_GROUPS
 
     from nccflow.data import from_spec

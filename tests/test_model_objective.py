@@ -436,6 +436,9 @@ def test_local_census_error_of_k_flows_is_each_flows_error():
     assert together.shape == (3, 2, 1, 40, 56)
     for k in range(3):
         assert torch.equal(together[k], local_census_error(x1, x2, flows[k], window=7, colour_weight=0.03))
+    for bad in (flows[:, :1], flows[..., :40], flows[0, :, :1]):  # another batch, width, or channel count
+        with pytest.raises(ValueError, match="local_census_error needs"):
+            local_census_error(x1, x2, bad)
 
 
 def test_shipped_model_loads_and_beats_zero_flow():

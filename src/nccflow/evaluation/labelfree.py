@@ -163,12 +163,16 @@ def local_census_error(image1: Tensor, image2: Tensor, flow: Tensor, window: int
             colour difference (the mean over R, G and B of the absolute differences).
 
     Raises:
-        ValueError: a ``colour_weight`` outside that range, or not a number.
+        ValueError: a ``colour_weight`` outside that range, or not a number; shapes that do not match.
 
     Returns:
         (B, 1, H, W) float32, or (K, B, 1, H, W) for K flows; lower is better.
     """
     colour_weight = check_colour_weight(colour_weight)
+    if image1.ndim != 4 or image1.shape != image2.shape or flow.ndim not in (4, 5) or \
+            tuple(flow.shape[-4:]) != (image1.shape[0], 2, *image1.shape[-2:]):
+        raise ValueError(f"local_census_error needs (B, 3, H, W) images and a (B, 2, H, W) or (K, B, 2, H, W) flow "
+                         f"of their size, got {tuple(image1.shape)}, {tuple(image2.shape)} and {tuple(flow.shape)}")
     lead = flow.shape[:-3]  # (B,) or (K, B)
     flows = flow.float().reshape(-1, *flow.shape[-3:])
     k = flows.shape[0] // max(1, image1.shape[0])

@@ -350,10 +350,11 @@ class Estimator:
     def _passes(self, x1: Tensor, x2: Tensor, fit: Fit, flows: list[Tensor | None]) -> list[Tensor]:
         """One pass of several chains over the same pair, their network inputs in one batch: :meth:`_pass` for
         each of ``flows``."""
-        n, net = x1.shape[0], self.network
+        n, k, net = x1.shape[0], len(flows), self.network
         targets = [x2 if flow is None else backward_warp(x2, flow) for flow in flows]
-        first = network_input(fit.images(x1).repeat(len(flows), 1, 1, 1), net)
-        second = network_input(fit.images(torch.cat(targets)), net)
+        first = fit.images(x1)
+        first = network_input(first if k == 1 else first.repeat(k, 1, 1, 1), net)
+        second = network_input(fit.images(targets[0] if k == 1 else torch.cat(targets)), net)
         out = net(first, second)[0].float()
         residuals = fit.flow(out).split(n)
         return [r if flow is None else r + backward_warp(flow, r) for r, flow in zip(residuals, flows)]
@@ -376,7 +377,7 @@ class Estimator:
         passes in turn; starts whose routes are equal run each pass together, as one batch through the network
         (unless :attr:`batches_chains` is False). footage-cpu's two chains at 448x1024 take about 0.9 of their
         time run apart on a 2-core CPU (``benchmarks/default_inference.txt``); a batch of two rounds differently
-        from a batch of one, by up to about 5e-4 px."""
+        from a batch of one, by up to about 2e-3 px (``experiments/batched_chains.txt``)."""
         h, w = x1.shape[-2:]
         routes = {start: self.route(start, h, w) for start in self.starts}
         together = self.batches_chains
