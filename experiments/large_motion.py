@@ -36,7 +36,7 @@ import torch.nn.functional as F
 from paths import FOOTAGE
 from torch.utils.data import Dataset, Subset
 
-from nccflow.data import SyntheticFlow, from_spec
+from nccflow.data import SyntheticFlow, from_spec, random_homography, warp_pair
 from nccflow.data.synthetic import SyntheticConfig
 
 SYNTHETIC_LARGE = SyntheticConfig(size=(436, 1024), max_motion=0.2, background_motion=0.1, max_rotation=5.0)
@@ -56,37 +56,6 @@ def _spec(template: str) -> str:
 
 def synthetic_large(count: int = 12) -> Dataset:
     return SyntheticFlow(count, seed=SYNTHETIC_SEED, config=SYNTHETIC_LARGE, ground_truth="forward")
-
-
-def _homography(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
-    """A random 3x3 homography (pixels) about the centre: translation 20-200 px, rotation <= 3 deg, zoom <= 5 %."""
-    angle = math.radians(rng.uniform(-3, 3))
-    zoom = math.exp(rng.uniform(-0.05, 0.05))
-    magnitude, direction = rng.uniform(20, 200), rng.uniform(0, 2 * math.pi)
-    c = np.array([w / 2, h / 2])
-    lin = zoom * np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
-    m = np.eye(3)
-    m[:2, :2] = lin
-    m[:2, 2] = c + magnitude * np.array([math.cos(direction), math.sin(direction)]) - lin @ c
-    m[2, :2] = rng.uniform(-2e-5, 2e-5, 2)  # a little perspective
-    return m
-
-
-def warp_pair(frame: torch.Tensor, m: np.ndarray) -> dict:
-    """A pair with exact flow from one (3, H, W) frame in [0, 1] and a homography ``m`` (frame-1 pixel x maps to
-    frame-2 pixel m x): frame 2 samples frame 1 at m^-1 y. Returns a sample dict of :mod:`nccflow.data`."""
-    _, h, w = frame.shape
-    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
-    pts = torch.stack([xs, ys, torch.ones_like(xs)]).reshape(3, -1)
-    fwd = torch.from_numpy(m) @ pts
-    fwd = (fwd[:2] / fwd[2:]).reshape(2, h, w)
-    back = torch.from_numpy(np.linalg.inv(m)) @ pts
-    back = (back[:2] / back[2:]).reshape(2, h, w)
-    grid = torch.stack([2 * back[0] / (w - 1) - 1, 2 * back[1] / (h - 1) - 1], -1)[None].float()
-    second = F.grid_sample(frame[None], grid, mode="bicubic", padding_mode="zeros", align_corners=True)[0].clamp(0, 1)
-    flow = (fwd - torch.stack([xs, ys])).float()
-    valid = (fwd[0] >= 0) & (fwd[0] <= w - 1) & (fwd[1] >= 0) & (fwd[1] <= h - 1)
-    return {"images": torch.stack([frame, second]), "flow": flow, "valid": valid}
 
 
 class WarpedFootage(Dataset):
@@ -111,7 +80,7 @@ class WarpedFootage(Dataset):
             size = (round(frame.shape[-2] * s), MAX_WIDTH)
             frame = F.interpolate(frame[None], size=size, mode="bilinear", align_corners=False, antialias=True)[0]
         rng = np.random.default_rng(seed)
-        sample = warp_pair(frame, _homography(rng, *frame.shape[-2:]))
+        sample = warp_pair(frame, random_homography(rng, *frame.shape[-2:]))  # 20-200 px, 3 degrees, 5 % zoom
         sample["meta"] = {"dataset": "footage-warped", "name": f"{name}-{index:04d}", "index": i}
         return sample
 

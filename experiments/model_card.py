@@ -25,7 +25,8 @@ from paths import SAMPLES  # noqa: E402
 
 
 class OpenCVFlow:
-    """Farneback or DIS from OpenCV behind the ``predict_batch`` interface of nccflow estimators."""
+    """Farneback, DIS or OpenCV-contrib's DenseRLOF (``"dense-rlof"``, default parameters,
+    :func:`nccflow.inference.classical.rlof_flow`) behind the ``predict_batch`` interface of nccflow estimators."""
 
     def __init__(self, method: str) -> None:
         import cv2
@@ -38,6 +39,10 @@ class OpenCVFlow:
 
     def predict_batch(self, image1, image2, occlusion=False):
         cv2 = self.cv2
+        if self.method == "dense-rlof":
+            from nccflow.inference.classical import rlof_flow
+
+            return FlowPrediction(rlof_flow(image1, image2))
         out = []
         for a, b in zip(image1, image2):
             g1 = cv2.cvtColor((a.permute(1, 2, 0).numpy() * 255).astype(np.uint8), cv2.COLOR_RGB2GRAY)

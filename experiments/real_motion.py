@@ -20,8 +20,15 @@ Each part writes ``docs/real-motion/PART.json``; ``docs/real-motion.md`` is then
   with the shipped default model and its default settings: EPE before / after, whether the guard kept the copy,
   seconds; DIS medium beside it.
 
-The candidates: the shipped models, the run folders of recipes in progress (``runs/*/checkpoints``, when present),
-each under the inference settings of :data:`SETTINGS`; OpenCV DIS (fast, medium) as the classical reference.
+The candidates: the shipped models, the run folders of recipes in progress (:data:`RUNS`, when present), each under
+the inference settings of :data:`SETTINGS`; OpenCV DIS (fast, medium) and OpenCV-contrib's DenseRLOF as the
+classical references.
+
+Attribution (:data:`ABLATIONS`): the shipped default with one part taken out at a time — the network replaced by one
+that predicts zero flow (:class:`ZeroFlowNetwork`; the starts then give zero and the pair's dominant translation),
+the homography candidate, both classical candidates, the refinement, the global start, the coarse pass — and the
+network alone (one pass at a longer side of 384 or 512 px, nothing classical). ``--ablations`` runs those rows for
+every model named, beside the baselines.
 """
 
 from __future__ import annotations
@@ -53,6 +60,7 @@ from nccflow.evaluation.labelfree import fuse_flows  # noqa: E402
 from nccflow.inference.classical import dis_flow  # noqa: E402
 from nccflow.inference.refinement import refine_flow  # noqa: E402
 from nccflow.losses.occlusion import brox_visibility  # noqa: E402
+from nccflow.models.base import FlowNetwork  # noqa: E402
 from nccflow.models.fitting import fit_to_network  # noqa: E402
 from nccflow.training.trainer import find_latest_checkpoint  # noqa: E402
 
@@ -126,6 +134,39 @@ SETTINGS[f"{DEFAULT_LABEL}, refined on 3 octave levels"] = {**SETTINGS[DEFAULT_L
                                                             "refinement": {"levels": 3, "ratio": 0.5}}
 SETTINGS[f"{DEFAULT_LABEL}, refined with 5 fixed-point iterations"] = {**SETTINGS[DEFAULT_LABEL],
                                                                        "refinement": {"fixed_point_iterations": 5}}
+
+
+# The shipped default with one part taken out at a time, and the network alone: label -> Estimator options. The
+# network-replaced row is ABLATION_ZERO, run by the same options on ZeroFlowNetwork.
+_SHIPPED = SETTINGS[DEFAULT_LABEL]
+ABLATION_ZERO = f"{DEFAULT_LABEL}, network replaced by zero flow"
+ABLATIONS = {
+    DEFAULT_LABEL: _SHIPPED,
+    ABLATION_ZERO: _SHIPPED,
+    f"{DEFAULT_LABEL}, without the homography candidate": {**_SHIPPED, "classical": ("dis",),
+                                                            "homography_margins": (0.0, 0.0)},
+    f"{DEFAULT_LABEL}, without the classical candidates": {**_SHIPPED, "classical": (),
+                                                            "homography_margins": (0.0, 0.0)},
+    f"{DEFAULT_LABEL}, without the refinement": {**_SHIPPED, "refine": False},
+    f"{DEFAULT_LABEL}, without the global start": {**_SHIPPED, "starts": ("zero",)},
+    f"{DEFAULT_LABEL}, without the coarse pass": {**_SHIPPED, "coarse_to_fine": ()},
+    "network alone, one pass at 384": {"max_side": 384},
+    "network alone, one pass at 512": {"max_side": 512},
+}
+for _label, _options in ABLATIONS.items():
+    SETTINGS.setdefault(_label, _options)
+
+
+class ZeroFlowNetwork(FlowNetwork):
+    """A network that predicts zero flow for every pair (at 1/4 of its input, as PWCFlow's finest level): the
+    "network replaced by zero flow" ablation, run through the same inference as the trained network."""
+
+    def __init__(self, multiple: int = 64) -> None:
+        super().__init__(multiple)
+
+    def forward(self, image1, image2, **_):
+        b, _, h, w = image1.shape
+        return [image1.new_zeros(b, 2, h // 4, w // 4)]
 
 
 class ChosenAtInputSize(Estimator):
@@ -253,7 +294,8 @@ VARIANTS = {"192-384 two starts + refine, chosen at the input size": (ChosenAtIn
             "192-384 two starts + refine, + DIS where consistent or leaving": (WithConsistentOrLeavingDIS, _DEFAULT),
             f"{DEFAULT_LABEL}, warped at the pass's size": (WarpedAtThePassSize, SETTINGS[DEFAULT_LABEL])}
 ADAPT_PAIRS_PER_GROUP = 1  # the first pair of each group (an adaptation takes minutes on the 2-core CPU)
-RUNS = {"footage-motion-cpu (run)": ROOT / "runs" / "footage-motion-cpu"}
+RUNS = {"footage-motion-cpu (run)": ROOT / "runs" / "footage-motion-cpu",
+        "footage-distill-cpu (run)": ROOT / "experiments" / "campaign" / "footage-distill"}
 
 
 def candidates(models: list[str], settings: list[str] | None = None, baselines: bool = True) -> dict:
@@ -271,12 +313,14 @@ def candidates(models: list[str], settings: list[str] | None = None, baselines: 
         for label, (cls, options) in every.items():
             if settings and label not in settings:
                 continue
-            found[f"{name} | {label}"] = cls(base.model, device="cpu", precision="float32", **options)
+            model = ZeroFlowNetwork(base.model.multiple) if label == ABLATION_ZERO else base.model
+            found[f"{name} | {label}"] = cls(model, device="cpu", precision="float32", **options)
     if baselines:
         found["synthetic-cpu | max_side 256 (its old default)"] = load_estimator("synthetic-cpu", device="cpu",
                                                                                precision="float32", max_side=256)
         found["DIS medium"] = OpenCVFlow("dis-medium")
         found["DIS fast"] = OpenCVFlow("dis-fast")
+        found["DenseRLOF (OpenCV-contrib, default parameters)"] = OpenCVFlow("dense-rlof")
         found["zero flow"] = zero_flow_estimator()  # the floor: a method that finds no motion scores this
     return found
 
@@ -455,12 +499,15 @@ def main() -> None:
     parser.add_argument("--models", nargs="+", default=["footage-cpu"])
     parser.add_argument("--settings", nargs="+", default=None,
                         help="labels of SETTINGS and VARIANTS to run (default: all)")
+    parser.add_argument("--ablations", action="store_true",
+                        help="run the ABLATIONS rows (with --settings, those and the ones named)")
     parser.add_argument("--no-baselines", dest="baselines", action="store_false",
                         help="skip synthetic-cpu and DIS (their rows stay from the earlier run)")
     args = parser.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
     if args.part != "tables":
-        methods = candidates(args.models, args.settings, args.baselines) if args.part != "adapt" else {}
+        settings = [*(args.settings or []), *ABLATIONS] if args.ablations else args.settings
+        methods = candidates(args.models, settings, args.baselines) if args.part != "adapt" else {}
         for part in PARTS if args.part == "all" else (args.part,):
             table = globals()[f"part_{part}"](methods)
             path = OUT / f"{part}.json"

@@ -7,6 +7,8 @@ from .export import export_chairs_layout
 from .footage import FrameFolder, Video
 from .spec import SPEC_NAMES, DatasetSpecError, from_spec
 from .synthetic import SyntheticConfig, SyntheticFlow, render_pair
+from .teacher import TeacherPairs
+from .warped import WarpConfig, WarpedFrames, random_homography, warp_pair
 
 __all__ = [
     "DatasetLayoutError",
@@ -22,9 +24,14 @@ __all__ = [
     "Sintel",
     "SyntheticConfig",
     "SyntheticFlow",
+    "TeacherPairs",
     "Video",
+    "WarpConfig",
+    "WarpedFrames",
     "export_chairs_layout",
     "from_spec",
     "natural_key",
+    "random_homography",
     "render_pair",
+    "warp_pair",
 ]

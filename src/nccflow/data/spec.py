@@ -8,7 +8,9 @@ NAME is one of ``chairs``, ``sintel-clean``, ``sintel-final``, ``sintel`` (both 
 ``kitti2015:/data/KITTI2015:training``, ``frames:./my_frames``, ``video:clip.mp4``, and for the built-in
 data ``synthetic:LENGTH[:SEED]`` (``synthetic:200:7``; ``synthetic`` alone gives 1000 pairs of seed 0).
 ``frames:FOLDER:K`` and ``video:FILE:K`` pair frame t with frame t + K (K = 1 by default); their clips are
-cleaned (:mod:`nccflow.data.cleaning`) before use.
+cleaned (:mod:`nccflow.data.cleaning`) before use. ``teacher:FOLDER`` reads pairs labelled by a classical teacher
+(:mod:`nccflow.data.teacher`), and ``warped:LENGTH:SEED:SPEC`` makes LENGTH pairs with exact flow from the first
+frames of another spec's pairs (``warped:2000:0:video:clip.mp4``; :mod:`nccflow.data.warped`).
 """
 
 from __future__ import annotations
@@ -19,6 +21,8 @@ from .benchmarks import KITTI2012, KITTI2015, FlyingChairs, FlyingThings3D, KITT
 from .cleaning import CleaningConfig
 from .footage import FrameFolder, Video
 from .synthetic import SyntheticFlow
+from .teacher import TeacherPairs
+from .warped import WarpedFrames
 
 __all__ = ["from_spec", "SPEC_NAMES", "DatasetSpecError"]
 
@@ -28,7 +32,7 @@ class DatasetSpecError(ValueError):
 
 SPEC_NAMES = ("chairs", "sintel-clean", "sintel-final", "sintel", "kitti2015", "kitti2012", "kitti2015-occ",
               "kitti2015-noc", "kitti2012-occ", "kitti2012-noc", "kitti-multiview", "things", "frames", "video",
-              "synthetic")
+              "synthetic", "teacher", "warped")
 
 
 def _one(spec: str, footage: CleaningConfig | None, **synthetic_options) -> Dataset:
@@ -54,8 +58,16 @@ def _build(spec: str, footage: CleaningConfig | None, **synthetic_options) -> Da
         except ValueError as e:
             raise DatasetSpecError(f"dataset spec {spec!r}: expected synthetic[:LENGTH[:SEED]] with integers") from e
         return SyntheticFlow(length=length, seed=seed, **synthetic_options)
+    if name == "warped":
+        length, seed, inner = (rest.split(":", 2) + ["", "", ""])[:3]
+        if not (length.isdigit() and seed.isdigit() and inner):
+            raise DatasetSpecError(f"dataset spec {spec!r}: expected warped:LENGTH:SEED:SPEC with integers and a "
+                                   "dataset spec (warped:2000:0:video:clip.mp4)")
+        return WarpedFrames(_one(inner, footage, **synthetic_options), int(length), int(seed))
     if not rest:
         raise DatasetSpecError(f"dataset spec {spec!r}: expected {name}:ROOT[:SPLIT]")
+    if name == "teacher":
+        return TeacherPairs(rest)
     # The split is the last field only when it is a known word, so Windows-like roots with ':' still parse.
     root, _, split = rest.rpartition(":")
     known = {"train", "val", "validation", "all", "training", "test", "testing", "TRAIN", "TEST"}

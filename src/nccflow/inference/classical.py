@@ -20,7 +20,7 @@ from ..models.fitting import check_images
 from .refinement import grey_u8, opencv_threads
 
 __all__ = ["CLASSICAL", "classical_applies", "classical_flow", "classical_flows", "dis_flow", "fit_homography",
-           "homography_flow"]
+           "homography_flow", "rlof_flow"]
 
 # The classical candidates the estimator knows, by the name its ``classical`` option takes: OpenCV's DIS, and the
 # dominant homography of DIS's flow (:func:`homography_flow`).
@@ -79,6 +79,45 @@ def dis_flow(image1: Tensor, image2: Tensor) -> Tensor:
         flows = [torch.from_numpy(dis.calc(_grey_u8(x), _grey_u8(y), None)).permute(2, 0, 1)
                  for x, y in zip(image1, image2)]
     return torch.stack(flows).to(image1.device)
+
+
+def rlof_flow(image1: Tensor, image2: Tensor) -> Tensor:
+    """OpenCV-contrib's dense robust local optical flow (``cv2.optflow.createOptFlow_DenseRLOF``, its default
+    parameters: Senst et al. 2012-2016, sparse RLOF on a grid interpolated by edge-preserving interpolation), on
+    the RGB images at the input resolution, one pair at a time on the CPU. A baseline of
+    ``experiments/real_motion.py`` and the teacher of the distilled models (:mod:`nccflow.inference.teacher`).
+
+    Args:
+        image1, image2: (B, 3, H, W) RGB in [0, 1].
+
+    Returns:
+        (B, 2, H, W) float32 flow in px from image1 to image2, on image1's device.
+
+    Raises:
+        ValueError: images that are not a batch of float pairs in [0, 1], or frames smaller than DIS takes
+            (:data:`DIS_MIN_SIDES`; RLOF's pyramid needs at least as much), in one line.
+        ImportError: an OpenCV without the contrib modules (``opencv-contrib-python-headless`` has them).
+    """
+    import cv2
+
+    check_images(image1, image2, "rlof_flow")
+    b, _, h, w = image1.shape
+    if not classical_applies("dis", h, w):
+        raise ValueError(f"rlof_flow: needs frames with both sides >= {DIS_MIN_SIDES[0]} px and one >= "
+                         f"{DIS_MIN_SIDES[1]} px, got {h}x{w}")
+    if not hasattr(cv2, "optflow"):
+        raise ImportError("rlof_flow needs OpenCV's contrib modules: pip install opencv-contrib-python-headless "
+                          "(in place of opencv-python-headless; both install cv2)")
+    if b == 0:
+        return torch.zeros(0, 2, h, w, device=image1.device)
+
+    def bgr(x: Tensor) -> np.ndarray:
+        return np.ascontiguousarray((x.float().cpu().clamp(0, 1) * 255).round().byte().permute(1, 2, 0).numpy()[..., ::-1])
+
+    rlof = cv2.optflow.createOptFlow_DenseRLOF()
+    with opencv_threads():
+        flows = [torch.from_numpy(rlof.calc(bgr(x), bgr(y), None)).permute(2, 0, 1) for x, y in zip(image1, image2)]
+    return torch.stack(flows).float().to(image1.device)
 
 
 def fit_homography(flow: Tensor, points: int = HOMOGRAPHY_POINTS,

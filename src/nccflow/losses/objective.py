@@ -5,6 +5,12 @@
 computed for the forward and the backward flow and averaged over the two directions, as in UFlow. Paper
 defaults: a1 = 1, a2 = 4 (first order), a3 = a4 = 0.01, a5 = 0 for the first half of training and then a
 constant (UFlow: 0.6 after a linear ramp). A weight of 0 skips the computation of its term.
+
+Beside eq. (3), the ``distill`` term (weight 0 in every paper preset, so it is not computed there) pulls the
+forward flow towards a target flow where the batch has one: a classical teacher's flow on real pairs
+(:mod:`nccflow.inference.teacher`) or the known flow of pairs made from real frames by a known motion
+(:mod:`nccflow.data.warped`). The paper's self-supervision (a5) is already distillation, from the network itself;
+this one starts from a teacher that is stronger than the student.
 """
 
 from __future__ import annotations
@@ -24,7 +30,7 @@ from .selfsup import crop_and_resize, selfsup_loss
 from .smoothness import smoothness_loss
 
 __all__ = ["LossConfig", "UnsupervisedObjective", "LossContext", "Term", "TERMS", "register_term", "flows_both_ways",
-           "upsample_to", "WEIGHTS"]
+           "upsample_to", "WEIGHTS", "distill_loss"]
 
 # The weights a1..a5 of eq. (3), fields of LossConfig.
 WEIGHTS = ("census", "smooth", "non_intersection", "non_blocking", "selfsup")
@@ -48,6 +54,7 @@ class LossConfig:
             value over the ramp (a training configuration's ``selfsup_start_fraction`` sets the start at parse).
         selfsup_crop: pixels cropped on each side for the student; sigma_teacher / sigma_student: UFlow's
             Gaussian consistency constants.
+        distill: the weight of the ``distill`` term (not in the paper; module docstring, :func:`distill_loss`).
     """
 
     census: float = 1.0
@@ -65,6 +72,7 @@ class LossConfig:
     sigma_student: float = 0.03
     occlusion: str = "wang"
     occlusion_after_steps: int = 0
+    distill: float = 0.0
 
     def __post_init__(self) -> None:
         if self.occlusion not in OCCLUSION_METHODS:
@@ -73,7 +81,7 @@ class LossConfig:
             raise ValueError(f"penalty must be one of {PENALTIES}, got {self.penalty!r}")
         if self.smooth_order not in (1, 2):
             raise ValueError(f"smooth_order must be 1 or 2, got {self.smooth_order}")
-        for name in WEIGHTS:
+        for name in (*WEIGHTS, "distill"):
             if getattr(self, name) < 0:
                 raise ValueError(f"loss weight {name} must be >= 0, got {getattr(self, name)}")
 
@@ -141,6 +149,8 @@ class LossContext:
         flows_low: ``"fw"`` / ``"bw"`` -> the network's finest (1/4) flow (B, 2, H/4, W/4), float32.
         masks: ``"fw"`` / ``"bw"`` -> (B, 1, H, W) visibility (1 = visible and inside the frame) of each direction.
         direction: ``"fw"`` or ``"bw"`` for a per-direction term (see :class:`Term`), None otherwise.
+        targets: None, or ``{"flow": (B, 2, H, W) px, "valid": (B, 1, H, W) in [0, 1]}``: a target for the
+            forward flow where ``valid`` (a teacher's or a known one), for the ``distill`` term.
     """
 
     config: LossConfig
@@ -154,6 +164,7 @@ class LossContext:
     flows_low: dict
     masks: dict
     direction: str | None = None
+    targets: dict | None = None
 
     def along(self, direction: str) -> LossContext:
         """The context of one direction: ``"fw"`` (image1 -> image2) or ``"bw"`` (image2 -> image1)."""
@@ -257,6 +268,25 @@ def selfsup_term(ctx: LossContext) -> Tensor:
     return 0.5 * (forward + backward)
 
 
+def distill_loss(flow: Tensor, target: Tensor, valid: Tensor, eps: float = 1e-3) -> Tensor:
+    """Mean end-point distance between ``flow`` and ``target`` over the ``valid`` pixels:
+    sum_p v(p) sqrt(|f(p) - t(p)|^2 + eps^2) / sum_p v(p) (px; 0 where nothing is valid).
+
+    Args:
+        flow, target: (B, 2, H, W) px. valid: (B, 1, H, W) weights in [0, 1].
+    """
+    dist = ((flow - target) ** 2).sum(1, keepdim=True).add(eps**2).sqrt()
+    return (dist * valid).sum() / valid.sum().clamp_min(1.0)
+
+
+def distill_term(ctx: LossContext) -> Tensor:
+    """The ``distill`` term: :func:`distill_loss` of the forward flow at the image size against the batch's
+    target flow (zero where the batch has no targets)."""
+    if ctx.targets is None:
+        return ctx.flows["fw"].new_zeros(())
+    return distill_loss(ctx.flows["fw"], ctx.targets["flow"].float(), ctx.targets["valid"].float())
+
+
 # The terms of eq. (3), in order; their weights are the LossConfig fields a1..a5.
 TERMS: dict[str, Term] = {}
 
@@ -276,12 +306,13 @@ register_term(Term("non_intersection", non_intersection_term, lambda cfg, step: 
 register_term(Term("non_blocking", non_blocking_term, lambda cfg, step: cfg.non_blocking))
 register_term(Term("selfsup", selfsup_term, lambda cfg, step: cfg.selfsup_weight(step), per_direction=False,
                    log_weight=True))
+register_term(Term("distill", distill_term, lambda cfg, step: cfg.distill, per_direction=False))
 
 
 class UnsupervisedObjective:
     """Callable computing eq. (3) for a batch of image pairs, as a list of :class:`Term`.
 
-    ``objective(model, image1, image2, step, net_image1=None, net_image2=None)`` runs the network once for both
+    ``objective(model, image1, image2, step, net_image1=None, net_image2=None, targets=None)`` runs the network once for both
     directions (:func:`flows_both_ways`), builds the shared :class:`LossContext` (flows at the image size,
     visibility masks), and sums the weighted terms. It returns ``(total, terms)``: ``total`` the scalar to
     minimise and ``terms`` a dict of detached scalars: every weighted-in term (unweighted value), the weight of
@@ -302,9 +333,11 @@ class UnsupervisedObjective:
             raise ValueError(f"objective terms must have distinct names, got {names}")
 
     def context(self, model: nn.Module, image1: Tensor, image2: Tensor, step: int = 0,
-                net_image1: Tensor | None = None, net_image2: Tensor | None = None) -> LossContext:
+                net_image1: Tensor | None = None, net_image2: Tensor | None = None,
+                targets: dict | None = None) -> LossContext:
         """The shared context of one batch: the network's flows both ways, brought to the image size, and the
-        visibility of each direction (occlusion masking starts at ``occlusion_after_steps``)."""
+        visibility of each direction (occlusion masking starts at ``occlusion_after_steps``); ``targets`` as
+        :attr:`LossContext.targets`."""
         cfg = self.config
         n1 = image1 if net_image1 is None else net_image1
         n2 = image2 if net_image2 is None else net_image2
@@ -315,11 +348,11 @@ class UnsupervisedObjective:
         method = cfg.occlusion if step >= cfg.occlusion_after_steps else "none"
         masks = {k: visibility(full[k], full[o], method) * in_frame_mask(full[k]) for k, o in (("fw", "bw"),
                                                                                                 ("bw", "fw"))}
-        return LossContext(cfg, step, model, image1, image2, n1, n2, full, low, masks)
+        return LossContext(cfg, step, model, image1, image2, n1, n2, full, low, masks, targets=targets)
 
     def __call__(self, model: nn.Module, image1: Tensor, image2: Tensor, step: int = 0,
-                 net_image1: Tensor | None = None, net_image2: Tensor | None = None):
-        ctx = self.context(model, image1, image2, step, net_image1, net_image2)
+                 net_image1: Tensor | None = None, net_image2: Tensor | None = None, targets: dict | None = None):
+        ctx = self.context(model, image1, image2, step, net_image1, net_image2, targets)
         low = ctx.flows_low["fw"]
         terms: dict[str, Tensor] = {"visible_fraction": ctx.masks["fw"].mean().detach()}
         total = low.new_zeros(())

@@ -46,13 +46,18 @@ class AugmentedPairs(Dataset):
     """Training view of a dataset: geometric augmentation, then the photometric one (what the network sees,
     ``net_images``), both seeded by the sample's own seed (the second item of a :func:`step_batch` pair).
 
+    With ``targets``, every item also has ``flow`` (2, H, W) px and ``valid`` (1, H, W) float: the sample's own
+    flow, transformed with its frames, or zeros and nothing valid for a sample without one (so that parts with
+    and without targets share a batch).
+
     Args:
         dataset: the training pairs.
         augment: the configuration's ``augment`` section (:class:`nccflow.training.config.AugmentConfig`).
+        targets: pass the samples' flows on (``data.flow_targets``).
     """
 
-    def __init__(self, dataset: Dataset, augment: AugmentConfig) -> None:
-        self.dataset, self.augment = dataset, augment
+    def __init__(self, dataset: Dataset, augment: AugmentConfig, targets: bool = False) -> None:
+        self.dataset, self.augment, self.targets = dataset, augment, targets
         self.photometric = PhotometricAugmentation(augment.photometric_options) if augment.photometric else None
 
     def __len__(self) -> int:
@@ -65,4 +70,14 @@ class AugmentedPairs(Dataset):
         if self.photometric is not None:
             a, b = self.photometric(sample["images"][0:1], sample["images"][1:2], torch.Generator().manual_seed(seed))
             out["net_images"] = torch.cat([a, b])
+        if self.targets:
+            images = sample["images"]
+            flow = sample.get("flow")
+            if flow is None:
+                out["flow"] = images.new_zeros(2, *images.shape[-2:])
+                out["valid"] = images.new_zeros(1, *images.shape[-2:])
+            else:
+                valid = sample.get("valid")
+                out["flow"] = flow.float()
+                out["valid"] = (valid.float() if valid is not None else images.new_ones(images.shape[-2:]))[None]
         return out

@@ -64,6 +64,9 @@ class DataConfig:
         footage: how ``video`` and ``frames`` specs are cleaned (scene cuts, letterbox bars, static pairs).
         workers: DataLoader workers per process.
         val_max_samples: evaluate only the first N pairs of each validation set; None for the whole set.
+        flow_targets: training parts that carry a flow (``teacher`` and ``warped`` specs, ``synthetic`` scenes)
+            pass it to the objective as the ``distill`` term's target; parts without one get none (their pixels
+            are not valid). False: every part gives frames only, as unsupervised training needs.
     """
 
     train: str = "synthetic:2000:0"
@@ -72,6 +75,7 @@ class DataConfig:
     footage: CleaningConfig = field(default_factory=CleaningConfig)
     workers: int = 2
     val_max_samples: int | None = 64
+    flow_targets: bool = False
 
 
 @dataclass(frozen=True)

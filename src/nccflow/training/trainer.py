@@ -356,7 +356,8 @@ class Trainer:
 
         for spec, part in zip(_split_spec(cfg.data.train), _parts(train_set)):
             if isinstance(part, SyntheticFlow):
-                part.ground_truth = "none"  # unsupervised training reads only the frames
+                # unsupervised training reads only the frames; a distillation target needs the forward flow
+                part.ground_truth = "forward" if cfg.data.flow_targets else "none"
             if hasattr(part, "preload"):  # a video: decoded once here, shared by the loader's forked workers
                 part.preload()
             self._check_fits(spec, part)
@@ -375,7 +376,7 @@ class Trainer:
             log.warning("the validation set is the training set (%s): validation is not a held-out measure",
                         cfg.data.val)
         self.stop = cfg.optim.steps
-        self.train_set = AugmentedPairs(train_set, cfg.augment)
+        self.train_set = AugmentedPairs(train_set, cfg.augment, targets=cfg.data.flow_targets)
 
     def _check_fits(self, spec: str, dataset) -> None:
         """A crop larger than a dataset's frames, or a self-supervision crop that leaves nothing, is a
@@ -421,8 +422,11 @@ class Trainer:
         net = batch.get("net_images")
         net = net.to(device, non_blocking=True) if net is not None else images
         x1, x2, n1, n2 = (network_input(x, self.model) for x in (images[:, 0], images[:, 1], net[:, 0], net[:, 1]))
+        targets = None
+        if "flow" in batch:
+            targets = {k: batch[k].to(device, non_blocking=True) for k in ("flow", "valid")}
         with torch.autocast(device.type, dtype=self.amp_dtype or torch.float32, enabled=self.amp_dtype is not None):
-            total, terms = self.objective(self.net, x1, x2, self.step, n1, n2)
+            total, terms = self.objective(self.net, x1, x2, self.step, n1, n2, targets)
         # One host synchronisation per step for all terms (each bool() or item() of a CUDA tensor is one).
         values = torch.stack([total.detach(), *(v.to(total.device) for v in terms.values())]).tolist()
         self.host_terms = dict(zip(terms, values[1:]))  # what logging and the collapse watch read: no more syncs

@@ -1,0 +1,94 @@
+"""The learning curve of the ``footage-distill-cpu`` campaign: the network alone, measured at a checkpoint.
+
+    python experiments/distill_curve.py [--checkpoint PATH] [--label TEXT]   # appends one line to the curve
+
+Runs the network alone (one pass at a longer side of 384 and of 512 px, float32, nothing classical, no refinement) of
+the campaign's latest checkpoint (or ``--checkpoint``; ``footage-cpu`` gives the campaign's starting point) on every
+part with ground truth of ``experiments/real_motion.py`` — the real samples (Chairs, Sintel clean / final, KITTI),
+``synthetic-large``, ``footage-warped`` and ``synthetic-driving`` — and appends per-image mean EPE per group to
+``experiments/distill_curve.jsonl`` (rewritten atomically) with the step, the training time so far (from the run's
+``metrics.jsonl``) and the machine. DIS medium and DenseRLOF on the same pairs are the first line (``--baselines``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from large_motion import SyntheticDriving, WarpedFootage, synthetic_large  # noqa: E402
+from model_card import OpenCVFlow  # noqa: E402
+from paths import SAMPLE_GROUPS, SAMPLES  # noqa: E402
+from real_motion import machine  # noqa: E402
+from train_distilled_model import RUN  # noqa: E402
+
+from nccflow import load_estimator  # noqa: E402
+from nccflow.core.outputs import write_atomic  # noqa: E402
+from nccflow.data import from_spec  # noqa: E402
+from nccflow.evaluation.evaluate import evaluate  # noqa: E402
+from nccflow.models.checkpoint import load_checkpoint  # noqa: E402
+from nccflow.training.trainer import find_latest_checkpoint  # noqa: E402
+
+CURVE = Path(__file__).with_suffix(".jsonl")
+SIDES = (384, 512)
+
+
+def groups() -> dict:
+    out = {g: from_spec(s.format(SAMPLES)) for g, s in SAMPLE_GROUPS.items()}
+    out["synthetic-large"] = synthetic_large(8)
+    out["footage-warped"] = WarpedFootage(per_clip=2)
+    out["synthetic-driving"] = SyntheticDriving(8)
+    return out
+
+
+def training_seconds(run: Path, step: int) -> float:
+    """Seconds of training up to ``step``: the run's logged steps over their logged speed."""
+    total, last = 0.0, 0
+    path = run / "metrics.jsonl"
+    if not path.is_file():
+        return 0.0
+    for line in path.read_text().splitlines():
+        record = json.loads(line)
+        if "steps_per_s" in record and record["step"] <= step:
+            total += (record["step"] - last) / record["steps_per_s"]
+            last = record["step"]
+    return total
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", default=None, help="default: the campaign's latest checkpoint")
+    parser.add_argument("--baselines", action="store_true", help="also measure DIS medium and DenseRLOF")
+    parser.add_argument("--label", default="")
+    args = parser.parse_args()
+    torch.set_num_threads(min(2, torch.get_num_threads()))
+    source = args.checkpoint or str(find_latest_checkpoint(RUN))
+    step = load_checkpoint(source)["step"] if Path(source).is_file() else 0
+    data = groups()
+    methods = {f"network alone, one pass at {s}": load_estimator(source, device="cpu", precision="float32", max_side=s,
+                                                                 coarse_to_fine=(), starts=("zero",), classical=(),
+                                                                 refine=False, colour_weight=0.0,
+                                                                 homography_margins=(0.0, 0.0))
+               for s in SIDES}
+    if args.baselines:
+        methods = {"DIS medium": OpenCVFlow("dis-medium"),
+                   "DenseRLOF (OpenCV-contrib, default parameters)": OpenCVFlow("dense-rlof"), **methods}
+    for name, method in methods.items():
+        t0 = time.perf_counter()
+        row = {g: round(evaluate(method, ds, progress=False)["image"]["epe"], 3) for g, ds in data.items()}
+        record = {"method": name, "source": Path(source).name if Path(source).is_file() else source, "step": step,
+                  "training_hours": round(training_seconds(RUN, step) / 3600, 3), "label": args.label,
+                  "machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M"), "epe": row,
+                  "seconds": round(time.perf_counter() - t0, 1)}
+        print(json.dumps(record), flush=True)
+        old = CURVE.read_text() if CURVE.is_file() else ""
+        write_atomic(CURVE, old + json.dumps(record) + "\n")
+
+
+if __name__ == "__main__":
+    main()

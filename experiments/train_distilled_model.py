@@ -1,0 +1,117 @@
+"""The training campaign of ``footage-distill-cpu``: the network taught by a classical teacher and by real frames moved
+by known motions, beside the paper's objective, from the permissive footage only. Resumable over several sittings:
+
+    python experiments/train_distilled_model.py              # first sitting: teacher pairs, then training
+    python experiments/train_distilled_model.py --resume     # every later sitting (exact resume)
+    python experiments/train_distilled_model.py --weights    # write the shipped weights from the latest checkpoint
+
+What it trains on (no ground truth of any benchmark, no frame of a held-out clip):
+
+1. ``teacher``: pairs of the five training clips of ``footage-cpu`` (``train_footage_model.TRAIN_CLIPS``) at frame
+   strides 1, 2, 4 and 8 (small to large real motion), scaled to a longer side of 512 px, labelled by OpenCV-contrib's
+   DenseRLOF where its forward and backward flows agree (:func:`nccflow.inference.teacher.teacher_flow`). Written
+   once to ``runs/teacher-rlof`` (deterministic; about 0.7 s a pair on the 2-core machine), never committed.
+2. ``warped``: frames of the same clips moved by random homographies (up to 120 px at 512 px) with, in 60 % of the
+   pairs, a second real region moving on its own (:class:`nccflow.data.WarpedFrames`): exact flow and occlusions
+   on real texture, blur and compression.
+3. ``synthetic``: the built-in scenes at 256x448 with the footage preset's motion range (exact flow).
+
+The objective is the footage preset's (census, smoothness, both geometric losses with the authors' normalisation,
+self-supervision in the last 30 %) plus the ``distill`` term at :data:`DISTILL` towards each pair's target flow.
+Random 192x384 crops (the network alone is then run at a longer side of 384-512 px), batch 4, starting from
+``footage-cpu``'s weights. The run folder is ``experiments/campaign/footage-distill``; between sittings its
+latest checkpoint and ``metrics.jsonl`` are committed (``--commit-files`` lists what to add).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+from paths import FOOTAGE, ROOT
+from torch.utils.data import Subset
+from train_footage_model import TRAIN_CLIPS
+
+from nccflow.data import from_spec
+from nccflow.inference.teacher import write_teacher_pairs
+from nccflow.models.checkpoint import load_checkpoint, save_checkpoint
+from nccflow.training.config import load_config
+from nccflow.training.trainer import find_latest_checkpoint, train
+
+RUN = ROOT / "experiments" / "campaign" / "footage-distill"
+TEACHER = ROOT / "runs" / "teacher-rlof"
+WEIGHTS = ROOT / "src" / "nccflow" / "weights" / "footage-distill-cpu.pt"
+STRIDES = (1, 2, 4, 8)
+PAIRS_PER_STRIDE = 40  # per clip: 5 clips x 4 strides x 40 = 800 teacher pairs
+WARPED_PER_CLIP = 240
+DISTILL = 0.1
+STEPS = 30_000
+
+
+def clip_specs(root: Path = FOOTAGE / "permissive") -> list[str]:
+    return [clip.format(root) for clip, _ in TRAIN_CLIPS]
+
+
+def teacher_pairs():
+    """The teacher's input pairs, in a fixed order: per clip and stride, PAIRS_PER_STRIDE spread over the clip."""
+    for spec in clip_specs():
+        for stride in STRIDES:
+            clip = from_spec(f"{spec}:{stride}")
+            picks = sorted({int(i) for i in np.linspace(0, len(clip) - 1, min(PAIRS_PER_STRIDE, len(clip)))})
+            yield from Subset(clip, picks)
+
+
+def train_spec() -> str:
+    warped = [f"warped:{WARPED_PER_CLIP}:{k}:{spec}" for k, spec in enumerate(clip_specs())]
+    return "+".join([f"teacher:{TEACHER}", *warped, "synthetic:800:0"])
+
+
+def overrides(out: Path) -> list[str]:
+    return [f"data.train={train_spec()}", "data.val=synthetic:32:3000", "data.flow_targets=true",
+            "data.synthetic.size=[256,448]", "data.workers=1", "init_from=footage-cpu", f"out_dir={out}",
+            "tensorboard=false", "augment.geometric.crop_size=[192,384]", "augment.geometric.scale_range=[0.75,1.25]",
+            f"loss.distill={DISTILL}", "optim.lr=2e-4", "optim.batch_size=4", f"optim.steps={STEPS}",
+            "optim.schedule=exponential", "optim.decay_after=15000", "optim.decay_every=5000",
+            "val_every=1000", "checkpoint_every=250", "keep_last=2", "log_every=50"]
+
+
+def write_weights(out: Path) -> None:
+    latest = find_latest_checkpoint(out)
+    data = load_checkpoint(latest)
+    save_checkpoint(WEIGHTS, data["model"]["name"], data["model"]["options"], data["state_dict"], step=data["step"],
+                    config=data["config"], estimator={"max_side": 512, "train_size": [192, 384]},
+                    card="nccflow footage-distill-cpu: a small PWC-Net trained from footage-cpu on permissive footage, "
+                         "distilled from DenseRLOF and from known warps of real frames beside the NccFlow objective; "
+                         "see docs/model_card_distill.md")
+    print(f"wrote {WEIGHTS} ({WEIGHTS.stat().st_size / 2**20:.1f} MiB) from step {data['step']}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--resume", action="store_true", help="continue the run from its latest checkpoint")
+    parser.add_argument("--max-steps", type=int, default=None, help="stop this sitting after N more steps")
+    parser.add_argument("--weights", action="store_true", help="only write the weights from the latest checkpoint")
+    parser.add_argument("--out", type=Path, default=RUN)
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stdout)
+    if args.weights:
+        write_weights(args.out)
+        return
+    count = write_teacher_pairs(teacher_pairs(), TEACHER, "rlof", max_side=512,
+                                info={"clips": clip_specs(), "strides": list(STRIDES)})
+    print(f"{TEACHER}: {count} teacher pairs", flush=True)
+    cfg = load_config("footage", overrides=overrides(args.out))
+    if args.max_steps is not None:
+        from nccflow.training.trainer import Trainer
+
+        with Trainer(cfg, resume=args.resume, progress=False) as trainer:
+            trainer.run(max_steps=args.max_steps)
+        return
+    train(cfg, resume=args.resume, progress=False)
+
+
+if __name__ == "__main__":
+    main()

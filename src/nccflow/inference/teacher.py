@@ -1,0 +1,94 @@
+"""Classical teachers for distillation: a flow for real pairs that have none, and where it can be trusted.
+
+:func:`teacher_flow` runs a classical method both ways on a pair and keeps the forward flow where the two agree
+(the forward-backward test of :func:`nccflow.losses.occlusion.brox_visibility`, also used for occlusion in the
+paper's objective): a pixel whose flow the teacher cannot confirm from the other frame, occluded or mismatched, is
+left out. :func:`write_teacher_pairs` stores such pairs as a folder :class:`nccflow.data.TeacherPairs` reads, for the
+``distill`` term of the objective (:mod:`nccflow.losses.objective`).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from ..core.outputs import atomic_write, write_atomic
+from ..data.teacher import TEACHER_MANIFEST
+from ..losses.occlusion import brox_visibility
+from ..models.fitting import check_images
+from .classical import dis_flow, rlof_flow
+
+__all__ = ["TEACHERS", "teacher_flow", "write_teacher_pairs"]
+
+# The classical methods a teacher can be: OpenCV-contrib's DenseRLOF (the stronger of the two on the real samples,
+# docs/real-motion.md) and OpenCV's DIS medium.
+TEACHERS = {"rlof": rlof_flow, "dis": dis_flow}
+
+
+def teacher_flow(image1: Tensor, image2: Tensor, teacher: str = "rlof") -> tuple[Tensor, Tensor]:
+    """The teacher's forward flow and where it is confirmed by its backward flow.
+
+    Args:
+        image1, image2: (B, 3, H, W) RGB in [0, 1].
+        teacher: a name of :data:`TEACHERS`.
+
+    Returns:
+        (flow, valid): (B, 2, H, W) float32 px from image1 to image2, and (B, 1, H, W) float 0/1, 1 where
+        |f + b(x + f)|^2 <= 0.01 (|f|^2 + |b(x + f)|^2) + 0.5 and x + f lies inside the frame.
+    """
+    if teacher not in TEACHERS:
+        raise ValueError(f"teacher must be one of {', '.join(TEACHERS)}, got {teacher!r}")
+    check_images(image1, image2, "teacher_flow")
+    method = TEACHERS[teacher]
+    forward, backward = method(image1, image2), method(image2, image1)
+    h, w = forward.shape[-2:]
+    x = torch.arange(w, dtype=forward.dtype).view(1, w) + forward[:, 0]
+    y = torch.arange(h, dtype=forward.dtype).view(h, 1) + forward[:, 1]
+    inside = ((x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1))[:, None].to(forward.dtype)
+    return forward, brox_visibility(forward, backward) * inside
+
+
+def _scaled(images: Tensor, max_side: int) -> Tensor:
+    h, w = images.shape[-2:]
+    if max(h, w) <= max_side:
+        return images
+    s = max_side / max(h, w)
+    return F.interpolate(images, size=(round(h * s), round(w * s)), mode="bilinear", align_corners=False,
+                         antialias=True)
+
+
+def write_teacher_pairs(pairs: Iterable[dict], folder: str | Path, teacher: str = "rlof", max_side: int = 512,
+                        info: dict | None = None) -> int:
+    """Label ``pairs`` (standard sample dicts; only ``images`` is read) with :func:`teacher_flow` and write them to
+    ``folder`` as ``NNNNNN.npz`` files and a ``teacher.json`` (:mod:`nccflow.data.teacher`), each file atomically.
+    Frames are first scaled so that their longer side is at most ``max_side`` px (the teacher runs at that size).
+    A pair whose file already exists is skipped, so an interrupted run resumes; ``teacher.json`` is written last.
+
+    Returns:
+        The number of pairs the folder holds.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    count = 0
+    for index, sample in enumerate(pairs):
+        target = folder / f"{index:06d}.npz"
+        count += 1
+        if target.exists():
+            continue
+        images = _scaled(sample["images"].float(), max_side)
+        flow, valid = teacher_flow(images[0:1], images[1:2], teacher)
+        arrays = {"images": (images.clamp(0, 1) * 255).round().byte().permute(0, 2, 3, 1).numpy(),
+                  "flow": flow[0].permute(1, 2, 0).numpy().astype(np.float16),
+                  "valid": valid[0, 0].numpy() > 0.5}
+        with atomic_write(target) as f:
+            np.savez_compressed(f, **arrays)
+    write_atomic(folder / TEACHER_MANIFEST, json.dumps({"teacher": teacher, "max_side": max_side, "pairs": count,
+                                                        "confidence": "forward-backward (brox_visibility), in frame",
+                                                        **(info or {})}, indent=1) + "\n")
+    return count

@@ -1,0 +1,189 @@
+"""Distillation data and loss: real frames moved by known motions, teacher-labelled pairs, the ``distill`` term, and
+training batches that carry target flows (``data.flow_targets``)."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from paths import FOOTAGE
+
+from nccflow.core.warping import backward_warp
+from nccflow.data import DatasetLayoutError, DatasetSpecError, TeacherPairs, WarpConfig, WarpedFrames, from_spec
+from nccflow.data.warped import random_homography, warp_pair
+from nccflow.inference.classical import rlof_flow
+from nccflow.inference.teacher import teacher_flow, write_teacher_pairs
+from nccflow.losses.objective import LossConfig, UnsupervisedObjective, distill_loss
+from nccflow.models import build_model
+from nccflow.training.batches import AugmentedPairs
+from nccflow.training.config import SMALL_PWC, AugmentConfig
+
+TENNIS = FOOTAGE / "permissive" / "davis-tennis"
+
+
+@pytest.fixture(scope="module")
+def tennis():
+    if not TENNIS.is_dir():
+        pytest.skip(f"real footage not found at {TENNIS}")
+    return from_spec(f"frames:{TENNIS}")
+
+
+def _photo_error(sample, flow=None):
+    """Mean |frame 1 - frame 2 warped back by the flow| over the valid pixels."""
+    images, valid = sample["images"], sample["valid"]
+    flow = sample["flow"] if flow is None else flow
+    warped = backward_warp(images[1:2], flow[None])[0]
+    return float((warped - images[0]).abs().mean(0)[valid].mean())
+
+
+def test_warped_frames_flow_is_exact_on_real_frames(tennis):
+    """Warping frame 2 back by the stated flow gives frame 1 up to the added noise, at the real size (480x854 scaled
+    to 512), with objects and large motions; the same flow one pixel off does not."""
+    data = WarpedFrames(tennis, 6, seed=3)
+    moved, with_object = 0.0, 0
+    for i in range(len(data)):
+        s = data[i]
+        assert s["images"].shape == (2, 3, 288, 512) and s["flow"].shape == (2, 288, 512)
+        assert 0.2 < s["valid"].float().mean() <= 1.0
+        exact = _photo_error(s)
+        off = _photo_error(s, s["flow"] + torch.tensor([1.0, 0.0]).view(2, 1, 1))
+        assert exact < 0.025, (i, exact)  # noise 0.01 per frame, bicubic resampling
+        assert off > exact * 1.5, (i, exact, off)
+        moved = max(moved, float(s["flow"].norm(dim=0).median()))
+        with_object += int(s["flow"].flatten(1).std(1).max() > 0 and not torch.allclose(
+            s["flow"], warp_pair(s["images"][0], np.eye(3))["flow"]))
+    assert moved > 40  # large motions are drawn (translation up to 120 px)
+    a, b = data[2], WarpedFrames(tennis, 6, seed=3)[2]
+    assert torch.equal(a["images"], b["images"]) and torch.equal(a["flow"], b["flow"])
+
+
+def test_warped_object_occludes_the_background(tennis):
+    """With an object in every pair, background pixels whose destination the object covers are not valid, and the
+    object's own pixels move by its own motion (so the flow is not one homography)."""
+    data = WarpedFrames(tennis, 4, seed=11, config=WarpConfig(object_probability=1.0, translation=(30.0, 30.0),
+                                                             object_translation=(60.0, 60.0)))
+    for i in range(len(data)):
+        s = data[i]
+        speed = s["flow"].norm(dim=0)
+        assert (speed - 30).abs().min() < 3 and (speed > 45).any()  # background ~30 px and a faster object
+        assert s["valid"].float().mean() < 0.999
+        assert _photo_error(s) < 0.025
+
+
+def test_random_homography_keeps_the_large_motion_split():
+    """experiments/large_motion.py's footage-warped split draws its homographies through random_homography with the
+    defaults: the same matrix as the split's own definition of 20-200 px, 3 degrees, 5 % zoom."""
+    import math
+
+    rng = np.random.default_rng(7200)
+    m = random_homography(rng, 480, 854)
+    rng = np.random.default_rng(7200)
+    angle, zoom = math.radians(rng.uniform(-3, 3)), math.exp(rng.uniform(-0.05, 0.05))
+    mag, direction = rng.uniform(20, 200), rng.uniform(0, 2 * math.pi)
+    assert np.isclose(np.hypot(*(m[:2, :2] @ [427, 240] + m[:2, 2] - [427, 240])), mag, rtol=0.2)
+    assert np.isclose(np.linalg.det(m[:2, :2]), zoom**2) and np.isclose(math.atan2(m[1, 0], m[0, 0]), angle)
+    assert direction >= 0
+
+
+def test_warped_and_teacher_specs(tennis, tmp_path):
+    data = from_spec(f"warped:5:2:frames:{TENNIS}")
+    assert isinstance(data, WarpedFrames) and len(data) == 5 and data.seed == 2
+    for bad in ("warped:5", "warped:x:2:frames:a", "warped:5:2:"):
+        with pytest.raises(DatasetSpecError, match="warped:LENGTH:SEED:SPEC"):
+            from_spec(bad)
+    with pytest.raises(DatasetLayoutError, match="teacher.json"):
+        from_spec(f"teacher:{tmp_path}")
+
+
+def test_rlof_and_teacher_flow_find_a_known_shift(tennis):
+    """DenseRLOF on a real frame moved by (6, -4) px finds the shift; the teacher's confidence keeps most pixels and
+    drops those that leave the frame."""
+    frame = torch.nn.functional.interpolate(tennis[10]["images"][0:1], size=(240, 427), mode="bilinear",
+                                            antialias=True)[0]
+    m = np.eye(3)
+    m[:2, 2] = [6.0, -4.0]
+    pair = warp_pair(frame, m)
+    x1, x2 = pair["images"][0:1], pair["images"][1:2]
+    flow = rlof_flow(x1, x2)
+    assert flow.shape == (1, 2, 240, 427)
+    inner = flow[0, :, 20:-20, 20:-20]
+    assert abs(float(inner[0].median()) - 6) < 0.2 and abs(float(inner[1].median()) + 4) < 0.2
+    tflow, valid = teacher_flow(x1, x2, "rlof")
+    assert torch.equal(tflow, flow)
+    assert 0.8 < float(valid.mean()) < 1.0
+    assert float(valid[0, 0, :, -3:].mean()) < 0.2  # these pixels move out of the frame
+    with pytest.raises(ValueError, match="teacher must be one of"):
+        teacher_flow(x1, x2, "oracle")
+
+
+def test_teacher_folder_round_trip_and_resume(tennis, tmp_path):
+    pairs = [tennis[i] for i in (0, 5)]
+    assert write_teacher_pairs(pairs, tmp_path / "t", "dis", max_side=256, info={"clips": ["tennis"]}) == 2
+    info = json.loads((tmp_path / "t" / "teacher.json").read_text())
+    assert info["teacher"] == "dis" and info["pairs"] == 2 and info["clips"] == ["tennis"]
+    data = TeacherPairs(tmp_path / "t")
+    s = data[1]
+    assert s["images"].shape == (2, 3, 144, 256) and s["flow"].shape == (2, 144, 256) and s["valid"].dtype == torch.bool
+    resized = torch.nn.functional.interpolate(pairs[1]["images"], size=(144, 256), mode="bilinear", antialias=True)
+    flow, valid = teacher_flow(resized[0:1], resized[1:2], "dis")
+    assert torch.allclose(s["flow"], flow[0], atol=0.05)  # float16 storage
+    assert torch.equal(s["valid"], valid[0, 0] > 0.5)
+    stamp = (tmp_path / "t" / "000000.npz").stat().st_mtime_ns
+    write_teacher_pairs(pairs, tmp_path / "t", "dis", max_side=256)  # resumes: existing pairs are kept as they are
+    assert (tmp_path / "t" / "000000.npz").stat().st_mtime_ns == stamp
+    (tmp_path / "t" / "000001.npz").write_bytes(b"not a pair")
+    with pytest.raises(DatasetLayoutError, match="000001.npz: not a teacher pair"):
+        data[1]
+
+
+def test_distill_loss_against_a_float64_loop():
+    g = torch.Generator().manual_seed(0)
+    flow, target = torch.randn(2, 2, 5, 7, generator=g), torch.randn(2, 2, 5, 7, generator=g)
+    valid = (torch.rand(2, 1, 5, 7, generator=g) > 0.4).float()
+    total, count = 0.0, 0.0
+    for b in range(2):
+        for y in range(5):
+            for x in range(7):
+                d = ((flow[b, 0, y, x].double() - target[b, 0, y, x]) ** 2 + (flow[b, 1, y, x].double() - target[b, 1, y, x]) ** 2)
+                total += float(valid[b, 0, y, x]) * float((d + 1e-6) ** 0.5)
+                count += float(valid[b, 0, y, x])
+    assert float(distill_loss(flow, target, valid)) == pytest.approx(total / count, rel=1e-5)
+    assert float(distill_loss(flow, target, torch.zeros_like(valid))) == 0.0
+
+
+def test_distill_term_joins_the_objective_only_with_targets_and_weight():
+    torch.manual_seed(0)
+    net = build_model("pwc", **SMALL_PWC)
+    x1, x2 = torch.rand(2, 3, 64, 64), torch.rand(2, 3, 64, 64)
+    targets = {"flow": torch.full((2, 2, 64, 64), 3.0), "valid": torch.ones(2, 1, 64, 64)}
+    _, plain = UnsupervisedObjective(LossConfig(selfsup=0))(net, x1, x2, 0, targets=targets)
+    assert "distill" not in plain  # weight 0 (every paper preset): not computed
+    objective = UnsupervisedObjective(LossConfig(selfsup=0, distill=0.5))
+    total, terms = objective(net, x1, x2, 0, targets=targets)
+    ctx = objective.context(net, x1, x2, 0, targets=targets)
+    assert float(terms["distill"]) == pytest.approx(float(distill_loss(ctx.flows["fw"], targets["flow"], targets["valid"])),
+                                                    rel=1e-5)
+    assert float(terms["distill"]) > 2.0  # the zero-initialised heads predict ~0 against a target of (3, 3)
+    expected = sum(w * float(terms[k]) for k, w in (("census", 1.0), ("smooth", 4.0), ("non_intersection", 0.01),
+                                                     ("non_blocking", 0.01), ("distill", 0.5)))
+    assert float(total) == pytest.approx(expected, rel=1e-5)
+    total.backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in net.parameters())
+    _, none = objective(net, x1, x2, 0)
+    assert float(none["distill"]) == 0.0
+
+
+def test_batches_carry_targets_from_parts_that_have_them(tennis):
+    """A mix of a part with exact flow and a part without: every item has flow and valid, zero and not valid for the
+    frames-only part, and the flow follows the crop and the flip."""
+    mix = torch.utils.data.ConcatDataset([WarpedFrames(tennis, 3, seed=0), tennis])
+    aug = AugmentConfig(photometric=False)
+    aug = AugmentConfig(photometric=False, geometric=type(aug.geometric)(crop_size=(192, 384), prob_flip_lr=1.0))
+    pairs = AugmentedPairs(mix, aug, targets=True)
+    warped, frames = pairs[(0, 1)], pairs[(5, 1)]
+    assert warped["flow"].shape == (2, 192, 384) and warped["valid"].shape == (1, 192, 384)
+    assert warped["valid"].mean() > 0.2 and frames["valid"].sum() == 0 and frames["flow"].abs().sum() == 0
+    back = backward_warp(warped["images"][1:2], warped["flow"][None])[0]
+    valid = warped["valid"][0] > 0.5
+    assert float((back - warped["images"][0]).abs().mean(0)[valid].mean()) < 0.03
+    assert "flow" not in AugmentedPairs(mix, aug)[(0, 1)]
