@@ -19,6 +19,7 @@ from nccflow.losses.smoothness import edge_weights, smoothness_loss
 from nccflow.models import build_model
 from nccflow.models.checkpoint import save_checkpoint
 
+from . import reference_photometric as reference
 from .standins import write_kitti
 
 TINY = dict(channels=8, decoder_widths=(16, 16, 8, 8, 8), refine_widths=(16, 16, 8, 8, 8, 8))
@@ -83,6 +84,65 @@ def test_level_dropout_draws_once_per_direction():
     assert sum(not torch.equal(f[0], f[1]) for f in split) >= 3
 
 
+BOTH_WAYS_MUTATION = ("src/nccflow/models/pwc.py, PWCFlow.forward: in the both_ways branch return "
+                      "self._decode(feats, swapped, groups) instead of 2 * groups (one draw for both directions)")
+
+
+def test_level_dropout_draws_once_per_direction_on_the_training_path(monkeypatch):
+    """The path PWCFlow training takes (``flows_both_ways`` -> ``forward(both_ways=True)``) against UFlow's two
+    calls, one per direction, each drawing one keep factor per level for its whole batch.
+
+    The reference: every one of the 2^5 keep patterns (four decoded levels and the refinement) forced in a
+    separate one-direction call, a -> b and b -> a. Each step of the real path must give, in each direction, the
+    flow of exactly one pattern, the same for both pairs of the batch (one draw per call), and over 12 steps the
+    two directions must have drawn different patterns, each level on its own at least once (p = 0.5: equal
+    by chance in all 12 steps with probability 2^-12 per level). Fails on ``BOTH_WAYS_MUTATION``: one draw for
+    the stacked batch gives both directions the same pattern in every step."""
+    import itertools
+
+    from nccflow.losses.objective import flows_both_ways
+
+    torch.manual_seed(0)
+    model = build_model("pwc", level_dropout=0.5, **TINY).train()
+    with torch.no_grad():  # non-zero biases: with UFlow's zero biases a dropped level before the refinement
+        for name, p in model.named_parameters():  # leaves it nothing to add, and two patterns would agree
+            if name.endswith("bias"):
+                p.normal_(0.0, 0.1)
+    g = torch.Generator().manual_seed(1)
+    a, b = torch.rand(1, 3, 64, 64, generator=g), torch.rand(1, 3, 64, 64, generator=g)
+    real_keep = pwc.level_keep
+    patterns = list(itertools.product((0.0, 1.0), repeat=5))
+
+    def forced(pattern):
+        calls = iter(pattern)
+        return lambda p, training, like, groups=1: like.new_full((), next(calls))
+
+    refs = {}
+    with torch.no_grad():
+        for direction, (x1, x2) in (("fw", (a, b)), ("bw", (b, a))):
+            for pattern in patterns:
+                monkeypatch.setattr(pwc, "level_keep", forced(pattern))
+                refs[direction, pattern] = model(x1, x2)[0][0]
+    monkeypatch.setattr(pwc, "level_keep", real_keep)
+
+    def which(direction, flow):
+        found = [p for p in patterns if torch.allclose(flow, refs[direction, p], rtol=0, atol=1e-5)]
+        assert len(found) == 1, f"{direction}: the flow matches {len(found)} of the 32 patterns"
+        return found[0]
+
+    drawn = []
+    with torch.no_grad():
+        for step in range(12):
+            torch.manual_seed(100 + step)
+            fw, bw = flows_both_ways(model, torch.cat([a, a]), torch.cat([b, b]))
+            assert torch.equal(fw[0][0], fw[0][1]) and torch.equal(bw[0][0], bw[0][1])  # one draw per call
+            drawn.append((which("fw", fw[0][0]), which("bw", bw[0][0])))
+    assert any(f != r for f, r in drawn), "both directions drew the same pattern in all 12 steps"
+    for level in range(5):
+        assert any(f[level] != r[level] for f, r in drawn), f"call {level}: the directions never drew differently"
+    assert {f for f, _ in drawn} != {(1.0,) * 5}  # some level was dropped at all
+
+
 def test_the_objective_runs_both_directions_as_two_groups():
     """UnsupervisedObjective passes groups=2 with the stacked forward and backward batch, to the student too."""
     calls = []
@@ -129,6 +189,97 @@ def test_second_order_smoothness_weights_are_centred_on_the_stencil():
         flow[:, 0] = (x - bend).clamp(min=0)
         value = smoothness_loss(flow, image, order=2).item()
         assert value == 0.0 if cost == 0.0 else value > 0.01
+
+
+SMOOTHNESS_MUTATION = ("src/nccflow/losses/smoothness.py, smoothness_loss: after `wx, wy = edge_weights(...)` add "
+                       "`if order == 1: wx, wy = torch.ones_like(wx), torch.ones_like(wy)` (stride-1 edge weights "
+                       "forced to 1); the (2, *) cases catch the same line for the second order")
+
+
+@pytest.mark.parametrize("order, factor", [(1, 1), (1, 4), (2, 1), (2, 4)])
+def test_smoothness_matches_a_float64_loop_of_eq2(order, factor):
+    """``smoothness_loss`` against a float64 loop of eq. (2) with UFlow's edge weighting exp(-mu mean_c |dI_c|)
+    (``tests/reference_photometric.py``), mu = 150, on a flow at the image's resolution and at 1/4 of it (the
+    image then brought down by 4x4 block means, as UFlow's two halvings do). The image is a faint texture,
+    whose weights spread over (0, 1), with a step edge across which they vanish, so that weights of 1 give
+    a loss at least 20 % larger. Fails on ``SMOOTHNESS_MUTATION``."""
+    g = torch.Generator().manual_seed(10 * order + factor)
+    h, w = 10, 12
+    flow = 2.0 * torch.randn(2, 2, h, w, generator=g, dtype=torch.float64)
+    image = 0.5 + 0.01 * factor * torch.rand(2, 3, h * factor, w * factor, generator=g, dtype=torch.float64)
+    image[..., :, (w // 2) * factor:] += 0.3
+    image[..., (h // 2) * factor:, :] -= 0.2
+    expected = reference.smoothness(flow.numpy(), image.numpy(), order)
+    assert smoothness_loss(flow, image, order=order).item() == pytest.approx(expected, rel=1e-9, abs=0)
+    assert reference.smoothness(flow.numpy(), image.numpy(), order, mu=0.0) > 1.2 * expected
+    # float32, the training dtype, within its rounding
+    assert smoothness_loss(flow.float(), image.float(), order=order).item() == pytest.approx(expected, rel=1e-5)
+
+
+CENSUS_MUTATIONS = (
+    "src/nccflow/losses/photometric.py, _census_from_half_the_offsets: `0.81 + d1 * d1` -> `0.9 + d1 * d1`",
+    "src/nccflow/losses/photometric.py, _census_from_half_the_offsets: `e / (0.1 + e)` -> `e / (0.2 + e)`",
+    "src/nccflow/losses/photometric.py: _GREY = (0.2989, 0.5870, 0.1140) -> (1 / 3, 1 / 3, 1 / 3)",
+    "src/nccflow/losses/photometric.py, census_loss: `patch: int = 7` -> `patch: int = 5`",
+    "src/nccflow/losses/photometric.py, robust_l1: `q: float = 0.4` -> `q: float = 0.5`",
+    "src/nccflow/losses/photometric.py, _CensusLoss.backward: `0.81 * torch.rsqrt(s2)` -> `0.9 * torch.rsqrt(s2)` "
+    "(the gradient check)",
+    "src/nccflow/losses/photometric.py, census_transform: `0.81 + diff * diff` -> `0.9 + diff * diff` "
+    "(the descriptor check)",
+)
+
+
+def _census_inputs(h=14, w=16):
+    """A faint texture (grey differences of a few levels, where 0.81 and 0.1 matter) with a bright square (large
+    differences), the second frame a noisy copy, and a mask with holes; float64."""
+    g = torch.Generator().manual_seed(4)
+    image = 0.5 + 4.0 / 255 * torch.rand(2, 3, h, w, generator=g, dtype=torch.float64)
+    image[..., 4:9, 5:11] += 0.3
+    warped = image + 1.5 / 255 * torch.randn(2, 3, h, w, generator=g, dtype=torch.float64)
+    warped[1, :, :, 8:] = torch.roll(warped[1, :, :, 8:], 1, dims=-1)
+    mask = (torch.rand(2, 1, h, w, generator=g, dtype=torch.float64) > 0.25).double()
+    return image, warped, mask
+
+
+def test_census_loss_matches_a_float64_loop_of_uflows_definitions():
+    """Eq. (1)'s census term against a float64 loop of UFlow's definitions (``tests/reference_photometric.py``:
+    BT.601 grey x 255, 7x7 patch with zeros outside, d / sqrt(0.81 + d^2), soft Hamming with 0.1, (|x| + 0.01)^0.4,
+    the 3-pixel border of the mask zeroed): the loss (each image normalised by its own mask, then the batch mean,
+    as ``census_loss`` documents), the distance map of the fused path and of census_transform + soft_hamming, and
+    the gradient with respect to the warped frame by central differences of the loop. Fails on each of
+    ``CENSUS_MUTATIONS``."""
+    from nccflow.losses.photometric import census_distance, census_loss, census_transform, soft_hamming
+
+    image, warped, mask = _census_inputs()
+    np_image, np_warped, np_mask = image.numpy(), warped.numpy(), mask.numpy()
+    hamming = np.stack([reference.census_hamming(np_image[i], np_warped[i]) for i in range(2)])[:, None]
+    per_image = [reference.census_loss(np_image[i], np_warped[i], np_mask[i, 0]) for i in range(2)]
+    # the constants matter on these inputs: the loss moves by more than 1 % when any one of them does
+    assert abs(reference.census_loss(np_image[0], np_warped[0], np_mask[0, 0], patch=5) - per_image[0]) > \
+        0.01 * per_image[0]
+
+    grey = torch.from_numpy(np.stack([reference.grey255(x) for x in np_image]))[:, None]
+    grey_w = torch.from_numpy(np.stack([reference.grey255(x) for x in np_warped]))[:, None]
+    assert torch.allclose(census_distance(grey, grey_w), torch.from_numpy(hamming), rtol=1e-10, atol=1e-10)
+    assert torch.allclose(soft_hamming(census_transform(image), census_transform(warped)), torch.from_numpy(hamming),
+                          rtol=1e-10, atol=1e-10)
+
+    x = warped.clone().requires_grad_(True)
+    loss = census_loss(image, x, mask)
+    assert loss.item() == pytest.approx(float(np.mean(per_image)), rel=1e-10)
+    (grad,) = torch.autograd.grad(loss, x)
+    step = 1e-6
+    for b, c, y, xx in ((0, 0, 6, 7), (0, 1, 3, 3), (1, 2, 8, 9), (1, 0, 10, 12), (0, 2, 4, 5)):
+        def at(delta):
+            moved = np_warped[b].copy()
+            moved[c, y, xx] += delta
+            return reference.census_loss(np_image[b], moved, np_mask[b, 0]) / 2  # the batch mean of two images
+        numeric = (at(step) - at(-step)) / (2 * step)
+        assert abs(numeric) > 1e-3
+        assert grad[b, c, y, xx].item() == pytest.approx(numeric, rel=1e-5), (b, c, y, xx)
+    # float32, the training dtype, within its rounding
+    assert census_loss(image.float(), warped.float(), mask.float()).item() == \
+        pytest.approx(float(np.mean(per_image)), rel=1e-5)
 
 
 def _translated_pair(h, w, dx):
