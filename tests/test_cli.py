@@ -55,6 +55,55 @@ def test_eval_prints_table_and_writes_json_csv(trained, tmp_path, samples):
     assert list((tmp_path / "flows").rglob("*.flo"))
 
 
+EVAL_PRECISION_MUTATION = ("src/nccflow/cli/main.py, build_parser: the eval parser's `common(p, precision=\"benchmark\")` "
+                           "-> `common(p)` (--precision defaults to auto again)")
+
+
+def test_eval_is_float32_unless_asked_and_every_output_says_which_inference(tmp_path, capsys, monkeypatch):
+    """On a machine with bfloat16 in hardware (simulated: ``auto`` would pick bfloat16 there), ``nccflow eval``'s
+    figures are float32 unless ``--precision`` asks otherwise, and the printed notes, results.json and results.csv
+    each name the inference: the network alone, one pass at the checkpoint's training size, and the precision.
+    Other commands keep ``auto``. Fails on ``EVAL_PRECISION_MUTATION``."""
+    import nccflow.core.precision as precision
+    from nccflow.cli.main import build_parser
+
+    monkeypatch.setattr(precision, "fast_bfloat16", lambda device: True)
+    tiny = dict(channels=8, decoder_widths=(16, 16, 8, 8, 8), refine_widths=(16, 16, 8, 8, 8, 8))
+    ckpt = save_checkpoint(tmp_path / "m.pt", "pwc", tiny, build_model("pwc", **tiny).state_dict(), step=3,
+                           config={"augment": {"geometric": {"resize_to": [64, 96]}}})
+    for run, (flag, expected) in enumerate((([], "float32"), (["--precision", "auto"], "bfloat16"),
+                                            (["--precision", "bfloat16"], "bfloat16"))):
+        out = tmp_path / f"eval{run}"
+        assert main(["eval", "--checkpoint", str(ckpt), "--data", "synthetic:2:5", "--out", str(out), "--device",
+                     "cpu", "--no-progress", *flag]) == 0
+        label = f"network alone, one pass at 64x96, {expected}"
+        printed = capsys.readouterr().out
+        assert f"inference: {label}" in printed and f"precision: {expected}" in printed, printed
+        result = json.loads((out / "results.json").read_text())["synthetic:2:5"]
+        assert result["precision"] == expected and result["settings"]["precision"] == expected
+        assert result["inference"] == label
+        rows = list(csv.DictReader(open(out / "results.csv")))
+        assert len(rows) == 2 and all(r["precision"] == expected and r["inference"] == label for r in rows)
+    assert build_parser().parse_args(["submit", "sintel", "--data", "d", "--out", "o"]).precision == "float32"
+    assert build_parser().parse_args(["infer", "a", "b", "--out", "o"]).precision == "auto"
+
+
+def test_inference_label_names_the_pipeline():
+    """The shipped default's settings read as a pipeline with each of its stages; switching them all off reads as
+    the network alone."""
+    from nccflow.evaluation.evaluate import inference_label
+    from nccflow.inference.shipped import SHIPPED_MODELS
+
+    settings = dict(SHIPPED_MODELS["footage-cpu"].inference, precision="float32")
+    assert inference_label(settings) == ("pipeline: passes at 192 px then at a longer side of at most 384 px, starts "
+                                         "zero+global, + dis+homography chosen per pixel, variational refinement; "
+                                         "float32")
+    alone = dict(settings, coarse_to_fine=[], starts=["zero"], classical=[], refine=False, fuse=True)
+    assert inference_label(alone) == "network alone, one pass at a longer side of at most 384 px, float32"
+    assert inference_label({"size": [448, 1024], "precision": "bfloat16", "starts": ["zero", "global"]}) == \
+        "pipeline: one pass at 448x1024, starts zero+global; bfloat16"
+
+
 def test_infer_pair_folder_video_and_no_overwrite(trained, tmp_path, capsys):
     ckpt = str(trained / "checkpoints" / "best.pt")
     rng = np.random.default_rng(0)

@@ -62,7 +62,7 @@ def test_metrics_hand_computed():
     m = flow_metrics(pred, gt)
     assert m["epe"] == pytest.approx(3.125)
     assert m["flall"] == pytest.approx(25.0)
-    assert m["px1"] == 0.25 and m["px3"] == 0.5 and m["px5"] == 0.75
+    assert m["px1"] == 25.0 and m["px3"] == 50.0 and m["px5"] == 75.0  # percent, as flall
     assert m["s40+"] == pytest.approx(3.125) and math.isnan(m["s0-10"])
 
 
@@ -96,3 +96,42 @@ def test_shape_errors():
         flow_metrics(np.zeros((2, 2, 2)), np.zeros((3, 2, 2)))
     with pytest.raises(ValueError, match="pred"):
         flow_metrics(np.zeros((2, 2, 3)), np.zeros((2, 2, 3)))
+
+
+UNIT_MUTATIONS = (
+    "src/nccflow/core/metrics.py, _pixel_sums: `100.0 * float((err[sel] < t).sum())` -> `float((err[sel] < t).sum())` "
+    "(px1/px3/px5 as fractions again)",
+    "src/nccflow/evaluation/evaluate.py, _cell: `f\"{v:.3f}\"` -> `f\"{100 * v:.3f}\"` for the px columns (the "
+    "table scaling them a second time)",
+)
+
+
+def test_results_json_keeps_px_and_flall_in_one_unit(tmp_path):
+    """Zero flow against a ground truth of 0.5 px on half the pixels and 10 px on the other half: 50 % of the
+    pixels are within 1, 3 and 5 px and 50 % are KITTI outliers, so px1, px3, px5 and flall are all 50 (percent)
+    in results.json, results.csv and the printed table, per image and pixel-pooled. Fails on ``UNIT_MUTATIONS``."""
+    import csv
+    import json
+
+    from nccflow.evaluation.evaluate import evaluate, format_table, write_results, zero_flow_estimator
+
+    gt = torch.zeros(2, 2, 2)
+    gt[0, 0], gt[0, 1] = 0.5, 10.0
+
+    class Pairs(torch.utils.data.Dataset):
+        def __len__(self):
+            return 1
+
+        def __getitem__(self, i):
+            return {"images": torch.zeros(2, 3, 2, 2), "flow": gt, "valid": torch.ones(2, 2, dtype=torch.bool)}
+
+    results = {"pairs": evaluate(zero_flow_estimator(), Pairs(), progress=False)}
+    write_results(results, tmp_path / "results.json", tmp_path / "results.csv")
+    stored = json.loads((tmp_path / "results.json").read_text())["pairs"]
+    for agg in ("image", "pixel"):
+        assert [stored[agg][k] for k in ("px1", "px3", "px5", "flall")] == [50.0] * 4, stored[agg]
+    rows = list(csv.DictReader(open(tmp_path / "results.csv")))
+    assert len(rows) == 2 and all(float(r[k]) == 50.0 for r in rows for k in ("px1", "px3", "px5", "flall"))
+    row = next(line for line in format_table(results).splitlines() if line.startswith("| pairs | per-image"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells.count("50.000") == 4, row

@@ -244,7 +244,7 @@ def _flow_folders(specs: list[str]) -> dict[str, str]:
 
 
 def cmd_submit(args) -> int:
-    from ..evaluation.evaluate import write_kitti_submission, write_sintel_submission
+    from ..evaluation.evaluate import inference_label, write_kitti_submission, write_sintel_submission
 
     estimator = _estimator(args)
     if args.benchmark == "sintel":
@@ -253,7 +253,7 @@ def cmd_submit(args) -> int:
     else:
         path = write_kitti_submission(estimator, args.data, args.out, 2015 if args.benchmark == "kitti2015" else 2012,
                                       progress=not args.no_progress, overwrite=args.overwrite)
-    print(f"wrote the {args.benchmark} submission to {path}")
+    print(f"wrote the {args.benchmark} submission to {path} ({inference_label(estimator.settings)})")
     return 0
 
 
@@ -415,7 +415,14 @@ def build_parser() -> argparse.ArgumentParser:
                            f" (default: {DEFAULT_MODEL})")
         if checkpoint if device is None else device:
             p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 or mps (default: CUDA when available)")
-        if checkpoint and precision:
+        if checkpoint and precision == "benchmark":
+            # benchmark figures are float32 unless asked, as the trainer validates (docs/recipes.md)
+            p.add_argument("--precision", choices=PRECISION_CHOICES, default="float32",
+                           help="float32 (default: the reference, as the trainer validates, so that the figures "
+                                "compare with the paper's and with the run's validation), auto (bfloat16 where the "
+                                "device runs it in hardware, else float32) or bfloat16; the tables and results.json "
+                                "say which")
+        elif checkpoint and precision:
             p.add_argument("--precision", choices=PRECISION_CHOICES, default="auto",
                            help="auto (default: bfloat16 where the device runs it in hardware, else float32), float32 "
                                 "(the reference) or bfloat16 (2.6x faster for the shipped model on an AMX CPU, EPE "
@@ -485,7 +492,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resolution", choices=["train", "native"], default="train",
                    help="run the network at the checkpoint's training size (default; images resized, flow "
                         "rescaled back, as UFlow evaluates) or at each pair's native size")
-    common(p)
+    common(p, precision="benchmark")
     inference_flags(p)
     p.set_defaults(func=cmd_eval, requires=("data",))
 
@@ -495,7 +502,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "(required)")
     _alias(p, "--root", "data")
     p.add_argument("--out", required=True)
-    common(p)
+    common(p, precision="benchmark")
     inference_flags(p)
     p.set_defaults(func=cmd_submit, requires=("data",))
 

@@ -2,7 +2,8 @@
 
 * ``epe``: mean end-point error ||pred - gt||_2 in pixels.
 * ``flall``: KITTI outlier rate in percent, a pixel being an outlier when EPE > 3 px and EPE > 5 % of |gt|.
-* ``px1``, ``px3``, ``px5``: fraction (0..1) of pixels with EPE below 1, 3, 5 px.
+* ``px1``, ``px3``, ``px5``: percentage (0..100) of pixels with EPE below 1, 3, 5 px; in percent like ``flall``,
+  so that every rate of a results file has one unit (nccflow 0.7.1 and earlier stored them as fractions 0..1).
 * suffixes ``_noc`` / ``_occ``: the same over non-occluded / occluded pixels when a visibility mask is given.
 * ``epe_valid``: EPE over the pixels an ``invalid`` mask does not mark, when one is given (Sintel's
   ``training/invalid/``). Sintel's official EPE (``epe``) averages over *all* pixels, the invalid ones
@@ -78,7 +79,7 @@ def _pixel_sums(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray, noc: np.nda
         sums["epe" + suffix] = float(err[sel].sum())
         sums["flall" + suffix] = 100.0 * float(outlier[sel].sum())
         for t in (1, 3, 5):
-            sums[f"px{t}{suffix}"] = float((err[sel] < t).sum())
+            sums[f"px{t}{suffix}"] = 100.0 * float((err[sel] < t).sum())
     if invalid is not None:
         sel = valid & ~invalid
         sums["n_valid"] = float(sel.sum())
@@ -116,7 +117,7 @@ def flow_metrics(pred, gt, valid=None, noc=None, invalid=None) -> dict:
             changes ``epe``, which stays over every ``valid`` pixel (Sintel's official figure).
 
     Returns:
-        dict of floats: epe (px), flall (%), px1/px3/px5 (fractions), s0-10/s10-40/s40+ (px), and the
+        dict of floats: epe (px), flall (%), px1/px3/px5 (%), s0-10/s10-40/s40+ (px), and the
         masked variants. Use :class:`MetricAggregator` for per-image averages over a dataset.
     """
     agg = MetricAggregator()

@@ -25,7 +25,7 @@ from ..core.outputs import OutputFolder
 from ..data.base import DatasetLayoutError
 from ..models.base import FlowPrediction
 
-__all__ = ["evaluate", "evaluate_shard", "evaluate_label_free",
+__all__ = ["evaluate", "evaluate_shard", "evaluate_label_free", "inference_label",
            "summarize", "format_table", "write_results", "write_sintel_submission",
            "write_kitti_submission",
            "zero_flow_estimator"]
@@ -120,6 +120,44 @@ def summarize(agg: MetricAggregator, per_sample: list[dict]) -> dict:
             "per_sample": per_sample}
 
 
+def inference_label(settings: dict) -> str:
+    """Which inference made a result, in one line: whether the network ran alone (one pass from zero flow, nothing
+    added) or inside a pipeline (which stages), at which size and in which precision.
+
+    Args:
+        settings: an estimator's :attr:`~nccflow.Estimator.settings` (``size``, ``max_side``, ``precision``,
+            ``coarse_to_fine``, ``starts``, ``classical``, ``fuse``, ``refine``; missing keys read as off).
+
+    Returns:
+        e.g. ``"network alone, one pass at 448x1024, float32"`` or ``"pipeline: passes at 192 px then at a longer
+        side of at most 384 px, starts zero+global, + dis+homography chosen per pixel, variational refinement;
+        float32"``. Sizes are of the network's input (H x W in px) before padding to its multiple.
+    """
+    size = settings.get("size")
+    max_side = settings.get("max_side")
+    final = (f"{int(size[0])}x{int(size[1])}" if size else
+             f"a longer side of at most {max_side} px" if max_side else "the pair's own size")
+    coarse = list(settings.get("coarse_to_fine") or [])
+    starts = settings.get("starts") or ["zero"]
+    starts = [starts] if isinstance(starts, str) else list(starts)
+    classical = settings.get("classical") or []
+    classical = [classical] if isinstance(classical, str) else list(classical)
+    stages = []
+    if starts != ["zero"]:
+        stages.append(f"starts {'+'.join(starts)}")
+    if classical:
+        stages.append(f"+ {'+'.join(classical)} chosen per pixel")
+    if settings.get("fuse") and (coarse or starts != ["zero"]):
+        stages.append("fused with a single pass")
+    if settings.get("refine"):
+        stages.append("variational refinement")
+    precision = settings.get("precision") or "float32"
+    if not coarse and not stages:
+        return f"network alone, one pass at {final}, {precision}"
+    passes = f"passes at {', '.join(f'{s} px' for s in coarse)} then at {final}" if coarse else f"one pass at {final}"
+    return f"pipeline: {', '.join([passes, *stages])}; {precision}"
+
+
 def evaluate(estimator, dataset, max_samples: int | None = None, write_flow_dir: str | Path | None = None,
              progress: bool = True, flow_format: str = ".flo", overwrite: bool = False) -> dict:
     """Metrics of ``estimator`` on ``dataset``: against the ground truth where its samples have ``flow``, the
@@ -135,8 +173,10 @@ def evaluate(estimator, dataset, max_samples: int | None = None, write_flow_dir:
         ``{"image": {...}, "pixel": {...}, "count": n, "per_sample": [...]}`` with ground truth, ``{"label_free":
         {...}, "count": n, "per_sample": [...]}`` without; where the dataset says which
         ground truth it used (KITTI), also ``"ground_truth"``; where the estimator ran at a fixed size,
-        ``"resolution"`` ("HxW", else "native"); the network's ``"precision"``; and the ``"checkpoint"``
-        (path, step) it came from.
+        ``"resolution"`` ("HxW", else "native"); the network's ``"precision"``; ``"inference"``, the line of
+        :func:`inference_label` (network alone or which pipeline, size, precision) for an estimator with
+        ``settings``; and the ``"checkpoint"`` (path, step) it came from. ``px1``/``px3``/``px5`` and ``flall``
+        are percentages (:mod:`nccflow.core.metrics`).
     """
     count = len(dataset) if max_samples is None else min(max_samples, len(dataset))
     if _has_ground_truth(dataset):
@@ -156,20 +196,21 @@ def evaluate(estimator, dataset, max_samples: int | None = None, write_flow_dir:
         result["checkpoint"] = estimator.checkpoint
     if isinstance(getattr(estimator, "settings", None), dict):
         result["settings"] = estimator.settings  # how the numbers were made: passes, starts, fusion
+        result["inference"] = inference_label(estimator.settings)
     return result
 
 
-def _cell(v, percent: bool = False) -> str:
+def _cell(v) -> str:
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return "-"
-    return f"{100 * v if percent else v:.3f}"
+    return f"{v:.3f}"
 
 
 def _ground_truth_rows(results: dict[str, dict]) -> list[str]:
     lines = ["| dataset | aggregation | pairs | " + " | ".join(TABLE_KEYS) + " |", "|" + "---|" * (len(TABLE_KEYS) + 3)]
     for name, res in results.items():
         for agg, label in (("image", "per-image mean"), ("pixel", "pixel-pooled")):
-            cells = [_cell(res[agg].get(key, math.nan), key.startswith("px")) for key in TABLE_KEYS]
+            cells = [_cell(res[agg].get(key, math.nan)) for key in TABLE_KEYS]
             lines.append(f"| {name} | {label} | {res['count']} | " + " | ".join(cells) + " |")
     return lines
 
@@ -185,8 +226,9 @@ def _label_free_rows(results: dict[str, dict]) -> list[str]:
 
 
 def format_table(results: dict[str, dict]) -> str:
-    """Markdown tables: with ground truth one row per (dataset, aggregation), columns :data:`TABLE_KEYS` (px
-    fractions in %); without, one row per dataset of label-free figures; then notes and legends."""
+    """Markdown tables: with ground truth one row per (dataset, aggregation), columns :data:`TABLE_KEYS` (flall and
+    px1/px3/px5 in %, as stored); without, one row per dataset of label-free figures; then, per dataset, the
+    notes that say which inference made its row (network alone or pipeline, size, precision), and legends."""
     truth = {name: res for name, res in results.items() if "label_free" not in res}
     free = {name: res for name, res in results.items() if "label_free" in res}
     lines = _ground_truth_rows(truth) if truth else []
@@ -194,7 +236,7 @@ def format_table(results: dict[str, dict]) -> str:
         lines += ([""] if lines else []) + _label_free_rows(free)
     lines.append("")
     for name, res in results.items():
-        notes = [f"{k}: {res[k]}" for k in ("ground_truth", "resolution") if res.get(k)]
+        notes = [f"{k}: {res[k]}" for k in ("inference", "ground_truth", "resolution", "precision") if res.get(k)]
         if res.get("checkpoint"):
             notes.append(f"checkpoint: {res['checkpoint']['path']} (step {res['checkpoint']['step']})")
         if notes:
@@ -212,8 +254,9 @@ def format_table(results: dict[str, dict]) -> str:
 def write_results(results: dict[str, dict], json_path: str | Path, csv_path: str | Path,
                   overwrite: bool = True) -> None:
     """Write results as JSON (everything, per-sample included) and CSV (one row per dataset x aggregation,
-    with the resolution, the checkpoint and the inference settings that produced it; label-free results get the
-    aggregation ``label-free`` and their own columns), each atomically."""
+    with the resolution, the precision, the inference label, the checkpoint and the inference settings that
+    produced it; label-free results get the aggregation ``label-free`` and their own columns), each atomically.
+    EPE figures are in px; ``flall`` and ``px1``/``px3``/``px5`` in percent."""
     with OutputFolder(Path(json_path).parent, overwrite, command="eval") as folder:
         json_path, csv_path = folder.claim([Path(json_path).name, Path(csv_path).name])
         folder.write_bytes(json_path, json.dumps(results, indent=2, default=float))
@@ -225,13 +268,14 @@ def _write_csv(f, results: dict[str, dict]) -> None:
     from .labelfree import LABEL_FREE_KEYS
 
     writer = csv.writer(f)
-    writer.writerow(["dataset", "aggregation", "pairs", *TABLE_KEYS, *LABEL_FREE_KEYS, "resolution", "checkpoint",
-                     "step", "settings"])
+    writer.writerow(["dataset", "aggregation", "pairs", *TABLE_KEYS, *LABEL_FREE_KEYS, "resolution", "precision",
+                     "inference", "checkpoint", "step", "settings"])
     for name, res in results.items():
         ckpt = res.get("checkpoint") or {}
         # the estimator's inference settings (passes, starts, fusion, refinement) as compact JSON, as results.json
         settings = json.dumps(res["settings"], sort_keys=True, separators=(",", ":")) if res.get("settings") else ""
-        tail = [res.get("resolution", ""), ckpt.get("path", ""), ckpt.get("step", ""), settings]
+        tail = [res.get("resolution", ""), res.get("precision", ""), res.get("inference", ""), ckpt.get("path", ""),
+                ckpt.get("step", ""), settings]
         if "label_free" in res:
             writer.writerow([name, "label-free", res["count"], *([""] * len(TABLE_KEYS)),
                              *(res["label_free"][k] for k in LABEL_FREE_KEYS), *tail])
