@@ -39,17 +39,36 @@ def test_cost_volume_on_cuda_equals_cpu(width):
     _close(*_both(lambda a, b: cost_volume(a, b, 4), f1, f2))
 
 
+NETWORK_ALONE = dict(coarse_to_fine=(), starts=("zero",), classical=(), fuse=False, refine=False)
+BFLOAT16_MUTATIONS = (
+    "the CPU reference's precision='float32' -> 'auto' (bfloat16 on AVX-512-BF16/AMX CPUs: two bfloat16 flows "
+    "compared)",
+    "drop **NETWORK_ALONE from both estimators (footage-cpu's pipeline: DIS and the refinement at the input "
+    "resolution pull both flows together and hide the network's error)",
+)
+
+
 def test_bfloat16_estimator_on_cuda_follows_float32_on_the_cpu():
-    """The shipped default model at Sintel size: the CUDA bfloat16 network within a tenth of a pixel of the
-    CPU float32 flow on average."""
+    """The shipped default model's network alone (one pass from zero flow, no classical candidate, no fusion, no
+    refinement) at Sintel size: the CUDA bfloat16 network within a tenth of a pixel of the CPU float32 network on
+    average. Both precisions are pinned (never ``auto``) and both estimators say they run the network alone, so
+    the figure compares bfloat16 with float32 and nothing else; see ``BFLOAT16_MUTATIONS``."""
     from nccflow import load_estimator
+    from nccflow.evaluation.evaluate import inference_label
 
     g = torch.Generator().manual_seed(3)
     x1 = torch.rand(1, 3, 436, 1024, generator=g)
     x2 = torch.roll(x1, shifts=(2, 3), dims=(2, 3))
-    reference = load_estimator("footage-cpu", device="cpu").predict_batch(x1, x2).flow
-    fast = load_estimator("footage-cpu", device="cuda", precision="bfloat16").predict_batch(x1, x2).flow.cpu()
-    assert (reference - fast).norm(dim=1).mean() < 0.1
+    cpu = load_estimator("footage-cpu", device="cpu", precision="float32", **NETWORK_ALONE)
+    gpu = load_estimator("footage-cpu", device="cuda", precision="bfloat16", **NETWORK_ALONE)
+    assert cpu.precision == "float32" and gpu.precision == "bfloat16"
+    assert inference_label(cpu.settings).startswith("network alone") and inference_label(gpu.settings).startswith(
+        "network alone")
+    assert next(gpu.network.parameters()).dtype == torch.bfloat16
+    reference = cpu.predict_batch(x1, x2).flow
+    fast = gpu.predict_batch(x1, x2).flow.cpu()
+    error = (reference - fast).norm(dim=1).mean()
+    assert 0 < error < 0.1  # bfloat16 changes the flow (a zero difference would mean float32 ran twice)
 
 
 def test_census_on_cuda_equals_cpu():

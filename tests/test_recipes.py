@@ -3,13 +3,16 @@ the official layouts at the benchmarks' own sizes (Chairs 384x512, Sintel 436x10
 own augmentation, network and validation settings, unmodified apart from the data paths and the step count;
 chained as in the paper (chairs pre-training, then Sintel and KITTI from its best checkpoint)."""
 
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+import nccflow.training.trainer as trainer_module
 from nccflow.models.checkpoint import load_checkpoint
+from nccflow.models.pwc import PWCFlow
 from nccflow.training.config import ConfigError, load_config
 from nccflow.training.trainer import train
 
@@ -24,9 +27,34 @@ def layouts(tmp_path_factory):
     rng = np.random.default_rng(0)
     write_chairs(root, rng, n=3, labels="1 1 2", size=CHAIRS)
     write_sintel(root / "Sintel", rng, scenes=("alley_1",), frames=3, size=SINTEL)
-    write_kitti(root / "KITTI_multiview", rng, multiview=True, n=1, size=KITTI, gt=())
+    multiview = write_kitti(root / "KITTI_multiview", rng, multiview=True, n=1, size=KITTI, gt=())
+    # testing/ too, so that the preset's split 'all' (training and testing, as UFlow) has both to read
+    shutil.copytree(multiview / "training" / "image_2", multiview / "testing" / "image_2")
     write_kitti(root / "KITTI2015", rng, n=1, size=KITTI)
     return root
+
+
+class NetworkSpy:
+    """Records every PWCFlow call of a run: training mode and input size, and the weights at the run's first
+    training call (before any optimiser step, so the weights the run started from)."""
+
+    def __init__(self, monkeypatch):
+        self.calls, self.first_weights = [], None
+        real, spy = PWCFlow.forward, self
+
+        def forward(model, image1, image2, *args, **kwargs):
+            if model.training and spy.first_weights is None:
+                spy.first_weights = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            spy.calls.append((model.training, tuple(image1.shape[-2:])))
+            return real(model, image1, image2, *args, **kwargs)
+
+        monkeypatch.setattr(PWCFlow, "forward", forward)
+
+    def reset(self):
+        self.calls, self.first_weights = [], None
+
+    def evaluation_sizes(self):
+        return {size for training, size in self.calls if not training}
 
 
 def _run(name, tmp_path, data, init=None):
@@ -37,15 +65,43 @@ def _run(name, tmp_path, data, init=None):
     return cfg, train(cfg, progress=False)
 
 
-def test_recipes_run_at_the_real_sizes(layouts, tmp_path):
+RECIPE_MUTATIONS = (
+    "src/nccflow/training/trainer.py, Trainer.validate: `size=training_size({...})` -> `size=None` (validation at "
+    "the frames' own size, padded: KITTI's 375x1242 runs as 384x1248)",
+    "src/nccflow/training/trainer.py, Trainer._build_model: drop `self._load_init(cfg.init_from)` (stage 2 from "
+    "scratch)",
+    "src/nccflow/training/config.py, kitti preset: data.train `kitti-multiview:data/KITTI2015_multiview:all` -> "
+    "`...:training` (half the multi-view pairs)",
+)
+
+
+def test_recipes_run_at_the_real_sizes(layouts, tmp_path, monkeypatch):
+    """The three stages as the paper chains them, at the benchmarks' sizes: every validation call of the network
+    runs at the preset's training size (the size ``nccflow eval`` uses), the first training step of Sintel and
+    KITTI starts from the chairs stage's best weights exactly, and KITTI trains on the preset's own spec, split
+    ``all`` (training/ and testing/ of the multi-view frames: 15 pairs each). Fails on each of
+    ``RECIPE_MUTATIONS``."""
     root = layouts
+    spy = NetworkSpy(monkeypatch)
+    built = {}
+    real_from_spec = trainer_module.from_spec
+
+    def from_spec(spec, *args, **kwargs):
+        built[spec] = real_from_spec(spec, *args, **kwargs)
+        return built[spec]
+
+    monkeypatch.setattr(trainer_module, "from_spec", from_spec)
+
     cfg, chairs = _run("chairs", tmp_path, (f"chairs:{root}/FlyingChairs_release:train",
                                             f"chairs:{root}/FlyingChairs_release:val"))
     assert cfg.augment.geometric.resize_to == (384, 512) and cfg.loss.penalty == "released"
     assert chairs.step == 2 and chairs.best_checkpoint.name == "best.pt"
     stored = load_checkpoint(chairs.last_checkpoint)
     assert stored["config"]["augment"]["geometric"]["resize_to"] == [384, 512] and set(stored["rng"]) == {"0"}
+    assert spy.evaluation_sizes() == {(384, 512)}
+    best_chairs = load_checkpoint(chairs.best_checkpoint)["state_dict"]
 
+    spy.reset()
     cfg, sintel = _run("sintel", tmp_path, (f"sintel:{root}/Sintel:training",
                                             f"sintel-clean:{root}/Sintel:training+sintel-final:{root}/Sintel:training"),
                        init=chairs.best_checkpoint)
@@ -54,14 +110,24 @@ def test_recipes_run_at_the_real_sizes(layouts, tmp_path):
     assert all(Path(b["path"]).is_file() for b in sintel.best.values())
     val = [r for r in sintel.history if "val" in r][-1]["val"]
     assert set(val) == {"sintel-clean", "sintel-final"} and val["sintel-clean"]["epe_occ"] > 0
+    assert spy.evaluation_sizes() == {(448, 1024)}  # (padding 436 to 448 would give the same; KITTI tells them apart)
+    assert spy.first_weights.keys() == best_chairs.keys()
+    assert all(torch.equal(spy.first_weights[k], v) for k, v in best_chairs.items()), "sintel did not start from chairs"
 
-    cfg, kitti = _run("kitti", tmp_path, (f"kitti-multiview:{root}/KITTI_multiview:training",
-                                          f"kitti2015:{root}/KITTI2015:training"), init=chairs.best_checkpoint)
+    spy.reset()
+    preset_train = load_config("kitti").data.train
+    assert preset_train == "kitti-multiview:data/KITTI2015_multiview:all"
+    kitti_train = preset_train.replace("data/KITTI2015_multiview", f"{root}/KITTI_multiview")
+    cfg, kitti = _run("kitti", tmp_path, (kitti_train, f"kitti2015:{root}/KITTI2015:training"),
+                      init=chairs.best_checkpoint)
     assert cfg.augment.geometric.resize_to == (640, 640) and cfg.loss.smooth_order == 2
     assert kitti.step == 2 and set(kitti.best) == {"kitti2015/epe", "kitti2015/flall"}
     val = [r for r in kitti.history if "val" in r][-1]["val"]["kitti2015"]
     assert val["epe_noc"] > 0 and "flall_noc" in val
-    # The network sees the training size at evaluation too: the weights are UFlow-sized and finite.
+    assert spy.evaluation_sizes() == {(640, 640)}  # the 375x1242 frames resized to the training size
+    assert all(torch.equal(spy.first_weights[k], v) for k, v in best_chairs.items()), "kitti did not start from chairs"
+    assert len(built[kitti_train]) == 30  # 15 pairs of training/ and 15 of testing/
+    assert load_checkpoint(kitti.last_checkpoint)["config"]["data"]["train"] == kitti_train
     weights = load_checkpoint(kitti.last_checkpoint)["state_dict"]
     assert all(torch.isfinite(v).all() for v in weights.values())
 

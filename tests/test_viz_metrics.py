@@ -101,8 +101,8 @@ def test_shape_errors():
 UNIT_MUTATIONS = (
     "src/nccflow/core/metrics.py, _pixel_sums: `100.0 * float((err[sel] < t).sum())` -> `float((err[sel] < t).sum())` "
     "(px1/px3/px5 as fractions again)",
-    "src/nccflow/evaluation/evaluate.py, _cell: `f\"{v:.3f}\"` -> `f\"{100 * v:.3f}\"` for the px columns (the "
-    "table scaling them a second time)",
+    "src/nccflow/evaluation/evaluate.py, _cell: `return f\"{v:.3f}\"` -> `return f\"{100 * v:.3f}\"` (the table "
+    "scaling the stored percentages a second time, as it did the fractions)",
 )
 
 
