@@ -1,4 +1,4 @@
-"""The one policy of every command that writes results (train, infer, eval, export, synth, submit, demo).
+"""The one policy of every command that writes results (train, infer, eval, export, synth, submit, demo, corpus).
 
 * Every output is written atomically (:func:`atomic_write`): into a temporary name in the target folder,
   opened with ``O_CREAT | O_EXCL | O_NOFOLLOW`` (never through a link, never onto an existing file), fsynced,
@@ -7,14 +7,19 @@
 * A full disk, a quota or the file-size limit (``ulimit -f``) is one :class:`DiskFullError` naming the file.
 * A command owns its output folder while it writes (:class:`OutputFolder` as a context manager): it takes the
   folder's lock ``.nccflow.lock`` (:class:`FolderLock`; a second command is refused naming the first) and
-  records every file it writes in the folder's manifest ``.nccflow-outputs.jsonl`` (:func:`read_manifest`).
+  records every file it writes in the folder's manifest ``.nccflow-outputs.jsonl`` (:func:`read_manifest`),
+  with the file's size and sha256.
+* **The ownership rule.** A file is deleted, or replaced without ``--overwrite``, only if nccflow wrote it and
+  it is unchanged since: the manifest lists it and its size and sha256 still match (:meth:`OutputFolder.owns`).
+  A manifest row alone (one without a hash, or one a user appended) proves nothing, and a folder without a
+  manifest is never cleaned by file names.
 * An existing file is never replaced unless the user asked for it (``--overwrite``); the refusal comes
   before any work and names the first file and how many would be replaced. Nor is a file that appears while
   the command runs, or one nccflow did not write.
 * With ``--overwrite`` a command replaces exactly the files it writes, and removes the files an earlier run of
   the same command on the same source wrote (by the manifest) that this run did not write again
   (:meth:`OutputFolder.remove_stale`), so no stale result is left beside the new ones; a file the manifest does
-  not list is never removed.
+  not list, or that changed since nccflow wrote it, is never removed.
 * Writes never follow a symbolic link: a link at an output name (dangling or not) is refused, or with
   ``--overwrite`` replaced by a regular file; folders below the output folder are opened one component at a
   time without following links, so a link made while the command runs is refused, never followed.
@@ -24,6 +29,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import hashlib
 import io
 import json
 import logging
@@ -32,13 +38,14 @@ import re
 import secrets
 import shutil
 import socket
+import stat
 import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import IO
 
 __all__ = ["OutputFolder", "OutputFolderError", "FolderLock", "DiskFullError", "atomic_write", "write_atomic",
-           "read_manifest", "TEMP_SUFFIX", "LOCK", "MANIFEST"]
+           "read_manifest", "manifest_rows", "TEMP_SUFFIX", "LOCK", "MANIFEST"]
 
 log = logging.getLogger("nccflow.core.outputs")
 
@@ -107,13 +114,43 @@ def _full(e: BaseException) -> OSError | None:
     return None
 
 
+def _digest_fd(fd: int) -> dict:
+    """``{"size": bytes, "sha256": hex}`` of the open file ``fd`` (read from its start; its offset is kept)."""
+    h, size = hashlib.sha256(), 0
+    while True:
+        block = os.pread(fd, 1 << 20, size)
+        if not block:
+            return {"size": size, "sha256": h.hexdigest()}
+        h.update(block)
+        size += len(block)
+
+
+def _digest_at(dir_fd: int | None, path: str | os.PathLike) -> dict | None:
+    """The size and sha256 of the regular file ``path`` (relative to ``dir_fd`` when given), opened without
+    following a link; None when it is missing, a link or not a regular file."""
+    try:
+        fd = os.open(path, os.O_RDONLY | _NOFOLLOW | getattr(os, "O_CLOEXEC", 0), dir_fd=dir_fd)
+    except OSError:
+        return None
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            return None
+        return _digest_fd(fd)
+    finally:
+        os.close(fd)
+
+
 def _link_unsupported(e: OSError) -> bool:
     return e.errno in (errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EXDEV, errno.EMLINK, errno.ENOSYS)
 
 
 @contextlib.contextmanager
-def _atomic_in(dir_fd: int, path: Path, mode: str, overwrite: bool, encoding: str) -> Iterator[IO]:
-    """:func:`atomic_write` into the folder open as ``dir_fd`` (not closed here); ``path`` names the result."""
+def _atomic_in(dir_fd: int, path: Path, mode: str, overwrite: bool, encoding: str,
+               meta: dict | None = None, digested=None) -> Iterator[IO]:
+    """:func:`atomic_write` into the folder open as ``dir_fd`` (not closed here); ``path`` names the result.
+    ``meta``, when given, receives the written file's ``size`` and ``sha256`` (read back before the rename), and
+    ``digested(meta)`` is called then, before the rename (a manifest row of the new content: if the rename never
+    happens, the row matches nothing there, so it proves nothing)."""
     if mode not in ("wb", "w"):
         raise ValueError(f"atomic_write: mode must be 'wb' or 'w', got {mode!r}")
     name = path.name
@@ -122,13 +159,17 @@ def _atomic_in(dir_fd: int, path: Path, mode: str, overwrite: bool, encoding: st
     temp = f".{name}.{secrets.token_hex(4)}{TEMP_SUFFIX}"
     done = False
     try:
-        fd = os.open(temp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | _NOFOLLOW | getattr(os, "O_CLOEXEC", 0), 0o644,
+        fd = os.open(temp, os.O_RDWR | os.O_CREAT | os.O_EXCL | _NOFOLLOW | getattr(os, "O_CLOEXEC", 0), 0o644,
                      dir_fd=dir_fd)
         with open(fd, "wb", closefd=True) as raw:
             f = io.TextIOWrapper(raw, encoding=encoding, newline="") if mode == "w" else raw
             yield f
             f.flush()
             os.fsync(raw.fileno())
+            if meta is not None:
+                meta.update(_digest_fd(raw.fileno()))
+                if digested is not None:
+                    digested(meta)
             if mode == "w":
                 f.detach()
         if overwrite:
@@ -137,8 +178,8 @@ def _atomic_in(dir_fd: int, path: Path, mode: str, overwrite: bool, encoding: st
             try:  # a hard link never replaces what is there, even what appeared a moment ago
                 os.link(temp, name, src_dir_fd=dir_fd, dst_dir_fd=dir_fd, follow_symlinks=False)
             except FileExistsError:
-                raise FileExistsError(errno.EEXIST, "exists and was not written by nccflow (or appeared while it "
-                                      "ran); not replaced (--overwrite replaces it)", str(path)) from None
+                raise FileExistsError(errno.EEXIST, "exists and nccflow did not write it (or it changed since, or "
+                                      "appeared while nccflow ran); not replaced", str(path)) from None
             except OSError as e:
                 if not _link_unsupported(e):
                     raise
@@ -251,19 +292,47 @@ class FolderLock:
     def _owner(self) -> tuple[dict, bytes]:
         try:
             raw = self.path.read_bytes()
-            return json.loads(raw), raw
+            owner = json.loads(raw)
+            return (owner if isinstance(owner, dict) else {}), raw
         except (OSError, ValueError):
             return {}, b""
 
+    def _not_a_lock(self) -> str | None:
+        """What is wrong with an existing lock path that is not an nccflow lock file (a folder, a link, an
+        unreadable or malformed file), or None."""
+        if self.path.is_symlink():
+            return "is a symbolic link, not nccflow's lock file"
+        if self.path.is_dir():
+            return "is a folder, not nccflow's lock file"
+        if not self.path.is_file():
+            return "is not a regular file, not nccflow's lock file"
+        try:
+            owner = json.loads(self.path.read_bytes())
+        except OSError as e:
+            return f"cannot be read ({e.strerror})"
+        except ValueError:
+            owner = None
+        if not isinstance(owner, dict) or not isinstance(owner.get("pid"), int):
+            return "is not an nccflow lock (no pid in it)"
+        return None
+
     def acquire(self) -> None:
-        """Take the lock, or raise :class:`OutputFolderError` naming its owner."""
+        """Take the lock, or raise :class:`OutputFolderError` naming its owner and the lock file."""
         me = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.strftime("%Y-%m-%d %H:%M:%S"),
               "process_start": _process_start(os.getpid()), "command": self.command}
-        for _ in range(3):
+        for attempt in range(3):
             try:
                 self._create(json.dumps(me).encode())
             except FileExistsError:
                 owner, raw = self._owner()
+                wrong = self._not_a_lock()
+                if wrong is not None:
+                    if attempt == 0 and "no pid" in wrong and raw == b"":  # being written by another process
+                        time.sleep(0.05)
+                        continue
+                    raise OutputFolderError(
+                        f"{self.path}: {wrong}; nccflow cannot tell whether another command uses {self.folder}. "
+                        f"If none does, remove {self.path} and run again") from None
                 pid, same_host = owner.get("pid"), owner.get("host") == me["host"]
                 why = None
                 if same_host and isinstance(pid, int):
@@ -274,9 +343,10 @@ class FolderLock:
                 if why is None:
                     hint = (f"if that process is gone, delete {self.path}" if not same_host else
                             f"if pid {pid} is not an nccflow process (check: ps -p {pid}), delete {self.path}"
-                            if not owner.get("process_start") else "wait for it to finish")
-                    command = owner.get("command", "train" if "pid" in owner else "command")  # no command: train
-                    what = "training run" if command == "train" else f"nccflow {command}"
+                            if not owner.get("process_start") else f"wait for it to finish (lock: {self.path})")
+                    command = owner.get("command")
+                    what = ("training run" if command == "train" else f"nccflow {command}" if command else
+                            "nccflow command (a lock of an older nccflow, without the process's start time)")
                     raise OutputFolderError(
                         f"{self.folder}: in use by another {what} (pid "
                         f"{pid if pid is not None else '?'} on {owner.get('host', '?')}, since "
@@ -310,6 +380,7 @@ class FolderLock:
             temp.unlink(missing_ok=True)
 
     def release(self) -> None:
+        """Remove the lock file if this object holds it."""
         if self.owned:
             self.path.unlink(missing_ok=True)
             self.owned = False
@@ -327,12 +398,14 @@ class OutputFolder:
             with folder.atomic(paths[1]) as f: ...
 
     Entering takes ``.nccflow.lock`` (a second command into the same folder is refused naming the first),
-    reads the folder's manifest ``.nccflow-outputs.jsonl`` (every file nccflow wrote there, with the command
-    and the source it came from) and removes the temporary files of killed writes. Every write is atomic and
-    recorded in the manifest. Leaving without an error, with ``overwrite``, removes the files that an earlier
-    run of the same command on the same ``source`` wrote and this one did not write again (the results of an
-    earlier, larger run: ``infer --stride 20`` over a stride-1 run). Nothing the manifest does not list (a
-    user's file) is ever removed, nor the outputs of other sources (another clip inferred into the folder).
+    reads the folder's manifest ``.nccflow-outputs.jsonl`` (every file nccflow wrote there, with the command,
+    the source it came from, its size and sha256; a later row of a file replaces an earlier one) and removes
+    the temporary files of killed writes. Every write is atomic and recorded in the manifest. Leaving without
+    an error, with ``overwrite``, removes the files that an earlier run of the same command on the same
+    ``source`` wrote and this one did not write again (the results of an earlier, larger run: ``infer --stride
+    20`` over a stride-1 run). A file is removed (or replaced without ``overwrite``) only when :meth:`owns` it:
+    listed with a size and sha256 that still match. A user's file is never removed, even one whose name a
+    manifest row lists, nor are the outputs of other sources (another clip inferred into the folder).
 
     Without ``with``, :meth:`claim` and the writes still check and write atomically, without lock or manifest.
 
@@ -342,10 +415,12 @@ class OutputFolder:
         command: the command's name, for the lock and the manifest.
         source: what the outputs are of (an input path, a dataset spec, an export's name), the scope of stale
             removal; by default the whole folder's outputs of ``command``.
+        lock: take the folder's own lock on entering (False for a folder inside one whose lock the command
+            already holds: a corpus clip's folder ``OUT/items/<id>``, which has a manifest of its own).
     """
 
     def __init__(self, root: str | os.PathLike, overwrite: bool = False, command: str = "nccflow",
-                 source: str | None = None) -> None:
+                 source: str | None = None, lock: bool = True) -> None:
         if str(root) == "":
             raise OutputFolderError("the output folder is an empty path; name a folder")
         self.root = Path(root)
@@ -353,8 +428,11 @@ class OutputFolder:
         self.command = command
         self.source = source
         self.lock = FolderLock(self.root, command)
+        self.locking = lock
         self.earlier: dict[str, dict] = {}  # the manifest's entries (of files that exist), by relative path
         self.written: set[str] = set()  # what this command wrote (relative, posix)
+        self._meta: dict[str, dict] = {}  # size and sha256 of what this command wrote, by relative path
+        self._owned_cache: dict[str, tuple] = {}
         self._fd: int | None = None
         self._journal = None
 
@@ -368,10 +446,9 @@ class OutputFolder:
 
     def acquire(self) -> None:
         """Create the folder, take its lock, read its manifest and remove temporary files of killed writes."""
-        if self.root.is_symlink() and not self.root.is_dir():
-            raise PermissionError(errno.EACCES, "is a dangling symbolic link; not written", str(self.root))
-        self.root.mkdir(parents=True, exist_ok=True)
-        self.lock.acquire()
+        self._make_root()
+        if self.locking:
+            self.lock.acquire()
         try:
             self._fd = os.open(self.root, os.O_RDONLY | _DIRECTORY)
             self.earlier = {rel: e for rel, e in _manifest_entries(self.root).items() if self._is_file(rel)}
@@ -380,6 +457,19 @@ class OutputFolder:
         except BaseException:
             self.release(completed=False)
             raise
+
+    def _make_root(self) -> None:
+        """Create the folder; a path that exists and is not a folder (or is a dangling link) is one line."""
+        if self.root.is_symlink() and not self.root.is_dir():
+            raise PermissionError(errno.EACCES, "is a dangling symbolic link; not written", str(self.root))
+        if self.root.exists() and not self.root.is_dir():
+            raise OutputFolderError(f"{self.root}: exists and is not a folder; the output folder (--out) must be a "
+                                    "folder, new or one nccflow wrote into")
+        parent = next((q for q in self.root.parents if q.exists()), None)
+        if parent is not None and not parent.is_dir():
+            raise OutputFolderError(f"{self.root}: {parent} is a file, not a folder; the output folder (--out) "
+                                    "must lie in a folder")
+        self.root.mkdir(parents=True, exist_ok=True)
 
     def _start_manifest(self) -> None:
         if self._journal is not None:
@@ -395,7 +485,7 @@ class OutputFolder:
         entry = {"file": rel, "command": self.command}
         if self.source is not None:
             entry["source"] = self.source
-        return entry
+        return {**entry, **self._meta.get(rel, {})}
 
     def forget_earlier(self) -> None:
         """The earlier outputs were moved away or deleted (a training run's ``--overwrite``): start the manifest
@@ -423,7 +513,8 @@ class OutputFolder:
             if self._fd is not None:
                 os.close(self._fd)
                 self._fd = None
-            self.lock.release()
+            if self.locking:
+                self.lock.release()
         return removed
 
     # ---- paths
@@ -452,7 +543,9 @@ class OutputFolder:
         """Check every output ``root / rel`` before anything is written, create the folders, and return the
         paths. Raises FileExistsError (an output exists, without ``overwrite``) or PermissionError (a link or
         a path outside the folder), naming the file. Files this command already wrote are not clashes."""
-        paths = [self.root / rel for rel in relative]
+        if self._fd is None:
+            self._make_root()
+        paths = list(dict.fromkeys(self.root / self._rel(rel) for rel in relative))  # each name counted once
         clash, links = [], []
         for path in paths:
             if path.is_symlink():
@@ -489,18 +582,18 @@ class OutputFolder:
         shown = self.root / rel
         # claim() is the gate where the user is asked; here only what nccflow wrote (or was allowed to replace)
         # is replaced, never a file that appeared meanwhile or that the manifest does not list.
-        replace = self.overwrite or rel in self.written or rel in self.earlier
-        if self._fd is None:
-            with atomic_write(shown, mode, root=self.root, overwrite=replace, encoding=encoding) as f:
+        replace = self.overwrite or self.owns(rel)
+        meta: dict = {}
+        dir_fd = (_walk(self._fd, Path(rel).parent.parts, shown.parent, self.root) if self._fd is not None else
+                  _open_folder(shown.parent, self.root))
+        try:
+            # The row goes to the manifest before the rename: a kill between the two leaves a row whose hash
+            # matches the new file (nccflow's) or nothing there (the old file stays unowned), never a user's file.
+            with _atomic_in(dir_fd, shown, mode, replace, encoding, meta, lambda m: self._journal_row(rel, m)) as f:
                 yield f
-        else:
-            dir_fd = _walk(self._fd, Path(rel).parent.parts, shown.parent, self.root)
-            try:
-                with _atomic_in(dir_fd, shown, mode, replace, encoding) as f:
-                    yield f
-            finally:
-                os.close(dir_fd)
-        self.record(rel)
+        finally:
+            os.close(dir_fd)
+        self.record(rel, meta, journaled=True)
 
     def write_bytes(self, path: str | os.PathLike, data: bytes | str) -> Path:
         """Write ``data`` (bytes, or text as UTF-8) to ``path`` with :meth:`atomic`; returns the path."""
@@ -508,15 +601,91 @@ class OutputFolder:
             f.write(data)
         return self.root / self._rel(path)
 
-    def record(self, path: str | os.PathLike) -> None:
-        """Add a file this command wrote (by other means than :meth:`atomic`) to the manifest."""
+    def record(self, path: str | os.PathLike, meta: dict | None = None, journaled: bool = False) -> None:
+        """Add a file this command wrote (by other means than :meth:`atomic`) to the manifest with its size and
+        sha256 (``meta``, or read now); call it again after appending to a file (a log), so that the manifest
+        holds its current content. A path that is not a regular file is not recorded."""
         rel = self._rel(path)
-        if rel in self.written:
+        if meta is None or not meta:
+            meta = self._digest(rel)
+            if meta is None:
+                return
+        if rel in self.written and self._meta.get(rel) == meta:
             return
         self.written.add(rel)
+        self._meta[rel] = dict(meta)
+        self._owned_cache.pop(rel, None)
+        if not journaled:
+            self._journal_row(rel, meta)
+
+    def _journal_row(self, rel: str, meta: dict) -> None:
         if self._journal is not None:
-            self._journal.write(json.dumps(self._entry(rel)) + "\n")
+            entry = {"file": rel, "command": self.command, **({"source": self.source} if self.source else {}), **meta}
+            self._journal.write(json.dumps(entry) + "\n")
             self._journal.flush()
+
+    def _digest(self, rel: str) -> dict | None:
+        if self._fd is None:
+            return _digest_at(None, self.root / rel)
+        try:
+            dir_fd = _walk(self._fd, Path(rel).parent.parts, self.root / rel, self.root)
+        except OSError:
+            return None
+        try:
+            return _digest_at(dir_fd, Path(rel).name)
+        finally:
+            os.close(dir_fd)
+
+    def owns(self, path: str | os.PathLike) -> bool:
+        """Whether nccflow wrote the file ``path`` (inside the folder) and it is unchanged since: this command
+        wrote it, or the manifest lists it, with the size and sha256 it has now. A row without them (an older
+        nccflow's, or one a user added) proves nothing; a link or a folder is never owned."""
+        rel = self._rel(path)
+        entry = self._meta.get(rel) or (self.earlier if self._fd is not None else _manifest_entries(self.root)).get(rel)
+        if not entry or not isinstance(entry.get("size"), int) or not isinstance(entry.get("sha256"), str):
+            return False
+        try:
+            st = os.lstat(self.root / rel)
+        except OSError:
+            return False
+        if not stat.S_ISREG(st.st_mode) or st.st_size != entry["size"] or not self._inside(self.root / rel):
+            return False
+        key = (st.st_ino, st.st_size, st.st_mtime_ns, entry["sha256"])
+        cached = self._owned_cache.get(rel)
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        meta = self._digest(rel)
+        owned = meta is not None and meta["size"] == entry["size"] and meta["sha256"] == entry["sha256"]
+        self._owned_cache[rel] = (key, owned)
+        return owned
+
+    def remove_owned(self, relative: Iterable[str | os.PathLike] | None = None,
+                     first: Iterable[str | os.PathLike] = ()) -> tuple[list[Path], list[Path]]:
+        """Delete the files (``relative``; by default every file the manifest lists) that the folder
+        :meth:`owns`, those of ``first`` before the others (a marker, so that no half-emptied folder is
+        trusted). Returns (removed, kept): kept are the listed files that exist but are not nccflow's as
+        written (a user's, or changed since); they stay."""
+        listed = self.earlier if self._fd is not None else _manifest_entries(self.root)
+        names = [self._rel(p) for p in (relative if relative is not None else [*listed, *self.written])]
+        order = [self._rel(p) for p in first]
+        names = list(dict.fromkeys([*(n for n in order if n in names), *names]))
+        removed, kept = [], []
+        for rel in names:
+            target = self.root / rel
+            if not os.path.lexists(target):
+                continue
+            if self.owns(rel):
+                target.unlink(missing_ok=True)
+                removed.append(target)
+                self.earlier.pop(rel, None)
+                self.written.discard(rel)
+                self._meta.pop(rel, None)
+            else:
+                kept.append(target)
+        _remove_empty_folders(self.root, [self._rel(p) for p in removed])
+        if removed and self._journal is not None:
+            self._start_manifest()
+        return removed, kept
 
     # ---- removing
     def _same_run(self, entry: dict) -> bool:
@@ -532,7 +701,7 @@ class OutputFolder:
         keep = {self._rel(p) for p in keep} | self.written
         listed = self.earlier if self._fd is not None else _manifest_entries(self.root)
         stale = [rel for rel, entry in sorted(listed.items()) if rel not in keep and self._same_run(entry)
-                 and (pattern is None or Path(rel).match(pattern)) and self._is_file(rel)]
+                 and (pattern is None or Path(rel).match(pattern)) and self._is_file(rel) and self.owns(rel)]
         for rel in stale:
             (self.root / rel).unlink(missing_ok=True)
             self.earlier.pop(rel, None)
@@ -574,11 +743,12 @@ class OutputFolder:
                     os.fsync(f.fileno())
                 rel = self._rel(self.root / p.name)
                 target = self.root / rel
-                if os.path.lexists(target) and not (self.overwrite or rel in self.written or rel in self.earlier):
-                    raise FileExistsError(errno.EEXIST, "exists and was not written by nccflow (or appeared while "
-                                          "it ran); not replaced (--overwrite replaces it)", str(target))
+                if os.path.lexists(target) and not (self.overwrite or self.owns(rel)):
+                    raise FileExistsError(errno.EEXIST, "exists and was not written by nccflow (or changed since, or "
+                                          "appeared while it ran); not replaced (--overwrite replaces it)", str(target))
+                meta = _digest_at(None, p)
                 os.replace(p, target)
-                self.record(rel)
+                self.record(rel, meta)
                 moved.append(target)
         finally:
             shutil.rmtree(staged, ignore_errors=True)
@@ -599,6 +769,12 @@ def _manifest_entries(folder: str | os.PathLike) -> dict[str, dict]:
         if isinstance(rel, str) and rel and not Path(rel).is_absolute() and ".." not in Path(rel).parts:
             entries[rel] = entry
     return entries
+
+
+def manifest_rows(folder: str | os.PathLike) -> dict[str, dict]:
+    """The rows of ``folder``'s manifest by file (relative path): ``command``, ``source``, ``size``, ``sha256``
+    as recorded (the last row of a file wins; a torn line is ignored). Empty when there is no manifest."""
+    return _manifest_entries(folder)
 
 
 def read_manifest(folder: str | os.PathLike) -> list[str]:
