@@ -5,12 +5,15 @@
   is refused naming the owner, and a lock left by a process that no longer exists on this host (or whose pid
   now belongs to an unrelated process) is reported and taken over.
 * Every file the run writes (checkpoints, ``config.json``, ``metrics.jsonl``, TensorBoard events) is recorded in
-  the folder's manifest ``.nccflow-outputs.jsonl``; :meth:`RunFolder.own_checkpoints` are the checkpoints it
-  lists, the only ones rotation may delete.
+  the folder's manifest ``.nccflow-outputs.jsonl`` with its size and sha256; :meth:`RunFolder.own_checkpoints`
+  are the checkpoints it lists that are unchanged since, the only ones rotation may delete.
 * A folder that already holds a run (checkpoints or metrics) is refused for a new run unless the user resumes
   it, or asked to overwrite it: :meth:`RunFolder.clear` then moves the old run's files aside into
   ``<folder>.old-<time>`` (``move``) or deletes them (``delete``), before anything new is written. Only what the
-  manifest lists is moved or deleted: a file of the user's in the folder stays where it is.
+  manifest lists, unchanged since nccflow wrote it, is moved or deleted: a file of the user's stays where it
+  is, even one with a checkpoint's name. A folder without a manifest (a run of an nccflow before manifests, or
+  files of the user's) is never cleared by file names: a new run there is refused with what to do; resuming it
+  (the user says it is their run) adopts nccflow's names into the manifest.
 * :meth:`RunFolder.remove_stale_temps` deletes the temporary files of a checkpoint save that was killed.
 """
 
@@ -21,7 +24,7 @@ import os
 import time
 from pathlib import Path
 
-from ..core.outputs import LOCK, MANIFEST, OutputFolder, OutputFolderError, read_manifest
+from ..core.outputs import LOCK, MANIFEST, OutputFolder, OutputFolderError, manifest_rows, read_manifest
 
 __all__ = ["RunFolder", "RunFolderError", "OVERWRITE_MODES"]
 
@@ -45,6 +48,7 @@ class RunFolder:
         self.out = Path(out)
         self.lock = self.out / LOCK
         self.outputs = OutputFolder(self.out, overwrite=False, command="train")
+        self.had_manifest = False
 
     @property
     def owned(self) -> bool:
@@ -63,34 +67,54 @@ class RunFolder:
 
     def acquire(self) -> None:
         """Take the folder's lock and read its manifest, or raise :class:`RunFolderError` naming the owner."""
-        legacy = not (self.out / MANIFEST).is_file()
+        self.had_manifest = (self.out / MANIFEST).is_file()  # entering writes one
         try:
             self.outputs.acquire()
         except OutputFolderError as e:
             raise RunFolderError(str(e)) from None
-        if legacy:  # a run folder from before manifests: nccflow's own names are its run's files
-            for p in sorted({p for pattern in _LEGACY for p in self.out.glob(pattern)}):
-                if p.is_file() and not p.is_symlink():
-                    self.outputs.record(p)
+
+    def _named(self) -> list[Path]:
+        """The files of nccflow's own names (what a run folder from before manifests holds)."""
+        found = {p for pattern in _LEGACY for p in self.out.glob(pattern)}
+        return sorted(p for p in found if p.is_file() and not p.is_symlink())
+
+    def adopt_legacy(self) -> list[Path]:
+        """Resuming a run folder of an older nccflow (no manifest, or manifest rows without size and sha256):
+        record its files of nccflow's names in the manifest as they are now, so that the resumed run may replace
+        and rotate them. Only on the user's word (``--resume`` of this folder); a new run never adopts them."""
+        rows = manifest_rows(self.out)
+        has_manifest = self.had_manifest
+        adopted = [p for p in self.foreign_run() if not has_manifest or
+                   ("sha256" not in rows.get(p.relative_to(self.out).as_posix(), {"sha256": ""}))]
+        for p in adopted:
+            self.outputs.record(p)
+        if adopted:
+            log.warning("%s: resuming a run of an older nccflow; its %d file(s) of nccflow's names are now in the "
+                        "manifest", self.out, len(adopted))
+        return adopted
 
     def release(self) -> None:
+        """Flush the manifest and release the folder's lock (nothing is removed)."""
         self.outputs.release(completed=False)
 
     def has_manifest(self) -> bool:
         return (self.out / MANIFEST).is_file()
 
     def own_files(self) -> list[Path]:
-        """The files of the folder's run: what its manifest lists, or for a folder written before manifests
-        existed, the files of nccflow's own names (checkpoints, metrics, config, TensorBoard events)."""
-        if not (self.out / MANIFEST).is_file():
-            found = {p for pattern in _LEGACY for p in self.out.glob(pattern)}
-            return sorted(p for p in found if p.is_file() and not p.is_symlink())
+        """The files of the folder's run: what its manifest lists (or this run wrote) with the size and sha256
+        they still have; never a file by its name alone."""
         listed = sorted(set(read_manifest(self.out)) | self.outputs.written)
-        return [self.out / rel for rel in listed if (self.out / rel).is_file() and not (self.out / rel).is_symlink()]
+        return [self.out / rel for rel in listed if self.outputs.owns(rel)]
+
+    def foreign_run(self) -> list[Path]:
+        """The files of nccflow's names (checkpoints, metrics, config) that the folder holds but nccflow has no
+        record of writing as they are (no manifest row with a matching hash): a run it must not clear."""
+        own = set(self.own_files())
+        return [p for p in self._named() if p not in own and not p.name.endswith(".unreadable")]
 
     def own_checkpoints(self, up_to: int | None = None) -> set[Path]:
-        """The ``step_*.pt`` checkpoints this folder's run wrote (by its manifest; all of them in a folder from
-        before manifests), at most ``up_to``."""
+        """The ``step_*.pt`` checkpoints this folder's run wrote and that are unchanged since (by its manifest),
+        at most ``up_to``."""
         files = self.own_files()
         steps = {p for p in files if p.parent.name == "checkpoints" and p.name.startswith("step_")
                  and p.suffix == ".pt" and p.stem[5:].isdigit()}
@@ -101,6 +125,15 @@ class RunFolder:
         the lock. Only the run's own files (:meth:`own_files`) and its manifest are touched."""
         if mode not in OVERWRITE_MODES:
             raise ValueError(f"overwrite must be one of {OVERWRITE_MODES}, got {mode!r}")
+        foreign = self.foreign_run()
+        if foreign:
+            why = ("the folder has no manifest (.nccflow-outputs.jsonl: a run of an older nccflow, or files of "
+                   "your own)" if not self.had_manifest else "its manifest does not list them as they are "
+                   "(changed since, or not written by nccflow)")
+            raise RunFolderError(f"{self.out}: holds {foreign[0].relative_to(self.out)} ({len(foreign)} file(s) of "
+                                 f"nccflow's names) but {why}; nccflow moves or deletes only files it recorded "
+                                 "writing: move them away yourself, pass --resume to continue that run, or use "
+                                 "another --out")
         files = self.own_files()
         if self.has_manifest():
             files.append(self.out / MANIFEST)

@@ -23,6 +23,7 @@ class RunLog:
         self.active = active
         self.path = out / "metrics.jsonl"
         self.history: list[dict] = []
+        self.on_write = None  # called with the log's path after each write (the run folder's manifest follows it)
         self.writer = None
         if active and tensorboard:
             try:
@@ -32,8 +33,15 @@ class RunLog:
             except ImportError:
                 log.warning("tensorboard is not installed: no TensorBoard logs (pip install tensorboard); "
                             "metrics still go to %s", self.path)
+        self.total, self.progress = total, progress
         self.bar = tqdm(total=total, initial=start, disable=not (progress and active), desc="train",
                         dynamic_ncols=True)
+
+    def open_bar(self, start: int) -> None:
+        """A new progress bar from ``start`` when the last one was closed (the next part of a run in parts)."""
+        if getattr(self.bar, "_closed", False):
+            self.bar = tqdm(total=self.total, initial=start, disable=not (self.progress and self.active),
+                            desc="train", dynamic_ncols=True)
 
     def truncate(self, step: int) -> None:
         """Drop the records past ``step`` (the lost tail of an interrupted run) and a torn last line."""
@@ -51,6 +59,8 @@ class RunLog:
             if record.get("step", 0) <= step:
                 kept.append(line)
         write_atomic(self.path, "".join(k + "\n" for k in kept))  # never a half-rewritten log
+        if self.on_write is not None:
+            self.on_write(self.path)
 
     def record(self, record: dict) -> None:
         if not self.active:
@@ -58,13 +68,17 @@ class RunLog:
         self.history.append(record)
         with open(self.path, "a") as f:  # an OSError (full disk) propagates: the trainer says what it means
             f.write(json.dumps(record) + "\n")
+        if self.on_write is not None:
+            self.on_write(self.path)
         if self.writer is not None:
             for key, value in flat_record(record).items():
                 if key != "step" and isinstance(value, (int, float)):
                     self.writer.add_scalar(key if key.startswith("val/") else f"train/{key}", value, record["step"])
 
     def close(self) -> None:
+        """Close the progress bar and the TensorBoard writer (metrics.jsonl is opened per record)."""
         self.bar.close()
+        self.bar._closed = True
         if self.writer is not None:
             self.writer.close()
 

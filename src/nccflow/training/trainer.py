@@ -154,9 +154,10 @@ class Trainer:
         progress: show a progress bar (rank 0 only).
         overwrite, requested: as for :func:`train`.
 
-    ``self.config`` is the configuration the run uses. A trainer holds the run folder's lock until
-    :meth:`close`; as a context manager (``with Trainer(config) as trainer: trainer.run(max_steps=3)``) it
-    closes itself.
+    ``self.config`` is the configuration the run uses. A trainer holds the run folder's lock from its creation
+    until :meth:`run` returns (and :meth:`close` releases it too, for a trainer that never runs); as a context
+    manager (``with Trainer(config) as trainer: trainer.run(max_steps=3)``) it closes itself. ``Trainer(config)
+    .run(max_steps=6)`` followed by ``Trainer(config, resume=True).run()`` in the same process continues the run.
     """
 
     def __init__(self, config: TrainConfig, resume: bool | str | os.PathLike = False, progress: bool = True,
@@ -180,6 +181,7 @@ class Trainer:
                 self.log.truncate(self.step)
             if self.dist.is_main:
                 self.folder.outputs.record(self.log.path)
+                self.log.on_write = self.folder.outputs.record  # the manifest follows the appended log
         except BaseException:
             self.close()
             raise
@@ -197,15 +199,18 @@ class Trainer:
                 self.folder.release()
                 return (f"{self.folder.out}: holds another run ({held}); resuming {resume} there would mix two "
                         "runs (and rotation would delete the other's checkpoints): use another --out, or pass "
-                        f"--overwrite move|delete to set the folder's run aside first")
+                        f"--overwrite to move the folder's run aside to {self.folder.out.name}.old-<time> first "
+                        "(--overwrite --delete-old deletes it)")
             if held and (not resume or foreign):
                 if overwrite is None:
                     self.folder.release()
                     return (f"{self.folder.out}: holds another run ({held}); pass --resume to continue it, or "
-                            f"--overwrite move|delete to start a new run there (the old one moved to "
-                            f"{self.folder.out.name}.old-<time>, or deleted)")
+                            f"--overwrite to start a new run there (the old one moved to "
+                            f"{self.folder.out.name}.old-<time>; with --delete-old, deleted)")
                 moved = self.folder.clear(overwrite)
                 log.warning("%s: the earlier run was %s", self.folder.out, f"moved to {moved}" if moved else "deleted")
+            elif resume:
+                self.folder.adopt_legacy()
             self.folder.remove_stale_temps()
         except RunFolderError as e:
             return str(e)
@@ -499,7 +504,9 @@ class Trainer:
         self.own_checkpoints.add(path)
         # Rotation deletes only this run's own checkpoints (by the manifest; the folder holds no other run's).
         for old in sorted(self.own_checkpoints)[:-cfg.keep_last]:
-            old.unlink(missing_ok=True)
+            removed, kept = self.folder.outputs.remove_owned([old])  # only if unchanged since it was written
+            if kept:
+                log.warning("%s: changed since this run wrote it; not deleted by rotation", old)
             self.own_checkpoints.discard(old)
         return path
 
@@ -555,13 +562,30 @@ class Trainer:
             raise TrainingError(f"could not write config.json in {self.out}: {e.strerror or e}") from e
         log.debug("resolved configuration:\n%s", json.dumps(cfg.to_dict(), indent=2))
 
-    def run(self, max_steps: int | None = None) -> TrainResult:
+    def run(self, max_steps: int | None = None, deadline: float | None = None) -> TrainResult:
         """Train from the current step to ``optim.steps``, validating and checkpointing as configured; returns a
         :class:`TrainResult`. With ``max_steps``, stop after that many steps of this call, saving a checkpoint
-        there (the schedule still follows ``optim.steps``): a run in parts, each resumable."""
+        there (the schedule still follows ``optim.steps``): a run in parts, each resumable. With ``deadline`` (a
+        :func:`time.monotonic` time), stop after the first step that ends past it, saving a checkpoint there
+        (:attr:`TrainResult.step` says where).
+
+        The run folder's lock is released when ``run`` returns (or raises), so that another :class:`Trainer`
+        (``resume=True``), in this process or another, may continue the run; a later ``run`` of this trainer
+        takes the lock again (refused if another run holds the folder meanwhile)."""
+        d = self.dist
+        if d.is_main and not self.folder.owned:
+            self.folder.acquire()
+        try:
+            return self._run(max_steps, deadline)
+        finally:
+            if d.is_main:
+                self.folder.release()
+
+    def _run(self, max_steps: int | None, deadline: float | None) -> TrainResult:
         cfg, d = self.config, self.dist
         stop = self.stop if max_steps is None else min(self.stop, self.step + max_steps)
         self._announce()
+        self.log.open_bar(self.step)  # a later part of a run in parts gets a bar of its own
         self._collapse, interrupted, last = 0, False, None
         if self.step >= stop and d.is_main:
             log.info("the run is already at step %d of %d: nothing to train", self.step, stop)
@@ -582,6 +606,8 @@ class Trainer:
                     self._after_validation(self.validate())
                 if cfg.checkpoint_every > 0 and self.step % cfg.checkpoint_every == 0 and self.step != stop:
                     last = self.save() or last
+                if deadline is not None and self.step < stop and self.dist.broadcast(time.monotonic() >= deadline):
+                    break
         except KeyboardInterrupt as e:
             interrupted = True
             if d.is_main:
