@@ -11,19 +11,26 @@ on Ray
 
 The output folder::
 
+    OUT/.nccflow.lock               the lock every nccflow command takes (one command per folder at a time)
+    OUT/.nccflow-outputs.jsonl      the folder's manifest: corpus.json and the tables, with size and sha256
     OUT/corpus.json                 the run's settings (model, its sha256, precision, formats, stride, ...)
     OUT/results.csv, results.parquet one row per clip, in corpus order
     OUT/items/<id>/000000.flo ...   per-pair outputs (``--format``; none by default)
     OUT/items/<id>/done.json        the item's marker, written last
+    OUT/items/<id>/.nccflow-outputs.jsonl  the item's manifest (what nccflow wrote there, size and sha256)
 
-Resuming and faults: every file is written atomically (:func:`nccflow.core.outputs.atomic_write`: temporary name,
-fsync, rename), and an item's marker (its row, its source's size and modification time, the settings' digest, and
-each output's size and sha256) is written after its outputs. A rerun skips an item only when its marker is
-readable, was made with the same settings from the same source, and every file it lists is there with its size
-(and, with ``verify``, its sha256); anything else is redone from an emptied item folder. A kill at any moment
-therefore costs at most the item in flight. A clip that cannot be read is a row with ``status`` ``error`` and the
-error; it is not retried by a rerun unless its source changed or ``retry_errors`` is set. The table is rebuilt
-from the rows (every 30 s and at the end), so it never disagrees with the markers for long.
+The corpus follows the policy of :mod:`nccflow.core.outputs` (:class:`~nccflow.core.outputs.OutputFolder`): the run
+holds ``OUT``'s lock, and every file is written atomically (temporary name, fsync, rename) and recorded with its
+size and sha256, in ``OUT``'s manifest or, for a clip's outputs, in its item folder's own manifest (one writer per
+item, also on Ray). Resuming and faults: an item's marker (its row, its source's size and modification time, the
+settings' digest, and each output's size and sha256) is written after its outputs. A rerun skips an item only when
+its marker is readable, was made with the same settings from the same source, and every file it lists is there
+with its size (and, with ``verify``, its sha256); anything else is redone: the files nccflow wrote in the item's
+folder (by its manifest, unchanged since) are removed first, the marker first; one it wrote that changed since (a
+truncated output) is kept as ``NAME.changed-N``; anything else there (a user's notes) stays as it is. A kill at any moment therefore costs at most the item in flight. A clip that cannot be read is a row with
+``status`` ``error`` and the error; a rerun retries it (``retry_errors=False`` keeps it unless its source
+changed). The table is rebuilt from the rows (every 30 s and at the end), so it never disagrees with the markers
+for long.
 
 Motion magnitude is |flow| in pixels per frame pair at the frames' own size; the 95th percentile is read from a
 histogram of 1/64 px bins (exact to 1/64 px; magnitudes beyond 2048 px fall in the last bin), so memory does not
@@ -41,7 +48,6 @@ import logging
 import math
 import os
 import re
-import shutil
 import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -50,7 +56,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.io import FLOW_FORMATS, FLOW_SUFFIXES
-from ..core.outputs import DiskFullError, write_atomic
+from ..core.outputs import MANIFEST, DiskFullError, OutputFolder
 from ..data.base import natural_key
 from ..data.spec import DatasetSpecError
 
@@ -62,7 +68,6 @@ log = logging.getLogger("nccflow.inference.corpus")
 VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".mkv", ".avi", ".webm", ".mpg", ".mpeg", ".ts", ".wmv", ".flv", ".gif")
 MANIFEST_SUFFIXES = (".txt", ".csv", ".lst", ".list")
 MARKER = "done.json"
-LOCK = ".nccflow-corpus.lock"
 _MARKER_FORMAT = "nccflow-corpus-item/1"
 _BINS_PER_PX, _MAX_PX = 64, 2048
 
@@ -263,17 +268,50 @@ def _empty_row(item: CorpusItem) -> dict:
     return row
 
 
-def _clear(folder: Path) -> None:
-    """Empty an item's folder: its marker first, so that no half-emptied folder is ever trusted."""
-    (folder / MARKER).unlink(missing_ok=True)
-    if folder.is_symlink():
-        folder.unlink()
-    elif folder.is_dir():
-        for p in folder.iterdir():
-            if p.is_dir() and not p.is_symlink():
-                shutil.rmtree(p)
-            else:
-                p.unlink()
+def item_folder(folder: str | os.PathLike, item: CorpusItem | None = None) -> OutputFolder:
+    """The :class:`~nccflow.core.outputs.OutputFolder` of a clip's folder ``OUT/items/<id>`` (its own manifest; no
+    lock of its own: the corpus run holds ``OUT``'s). Nothing in it is replaced unless nccflow wrote it."""
+    return OutputFolder(folder, overwrite=False, command="corpus", source=item.path if item else None, lock=False)
+
+
+def _adopt_legacy(folder: OutputFolder) -> None:
+    """An item folder of an nccflow before item manifests: its marker lists each output's size and sha256, so the
+    outputs that still match it (and the marker itself) are recorded as nccflow's; nothing else is."""
+    marker_path = folder.root / MARKER
+    if (folder.root / MANIFEST).is_file() and folder.earlier or not marker_path.is_file() or marker_path.is_symlink():
+        return
+    try:
+        marker = json.loads(marker_path.read_text())
+    except (OSError, ValueError):
+        return
+    if not isinstance(marker, dict) or marker.get("format") != _MARKER_FORMAT:
+        return
+    for name, meta in (marker.get("files") or {}).items():
+        p = folder.root / name
+        if isinstance(meta, dict) and p.is_file() and not p.is_symlink() and "/" not in name and \
+                p.stat().st_size == meta.get("size") and \
+                hashlib.sha256(p.read_bytes()).hexdigest() == meta.get("sha256"):
+            folder.record(name)
+    folder.record(MARKER)
+
+
+def clear_item(folder: OutputFolder) -> list[Path]:
+    """Remove what nccflow wrote in a clip's folder (by its manifest, each file unchanged since; the marker first,
+    so that no half-emptied folder is ever trusted). A file the manifest lists that changed since (a truncated
+    output, a file edited in place) is not deleted but renamed ``NAME.changed-N`` beside it, so that the clip can be
+    redone without losing it; a file the manifest does not list stays as it is. Returns the renamed files."""
+    _adopt_legacy(folder)
+    _, changed = folder.remove_owned(first=[MARKER])
+    moved = []
+    for p in changed:
+        n = 1
+        while os.path.lexists(p.with_name(f"{p.name}.changed-{n}")):
+            n += 1
+        aside = p.with_name(f"{p.name}.changed-{n}")
+        os.rename(p, aside)
+        moved.append(aside)
+        log.warning("%s: changed since nccflow wrote it; kept as %s, the clip is redone", p, aside.name)
+    return moved
 
 
 def _pairs(path: Path, stride: int, max_frames: int | None) -> tuple[Iterator[dict], object]:
@@ -324,7 +362,8 @@ class FlowStatistics:
             (``Estimator(homography_margins=)``); None keeps the checkpoint's recommendation.
         num_threads: torch CPU threads of this process (None: leave as is; Ray sets one per CPU of the actor).
         verify: a marker counts only if every listed file's sha256 matches (reads every output).
-        retry_errors: redo clips whose marker records an error.
+        retry_errors: redo clips whose marker records an error (the default; False keeps an error row until the
+            clip's source changes).
         estimator: an already loaded estimator to use instead of ``checkpoint`` (one process only).
     """
 
@@ -332,7 +371,7 @@ class FlowStatistics:
                  formats: Iterable[str] = (), occlusion: bool = False, label_free: bool = True, stride: int = 1,
                  max_frames: int | None = None, batch_size: int = 4, device=None, precision: str = "float32",
                  max_side: int | None = None, num_threads: int | None = None, verify: bool = False,
-                 retry_errors: bool = False, estimator=None, refine: bool | None = None,
+                 retry_errors: bool = True, estimator=None, refine: bool | None = None,
                  classical: Iterable[str] | None = None, colour_weight: float | None = None,
                  homography_margins: Iterable[float] | None = None) -> None:
         import torch
@@ -410,11 +449,17 @@ class FlowStatistics:
                 return None
         return row
 
-    def _mark(self, item: CorpusItem, row: dict, source: dict | None, files: dict) -> None:
+    def _mark(self, folder: OutputFolder, item: CorpusItem, row: dict, source: dict | None, files: dict) -> None:
         marker = {"format": _MARKER_FORMAT, "settings": self.digest, "path": item.path, "source": source,
                   "row": row, "files": files}
-        folder = self.folder(item)
-        write_atomic(folder / MARKER, json.dumps(marker, indent=1, default=_json_default), root=self.out)
+        folder.write_bytes(MARKER, json.dumps(marker, indent=1, default=_json_default))
+
+    def _item(self, item: CorpusItem) -> OutputFolder:
+        path = self.folder(item)
+        if path.is_symlink() or (path.exists() and not path.is_dir()):
+            raise CorpusError(f"{path}: is a link or a file; nccflow writes a clip's outputs only into a folder of "
+                              "its own (move it away)")
+        return item_folder(path, item)
 
     # ---------------------------------------------------------------- work
     def __call__(self, batch: dict) -> dict:
@@ -432,37 +477,40 @@ class FlowStatistics:
         if done is not None:
             return done
         start = time.perf_counter()
-        folder = self.folder(item)
-        _clear(folder)
-        folder.mkdir(parents=True, exist_ok=True)
         source = source_signature(item.path)
         row = _empty_row(item)
         files: dict[str, dict] = {}
-        try:
-            row.update(self._clip(item, files))
-            row["status"] = "ok"
-        except DiskFullError:
-            raise
-        except Exception as e:  # the clip's fault (unreadable, too small, ...): a row, and the corpus goes on
-            log.debug("%s failed", item.path, exc_info=True)
-            return self.record_error(item, f"{type(e).__name__}: {e}", source, time.perf_counter() - start)
-        row["outputs"] = len(files)
-        row["seconds"] = time.perf_counter() - start
-        self._mark(item, row, source, files)
+        with self._item(item) as folder:
+            clear_item(folder)
+            try:
+                row.update(self._clip(item, files, folder))
+                row["status"] = "ok"
+            except DiskFullError:
+                raise
+            except Exception as e:  # the clip's fault (unreadable, too small, ...): a row, and the corpus goes on
+                log.debug("%s failed", item.path, exc_info=True)
+                return self._error(folder, item, f"{type(e).__name__}: {_describe(e)}", source,
+                                   time.perf_counter() - start)
+            row["outputs"] = len(files)
+            row["seconds"] = time.perf_counter() - start
+            self._mark(folder, item, row, source, files)
         return row
 
     def record_error(self, item: CorpusItem, message: str, source: dict | None = None, seconds: float = 0.0) -> dict:
-        """Empty the item's folder and mark it failed with ``message`` (one line); returns the error row.
-        ``source`` defaults to the clip's current :func:`source_signature`."""
-        folder = self.folder(item)
-        _clear(folder)
-        folder.mkdir(parents=True, exist_ok=True)
+        """Remove what nccflow wrote in the item's folder and mark it failed with ``message`` (one line); returns
+        the error row. ``source`` defaults to the clip's current :func:`source_signature`."""
+        with self._item(item) as folder:
+            return self._error(folder, item, message, source, seconds)
+
+    def _error(self, folder: OutputFolder, item: CorpusItem, message: str, source: dict | None,
+               seconds: float) -> dict:
+        clear_item(folder)
         row = _empty_row(item)
         row.update(status="error", error=" ".join(message.split()), seconds=seconds)
-        self._mark(item, row, source_signature(item.path) if source is None else source, {})
+        self._mark(folder, item, row, source_signature(item.path) if source is None else source, {})
         return row
 
-    def _clip(self, item: CorpusItem, files: dict) -> dict:
+    def _clip(self, item: CorpusItem, files: dict, folder: OutputFolder) -> dict:
         import torch
 
         from ..evaluation.labelfree import label_free_metrics
@@ -506,7 +554,7 @@ class FlowStatistics:
                 for kind in self.kinds:
                     name = f"{pairs + k:06d}{FLOW_SUFFIXES[kind]}"
                     data = _encode(kind, flow, vis)
-                    write_atomic(self.folder(item) / name, data, root=self.out)
+                    folder.write_bytes(name, data)
                     files[name] = {"size": len(data), "sha256": hashlib.sha256(data).hexdigest()}
             pairs += b
 
@@ -538,6 +586,13 @@ def _quantile(hist: np.ndarray, count: int, q: float) -> float:
     return float((k + (rank - before + 0.5) / hist[k]) / _BINS_PER_PX)
 
 
+def _describe(e: BaseException) -> str:
+    """One line for a clip's error: the file and the system's words for an OSError (not ``[Errno N]``)."""
+    if isinstance(e, OSError) and e.strerror:
+        return f"{e.filename}: {e.strerror}" if e.filename else e.strerror
+    return str(e)
+
+
 def _json_default(value):
     if isinstance(value, np.generic):
         return value.item()
@@ -551,15 +606,18 @@ def _cell(value, kind) -> str:
     return str(value)
 
 
-def write_table(rows: list[dict], out: Path) -> list[Path]:
+def write_table(rows: list[dict], out: Path, folder: OutputFolder | None = None) -> list[Path]:
     """Write ``rows`` (dicts with the keys of :data:`COLUMNS`) to ``out/results.csv`` and, when pyarrow is
-    installed, ``out/results.parquet``, each atomically; returns the paths written."""
+    installed, ``out/results.parquet``, each atomically (through ``folder``, the corpus run's
+    :class:`~nccflow.core.outputs.OutputFolder` of ``out``, when given: recorded, and a file nccflow did not write
+    is never replaced); returns the paths written."""
+    folder = folder or OutputFolder(out, overwrite=True, command="corpus")
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(list(COLUMNS))
     for row in rows:
         writer.writerow([_cell(row.get(k), t) for k, t in COLUMNS.items()])
-    written = [write_atomic(out / "results.csv", buf.getvalue(), root=out)]
+    written = [folder.write_bytes("results.csv", buf.getvalue())]
     try:
         import pyarrow as pa
         import pyarrow.parquet as pq
@@ -571,7 +629,7 @@ def write_table(rows: list[dict], out: Path) -> list[Path]:
                                   for r in rows], schema=schema)
     sink = io.BytesIO()
     pq.write_table(table, sink)
-    written.append(write_atomic(out / "results.parquet", sink.getvalue(), root=out))
+    written.append(folder.write_bytes("results.parquet", sink.getvalue()))
     return written
 
 

@@ -7,21 +7,13 @@ from __future__ import annotations
 import json
 import logging
 import os
-import shutil
-import socket
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..core.outputs import TEMP_SUFFIX, write_atomic
-from .corpus import (
-    LOCK,
-    CorpusError,
-    FlowStatistics,
-    corpus_items,
-    write_table,
-)
+from ..core.outputs import LOCK, MANIFEST, OutputFolder
+from .corpus import CorpusError, FlowStatistics, clear_item, corpus_items, item_folder, write_table
 
 __all__ = ["CorpusSummary", "run_corpus"]
 
@@ -45,73 +37,43 @@ class CorpusSummary:
     error_rows: list[dict]
 
 
-class _Lock:
-    """``OUT/.nccflow-corpus.lock``: one corpus run per output folder (a dead owner's lock is taken over)."""
-
-    def __init__(self, out: Path) -> None:
-        self.path, self.held = out / LOCK, False
-
-    def __enter__(self):
-        me = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.strftime("%Y-%m-%d %H:%M:%S")}
-        for _ in range(2):
-            try:
-                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY | getattr(os, "O_NOFOLLOW", 0), 0o644)
-            except FileExistsError:
-                try:
-                    owner = json.loads(self.path.read_text())
-                except (OSError, ValueError):
-                    owner = {}
-                if owner.get("host") == me["host"] and isinstance(owner.get("pid"), int) and not _alive(owner["pid"]):
-                    log.warning("%s: removed the lock of pid %s, which no longer runs", self.path, owner["pid"])
-                    self.path.unlink(missing_ok=True)
-                    continue
-                raise CorpusError(f"{self.path.parent}: in use by another corpus run (pid {owner.get('pid', '?')} on "
-                                  f"{owner.get('host', '?')}, since {owner.get('started', '?')}); wait for it or use "
-                                  "another --out") from None
-            with os.fdopen(fd, "w") as f:
-                json.dump(me, f)
-            self.held = True
-            return self
-        raise CorpusError(f"{self.path}: could not take the lock")
-
-    def __exit__(self, *exc) -> None:
-        if self.held:
-            self.path.unlink(missing_ok=True)
+_OURS = {LOCK, MANIFEST, ".nccflow-corpus.lock"}  # the last: the corpus lock of nccflow 0.7 and before
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def _prepare(out: Path, settings: dict, overwrite: bool) -> None:
+def _prepare(out: OutputFolder, settings: dict, overwrite: bool) -> None:
     """Refuse a folder that holds another run (other settings) or other files, unless ``overwrite``; write
-    ``corpus.json``; remove temporary files of killed writes."""
-    meta = out / "corpus.json"
-    if meta.is_file():
+    ``corpus.json``. Nothing nccflow did not write is replaced or removed, with ``overwrite`` or without."""
+    root = out.root
+    meta = root / "corpus.json"
+    earlier = None
+    if meta.is_file() and not meta.is_symlink():
         try:
             earlier = json.loads(meta.read_text()).get("settings")
         except (OSError, ValueError, AttributeError):
             earlier = None
+    if earlier is not None or meta.exists():
         if earlier != settings and not overwrite:
             changed = sorted(k for k in set(settings) | set(earlier or {}) if (earlier or {}).get(k) != settings.get(k))
-            raise CorpusError(f"{out}: holds a corpus run with other settings ({', '.join(changed) or 'unreadable'}); "
-                              "pass --overwrite to redo it with these, or use another --out")
-    elif any(p.name != LOCK for p in out.iterdir()) and not overwrite:
-        raise CorpusError(f"{out}: not empty and not a corpus run's folder (no corpus.json); use an empty or new "
-                          "--out, or pass --overwrite to write into it")
-    items = out / "items"
+            raise CorpusError(f"{root}: holds a corpus run with other settings ({', '.join(changed) or 'unreadable'}); "
+                              "pass --overwrite to redo it with these (only files nccflow wrote are replaced), or "
+                              "use another --out")
+    elif any(p.name not in _OURS for p in root.iterdir()) and not overwrite:
+        raise CorpusError(f"{root}: not empty and not a corpus run's folder (no corpus.json); use an empty or new "
+                          "--out, or pass --overwrite to write into it (files nccflow did not write are kept)")
+    items = root / "items"
     if items.is_symlink() or (items.exists() and not items.is_dir()):
         raise CorpusError(f"{items}: is a link or a file; nccflow writes the items only into a folder of its own")
-    write_atomic(meta, json.dumps({"settings": settings}, indent=1), root=out)
-    if items.is_dir():
-        for p in items.glob(f"*/.*{TEMP_SUFFIX}"):
-            p.unlink(missing_ok=True)
+    if earlier is not None and not (root / MANIFEST).is_file():  # a corpus run of nccflow 0.7 or before
+        adopted = [name for name in ("corpus.json", "results.csv", "results.parquet")
+                   if (root / name).is_file() and not (root / name).is_symlink()]
+        for name in adopted:
+            out.record(name)
+        log.info("%s: a corpus run from before manifests; its %s recorded as nccflow's", root, ", ".join(adopted))
+    for name in ("corpus.json", "results.csv", "results.parquet"):
+        if os.path.lexists(root / name) and not out.owns(name):
+            raise CorpusError(f"{root / name}: exists, and nccflow did not write it (or it changed since); the corpus "
+                              "never replaces such a file: move it away, or use another --out")
+    out.write_bytes("corpus.json", json.dumps({"settings": settings}, indent=1))
 
 
 def run_corpus(spec, out_dir: str | os.PathLike, *, checkpoint: str | os.PathLike = "footage-cpu",
@@ -121,7 +83,7 @@ def run_corpus(spec, out_dir: str | os.PathLike, *, checkpoint: str | os.PathLik
                classical: Iterable[str] | None = None,
                colour_weight: float | None = None, homography_margins: Iterable[float] | None = None,
                verify: bool = False,
-               retry_errors: bool = False, overwrite: bool = False, progress: bool = True,
+               retry_errors: bool = True, overwrite: bool = False, progress: bool = True,
                ray: str | bool | None = None, actors: int | None = None, estimator=None,
                fn: type[FlowStatistics] | None = None) -> CorpusSummary:
     """Run :class:`FlowStatistics` over a corpus and write its table; see the module docstring.
@@ -135,8 +97,11 @@ def run_corpus(spec, out_dir: str | os.PathLike, *, checkpoint: str | os.PathLik
         estimator: an already loaded estimator for the one-process run (instead of loading ``checkpoint``).
         fn: the callable class that computes the rows (default :class:`FlowStatistics`; a subclass must keep its
             columns).
-        overwrite: redo a folder that holds a run with other settings; with it, item folders of clips no longer in
-            the corpus are removed.
+        overwrite: redo a folder that holds a run with other settings, or write into a folder that holds other
+            files; with it, what nccflow wrote in the item folders of clips no longer in the corpus is removed.
+            Files nccflow did not write (or that changed since) are never replaced or removed, with it or without.
+        retry_errors: redo the clips an earlier run recorded as errors (default); False keeps their rows unless
+            their source changed.
         other arguments: those of :class:`FlowStatistics`.
 
     Returns:
@@ -147,23 +112,23 @@ def run_corpus(spec, out_dir: str | os.PathLike, *, checkpoint: str | os.PathLik
     started = time.perf_counter()
     items = list(spec) if isinstance(spec, (list, tuple)) else corpus_items(spec)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     options = dict(formats=list(formats), occlusion=occlusion, label_free=label_free, stride=stride,
                    max_frames=max_frames, batch_size=batch_size, precision=precision, max_side=max_side,
                    refine=refine, classical=classical, colour_weight=colour_weight,
                    homography_margins=homography_margins, verify=verify,
                    retry_errors=retry_errors)
-    with _Lock(out):
+    # The lock and manifest every command uses: corpus and infer into one --out cannot both run.
+    with OutputFolder(out, overwrite=False, command="corpus") as folder:
         # On Ray the actors load their own copies on their devices; this one only checks the markers.
         fn = fn or FlowStatistics
         local = fn(out, checkpoint, device=device if not ray else "cpu", estimator=estimator if not ray else None,
                    **options)
-        _prepare(out, local.settings, overwrite)
+        _prepare(folder, local.settings, overwrite)
         if overwrite and (out / "items").is_dir():
             wanted = {i.id for i in items}
-            for p in (out / "items").iterdir():
+            for p in sorted((out / "items").iterdir()):
                 if p.name not in wanted and p.is_dir() and not p.is_symlink():
-                    shutil.rmtree(p)
+                    _remove_item(p)
         rows: dict[str, dict] = {}
         for item in items:
             row = local.finished(item)
@@ -191,11 +156,26 @@ def run_corpus(spec, out_dir: str | os.PathLike, *, checkpoint: str | os.PathLik
             bar.set_postfix(pairs=pairs, errors=errors_now, refresh=False)
             bar.update(1)
             if time.monotonic() - last_table > _TABLE_EVERY_S:
-                write_table([rows[i.id] for i in items if i.id in rows], out)
+                write_table([rows[i.id] for i in items if i.id in rows], out, folder)
                 last_table = time.monotonic()
         bar.close()
         table = [rows[i.id] for i in items if i.id in rows]
-        tables = write_table(table, out)
+        tables = write_table(table, out, folder)
     errors = [r for r in table if r["status"] != "ok"]
     return CorpusSummary(items=len(items), skipped=skipped, done=len(todo) - errors_now, errors=len(errors),
                          pairs=pairs, seconds=time.perf_counter() - started, tables=tables, error_rows=errors)
+
+
+def _remove_item(path: Path) -> None:
+    """What nccflow wrote in the folder of a clip no longer in the corpus (by its manifest, unchanged since); the
+    folder goes too when nothing else is left in it."""
+    folder = item_folder(path)
+    with folder:
+        clear_item(folder)
+    (path / MANIFEST).unlink(missing_ok=True)  # what it listed is gone (a changed file is kept as NAME.changed-N)
+    left = sorted(p.name for p in path.iterdir())
+    if left:
+        log.warning("%s: not in the corpus; kept %d file(s) nccflow did not write (or that changed since), e.g. %s",
+                    path, len(left), left[0])
+        return
+    path.rmdir()
