@@ -11,9 +11,12 @@ imports nothing heavy at the top, so that ``nccflow --help`` and ``--version`` a
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
+import signal
 import sys
+import threading
 from pathlib import Path
 
 from ..core.io import FLOW_FORMATS
@@ -52,6 +55,21 @@ def _integer(minimum: int, expected: str):
 
 
 _positive = _integer(1, "a positive integer")
+
+
+def _positive_number(expected: str):
+    """An argparse type: a finite number > 0, else one line saying what was ``expected``."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+        if not 0 < value < float("inf"):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+        return value
+
+    return parse
 _non_negative = _integer(0, "a whole number >= 0")
 
 
@@ -267,6 +285,11 @@ def _infer_dataset(inputs: list[Path], stride: int):
             raise UsageError(f"{p}: no such image, folder or video")
     if len(inputs) == 2 and all(p.is_file() for p in inputs):
         return TwoImages(*inputs)
+    if len(inputs) == 2:
+        odd = next(p for p in inputs if not p.is_file())
+        what = "a folder" if odd.is_dir() else "not a regular file (a pipe, a device, ...)"
+        raise UsageError(f"{odd}: is {what}, not an image; infer takes two images (IMG1 IMG2), one folder of frames "
+                         "or one video file")
     if len(inputs) == 1 and inputs[0].is_dir():
         return FrameFolder(inputs[0], stride)
     if len(inputs) == 1 and inputs[0].suffix.lower() in IMAGE_SUFFIXES:
@@ -335,7 +358,7 @@ def cmd_demo(args) -> int:
     from .demo import run_demo
 
     report = run_demo(args.out, steps=args.steps, test_pairs=args.test_pairs, progress=not args.no_progress,
-                      overwrite=args.overwrite)
+                      overwrite=args.overwrite, minutes=args.minutes)
     print(report.read_text())
     print(f"report: {report}\npanels: {report.parent / 'panels'}")
     return 0
@@ -549,7 +572,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "model's setting, 0.4,0.15 for footage-cpu; experiments/homography_margins.txt)")
     p.add_argument("--batch-size", type=_positive, default=4)
     p.add_argument("--verify", action="store_true", help="on resume, check every output's sha256, not only its size")
-    p.add_argument("--retry-errors", action="store_true", help="redo clips that failed on an earlier run")
+    p.add_argument("--retry-errors", action=argparse.BooleanOptionalAction, default=True,
+                   help="redo clips that failed on an earlier run (default; --no-retry-errors keeps their error rows "
+                        "unless the clip's file changed)")
     p.add_argument("--ray", nargs="?", const=True, default=None, metavar="ADDRESS",
                    help="run on Ray Data (pip install 'nccflow[ray]'): a local instance, or the cluster at ADDRESS "
                         "(the output folder must be on storage every node sees; give --ray after CORPUS, or as "
@@ -558,9 +583,12 @@ def build_parser() -> argparse.ArgumentParser:
     common(p, overwrite="redo an output folder that holds a corpus run with other settings")
     p.set_defaults(func=cmd_corpus)
 
-    p = sub.add_parser("demo", help="train on built-in synthetic data and report (a few minutes on a CPU)")
+    p = sub.add_parser("demo", help="train on built-in synthetic data and report (its length is estimated up front; "
+                                    "--minutes or --steps shorten it)")
     p.add_argument("--out", default="nccflow-demo")
-    p.add_argument("--steps", type=_positive, default=1200)
+    p.add_argument("--steps", type=_positive, default=1200, help="training steps (default 1200; fewer train less)")
+    p.add_argument("--minutes", type=_positive_number("a positive number of minutes"), metavar="M",
+                   help="stop training after about M minutes (at the step reached; the report says how many)")
     p.add_argument("--test-pairs", type=_positive, default=64)
     common(p, checkpoint=False, overwrite="replace an earlier demo in --out (its run is moved aside)")
     p.set_defaults(func=cmd_demo)
@@ -606,15 +634,67 @@ def _describe(e: BaseException) -> str:
     return str(e)
 
 
+class Interrupted(KeyboardInterrupt):
+    """SIGTERM (what ``kill`` and schedulers send first), raised where the command stands, as Ctrl-C is: every
+    ``with`` block unwinds (the output folder's lock is released, no partial file is left under its name)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__("SIGTERM" if signum == signal.SIGTERM else f"signal {signum}")
+        self.signum = signum
+
+
+@contextlib.contextmanager
+def _signals_as_interrupt():
+    """SIGTERM raises :class:`Interrupted` in the main thread while a command runs (training's own handler nests
+    inside it); the previous handler is restored after. Yields the list of signals received."""
+    received: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield received
+        return
+
+    def interrupt(signum, frame):
+        received.append(signum)
+        raise Interrupted(signum)
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield received
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _check_environment() -> None:
+    """The environment variables nccflow reads, checked before any work (one line naming the variable)."""
+    from ..core.io import max_pixels
+
+    try:
+        max_pixels()
+    except ValueError as e:
+        raise UsageError(f"environment variable {e}") from None
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run the ``nccflow`` command line with ``argv`` (default ``sys.argv[1:]``); returns the exit code: 0, 2 for
+    a mistake of the user's (one line on stderr), 130 after Ctrl-C and 143 after SIGTERM (the command stopped
+    where it stood, its output folder released)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     for name in getattr(args, "requires", ()):
         if not getattr(args, name):
             parser.error(f"{args.command}: the argument --{name} is required")
     _setup_logging(args.verbose)
+    received: list[int] = []
     try:
-        return args.func(args)
+        with _signals_as_interrupt() as received:
+            _check_environment()
+            return args.func(args)
+    except KeyboardInterrupt as e:
+        signum = getattr(e, "signum", None) or (received[-1] if received else signal.SIGINT)
+        what = str(e) if str(e) and str(e) != "SIGTERM" else ("stopped before finishing: the files written so far "
+                                                             "are whole, the rest are missing (run it again to finish)")
+        print(f"nccflow {args.command}: interrupted ({'SIGTERM' if signum == signal.SIGTERM else 'Ctrl-C'}): {what}",
+              file=sys.stderr)
+        return 128 + signum
     except Exception as e:
         if not isinstance(e, _user_errors()):
             raise  # an internal error: keep its traceback

@@ -32,6 +32,7 @@ __all__ = [
     "FLOW_FORMATS",
     "FLOW_SUFFIXES",
     "FlowFormatError",
+    "pixels_text",
     "read_flow",
     "write_flow",
     "read_image",
@@ -301,9 +302,19 @@ def write_flow(path: str | os.PathLike, flow: np.ndarray, valid: np.ndarray | No
         writer(path, flow.astype(np.float32), valid)
 
 
+def pixels_text(count: int) -> str:
+    """A pixel count for a message: ``12.3 Mpx`` from 0.1 Mpx up, else the exact count (``3072 px``), so that a
+    small limit never reads as 0 Mpx."""
+    return f"{count / 1e6:.3g} Mpx" if count >= 100_000 else f"{count} px"
+
+
 def _too_large(path: Path, what: str, limit: int) -> FlowFormatError:
-    return FlowFormatError(f"{path}: {what} exceeds the limit of {limit / 1e6:g} Mpx per image (a decompression "
+    return FlowFormatError(f"{path}: {what} exceeds the limit of {_limit_text(limit)} per image (a decompression "
                            "bomb, or set NCCFLOW_MAX_PIXELS to allow larger images)")
+
+
+def _limit_text(limit: int) -> str:
+    return f"{limit / 1e6:g} Mpx" + (f" ({limit} px)" if limit < 100_000 else "")
 
 
 def _open_image(path: Path, max_pixels: int | None = None) -> Image.Image:
@@ -317,7 +328,7 @@ def _open_image(path: Path, max_pixels: int | None = None) -> Image.Image:
             img = Image.open(path)
             w, h = img.size
             if w * h > limit:
-                raise _too_large(path, f"its {w}x{h} pixels ({w * h / 1e6:.0f} Mpx)", limit)
+                raise _too_large(path, f"its {w}x{h} pixels ({pixels_text(w * h)})", limit)
             img.load()
     except Image.DecompressionBombError as e:
         raise _too_large(path, f"its size ({e})", limit) from e

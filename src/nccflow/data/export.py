@@ -25,7 +25,8 @@ def export_chairs_layout(dataset, root: str | Path, overwrite: bool = False, pro
     root = Path(root)
     data = root / "data"
     if data.is_dir() and any(data.glob("*_img1.ppm")) and not overwrite:
-        raise FileExistsError(f"{data}: already holds pairs; pass overwrite=True (--overwrite) to replace them")
+        raise FileExistsError(f"{data}: already holds pairs; pass --overwrite to replace them (pairs nccflow did "
+                              "not write are kept)")
     first = dataset[0] if len(dataset) else {}
     kinds = ["img1.ppm", "img2.ppm"]
     kinds += [kind for key, kind in (("flow", "flow.flo"), ("occ", "occ.png")) if key in first]

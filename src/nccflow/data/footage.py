@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..core.io import FlowFormatError, max_pixels, read_image
+from ..core.io import FlowFormatError, max_pixels, pixels_text, read_image
 from .base import DatasetLayoutError, PairDataset, describe, natural_key
 from .cleaning import CleaningConfig, clean_pairs, frame_summary, letterbox_box, letterbox_samples
 
@@ -159,9 +159,9 @@ class Video(Dataset):
             raise FlowFormatError(f"{path}: not a readable video ({e})") from e
         limit = max_pixels()
         if width * height > limit:
-            raise FlowFormatError(f"{path}: its {width}x{height} frames ({width * height / 1e6:.0f} Mpx) exceed the "
-                                  f"limit of {limit / 1e6:g} Mpx per image (set NCCFLOW_MAX_PIXELS to allow larger "
-                                  "frames)")
+            raise FlowFormatError(f"{path}: its {width}x{height} frames ({pixels_text(width * height)}) exceed the "
+                                  f"limit of {pixels_text(limit)} per image (set NCCFLOW_MAX_PIXELS to allow "
+                                  "larger frames)")
         self.path, self.stride, self.max_frames = path, stride, max_frames
         self.frame_size = (height, width) if width and height else None  # (H, W) from the stream's header
         self._frames: list[np.ndarray] | None = None
