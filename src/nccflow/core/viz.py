@@ -13,7 +13,7 @@ import numpy as np
 
 from .io import write_image
 
-__all__ = ["flow_to_rgb", "epe_to_rgb", "make_panel", "write_panel"]
+__all__ = ["flow_to_rgb", "epe_to_rgb", "make_panel", "write_panel", "labelled_panel", "colour_wheel_legend"]
 
 _SEGMENTS = (("RY", 15), ("YG", 6), ("GC", 4), ("CB", 11), ("BM", 13), ("MR", 6))
 
@@ -116,6 +116,103 @@ def make_panel(image, flow, gt=None, valid=None, max_radius: float | None = None
     else:
         tiles.append(flow_to_rgb(flow, max_radius=max_radius))
     return np.concatenate(tiles, axis=1)
+
+
+def colour_wheel_legend(diameter: int = 112) -> np.ndarray:
+    """The flow colour key as a uint8 (diameter, diameter, 3) image: at each point of the disc the colour
+    :func:`flow_to_rgb` gives a flow pointing from the centre to it (right = red, down = yellow, left = cyan,
+    up = blue-violet), the rim being the full-colour magnitude; white outside the disc."""
+    r = (diameter - 1) / 2
+    y, x = np.mgrid[0:diameter, 0:diameter].astype(np.float64)
+    flow = np.stack([(x - r) / r, (y - r) / r], -1)
+    out = flow_to_rgb(flow, max_radius=1.0)
+    out[np.hypot(x - r, y - r) > r] = 255
+    return out
+
+
+def _font(size: int):
+    from PIL import ImageFont
+
+    try:
+        return ImageFont.load_default(size=size)
+    except (TypeError, OSError):  # Pillow < 10.1 or without FreeType: the small bitmap font
+        return ImageFont.load_default()
+
+
+def labelled_panel(image, flow, gt, valid=None, max_error: float = 10.0, scale: int | None = None,
+                   title: str = "") -> np.ndarray:
+    """A result panel a reader can read alone: ``image | estimated flow | ground truth | end-point error`` as
+    titled tiles (enlarged ``scale`` times, by default to at least 192 px high), and below them the flow colour
+    key (:func:`colour_wheel_legend`, with the magnitude of full colour in px) and the error scale (the
+    black-red-yellow-white ramp of :func:`epe_to_rgb`, 0 to ``max_error`` px, dark blue = no ground truth).
+
+    Args:
+        image: uint8 (H, W, 3) or float [0, 1] first frame.
+        flow, gt: estimated and ground-truth flow (H, W, 2) in px; both drawn on the ground truth's scale.
+        valid: optional bool (H, W) validity of the ground truth.
+        title: a line above the tiles (e.g. the pair and its EPE).
+
+    Returns:
+        uint8 (H', W', 3) RGB image.
+    """
+    from PIL import Image, ImageDraw
+
+    image = np.asarray(image)
+    if image.dtype != np.uint8:
+        image = (np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8)
+    flow, gt = _as_hw2(flow), _as_hw2(gt)
+    mag = np.sqrt((gt**2).sum(-1))
+    ok = np.isfinite(mag) if valid is None else np.asarray(valid, bool) & np.isfinite(mag)
+    radius = float(mag[ok].max()) if ok.any() else 1.0
+    tiles = [image, flow_to_rgb(flow, max_radius=radius), flow_to_rgb(gt, valid, radius),
+             epe_to_rgb(flow, gt, valid, max_error)]
+    h, w = image.shape[:2]
+    scale = scale or max(1, -(-192 // h))
+    names = ["frame 1", "estimated flow", "ground-truth flow", f"end-point error (0-{max_error:g} px)"]
+    gap, head, top = 12, 30, (34 if title else 8)
+    th, tw = h * scale, w * scale
+    legend_h = 150
+    width = max(4 * tw + 5 * gap, 720)
+    canvas = Image.new("RGB", (width, top + head + th + gap + legend_h), "white")
+    draw = ImageDraw.Draw(canvas)
+    big, small = _font(18), _font(14)
+    if title:
+        draw.text((gap, 8), title, fill="black", font=big)
+    for k, (tile, name) in enumerate(zip(tiles, names)):
+        x = gap + k * (tw + gap)
+        draw.text((x, top + 6), name, fill="black", font=big)
+        canvas.paste(Image.fromarray(tile).resize((tw, th), Image.NEAREST), (x, top + head))
+    y0 = top + head + th + gap
+    # The flow colour key.
+    d = 112
+    wheel = colour_wheel_legend(d)
+    wx = gap + 60
+    canvas.paste(Image.fromarray(wheel), (wx, y0 + 18))
+    cy, cx = y0 + 18 + d // 2, wx + d // 2
+    draw.text((cx + d // 2 + 4, cy - 8), "right", fill="black", font=small)
+    draw.text((cx - d // 2 - 40, cy - 8), "left", fill="black", font=small)
+    draw.text((cx - 10, y0 + 1), "up", fill="black", font=small)
+    draw.text((cx - 18, y0 + 18 + d + 1), "down", fill="black", font=small)
+    draw.text((wx + d + 60, y0 + 24), "flow colour key:", fill="black", font=big)
+    draw.text((wx + d + 60, y0 + 50), "hue = direction of motion,", fill="black", font=small)
+    draw.text((wx + d + 60, y0 + 68), "saturation = speed; full colour", fill="black", font=small)
+    draw.text((wx + d + 60, y0 + 86), f"at {radius:.1f} px (the ground truth's", fill="black", font=small)
+    draw.text((wx + d + 60, y0 + 104), "largest motion); white = still", fill="black", font=small)
+    # The error scale.
+    bx, bw, bh = wx + d + 330, max(200, width - (wx + d + 330) - 3 * gap), 22
+    ramp = epe_to_rgb(np.stack([np.linspace(0, max_error, bw), np.zeros(bw)], -1)[None], np.zeros((1, bw, 2)),
+                      max_error=max_error)
+    canvas.paste(Image.fromarray(np.repeat(ramp, bh, 0)), (bx, y0 + 50))
+    draw.rectangle((bx - 1, y0 + 49, bx + bw, y0 + 50 + bh), outline="black")
+    draw.text((bx, y0 + 24), "end-point error scale:", fill="black", font=big)
+    for frac in (0, 0.25, 0.5, 0.75, 1):
+        x = bx + int(frac * (bw - 1))
+        draw.line((x, y0 + 50 + bh, x, y0 + 56 + bh), fill="black")
+        label = f"{frac * max_error:g}" + (" px+" if frac == 1 else "")
+        draw.text((min(x - 6, bx + bw - 40), y0 + 58 + bh), label, fill="black", font=small)
+    draw.text((bx, y0 + 100), "black 0 px, red, yellow, white >= " f"{max_error:g} px", fill="black", font=small)
+    draw.text((bx, y0 + 118), "dark blue: no ground truth", fill="black", font=small)
+    return np.asarray(canvas)
 
 
 def write_panel(path: str | os.PathLike, image, flow, gt=None, valid=None) -> None:
