@@ -205,7 +205,7 @@ def test_a_rerun_skips_what_is_finished_and_redoes_what_was_damaged(corpus, refe
                                                                      estimator):
     out = tmp_path / "out"
     shutil.copytree(reference[0], out)
-    again = run_corpus(corpus, out, formats=["flo"], progress=False, estimator=estimator)
+    again = run_corpus(corpus, out, formats=["flo"], progress=False, estimator=estimator, retry_errors=False)
     assert (again.skipped, again.done, again.pairs) == (again.items, 0, 0)
     ids = [r["id"] for r in reference[2].values() if r["status"] == "ok"]
     truncated, unmarked, removed = ids[0], ids[1], ids[2]
@@ -213,7 +213,7 @@ def test_a_rerun_skips_what_is_finished_and_redoes_what_was_damaged(corpus, refe
     flo.write_bytes(flo.read_bytes()[:-8])
     (out / "items" / unmarked / "done.json").unlink()
     (out / "items" / removed / "000000.flo").unlink()
-    again = run_corpus(corpus, out, formats=["flo"], progress=False, estimator=estimator)
+    again = run_corpus(corpus, out, formats=["flo"], progress=False, estimator=estimator, retry_errors=False)
     assert again.done == 3 and again.skipped == again.items - 3 and again.pairs == 3 * (FRAMES - 1)
     rows = {r["id"]: r for r in read_table(out / "results.csv")}
     for ident in (truncated, unmarked, removed):
@@ -222,15 +222,20 @@ def test_a_rerun_skips_what_is_finished_and_redoes_what_was_damaged(corpus, refe
     # same size, other bytes: only --verify (the sha256 of every output) notices
     flo = out / "items" / ids[3] / "000000.flo"
     flo.write_bytes(flo.read_bytes()[:-4] + b"\0\0\0\0")
-    assert run_corpus(corpus, out, formats=["flo"], progress=False, estimator=estimator).done == 0
-    assert run_corpus(corpus, out, formats=["flo"], progress=False, estimator=estimator, verify=True).done == 1
-    # a failed clip is not retried unless asked, or unless its file changed
-    assert run_corpus(corpus, out, formats=["flo"], progress=False, estimator=estimator, retry_errors=True).done == 0
+    assert run_corpus(corpus, out, formats=["flo"], progress=False, estimator=estimator, retry_errors=False).done == 0
+    assert run_corpus(corpus, out, formats=["flo"], progress=False, estimator=estimator, verify=True,
+                      retry_errors=False).done == 1
+    # a failed clip is retried by a rerun (issue 38: an error may be the environment's); with retry_errors=False
+    # it is kept unless its file changed
+    retried = run_corpus(corpus, out, formats=["flo"], progress=False, estimator=estimator)
+    assert retried.done == 0 and retried.skipped == retried.items - 2 and retried.errors == 2
+    kept = run_corpus(corpus, out, formats=["flo"], progress=False, estimator=estimator, retry_errors=False)
+    assert kept.skipped == kept.items and kept.errors == 2
     broken = corpus / "zero-byte.mp4"
     before = broken.stat()
     os.utime(broken, ns=(before.st_atime_ns, before.st_mtime_ns + 1_000_000))
     try:
-        redone = run_corpus(corpus, out, formats=["flo"], progress=False, estimator=estimator)
+        redone = run_corpus(corpus, out, formats=["flo"], progress=False, estimator=estimator, retry_errors=False)
         assert redone.skipped == redone.items - 1 and redone.errors == 2
     finally:
         os.utime(broken, ns=(before.st_atime_ns, before.st_mtime_ns))
@@ -271,9 +276,9 @@ def test_kill_9_loses_at_most_the_clip_in_flight(corpus, reference, tmp_path, on
             assert (out / "items" / ident / name).stat().st_size == meta["size"]
     in_flight = [p.name for p in (out / "items").iterdir() if not (p / "done.json").exists()]
     assert len(in_flight) <= 1
-    rerun = run_corpus(corpus, out, formats=["flo"], progress=False, estimator=estimator)
+    rerun = run_corpus(corpus, out, formats=["flo"], progress=False, estimator=estimator, retry_errors=False)
     assert rerun.skipped == len(markers) and rerun.skipped + rerun.done + 2 >= rerun.items
-    assert not list(out.rglob("*.tmp")) and not (out / ".nccflow-corpus.lock").exists()
+    assert not list(out.rglob("*.tmp")) and not (out / ".nccflow.lock").exists()
     rows = {r["id"]: r for r in read_table(out / "results.csv")}
     assert list(rows) == list(reference[2])
     for ident, row in rows.items():
@@ -356,14 +361,15 @@ def test_the_command_over_a_folder_a_manifest_and_a_glob(small, tmp_path, capsys
     rows = read_table(out / "results.csv")
     assert [r["id"] for r in rows] == ["clip0", "clip1", "clip2", "empty", "frames"]
     assert sorted(p.name for p in (out / "items" / "clip0").iterdir()) == [
-        "000000.flo", "000000_flow.png", "000000_visible.png", "000001.flo", "000001_flow.png",
+        ".nccflow-outputs.jsonl", "000000.flo", "000000_flow.png", "000000_visible.png", "000001.flo", "000001_flow.png",
         "000001_visible.png", "done.json"]
     # the window moves 1, 2, 3 px right per frame: the flows say so
     means = [r["motion_mean"] for r in rows[:3]]
     assert means == sorted(means) and means[2] > means[0] + 1
     assert main(["corpus", str(small), "--out", str(out), "--format", "flo,color", "--occlusion",
                  "--no-progress"]) == 0
-    assert "0 done now, 5 finished earlier" in capsys.readouterr().out
+    # the broken clip is retried (issue 38), the others skipped
+    assert "0 done now, 4 finished earlier, 1 with errors" in capsys.readouterr().out
     # a manifest: relative paths, a missing file (a row, not the end of the run), ids from a CSV column
     (small / "list.txt").write_text("# my clips\nclip1.mp4\n\nframes\nmissing.mp4\n")
     assert main(["corpus", str(small / "list.txt"), "--out", str(tmp_path / "m"), "--no-progress"]) == 0

@@ -201,6 +201,8 @@ def _run_demo(folder: OutputFolder, out_dir: Path, steps: int, test_pairs: int, 
                                           gt.permute(1, 2, 0).numpy(), title=title), folder=folder)
     trained, zero = results["nccflow (trained)"]["image"]["epe"], results["zero flow"]["image"]["epe"]
     verdict = ("below" if trained < zero else "NOT below")
+    change = f"{100 * (1 - trained / zero):.1f} % lower" if trained < zero else \
+        f"{100 * (trained / zero - 1):.1f} % higher (too few steps, or a failed run)"
     length = facts["length"]
     if facts["stopped_at_budget"]:
         how = (f"{result.step} steps (stopped at the --minutes {minutes:g} budget; {length} were planned, "
@@ -222,7 +224,7 @@ exact ground truth:
 {format_table(results)}
 
 The trained model's end-point error ({trained:.3f} px, per-image mean) is {verdict} that of zero flow
-({zero:.3f} px): {100 * (1 - trained / zero):.1f} % lower.
+({zero:.3f} px): {change}.
 
 Panels are in `panels/`: each shows the first frame, the estimated flow, the ground-truth flow (both in the
 colour key drawn below them: hue = direction, saturation = speed) and the end-point error (black 0 px, through
