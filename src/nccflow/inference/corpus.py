@@ -27,10 +27,10 @@ settings' digest, and each output's size and sha256) is written after its output
 its marker is readable, was made with the same settings from the same source, and every file it lists is there
 with its size (and, with ``verify``, its sha256); anything else is redone: the files nccflow wrote in the item's
 folder (by its manifest, unchanged since) are removed first, the marker first; one it wrote that changed since (a
-truncated output) is kept as ``NAME.changed-N``; anything else there (a user's notes) stays as it is. A kill at any moment therefore costs at most the item in flight. A clip that cannot be read is a row with
-``status`` ``error`` and the error; a rerun retries it (``retry_errors=False`` keeps it unless its source
-changed). The table is rebuilt from the rows (every 30 s and at the end), so it never disagrees with the markers
-for long.
+truncated output) is kept as ``NAME.changed-N``; anything else there (a user's notes) stays as it is. A kill at
+any moment therefore costs at most the item in flight. A clip that cannot be read is a row with ``status``
+``error`` and the error; a rerun retries it (``retry_errors=False`` keeps it unless its source changed). The
+table is rebuilt from the rows (every 30 s and at the end), so it never disagrees with the markers for long.
 
 Motion magnitude is |flow| in pixels per frame pair at the frames' own size; the 95th percentile is read from a
 histogram of 1/64 px bins (exact to 1/64 px; magnitudes beyond 2048 px fall in the last bin), so memory does not
