@@ -39,10 +39,15 @@ class OpenCVFlow:
 
     def predict_batch(self, image1, image2, occlusion=False):
         cv2 = self.cv2
-        if self.method == "dense-rlof":
-            from nccflow.inference.classical import rlof_flow
+        if self.method == "dense-rlof":  # isolated: OpenCV's DenseRLOF crashes on some frames; zero flow there
+            from nccflow.inference.classical import RLOFCrashError, rlof_flow
 
-            return FlowPrediction(rlof_flow(image1, image2))
+            try:
+                return FlowPrediction(rlof_flow(image1, image2, isolated=True))
+            except RLOFCrashError as e:
+                self.crashes = getattr(self, "crashes", 0) + 1
+                print(f"{e}: scored as zero flow", flush=True)
+                return FlowPrediction(torch.zeros(image1.shape[0], 2, *image1.shape[-2:]))
         out = []
         for a, b in zip(image1, image2):
             g1 = cv2.cvtColor((a.permute(1, 2, 0).numpy() * 255).astype(np.uint8), cv2.COLOR_RGB2GRAY)

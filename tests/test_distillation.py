@@ -187,3 +187,29 @@ def test_batches_carry_targets_from_parts_that_have_them(tennis):
     valid = warped["valid"][0] > 0.5
     assert float((back - warped["images"][0]).abs().mean(0)[valid].mean()) < 0.03
     assert "flow" not in AugmentedPairs(mix, aug)[(0, 1)]
+
+
+def test_rlof_crash_is_an_error_in_isolation_not_the_end_of_the_process(tmp_path):
+    """OpenCV 5.1's DenseRLOF dies with a segmentation fault on this real pair of the footage-warped split (the last
+    frame of a held-out clip, warped by the split's own homography half out of the frame); isolated, the crash is one
+    RLOFCrashError and the next pair works."""
+    import subprocess
+    import sys
+
+    from nccflow.inference.classical import RLOFCrashError
+
+    clip_path = FOOTAGE / "noncommercial" / "cotracker-teddy.mp4"
+    if not clip_path.is_file():
+        pytest.skip(f"{clip_path} not found")
+    clip = from_spec(f"video:{clip_path}")
+    frame = clip[len(clip) - 1]["images"][0]  # large_motion.WarpedFootage(per_clip=2)[11]: seed 7200 + 1100 + 1
+    pair = warp_pair(frame, random_homography(np.random.default_rng(8301), *frame.shape[-2:]))["images"]
+    np.save(tmp_path / "pair.npy", pair.numpy())
+    code = (f"import numpy, torch; from nccflow.inference.classical import rlof_flow; "
+            f"p = torch.from_numpy(numpy.load({str(tmp_path / 'pair.npy')!r})); rlof_flow(p[0:1], p[1:2])")
+    crashed = subprocess.run([sys.executable, "-c", code], capture_output=True)
+    assert crashed.returncode == -11, crashed.stderr[-300:]  # in-process, the crash ends the process
+    with pytest.raises(RLOFCrashError, match="crashed on a 368x480 pair"):
+        rlof_flow(pair[0:1], pair[1:2], isolated=True)
+    other = warp_pair(clip[0]["images"][0], np.eye(3))["images"]
+    assert torch.equal(rlof_flow(other[0:1], other[1:2], isolated=True), rlof_flow(other[0:1], other[1:2]))

@@ -20,7 +20,7 @@ from ..models.fitting import check_images
 from .refinement import grey_u8, opencv_threads
 
 __all__ = ["CLASSICAL", "classical_applies", "classical_flow", "classical_flows", "dis_flow", "fit_homography",
-           "homography_flow", "rlof_flow"]
+           "homography_flow", "rlof_flow", "RLOFCrashError"]
 
 # The classical candidates the estimator knows, by the name its ``classical`` option takes: OpenCV's DIS, and the
 # dominant homography of DIS's flow (:func:`homography_flow`).
@@ -81,22 +81,67 @@ def dis_flow(image1: Tensor, image2: Tensor) -> Tensor:
     return torch.stack(flows).to(image1.device)
 
 
-def rlof_flow(image1: Tensor, image2: Tensor) -> Tensor:
+class RLOFCrashError(RuntimeError):
+    """OpenCV's DenseRLOF crashed (a segmentation fault in its worker process) on a pair; names the pair's size."""
+
+
+def _bgr_u8(image: Tensor) -> np.ndarray:
+    """(3, H, W) RGB in [0, 1] -> (H, W, 3) uint8 BGR, rounded (OpenCV's channel order)."""
+    return np.ascontiguousarray((image.float().cpu().clamp(0, 1) * 255).round().byte().permute(1, 2, 0).numpy()[..., ::-1])
+
+
+def _rlof_calc(first: np.ndarray, second: np.ndarray, threads: int) -> np.ndarray:
+    """DenseRLOF with its default parameters on two (H, W, 3) uint8 BGR frames: (H, W, 2) float32 px."""
+    import cv2
+
+    cv2.setNumThreads(threads)
+    return cv2.optflow.createOptFlow_DenseRLOF().calc(first, second, None)
+
+
+_RLOF_POOL = None
+
+
+def _rlof_isolated(first: np.ndarray, second: np.ndarray) -> np.ndarray:
+    """:func:`_rlof_calc` in a worker process kept between calls; a crash there is an :class:`RLOFCrashError` here
+    (and the next call starts a new worker)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
+    global _RLOF_POOL
+    if _RLOF_POOL is None:
+        _RLOF_POOL = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+    try:
+        return _RLOF_POOL.submit(_rlof_calc, first, second, torch.get_num_threads()).result()
+    except BrokenProcessPool as e:
+        _RLOF_POOL = None
+        raise RLOFCrashError(f"rlof_flow: OpenCV's DenseRLOF crashed on a {first.shape[1]}x{first.shape[0]} pair "
+                             "(it does on some frames with large uniform regions)") from e
+
+
+def rlof_flow(image1: Tensor, image2: Tensor, isolated: bool = False) -> Tensor:
     """OpenCV-contrib's dense robust local optical flow (``cv2.optflow.createOptFlow_DenseRLOF``, its default
     parameters: Senst et al. 2012-2016, sparse RLOF on a grid interpolated by edge-preserving interpolation), on
     the RGB images at the input resolution, one pair at a time on the CPU. A baseline of
     ``experiments/real_motion.py`` and the teacher of the distilled models (:mod:`nccflow.inference.teacher`).
 
+    OpenCV 5.1's DenseRLOF dies with a segmentation fault on some frames with large uniform regions (seen on warped
+    frames half black where the warp left the frame): with ``isolated`` it runs in a worker process, so that such a
+    crash is an :class:`RLOFCrashError` instead of the end of the caller's process.
+
     Args:
         image1, image2: (B, 3, H, W) RGB in [0, 1].
+        isolated: run OpenCV in a worker process (kept between calls; its start costs about a second).
 
     Returns:
-        (B, 2, H, W) float32 flow in px from image1 to image2, on image1's device.
+        (B, 2, H, W) float32 flow in px from image1 to image2, on image1's device; OpenCV runs on torch's thread
+        count.
 
     Raises:
         ValueError: images that are not a batch of float pairs in [0, 1], or frames smaller than DIS takes
             (:data:`DIS_MIN_SIDES`; RLOF's pyramid needs at least as much), in one line.
         ImportError: an OpenCV without the contrib modules (``opencv-contrib-python-headless`` has them).
+        RLOFCrashError: with ``isolated``, OpenCV crashed on a pair.
     """
     import cv2
 
@@ -110,13 +155,15 @@ def rlof_flow(image1: Tensor, image2: Tensor) -> Tensor:
                           "(in place of opencv-python-headless; both install cv2)")
     if b == 0:
         return torch.zeros(0, 2, h, w, device=image1.device)
-
-    def bgr(x: Tensor) -> np.ndarray:
-        return np.ascontiguousarray((x.float().cpu().clamp(0, 1) * 255).round().byte().permute(1, 2, 0).numpy()[..., ::-1])
-
-    rlof = cv2.optflow.createOptFlow_DenseRLOF()
-    with opencv_threads():
-        flows = [torch.from_numpy(rlof.calc(bgr(x), bgr(y), None)).permute(2, 0, 1) for x, y in zip(image1, image2)]
+    flows = []
+    for x, y in zip(image1, image2):
+        first, second = _bgr_u8(x), _bgr_u8(y)
+        if isolated:
+            flow = _rlof_isolated(first, second)
+        else:
+            with opencv_threads():
+                flow = cv2.optflow.createOptFlow_DenseRLOF().calc(first, second, None)
+        flows.append(torch.from_numpy(flow).permute(2, 0, 1))
     return torch.stack(flows).float().to(image1.device)
 
 

@@ -22,13 +22,15 @@ from ..core.outputs import atomic_write, write_atomic
 from ..data.teacher import TEACHER_MANIFEST
 from ..losses.occlusion import brox_visibility
 from ..models.fitting import check_images
-from .classical import dis_flow, rlof_flow
+from functools import partial
+
+from .classical import RLOFCrashError, dis_flow, rlof_flow
 
 __all__ = ["TEACHERS", "teacher_flow", "write_teacher_pairs"]
 
 # The classical methods a teacher can be: OpenCV-contrib's DenseRLOF (the stronger of the two on the real samples,
-# docs/real-motion.md) and OpenCV's DIS medium.
-TEACHERS = {"rlof": rlof_flow, "dis": dis_flow}
+# docs/real-motion.md; in a worker process, as it crashes on some frames) and OpenCV's DIS medium.
+TEACHERS = {"rlof": partial(rlof_flow, isolated=True), "dis": dis_flow}
 
 
 def teacher_flow(image1: Tensor, image2: Tensor, teacher: str = "rlof") -> tuple[Tensor, Tensor]:
@@ -41,6 +43,9 @@ def teacher_flow(image1: Tensor, image2: Tensor, teacher: str = "rlof") -> tuple
     Returns:
         (flow, valid): (B, 2, H, W) float32 px from image1 to image2, and (B, 1, H, W) float 0/1, 1 where
         |f + b(x + f)|^2 <= 0.01 (|f|^2 + |b(x + f)|^2) + 0.5 and x + f lies inside the frame.
+
+    Raises:
+        RLOFCrashError: OpenCV's DenseRLOF crashed on the pair (:func:`~nccflow.inference.classical.rlof_flow`).
     """
     if teacher not in TEACHERS:
         raise ValueError(f"teacher must be one of {', '.join(TEACHERS)}, got {teacher!r}")
@@ -68,27 +73,34 @@ def write_teacher_pairs(pairs: Iterable[dict], folder: str | Path, teacher: str 
     """Label ``pairs`` (standard sample dicts; only ``images`` is read) with :func:`teacher_flow` and write them to
     ``folder`` as ``NNNNNN.npz`` files and a ``teacher.json`` (:mod:`nccflow.data.teacher`), each file atomically.
     Frames are first scaled so that their longer side is at most ``max_side`` px (the teacher runs at that size).
-    A pair whose file already exists is skipped, so an interrupted run resumes; ``teacher.json`` is written last.
+    A pair whose file already exists is skipped, so an interrupted run resumes; ``teacher.json`` is written last. A
+    pair the teacher crashed on is stored with nothing valid (no label), and counted in ``teacher.json``'s
+    ``crashed``.
 
     Returns:
         The number of pairs the folder holds.
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    count = 0
+    count, crashed = 0, 0
     for index, sample in enumerate(pairs):
         target = folder / f"{index:06d}.npz"
         count += 1
         if target.exists():
             continue
         images = _scaled(sample["images"].float(), max_side)
-        flow, valid = teacher_flow(images[0:1], images[1:2], teacher)
+        try:
+            flow, valid = teacher_flow(images[0:1], images[1:2], teacher)
+        except RLOFCrashError:
+            crashed += 1
+            flow, valid = images.new_zeros(1, 2, *images.shape[-2:]), images.new_zeros(1, 1, *images.shape[-2:])
         arrays = {"images": (images.clamp(0, 1) * 255).round().byte().permute(0, 2, 3, 1).numpy(),
                   "flow": flow[0].permute(1, 2, 0).numpy().astype(np.float16),
                   "valid": valid[0, 0].numpy() > 0.5}
         with atomic_write(target) as f:
             np.savez_compressed(f, **arrays)
     write_atomic(folder / TEACHER_MANIFEST, json.dumps({"teacher": teacher, "max_side": max_side, "pairs": count,
+                                                        "crashed": crashed,
                                                         "confidence": "forward-backward (brox_visibility), in frame",
                                                         **(info or {})}, indent=1) + "\n")
     return count
