@@ -87,7 +87,8 @@ class RLOFCrashError(RuntimeError):
 
 def _bgr_u8(image: Tensor) -> np.ndarray:
     """(3, H, W) RGB in [0, 1] -> (H, W, 3) uint8 BGR, rounded (OpenCV's channel order)."""
-    return np.ascontiguousarray((image.float().cpu().clamp(0, 1) * 255).round().byte().permute(1, 2, 0).numpy()[..., ::-1])
+    rgb = (image.float().cpu().clamp(0, 1) * 255).round().byte().permute(1, 2, 0).numpy()
+    return np.ascontiguousarray(rgb[..., ::-1])
 
 
 def _rlof_calc(first: np.ndarray, second: np.ndarray, threads: int) -> np.ndarray:

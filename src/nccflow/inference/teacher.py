@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterable
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -22,8 +23,6 @@ from ..core.outputs import atomic_write, write_atomic
 from ..data.teacher import TEACHER_MANIFEST
 from ..losses.occlusion import brox_visibility
 from ..models.fitting import check_images
-from functools import partial
-
 from .classical import RLOFCrashError, dis_flow, rlof_flow
 
 __all__ = ["TEACHERS", "teacher_flow", "write_teacher_pairs"]
