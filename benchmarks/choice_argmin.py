@@ -1,4 +1,4 @@
-"""Why the per-pixel choice (:func:`nccflow.evaluation.labelfree.fuse_flows`) takes the lowest cost by comparisons:
+"""Why the per-pixel choice (:func:`nccflow.inference.choice.fuse_flows`) takes the lowest cost by comparisons:
 the first lowest of K costs of shape (B, 1, h, w) by ``argmin`` over the leading dimension against K - 1
 comparisons (the same answer, ties to the first), at the default's judging size for a 448x1024 pair (168x384),
 K = 3 and 4, B = 1 and 2; median of 50 calls each, this machine's torch threads.
@@ -17,7 +17,7 @@ import time
 
 import torch
 
-from nccflow.evaluation.labelfree import first_lowest
+from nccflow.inference.choice import first_lowest
 
 
 def median_ms(fn, calls: int = 50) -> float:

@@ -36,8 +36,8 @@ from real_motion import _DEFAULT, speed_pair  # noqa: E402
 from nccflow import Estimator, load_estimator  # noqa: E402
 from nccflow.core.precision import BF16_CPU_FLAGS, cpu_flags  # noqa: E402
 from nccflow.core.warping import resize_flow  # noqa: E402
-from nccflow.evaluation import labelfree  # noqa: E402
-from nccflow.evaluation.labelfree import local_census_error  # noqa: E402
+from nccflow.inference import choice  # noqa: E402
+from nccflow.inference.choice import local_census_error  # noqa: E402
 from nccflow.inference.classical import dis_flow, homography_flow  # noqa: E402
 from nccflow.inference.refinement import refine_flow  # noqa: E402
 from nccflow.losses.photometric import census_distance, census_distance_naive, grey255  # noqa: E402
@@ -45,7 +45,7 @@ from nccflow.losses.photometric import census_distance, census_distance_naive, g
 
 class As070(Estimator):
     """An estimator run as 0.7.0 ran it: each start's chain apart, and the choice's census computed from every
-    patch offset, the first image's terms once per candidate (``labelfree.census_distance`` replaced for the call
+    patch offset, the first image's terms once per candidate (``choice.census_distance`` replaced for the call
     by :func:`census_distance_naive` on the candidates stacked as one batch, 0.7.0's local_census_error). Its flow
     of the benchmark's pair equals that of the 0.7.0 checkout (05e1d8b) bit for bit."""
 
@@ -58,11 +58,11 @@ class As070(Estimator):
             flat = grey2.reshape(-1, *grey2.shape[-3:])
             return census_distance_naive(grey1.expand(grey2.shape).reshape(flat.shape), flat).view(grey2.shape)
 
-        labelfree.census_distance = every_offset
+        choice.census_distance = every_offset
         try:
             return super()._flow(x1, x2)
         finally:
-            labelfree.census_distance = census_distance
+            choice.census_distance = census_distance
 
 
 @torch.no_grad()

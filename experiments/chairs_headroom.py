@@ -13,7 +13,7 @@ pass at the input size with the refinement. Parts:
    choice of the inference size.
 3. An oracle start for the fast chair of pair 00003: the median ground-truth motion of its pixels moving more
    than 40 px, as a constant third start carried through the default's passes, alone and chosen per pixel with
-   the two starts (:func:`nccflow.evaluation.labelfree.fuse_flows`, as the estimator chooses); and how many SIFT
+   the two starts (:func:`nccflow.inference.choice.fuse_flows`, as the estimator chooses); and how many SIFT
    matches (OpenCV, Lowe's ratio 0.8) land on that chair, and how close they are to its motion (a label-free
    detector of such a start would need them).
 4. Filling the pixels that fail the forward-backward check from their consistent neighbours before the
@@ -46,7 +46,7 @@ from real_motion import GlobalAlsoFromACoarserPass, ThirdChainFromACoarserPass  
 
 from nccflow import Estimator, load_estimator  # noqa: E402
 from nccflow.data import from_spec  # noqa: E402
-from nccflow.evaluation.labelfree import fuse_flows, label_free_metrics  # noqa: E402
+from nccflow.inference.choice import fuse_flows, label_free_metrics  # noqa: E402
 from nccflow.inference.refinement import VARIATIONAL, grey255, refine_flow  # noqa: E402
 
 BANDS = ((0, 10), (10, 40), (40, float("inf")))

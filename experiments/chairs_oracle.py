@@ -10,10 +10,10 @@ For each Chairs pair, with the shipped ``footage-cpu`` model and its default inf
   (since 0.6.0; :func:`nccflow.inference.classical.homography_flow`, DIS's flow itself where no homography
   explains half of it);
 - the plain choice (the lowest local census error plus ``colour_weight`` times the colour difference,
-  :func:`nccflow.evaluation.labelfree.fuse_flows`; the 0.6.0 default's) at colour weights 0 (census alone), the
+  :func:`nccflow.inference.choice.fuse_flows`; the 0.6.0 default's) at colour weights 0 (census alone), the
   default's, and 0.1, the 0.5.0 default's choice (the same without the homography), and the default's choice
   since 0.7.0, which keeps the homography unless another candidate beats it by its margin
-  (``homography_margins``; :func:`nccflow.evaluation.labelfree.preferred_lowest`);
+  (``homography_margins``; :func:`nccflow.inference.choice.preferred_lowest`);
 - the oracle: per pixel the candidate nearest the ground truth, a bound for every label-free choice among them;
 - the oracle with three more network chains at a 512 px working size (the Chairs frames' own size): from zero
   and from the translation through 192, 384 and 512 px, and from zero through 256 and 512 px.
@@ -42,7 +42,7 @@ from paths import SAMPLE_GROUPS, SAMPLES  # noqa: E402
 
 from nccflow import Estimator, load_estimator  # noqa: E402
 from nccflow.data import from_spec  # noqa: E402
-from nccflow.evaluation.labelfree import fuse_flows, local_census_error  # noqa: E402
+from nccflow.inference.choice import fuse_flows, local_census_error  # noqa: E402
 from nccflow.inference.classical import classical_flows  # noqa: E402
 from nccflow.inference.refinement import refine_flow  # noqa: E402
 

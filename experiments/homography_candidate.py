@@ -31,7 +31,7 @@ from paths import SAMPLE_GROUPS, SAMPLES  # noqa: E402
 
 from nccflow import load_estimator  # noqa: E402
 from nccflow.data import from_spec  # noqa: E402
-from nccflow.evaluation.labelfree import fuse_flows  # noqa: E402
+from nccflow.inference.choice import fuse_flows  # noqa: E402
 from nccflow.inference.classical import (  # noqa: E402
     HOMOGRAPHY_MIN_INLIERS,
     HOMOGRAPHY_POINTS,

@@ -7,7 +7,7 @@ ground truth and on the held-out clips at large strides.
 With the shipped ``footage-cpu`` model and its default inference (float32), the homography of DIS's flow is kept
 at a pixel, on the pairs where it dominates, unless DIS costs less than (1 - D) times its local census error (plus
 the colour term) or a network chain less than (1 - N) times it
-(:func:`nccflow.evaluation.labelfree.preferred_lowest`); (0, 0) is the plain lowest cost, the 0.6.0 default.
+(:func:`nccflow.inference.choice.preferred_lowest`); (0, 0) is the plain lowest cost, the 0.6.0 default.
 The candidates do not depend on the margins, so each pair's are computed once (the estimator's own
 ``_candidates``) and every grid point runs the estimator's own choice and refinement on them.
 
@@ -39,7 +39,7 @@ from paths import SAMPLE_GROUPS, SAMPLES  # noqa: E402
 from nccflow import Estimator, load_estimator  # noqa: E402
 from nccflow.data import from_spec  # noqa: E402
 from nccflow.evaluation.evaluate import evaluate  # noqa: E402
-from nccflow.evaluation.labelfree import check_margins  # noqa: E402
+from nccflow.inference.choice import check_margins  # noqa: E402
 
 MARGINS_DIS = (0.0, 0.2, 0.3, 0.4, 0.5, 0.6)
 MARGINS_CHAIN = (0.0, 0.1, 0.15, 0.2, 0.25)

@@ -49,7 +49,7 @@ from nccflow.core.precision import network_input  # noqa: E402
 from nccflow.core.warping import backward_warp, in_frame_mask, resize_flow  # noqa: E402
 from nccflow.data import from_spec  # noqa: E402
 from nccflow.evaluation.evaluate import evaluate, zero_flow_estimator  # noqa: E402
-from nccflow.evaluation.labelfree import fuse_flows  # noqa: E402
+from nccflow.inference.choice import fuse_flows  # noqa: E402
 from nccflow.inference.classical import dis_flow  # noqa: E402
 from nccflow.inference.refinement import refine_flow  # noqa: E402
 from nccflow.losses.occlusion import brox_visibility  # noqa: E402

@@ -88,6 +88,8 @@ def test_the_objective_runs_both_directions_as_two_groups():
     calls = []
 
     class Spy(torch.nn.Module):
+        takes_groups = True  # the ability FlowNetwork declares, which the objective reads
+
         def __init__(self):
             super().__init__()
             self.net = build_model("pwc", **TINY)

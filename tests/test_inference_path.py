@@ -254,7 +254,7 @@ def test_coarse_to_fine_finds_motion_beyond_the_search_range_of_one_pass():
 
 
 def test_local_census_error_is_eq1s_distance_box_averaged():
-    from nccflow.evaluation.labelfree import OUT_OF_FRAME_COST, local_census_error
+    from nccflow.inference.choice import OUT_OF_FRAME_COST, local_census_error
     from nccflow.losses.photometric import census_transform, soft_hamming
 
     g = torch.Generator().manual_seed(0)
@@ -270,7 +270,7 @@ def test_local_census_error_is_eq1s_distance_box_averaged():
 def test_the_colour_term_adds_lambda_times_the_rgb_difference():
     """``colour_weight`` = lambda adds lambda times the mean absolute RGB difference in 0-255 levels (255 where the
     flow leaves the frame) to the census distance before the box average."""
-    from nccflow.evaluation.labelfree import OUT_OF_FRAME_COST, local_census_error
+    from nccflow.inference.choice import OUT_OF_FRAME_COST, local_census_error
 
     g = torch.Generator().manual_seed(0)
     x1, x2 = torch.rand(1, 3, 40, 56, generator=g), torch.rand(1, 3, 40, 56, generator=g)
@@ -286,7 +286,7 @@ def test_the_colour_term_adds_lambda_times_the_rgb_difference():
 def test_the_colour_term_judges_what_census_cannot():
     """On a smooth ramp every shift has the same census descriptors, so census alone cannot tell the true flow from
     no flow (their costs differ by rounding only); with the colour term the choice takes the true one."""
-    from nccflow.evaluation.labelfree import fuse_flows, local_census_error
+    from nccflow.inference.choice import fuse_flows, local_census_error
 
     h, w = 48, 96
     ramp = torch.linspace(0.1, 0.9, w).view(1, 1, 1, w).expand(1, 3, h, w).contiguous()
@@ -317,11 +317,11 @@ def test_a_colour_weight_is_recorded_so_that_equal_weights_compare_equal():
 def test_the_estimator_judges_its_choice_with_its_colour_weight(samples):
     """The estimator's per-pixel choice uses its ``colour_weight``: on Chairs 00001 (flat chair backs) the default's
     candidates chosen with the weight 0.1 differ from census alone, and each answer is
-    :func:`~nccflow.evaluation.labelfree.fuse_flows` of the same candidates with that weight."""
+    :func:`~nccflow.inference.choice.fuse_flows` of the same candidates with that weight."""
     from paths import SAMPLE_GROUPS
 
     from nccflow.data import from_spec
-    from nccflow.evaluation.labelfree import fuse_flows
+    from nccflow.inference.choice import fuse_flows
     from nccflow.inference.classical import classical_flows
 
     pair = from_spec(SAMPLE_GROUPS["chairs 00001-00003"].format(samples))[0]["images"]
@@ -349,7 +349,7 @@ def test_fusion_takes_the_better_candidate_per_region(size):
     """Per region, the candidate that explains the pair, against the same flow with its axes swapped or its sign
     flipped; also when judged at a smaller size, the same in both axes or not (how the estimator chooses between
     its starts), the choice brought back to full size."""
-    from nccflow.evaluation.labelfree import fuse_flows
+    from nccflow.inference.choice import fuse_flows
 
     h, w = 96, 192
     x1 = _texture(h, w, seed=3)
@@ -370,7 +370,7 @@ def test_fusion_takes_the_better_candidate_per_region(size):
 def test_fusion_of_a_batch_chooses_per_pair_as_each_pair_alone(size):
     """All candidates are judged in one batch (K B pairs): each pair of a batch of two still gets its own
     candidate, the one that explains it, among three, exactly as when it is fused alone."""
-    from nccflow.evaluation.labelfree import fuse_flows
+    from nccflow.inference.choice import fuse_flows
 
     h, w = 96, 192
     x1 = torch.cat([_texture(h, w, seed=3), _texture(h, w, seed=4)])
@@ -389,7 +389,7 @@ def test_the_preferred_candidate_is_kept_unless_another_beats_it_by_its_margin()
     """``preferred_lowest``: the last of K costs is taken unless another costs less than (1 - its margin) times its
     cost, and then the lowest of those that do; margins 0 give the lowest cost with ties to the preferred one; where
     ``where`` is False the plain lowest (ties to the first); bad margins are refused in one line."""
-    from nccflow.evaluation.labelfree import check_margins, first_lowest, preferred_lowest
+    from nccflow.inference.choice import check_margins, first_lowest, preferred_lowest
 
     # columns: (chain, dis, homography) costs of one element each
     costs = torch.tensor([[9.0, 5.0, 8.0, 4.0, 10.0, 6.0, 10.0],
@@ -411,7 +411,7 @@ def test_the_preferred_candidate_is_kept_unless_another_beats_it_by_its_margin()
 
 
 def test_fuse_flows_checks_which_pairs_prefer_the_last_candidate():
-    from nccflow.evaluation.labelfree import fuse_flows
+    from nccflow.inference.choice import fuse_flows
 
     x = _texture(32, 32)
     flows = [torch.zeros(1, 2, 32, 32), torch.ones(1, 2, 32, 32)]
@@ -455,7 +455,7 @@ def test_the_estimators_homography_margins_choose_per_pair_as_each_pair_alone(sa
     assert errors[0] < 0.9 * errors[1], errors
     # which margin is whose: (m_dis, m_chain) reach fuse_flows as the chain's margin, then DIS's (its candidates'
     # order), so swapping them changes the answer
-    from nccflow.evaluation.labelfree import fuse_flows
+    from nccflow.inference.choice import fuse_flows
     from nccflow.inference.classical import classical_flows
 
     a, b = x1[0:1], x2[0:1]

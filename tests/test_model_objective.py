@@ -427,7 +427,7 @@ def test_census_distance_from_half_the_offsets_is_bit_for_bit_every_offset(patch
 
 
 def test_local_census_error_of_k_flows_is_each_flows_error():
-    from nccflow.evaluation.labelfree import local_census_error
+    from nccflow.inference.choice import local_census_error
 
     g = torch.Generator().manual_seed(1)
     x1, x2 = torch.rand(2, 3, 40, 56, generator=g), torch.rand(2, 3, 40, 56, generator=g)

@@ -1,12 +1,14 @@
 """Classical flow candidates for the estimator's per-pixel choice: flows that need no network, from OpenCV.
 
-The estimator's option ``classical`` names them (:data:`CLASSICAL`); each candidate competes per pixel with the
-network's chains by local census error (:func:`nccflow.evaluation.labelfree.fuse_flows`), then the refinement
-runs on the winner. DIS (Kroeger et al. 2016) finds strong expansion and shear that the small network misses at
-its working size: a camera driving forward, walls beside it (``docs/real-motion.md``, ``synthetic-driving``). The
-dominant homography of DIS's flow (the plane or the camera rotation that explains most of the frame, fitted by
-RANSAC) covers what neither judges well alone: flat background, and background a moving object covers in the
-second frame, where census cannot tell a right flow from a wrong one and a patch search finds false matches.
+Each is a :class:`~nccflow.inference.candidates.Candidate` registered by name (:data:`CLASSICAL` are the built-in
+ones), which the estimator's option ``classical`` names; each competes per pixel with the network's chains by
+local census error (:mod:`nccflow.inference.choice`), then the refinement runs on the winner. DIS (Kroeger et al.
+2016) finds strong expansion and shear that the small network misses at its working size: a camera driving
+forward, walls beside it (``docs/real-motion.md``, ``synthetic-driving``). The dominant homography of DIS's flow
+(the plane or the camera rotation that explains most of the frame, fitted by RANSAC) covers what neither judges
+well alone: flat background, and background a moving object covers in the second frame, where census cannot tell
+a right flow from a wrong one and a patch search finds false matches. It is a candidate only on the pairs where it
+is dominant, and there the preferred one (:class:`~nccflow.inference.settings.Choice`).
 """
 
 from __future__ import annotations
@@ -17,12 +19,13 @@ from torch import Tensor
 
 from ..losses.photometric import grey255
 from ..models.fitting import check_images
+from .candidates import Candidate, register_candidate
 from .refinement import grey_u8, opencv_threads
 
-__all__ = ["CLASSICAL", "classical_applies", "classical_flow", "classical_flows", "dis_flow", "fit_homography",
-           "homography_flow"]
+__all__ = ["CLASSICAL", "DIS", "Homography", "classical_applies", "classical_flow", "classical_flows", "dis_flow",
+           "fit_homography", "homography_flow", "homography_flows"]
 
-# The classical candidates the estimator knows, by the name its ``classical`` option takes: OpenCV's DIS, and the
+# The built-in classical candidates, by the name the estimator's ``classical`` option takes: OpenCV's DIS, and the
 # dominant homography of DIS's flow (:func:`homography_flow`).
 CLASSICAL = ("dis", "homography")
 # OpenCV's DIS refuses smaller frames: both sides at least 8 px and one at least 12 px.
@@ -39,8 +42,8 @@ HOMOGRAPHY_MIN_INLIERS = 0.5
 
 
 def classical_applies(name: str, h: int, w: int) -> bool:
-    """Whether the candidate ``name`` can run on an (h, w) frame (both need DIS: :data:`DIS_MIN_SIDES`); the
-    estimator leaves it out of the choice where it cannot."""
+    """Whether the built-in candidate ``name`` can run on an (h, w) frame (both need DIS:
+    :data:`DIS_MIN_SIDES`); the estimator leaves it out of the choice where it cannot."""
     return name in CLASSICAL and min(h, w) >= DIS_MIN_SIDES[0] and max(h, w) >= DIS_MIN_SIDES[1]
 
 
@@ -103,32 +106,32 @@ def fit_homography(flow: Tensor, points: int = HOMOGRAPHY_POINTS,
     return (matrix, float(inliers.mean())) if matrix is not None else (None, 0.0)
 
 
-def homography_flow(flow: Tensor, points: int = HOMOGRAPHY_POINTS, threshold: float = HOMOGRAPHY_THRESHOLD,
-                    min_inliers: float = HOMOGRAPHY_MIN_INLIERS) -> Tensor:
-    """The flow of the dominant homography of ``flow``: the 3x3 H that maps the most pixels p to p + flow(p)
-    within ``threshold`` px, fitted by RANSAC (OpenCV's ``findHomography``, deterministic) to the flow at about
-    ``points`` pixels of a regular grid, then applied to every pixel: H p - p, in px.
+def homography_flows(flow: Tensor, points: int = HOMOGRAPHY_POINTS, threshold: float = HOMOGRAPHY_THRESHOLD,
+                     min_inliers: float = HOMOGRAPHY_MIN_INLIERS) -> tuple[Tensor, Tensor]:
+    """The flow of the dominant homography of ``flow`` and the pairs where there is one: the 3x3 H that maps the
+    most pixels p to p + flow(p) within ``threshold`` px, fitted by RANSAC (OpenCV's ``findHomography``,
+    deterministic) to the flow at about ``points`` pixels of a regular grid, then applied to every pixel: H p - p,
+    in px.
 
     A plane seen by a moving camera, or any scene seen by a rotating one, moves by a homography; so does the
     background of a panning shot. Where such a candidate is right it is right everywhere, also on flat surfaces and
-    in regions covered in the second frame, where the per-pixel choice has no photometric evidence. It is offered
-    only where it is dominant (``min_inliers``, :data:`HOMOGRAPHY_MIN_INLIERS`): where the flow is far from one
-    homography (a camera driving forward), a plane fitted to part of it is wrong elsewhere, and on flat surfaces
-    the choice cannot tell.
+    in regions covered in the second frame, where the per-pixel choice has no photometric evidence. It is a
+    candidate only where it is dominant (``min_inliers``, :data:`HOMOGRAPHY_MIN_INLIERS`): where the flow is far
+    from one homography (a camera driving forward), a plane fitted to part of it is wrong elsewhere, and on flat
+    surfaces the choice cannot tell.
 
     Args:
         flow: (B, 2, H, W) floating px, from image1 to image2 (normally DIS's); not differentiated through.
         points: number of grid points the fit uses, at least 4.
         threshold: RANSAC inlier distance, px, > 0.
-        min_inliers: the fraction of the points the homography must explain, in [0, 1]; a pair where it explains
-            fewer gets ``flow`` itself (beside ``flow`` as a candidate, one that changes no choice: the choice keeps
-            the first of equal costs).
+        min_inliers: the fraction of the points the homography must explain, in [0, 1].
 
     Returns:
-        (B, 2, H, W) float32 px on ``flow``'s device: the homography's flow, or ``flow`` where there is no
-        dominant homography (also where none can be fitted: fewer than 4 grid points, a non-finite flow at one of
-        them). Pixels that H maps through the line at infinity keep ``flow``; displacements are clipped to four
-        times the frame's longer side (they leave the frame either way).
+        (B, 2, H, W) float32 px on ``flow``'s device: the homography's flow, and ``flow`` itself on the pairs
+        without a dominant homography (also where none can be fitted: fewer than 4 grid points, a non-finite flow
+        at one of them). Pixels that H maps through the line at infinity keep ``flow``; displacements are clipped
+        to four times the frame's longer side (they leave the frame either way). And a (B,) bool tensor on
+        ``flow``'s device: True on the pairs with a dominant homography.
 
     Raises:
         ValueError: ``flow`` not a floating (B, 2, H, W) tensor, or an argument out of its range, in one line.
@@ -141,14 +144,15 @@ def homography_flow(flow: Tensor, points: int = HOMOGRAPHY_POINTS, threshold: fl
                          f"{points}, {threshold}, {min_inliers}")
     b, _, h, w = flow.shape
     if b == 0:
-        return torch.zeros(0, 2, h, w, device=flow.device)
+        return torch.zeros(0, 2, h, w, device=flow.device), torch.zeros(0, dtype=torch.bool, device=flow.device)
     x = torch.arange(w, dtype=torch.float32)[None, :]  # (1, W), broadcast against y (H, 1)
     y = torch.arange(h, dtype=torch.float32)[:, None]
     limit = 4.0 * max(h, w)
-    out = []
+    out, dominant = [], []
     for f in flow.detach().float().cpu():
         matrix, inliers = fit_homography(f, points, threshold)
-        if matrix is None or inliers < min_inliers:
+        dominant.append(matrix is not None and inliers >= min_inliers)
+        if not dominant[-1]:
             out.append(f)
             continue
         m = matrix.tolist()
@@ -158,12 +162,20 @@ def homography_flow(flow: Tensor, points: int = HOMOGRAPHY_POINTS, threshold: fl
         defined = (z > 0) & torch.isfinite(u) & torch.isfinite(v)
         moved = torch.stack([u.clamp_(-limit, limit), v.clamp_(-limit, limit)])
         out.append(torch.where(defined, moved, f))
-    return torch.stack(out).to(flow.device)
+    return torch.stack(out).to(flow.device), torch.tensor(dominant, dtype=torch.bool, device=flow.device)
+
+
+def homography_flow(flow: Tensor, points: int = HOMOGRAPHY_POINTS, threshold: float = HOMOGRAPHY_THRESHOLD,
+                    min_inliers: float = HOMOGRAPHY_MIN_INLIERS) -> Tensor:
+    """The flow of :func:`homography_flows` alone: (B, 2, H, W) float32 px, the dominant homography's flow, and
+    ``flow`` itself on the pairs without one."""
+    return homography_flows(flow, points, threshold, min_inliers)[0]
 
 
 def classical_flows(names, image1: Tensor, image2: Tensor) -> list[Tensor]:
-    """The candidates ``names`` (a name or names of :data:`CLASSICAL`) for (B, 3, H, W) pairs in [0, 1]: a list of
-    (B, 2, H, W) float32 flows in px, in the order of ``names``; DIS runs once for both.
+    """The built-in candidates ``names`` (a name or names of :data:`CLASSICAL`) for (B, 3, H, W) pairs in [0, 1]:
+    a list of (B, 2, H, W) float32 flows in px, in the order of ``names`` (the homography's where it is not
+    dominant: DIS's flow); DIS runs once for both.
 
     Raises:
         ValueError: a name not in :data:`CLASSICAL`, or the images :func:`dis_flow` refuses.
@@ -179,3 +191,41 @@ def classical_flows(names, image1: Tensor, image2: Tensor) -> list[Tensor]:
 def classical_flow(name: str, image1: Tensor, image2: Tensor) -> Tensor:
     """The candidate ``name`` (one of :data:`CLASSICAL`) for (B, 3, H, W) pairs in [0, 1]: (B, 2, H, W) px."""
     return classical_flows([name], image1, image2)[0]
+
+
+@register_candidate
+class DIS(Candidate):
+    """OpenCV's DIS flow at the input size (:func:`dis_flow`), a candidate on every pair."""
+
+    name = "dis"
+    words = "OpenCV's DIS flow at the input size"
+    called = "DIS"
+
+    def applies(self, h: int, w: int) -> bool:
+        """DIS's own limit on the frame (:data:`DIS_MIN_SIDES`)."""
+        return classical_applies(self.name, h, w)
+
+    def flow(self, image1: Tensor, image2: Tensor, earlier: dict[str, Tensor]) -> tuple[Tensor, None]:
+        """:func:`dis_flow` of (B, 3, H, W) pairs in [0, 1]: (B, 2, H, W) float32 px, on every pair."""
+        return dis_flow(image1, image2).float(), None
+
+
+@register_candidate
+class Homography(Candidate):
+    """The dominant homography of DIS's flow (:func:`homography_flows`): a candidate on the pairs where it is
+    dominant, and there the preferred one."""
+
+    name = "homography"
+    words = "the dominant homography of DIS's flow (RANSAC)"
+    called = "the homography"
+    requires = ("dis",)
+    requires_why = "is fitted to DIS's flow and offered only where that flow has a dominant homography"
+    preferred = True
+
+    def applies(self, h: int, w: int) -> bool:
+        """Where DIS runs (:data:`DIS_MIN_SIDES`)."""
+        return classical_applies(self.name, h, w)
+
+    def flow(self, image1: Tensor, image2: Tensor, earlier: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """The homography of ``earlier["dis"]`` ((B, 2, H, W) px) and the (B,) bool of the pairs it dominates."""
+        return homography_flows(earlier["dis"])

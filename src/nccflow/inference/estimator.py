@@ -1,61 +1,40 @@
-"""Inference API: run any flow network on images of any size and get numpy flow back."""
+"""Inference API: run any flow network on images of any size and get numpy flow back.
+
+:class:`Estimator` runs a network through the named stages of an
+:class:`~nccflow.inference.settings.InferenceSettings` (network chains, classical candidates, the per-pixel choice,
+fusion, refinement); :func:`load_estimator` builds one from a checkpoint or a shipped model with the settings it
+recommends.
+"""
 
 from __future__ import annotations
 
 import copy
-import dataclasses
 import logging
 import os
-from pathlib import Path
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..core.precision import fast_bfloat16, inference_network, network_input, resolve_precision
 from ..core.warping import backward_warp
-from ..evaluation.labelfree import check_colour_weight, check_margins, fuse_flows
 from ..losses.occlusion import brox_visibility
 from ..losses.photometric import grey255
-from ..models.base import FlowPrediction
-from ..models.fitting import (
-    FIT_MODES,
-    Fit,
-    check_images,
-    check_side,
-    check_size,
-    fit_to_network,
-    image_tensor,
-    scaled_size,
-)
+from ..models.base import FlowNetwork, FlowPrediction
+from ..models.checkpoint import resolve_checkpoint, training_size
+from ..models.fitting import Fit, check_images, image_tensor, scaled_size
 from .adapt import AdaptConfig, adapt
-from .classical import CLASSICAL, classical_applies, classical_flows
-from .refinement import VariationalConfig, as_variational_config, refine_flow
+from .settings import OPTIONS, PIPELINES, STARTS, InferenceSettings, Offer, _flag
 from .shipped import SHIPPED_MODELS
 
-__all__ = ["Estimator", "load_estimator", "training_size", "resolve_checkpoint", "FlowPrediction", "SHIPPED_MODELS"]
+__all__ = ["Estimator", "load_estimator", "dominant_translation", "checked_options", "FlowPrediction",
+           "SHIPPED_MODELS", "INFERENCE_KEYS", "STARTS"]
 
-# The Estimator settings a checkpoint may recommend (its "estimator" entry); the caller's options win.
-INFERENCE_KEYS = ("mode", "max_side", "coarse_to_fine", "fuse", "starts", "global_pass", "classical",
-                  "colour_weight", "homography_margins", "refine", "refinement")
-# Where a coarse-to-fine chain may start: zero flow, or the pair's dominant translation (:func:`dominant_translation`).
-STARTS = ("zero", "global")
+# The Estimator settings a checkpoint may recommend (its "estimator" entry); the caller's options win. The working
+# size is not among them: load_estimator's resolution decides it.
+INFERENCE_KEYS = tuple(k for k in OPTIONS if k != "size")
 # The longer side at which the "global" start measures the dominant translation (phase correlation).
 GLOBAL_START_SIDE = 256
-
-
-def resolve_checkpoint(checkpoint: str | os.PathLike) -> Path:
-    """The file of a checkpoint given as a path or as a shipped model's name
-    (:data:`nccflow.inference.shipped.SHIPPED_MODELS`)."""
-    from ..models.checkpoint import CheckpointError
-
-    if str(checkpoint) in SHIPPED_MODELS:
-        path = SHIPPED_MODELS[str(checkpoint)].file
-        if not path.is_file():
-            raise CheckpointError(f"shipped model {checkpoint!r} is not installed ({path} missing)")
-        return path
-    return Path(checkpoint)
 
 
 def dominant_translation(image1: Tensor, image2: Tensor, side: int = GLOBAL_START_SIDE) -> Tensor:
@@ -83,58 +62,11 @@ def dominant_translation(image1: Tensor, image2: Tensor, side: int = GLOBAL_STAR
     return torch.tensor(out, dtype=torch.float32, device=image1.device)
 
 
-def _flag(value, name: str) -> bool:
-    """An on/off option as a bool; not ``bool(value)``, which would read ``"false"`` or ``"none"`` as on."""
-    if not isinstance(value, (bool, np.bool_)):
-        raise TypeError(f"{name} must be True or False, got {value!r}")
-    return bool(value)
-
-
-def checked_options(multiple: int, *, mode: str = "pad", max_side=None, size=None, coarse_to_fine=(), fuse=False,
-                    starts=("zero",), global_pass=None, classical=(), colour_weight=0.0,
-                    homography_margins=(0.0, 0.0), refine=False, refinement=None) -> dict:
+def checked_options(multiple: int, **options) -> dict:
     """The inference options of :class:`Estimator` checked and normalised for a network of output stride
-    ``multiple``: what its constructor keeps, and how :func:`load_estimator` checks a checkpoint's recommendation
-    before it is used. ``size`` becomes an (H, W) tuple of ints, ``coarse_to_fine``, ``starts``, ``classical`` and
-    ``homography_margins`` tuples, ``refinement`` a :class:`~nccflow.inference.refinement.VariationalConfig`.
-
-    Raises:
-        ValueError: an option outside its domain, in one line that names it. TypeError: ``fuse`` or ``refine`` not
-        a bool, ``refinement`` of another type.
-    """
-    if mode not in FIT_MODES:
-        raise ValueError(f"mode must be one of {FIT_MODES}, got {mode!r}")
-    if isinstance(coarse_to_fine, (str, bytes, dict)) or not hasattr(coarse_to_fine, "__iter__"):
-        raise ValueError(f"coarse_to_fine must be a sequence of sides in px (() for one pass), got {coarse_to_fine!r}")
-    sides = tuple(check_side(s, "each side of coarse_to_fine") for s in coarse_to_fine)
-    if any(s < multiple for s in sides) or list(sides) != sorted(set(sides)):
-        raise ValueError(f"coarse_to_fine must be increasing sides of at least {multiple} px, got {list(sides)}")
-    given = starts
-    starts = (starts,) if isinstance(starts, str) else \
-        tuple(starts) if hasattr(starts, "__iter__") and not isinstance(starts, dict) else None
-    if not starts or any(x not in STARTS for x in starts) or list(starts) != [x for x in STARTS if x in starts]:
-        raise ValueError(f"starts must be a non-empty subset of {list(STARTS)} in that order, got {given!r}")
-    if global_pass is not None and check_side(global_pass, "global_pass") < multiple:
-        raise ValueError(f"global_pass must be a side of at least {multiple} px or None, got {global_pass!r}")
-    given = classical
-    classical = (classical,) if isinstance(classical, str) else \
-        tuple(classical) if hasattr(classical, "__iter__") and not isinstance(classical, dict) else None
-    if classical is None or any(x not in CLASSICAL for x in classical) or len(set(classical)) < len(classical):
-        raise ValueError(f"classical must name distinct candidates of {list(CLASSICAL)} (() for none), got {given!r}")
-    if "homography" in classical and "dis" not in classical:
-        raise ValueError(f"classical: 'homography' is fitted to DIS's flow and stands in for it where no homography "
-                         f"dominates, so it needs 'dis' too, got {given!r}")
-    # in CLASSICAL's order whatever the order given (the choice does not depend on it), as str (NumPy strings too)
-    # since settings are written to JSON and YAML and compared
-    classical = tuple(str(x) for x in CLASSICAL if x in classical)
-    return {"mode": mode, "max_side": None if max_side is None else check_side(max_side, "max_side"),
-            "size": None if size is None else check_size(size), "coarse_to_fine": sides, "starts": starts,
-            "global_pass": None if global_pass is None else int(global_pass), "classical": classical,
-            "colour_weight": check_colour_weight(colour_weight),
-            "homography_margins": check_margins(homography_margins, 3, "homography_margins",
-                                                "(m_dis, m_chain), two numbers in [0, 1)"),
-            "fuse": _flag(fuse, "fuse"), "refine": _flag(refine, "refine"),
-            "refinement": as_variational_config(refinement)}
+    ``multiple`` (:meth:`InferenceSettings.from_options <nccflow.inference.settings.InferenceSettings.from_options>`),
+    as the plain data :meth:`Estimator.settings` records (precision aside). Raises as ``from_options`` does."""
+    return InferenceSettings.from_options(multiple, **options).options()
 
 
 def _versions(module: nn.Module) -> tuple[int, ...]:
@@ -153,78 +85,64 @@ def _device_of(module: nn.Module) -> torch.device | None:
 class Estimator:
     """Runs a flow network on image pairs of any size and returns flow at the input resolution.
 
-    Every pass fits the pair to the network with :func:`nccflow.models.fitting.fit_to_network` (the one
-    definition of the sizes: ``size``, else ``max_side``, then padding or resizing to the network's multiple) and
-    brings the flow back to the input's pixels. With ``coarse_to_fine`` = (s1, s2, ...), the pair is first run
-    with its longer side scaled to s1, then s2, ..., and last at the working size: each later pass sees the
-    second image warped by the flow so far and adds the residual it finds (f = r + f_prev(p + r)), so motions
-    far beyond the network's search range at full size are found at the coarse size and refined at the fine
-    one. Sides not below the working size's longer side are skipped.
+    What runs is an :class:`~nccflow.inference.settings.InferenceSettings`, a frozen list of named stages, run in
+    this order:
 
-    ``starts`` says where the chain of passes begins: ``"zero"`` (no motion) and/or ``"global"`` (the pair's
-    dominant translation, :func:`dominant_translation`, so that a pan larger than the network's reach at any
-    size is found). With both, one chain runs from each through every pass, and the two answers compete per
-    pixel by local census error judged at the final pass's working size
-    (:func:`nccflow.evaluation.labelfree.fuse_flows`): the pan's start wins on the background, the zero start on
-    what moves against it. With ``global_pass``, the global start's chain begins with one more pass, at that
-    longer side (coarser than the first of ``coarse_to_fine``), which reaches motion the translation does not
-    explain, such as the expansion of a camera driving forward. ``classical`` adds flows that need no network
-    (:mod:`nccflow.inference.classical`: ``"dis"``, OpenCV's DIS at the input size; ``"homography"``, the
-    dominant homography of DIS's flow) as candidates of that choice; DIS wins where the scene expands or shears
-    faster than the network at its working size follows, the homography on flat background and on background
-    covered in the second frame.
-    ``colour_weight`` adds a colour term to the census error of every such choice
-    (:func:`~nccflow.evaluation.labelfree.local_census_error`): census cannot judge flat surfaces, colour can.
-    With ``homography_margins`` = (m_dis, m_chain), the homography is the preferred candidate on the pairs where it
-    dominates: DIS replaces it at a pixel only where it costs less than (1 - m_dis) times the homography's cost, a
-    chain only where it costs less than (1 - m_chain) times it (:func:`~nccflow.evaluation.labelfree.preferred_lowest`);
-    a model of the whole frame needs less evidence at a pixel than an answer found for that pixel alone, where
-    every flow costs about the same (flat surfaces, background covered in the second frame).
-    With ``fuse``, a plain single pass at the working size is run as well and fused with that answer per pixel
-    at the input resolution (one more pass; with ``footage-cpu`` it helps Chairs and Sintel
-    and loses KITTI and the warped frames, because the single pass wins some pixels whose large motion it misses:
-    ``docs/real-motion.md``). With ``refine``, the flow is last
-    refined at the input resolution by :func:`nccflow.inference.refinement.refine_flow` (a variational energy
-    minimised from the network's answer on a small pyramid: sub-pixel detail the network at its working size
-    cannot give; on the CPU, OpenCV).
+    1. **network** (:class:`~nccflow.inference.settings.NetworkPasses`): every pass fits the pair to the network
+       with :func:`nccflow.models.fitting.fit_to_network` (``size``, else ``max_side``, then padding or resizing
+       to the network's multiple) and brings the flow back to the input's pixels. With ``coarse_to_fine`` = (s1,
+       s2, ...), the pair is first run with its longer side scaled to s1, then s2, ..., and last at the working
+       size: each later pass sees the second image warped by the flow so far and adds the residual it finds
+       (f = r + f_prev(p + r)), so motions far beyond the network's search range at full size are found at the
+       coarse size and refined at the fine one. Sides not below the working size's longer side are skipped. One
+       chain of passes runs from each of ``starts``: ``"zero"`` (no motion) and/or ``"global"`` (the pair's
+       dominant translation, :func:`dominant_translation`, so that a pan larger than the network's reach at any
+       size is found); with ``global_pass``, the global start's chain begins with one more pass at that longer
+       side, which reaches motion the translation does not explain, such as the expansion of a camera driving
+       forward. Chains with the same route run each pass as one batch, unless the network pools over the batch
+       (:attr:`~nccflow.models.FlowNetwork.pools_batch`).
+    2. **classical** (:class:`~nccflow.inference.settings.ClassicalCandidates`): flows that need no network
+       (:mod:`nccflow.inference.classical`: ``"dis"``, OpenCV's DIS at the input size; ``"homography"``, the
+       dominant homography of DIS's flow, a candidate on the pairs where it dominates), each offered to the choice
+       where it applies.
+    3. **choice** (:class:`~nccflow.inference.settings.Choice`): the chains and the candidates compete per pixel
+       by local census error (:func:`nccflow.inference.choice.fuse_flows`) judged at the final pass's working
+       size, plus ``colour_weight`` times the colour difference (census cannot judge flat surfaces, colour can).
+       With ``homography_margins`` = (m_dis, m_chain), the homography is preferred on the pairs where it
+       dominates: DIS replaces it at a pixel only where it costs less than (1 - m_dis) times the homography's
+       cost, a chain only where it costs less than (1 - m_chain) times it
+       (:func:`~nccflow.inference.choice.preferred_lowest`).
+    4. **fuse** (:class:`~nccflow.inference.settings.Fusion`): with ``fuse``, a plain single pass at the working
+       size is run as well and fused with that answer per pixel at the input resolution.
+    5. **refinement** (:class:`~nccflow.inference.settings.Refinement`): with ``refine``, the flow is refined at
+       the input resolution by :func:`nccflow.inference.refinement.refine_flow` (a variational energy minimised
+       from the network's answer on a small pyramid: sub-pixel detail the network at its working size cannot
+       give; OpenCV).
+
+    ``docs/real-motion.md`` measures what each stage adds.
 
     Args:
         model: a :class:`~nccflow.models.FlowNetwork`. It is not changed: the estimator runs a copy of it (on
             the estimator's device, channels-last, in eval mode; :func:`~nccflow.core.precision.inference_network`).
+        settings: the :class:`~nccflow.inference.settings.InferenceSettings` to run; None for the defaults (one
+            pass at the input size).
         device: torch device; CUDA when available by default.
-        mode: ``"pad"`` or ``"resize"`` (see :mod:`nccflow.models.fitting`).
-        max_side: downsize inputs whose longer side exceeds it, a positive int (ignored with ``size``); None for
-            no limit.
-        size: (H, W) positive ints to run the final pass at; None for the input size.
         precision: ``"auto"`` (bfloat16 where the device has it in hardware,
             :func:`~nccflow.core.precision.fast_bfloat16`, else float32), ``"float32"`` (the reference) or
             ``"bfloat16"``; either way the network runs as a channels-last copy made at construction (in bfloat16
             weights for ``"bfloat16"``; flows stay float32; see :mod:`nccflow.core.precision`).
-        coarse_to_fine: longer sides of the coarse passes before the final one, coarsest first; () for one pass.
-        fuse: also run a single pass from zero at the working size and fuse it with the final answer (no effect
-            with one pass from zero only).
-        refine: refine the flow at the input resolution (:func:`~nccflow.inference.refinement.refine_flow`).
-        refinement: the refinement's parameters: a :class:`~nccflow.inference.refinement.VariationalConfig`, a
-            dict of its fields (as ``settings`` records them), or None for
-            :data:`~nccflow.inference.refinement.VARIATIONAL`.
-        starts: where the chain of passes starts, a non-empty subset of :data:`STARTS` in that order (see above).
-        global_pass: the longer side (px) of an extra first pass of the ``"global"`` start's chain, None for
-            none; skipped where it is not below the first pass's longer side.
-        classical: names of :data:`~nccflow.inference.classical.CLASSICAL` candidates chosen among per pixel with
-            the chains (see above), kept in that order; () for none; ``"homography"`` only with ``"dis"``. A
-            candidate is left out on frames it cannot run on (DIS: both sides at least 8 px and one at least 12 px,
-            as the homography needs DIS's flow, :func:`~nccflow.inference.classical.classical_applies`).
-        colour_weight: weight (0-1000) of the colour term in the per-pixel choices (see above); 0 for census alone.
-        homography_margins: (m_dis, m_chain), each in [0, 1): the relative margins by which DIS and each chain must
-            beat the homography's cost to replace it (see above); (0, 0) for the plain lowest cost.
         checkpoint: where the network came from (``path``, ``step``), as :func:`load_estimator` records it.
         recommended: the inference settings its checkpoint or shipped entry recommends.
         adapted: the record of :func:`nccflow.inference.adapt.adapt` when the network is an adapted copy.
+        options: keyword options of the settings, applied over ``settings``
+            (:meth:`~nccflow.inference.settings.InferenceSettings.from_options`: ``mode``, ``max_side``, ``size``,
+            ``coarse_to_fine``, ``starts``, ``global_pass``, ``classical``, ``colour_weight``,
+            ``homography_margins``, ``fuse``, ``refine``, ``refinement``).
 
     Raises:
         ValueError: an option outside its domain (sides by :func:`~nccflow.models.fitting.check_side`), in one
-        line that names it. TypeError: ``fuse`` or ``refine`` not a bool (a string such as ``"false"`` would
-        otherwise read as on), or a model without the flow-network contract.
+        line that names it. TypeError: an unknown option, ``fuse`` or ``refine`` not a bool (a string such as
+        ``"false"`` would otherwise read as on), or a model that is not a flow network.
 
     ``checkpoint``, ``recommended`` and ``adapted`` are read-only records (copies are returned). The
     estimator runs a channels-last copy of the network (in bfloat16 for ``"bfloat16"``); when the network's weights
@@ -233,42 +151,47 @@ class Estimator:
     version counters that this relies on: make a new estimator after them.
     """
 
-    def __init__(self, model: nn.Module, device=None, mode: str = "pad", max_side: int | None = None,
-                 size: tuple[int, int] | None = None, precision: str = "auto",
-                 coarse_to_fine: tuple[int, ...] | list[int] = (), fuse: bool = False,
-                 starts: tuple[str, ...] | list[str] = ("zero",), global_pass: int | None = None,
-                 classical: tuple[str, ...] | list[str] = (), colour_weight: float = 0.0, refine: bool = False,
-                 refinement: VariationalConfig | dict | None = None,
-                 homography_margins: tuple[float, float] | list[float] = (0.0, 0.0), *,
-                 checkpoint: dict | None = None, recommended: dict | None = None,
-                 adapted: dict | None = None) -> None:
+    def __init__(self, model: nn.Module, settings: InferenceSettings | None = None, *, device=None,
+                 precision: str = "auto", checkpoint: dict | None = None, recommended: dict | None = None,
+                 adapted: dict | None = None, **options) -> None:
         from ..core.devices import device_from_name
 
         multiple = getattr(model, "multiple", None)
-        if not isinstance(model, nn.Module) or not isinstance(multiple, int) or multiple < 1:
+        if not isinstance(model, FlowNetwork) or not isinstance(multiple, int) or multiple < 1:
             raise TypeError(f"Estimator needs a flow network with a positive int `multiple` (nccflow.models."
                             f"FlowNetwork), got {type(model).__name__}")
+        if settings is not None and not isinstance(settings, InferenceSettings):
+            raise TypeError(f"settings must be an InferenceSettings or None, got {type(settings).__name__}")
         self.device = device_from_name(str(device or "auto"))
         self.precision = resolve_precision(precision, self.device)
         if self.precision == "bfloat16" and not fast_bfloat16(self.device):
             logging.getLogger("nccflow").warning("precision bfloat16: %s has no bfloat16 arithmetic in hardware; "
                                                  "expect it to be slower than float32", self.device)
+        self.multiple = multiple
+        # the options once into the settings, checked for this network (its multiple bounds the pass sizes)
+        base = {} if settings is None else settings.options()
+        self.inference = InferenceSettings.from_options(multiple, **{**base, **options})
         master = model if _device_of(model) in (None, self.device) else copy.deepcopy(model).to(self.device)
         self.network = inference_network(master, self.precision)
-        self.multiple = multiple
-        options = checked_options(multiple, mode=mode, max_side=max_side, size=size, coarse_to_fine=coarse_to_fine,
-                                  fuse=fuse, starts=starts, global_pass=global_pass, classical=classical,
-                                  colour_weight=colour_weight, homography_margins=homography_margins,
-                                  refine=refine, refinement=refinement)
-        self.mode, self.max_side, self.size = options["mode"], options["max_side"], options["size"]
-        self.coarse_to_fine, self.starts = options["coarse_to_fine"], options["starts"]
-        self.global_pass, self.classical = options["global_pass"], options["classical"]
-        self.colour_weight, self.homography_margins = options["colour_weight"], options["homography_margins"]
-        self.fuse, self.refine, self.refinement = options["fuse"], options["refine"], options["refinement"]
         self._records = {"checkpoint": dict(checkpoint or {}), "recommended": dict(recommended or {}),
                          "adapted": dict(adapted) if adapted is not None else None}
         self._master = master
         self._synced = _versions(master)
+
+    # ---- the settings, stage by stage (read-only: make a new estimator, or with_settings, to change them)
+    mode = property(lambda self: self.inference.network.mode, doc="How passes reach the network's multiple.")
+    max_side = property(lambda self: self.inference.network.max_side, doc="The final pass's longest side, px.")
+    size = property(lambda self: self.inference.network.size, doc="The final pass's (H, W), or None.")
+    coarse_to_fine = property(lambda self: self.inference.network.coarse_to_fine, doc="The coarse passes' sides.")
+    starts = property(lambda self: self.inference.network.starts, doc="Where the chains start (STARTS).")
+    global_pass = property(lambda self: self.inference.network.global_pass, doc="The global chain's first side.")
+    classical = property(lambda self: self.inference.classical.names, doc="The classical candidates' names.")
+    colour_weight = property(lambda self: self.inference.choice.colour_weight, doc="The choice's colour weight.")
+    homography_margins = property(lambda self: tuple(self.inference.choice.record()["homography_margins"]),
+                                  doc="(m_dis, m_chain): the margins by which DIS and a chain beat the homography.")
+    fuse = property(lambda self: self.inference.fusion.on, doc="Whether the fusion with a single pass runs.")
+    refine = property(lambda self: self.inference.refinement.on, doc="Whether the refinement runs.")
+    refinement = property(lambda self: self.inference.refinement.config, doc="The refinement's VariationalConfig.")
 
     @property
     def checkpoint(self) -> dict:
@@ -290,8 +213,13 @@ class Estimator:
     def with_model(self, model: nn.Module, adapted: dict | None = None) -> Estimator:
         """An estimator with the same device, settings and records that runs ``model`` instead (what adaptation
         returns); ``adapted`` is its adaptation record."""
-        return type(self)(model, device=self.device, **self.settings, checkpoint=self.checkpoint,
-                          recommended=self.recommended, adapted=adapted)
+        return type(self)(model, self.inference, device=self.device, precision=self.precision,
+                          checkpoint=self.checkpoint, recommended=self.recommended, adapted=adapted)
+
+    def with_settings(self, **options) -> Estimator:
+        """An estimator of the same network, device and records whose settings have ``options`` changed."""
+        return type(self)(self._master, self.inference, device=self.device, precision=self.precision,
+                          checkpoint=self.checkpoint, recommended=self.recommended, adapted=self.adapted, **options)
 
     def _refresh(self) -> None:
         """Re-make the inference copy when the float32 network's weights changed since it was made."""
@@ -307,29 +235,26 @@ class Estimator:
 
     @property
     def settings(self) -> dict:
-        """The inference settings, as recorded with results (the keyword arguments of the constructor but the
-        device): mode, max_side, size, precision, coarse_to_fine, fuse, starts, global_pass, classical,
-        colour_weight, homography_margins, refine, and refinement (the fields
-        of its :class:`~nccflow.inference.refinement.VariationalConfig`, used when ``refine`` is on)."""
-        return {"mode": self.mode, "max_side": self.max_side, "size": list(self.size) if self.size else None,
-                "precision": self.precision, "coarse_to_fine": list(self.coarse_to_fine), "fuse": self.fuse,
-                "starts": list(self.starts), "global_pass": self.global_pass, "classical": list(self.classical),
-                "colour_weight": self.colour_weight, "homography_margins": list(self.homography_margins),
-                "refine": self.refine,
-                "refinement": dataclasses.asdict(self.refinement)}
+        """The inference settings as plain data, as recorded with results: the stages' keyword options
+        (:meth:`~nccflow.inference.settings.InferenceSettings.options`: mode, max_side, size, coarse_to_fine,
+        starts, global_pass, classical, colour_weight, homography_margins, fuse, refine, and refinement, the
+        fields of its :class:`~nccflow.inference.refinement.VariationalConfig`) and the precision.
+        ``Estimator(model, **settings)`` runs the same."""
+        return {"precision": self.precision, **self.inference.options()}
 
     def fit(self, h: int, w: int) -> Fit:
         """How the final pass fits an (h, w) input to the network (:func:`~nccflow.models.fitting.fit_to_network`
         with this estimator's ``size``, ``max_side`` and ``mode``); adaptation trains at exactly this fit."""
-        return fit_to_network(h, w, self.multiple, size=self.size, max_side=self.max_side, mode=self.mode)
+        return self.inference.network.fit(h, w, self.multiple)
 
     def passes(self, h: int, w: int) -> list[Fit]:
         """The fits of every pass for an (h, w) input, coarsest first, the final :meth:`fit` last."""
-        final = self.fit(h, w)
-        longest = max(final.working_size)
-        coarse = [fit_to_network(h, w, self.multiple, max_side=s, mode=self.mode)
-                  for s in self.coarse_to_fine if s < longest]
-        return [*coarse, final]
+        return self.inference.network.passes(h, w, self.multiple)
+
+    def route(self, start: str, h: int, w: int) -> list[Fit]:
+        """The fits of the chain of passes from ``start`` for an (h, w) input: :meth:`passes`, after the
+        ``global_pass`` for the ``"global"`` start when it is coarser than their first."""
+        return self.inference.network.route(start, h, w, self.multiple)
 
     def working_size(self, h: int, w: int) -> tuple[int, int]:
         """The (H, W) the final pass resizes an (h, w) input to before padding."""
@@ -343,6 +268,7 @@ class Estimator:
         config = AdaptConfig(**options) if steps is None else AdaptConfig(steps=steps, **options)
         return adapt(self, frames, config, progress=progress)
 
+    # ---- the network stage
     def _pass(self, x1: Tensor, x2: Tensor, fit: Fit, flow: Tensor | None) -> Tensor:
         """One pass: the flow of (x1, x2) (x2 warped by ``flow`` when given, the residual composed onto it)."""
         return self._passes(x1, x2, fit, [flow])[0]
@@ -362,22 +288,21 @@ class Estimator:
     def _choice_size(self, fit: Fit, h: int) -> tuple[int, int] | None:
         """The (H, W) at which the candidates (the starts' chains, the classical flows) are compared: the working
         size of the chains' final pass, None for the input size itself. Judging costs (h w) / (H W) of judging at
-        the input size: 0.14 for a 384 px pass of a 1024x436 input. ``experiments/real_motion.py`` ("chosen at the
-        input size") compares the two."""
+        the input size; ``experiments/real_motion.py`` ("chosen at the input size") compares the two."""
         return fit.working_size if fit.working_size[0] < h else None
 
     @property
     def batches_chains(self) -> bool:
         """Whether starts with one route run as one batch: not for a network whose feature normalisation pools
-        over the batch (``PWCFlow(feature_norm="batch")``), where a chain's answer would depend on the others'."""
-        return not getattr(self.network, "pool_batch", False)
+        over the batch (:attr:`~nccflow.models.FlowNetwork.pools_batch`), where a chain's answer would depend on
+        the others'."""
+        return not self.network.pools_batch
 
     def _chains(self, x1: Tensor, x2: Tensor) -> list[Tensor]:
-        """The flow of each start (:data:`STARTS`, in ``starts``' order) carried through its :meth:`route` of
-        passes in turn; starts whose routes are equal run each pass together, as one batch through the network
-        (unless :attr:`batches_chains` is False). footage-cpu's two chains at 448x1024 take about 0.9 of their
-        time run apart on a 2-core CPU (``benchmarks/default_inference.txt``); a batch of two rounds differently
-        from a batch of one, by up to about 2e-3 px (``experiments/batched_chains.txt``)."""
+        """The flow of each start (in ``starts``' order) carried through its :meth:`route` of passes in turn;
+        starts whose routes are equal run each pass together, as one batch through the network (unless
+        :attr:`batches_chains` is False). A batch of two rounds differently from a batch of one, by up to about
+        2e-3 px (``experiments/batched_chains.txt``); ``benchmarks/default_inference.txt`` times both."""
         h, w = x1.shape[-2:]
         routes = {start: self.route(start, h, w) for start in self.starts}
         together = self.batches_chains
@@ -407,52 +332,28 @@ class Estimator:
             return None
         return dominant_translation(x1, x2)[:, :, None, None].expand(-1, -1, *x1.shape[-2:]).contiguous()
 
-    def route(self, start: str, h: int, w: int) -> list[Fit]:
-        """The fits of the chain of passes from ``start`` for an (h, w) input: :meth:`passes`, after the
-        ``global_pass`` for the ``"global"`` start when it is coarser than their first."""
-        passes = self.passes(h, w)
-        if start == "global" and self.global_pass is not None and self.global_pass < max(passes[0].working_size):
-            return [fit_to_network(h, w, self.multiple, max_side=self.global_pass, mode=self.mode), *passes]
-        return passes
-
-    def _candidates(self, x1: Tensor, x2: Tensor) -> tuple[list[Tensor], Tensor | None]:
-        """The candidates of the per-pixel choice: the chain of passes from each start, then the classical flows
-        that apply, each (B, 2, H, W) px; and, where the homography is among them (last, in CLASSICAL's order), a
-        (B,) bool of the pairs where it dominates (elsewhere it is DIS's flow itself), else None."""
-        h, w = x1.shape[-2:]
-        chains = self._chains(x1, x2)
-        names = [name for name in self.classical if classical_applies(name, h, w)]
-        classical = classical_flows(names, x1, x2)
-        offered = None
-        if "homography" in names:
-            offered = (classical[-1] != classical[0]).flatten(1).any(1)
-            if not offered.any():
-                # the candidate is DIS's flow itself, which changes no choice (ties keep the first), so it is not
-                # judged again (a camera driving forward, KITTI)
-                classical.pop()
-                offered = None
-        return chains + classical, offered
+    # ---- the stages together
+    def _candidates(self, x1: Tensor, x2: Tensor) -> list[Offer]:
+        """The candidates of the per-pixel choice, each an :class:`~nccflow.inference.settings.Offer` by name: the
+        chain of passes from each start, then the classical candidates that apply to the pair."""
+        chains = [Offer(start, flow, None, "chain") for start, flow in zip(self.starts, self._chains(x1, x2))]
+        return chains + self.inference.classical.offers(x1, x2)
 
     def _flow(self, x1: Tensor, x2: Tensor) -> Tensor:
-        """The flow of the class docstring: a chain of passes from each start and the classical candidates, their
-        per-pixel choice (the homography preferred by ``homography_margins`` on the pairs it dominates), with
-        ``fuse`` the fusion with a single pass, with ``refine`` the refinement at the input resolution."""
+        """The flow of the class docstring: the stages in turn."""
         h, w = x1.shape[-2:]
+        stages = self.inference
         passes = self.passes(h, w)
-        flows, offered = self._candidates(x1, x2)
-        margins = None
-        if offered is not None and any(self.homography_margins):
-            against_dis, against_chain = self.homography_margins
-            margins = [against_chain] * (len(flows) - 2) + [against_dis]  # the chains, then DIS
-        flow = flows[0] if len(flows) == 1 else fuse_flows(x1, x2, flows, size=self._choice_size(passes[-1], h),
-                                                           colour_weight=self.colour_weight, margins=margins,
-                                                           preferred=offered)
-        if self.fuse and (len(passes) > 1 or self.starts != ("zero",)):
+        offers = self._candidates(x1, x2)
+        flow = stages.choice.choose(x1, x2, offers, self._choice_size(passes[-1], h))
+        if stages.fusion.runs(stages.network, len(passes)):
+            from .choice import fuse_flows
+
             # the single pass from zero; with no coarse pass it is the zero start's chain, already run
-            single = flows[0] if len(passes) == 1 and self.starts[0] == "zero" else \
+            single = offers[0].flow if len(passes) == 1 and self.starts[0] == "zero" else \
                 self._pass(x1, x2, passes[-1], None)
-            flow = fuse_flows(x1, x2, [single, flow], colour_weight=self.colour_weight)
-        return refine_flow(x1, x2, flow, self.refinement) if self.refine else flow
+            flow = fuse_flows(x1, x2, [single, flow], colour_weight=stages.choice.colour_weight)
+        return stages.refinement.run(x1, x2, flow)
 
     @torch.no_grad()
     def predict_batch(self, image1: Tensor, image2: Tensor, occlusion: bool = False) -> FlowPrediction:
@@ -510,28 +411,27 @@ class Estimator:
         return FlowPrediction(out.flow[0].permute(1, 2, 0).cpu().numpy(), visible)
 
 
-def training_size(data: dict) -> tuple[int, int] | None:
-    """The (H, W) a checkpoint was trained at when its pairs were resized to one size (``resize_to``), from the
-    configuration stored in it; None when it trained at the frames' own scale (crops of native frames, as the
-    ``footage`` preset does, are not a size to resize to)."""
-    geometric = (data.get("config") or {}).get("augment", {}).get("geometric", {})
-    size = geometric.get("resize_to")
-    return (int(size[0]), int(size[1])) if size else None
-
-
-def load_estimator(checkpoint: str | os.PathLike, device=None, resolution: str = "train", **options) -> Estimator:
+def load_estimator(checkpoint: str | os.PathLike, device=None, resolution: str = "train", pipeline: str = "model",
+                   **options) -> Estimator:
     """Load an :class:`Estimator` from an nccflow checkpoint file, or a shipped model by name
     (``"footage-cpu"``, ``"synthetic-cpu"``). Raises :class:`nccflow.models.checkpoint.CheckpointError` for anything
     else.
 
     ``resolution="train"`` (default) runs the network at the checkpoint's training size when it has one (see
-    :func:`training_size`; the images are resized to it and the flow rescaled back, as UFlow evaluates);
-    ``"native"`` runs it at each input's own size (padded to the network's multiple). ``options`` go to
-    :class:`Estimator` and win over both."""
+    :func:`~nccflow.models.checkpoint.training_size`; the images are resized to it and the flow rescaled back, as
+    UFlow evaluates); ``"native"`` runs it at each input's own size (padded to the network's multiple).
+    ``pipeline="model"`` (default) runs the settings the checkpoint recommends (a shipped model: its entry's);
+    ``"network"`` the network's plain single pass from zero at that working size
+    (:data:`~nccflow.inference.settings.PIPELINES`). ``options`` (:class:`Estimator`'s) win over all of these."""
     from ..models.checkpoint import CheckpointError, load_checkpoint, model_from_checkpoint
 
     if resolution not in ("train", "native"):
         raise ValueError(f"resolution must be 'train' or 'native', got {resolution!r}")
+    if pipeline not in PIPELINES:
+        raise ValueError(f"pipeline must be one of {list(PIPELINES)}, got {pipeline!r}")
+    shipped = SHIPPED_MODELS.get(str(checkpoint))
+    if shipped is not None and not shipped.file.is_file():
+        raise CheckpointError(f"shipped model {checkpoint!r} is not installed ({shipped.file} missing)")
     path = resolve_checkpoint(checkpoint)
     data = load_checkpoint(path)
     # A shipped model runs with its entry's settings; another checkpoint with those it recommends (its
@@ -541,21 +441,23 @@ def load_estimator(checkpoint: str | os.PathLike, device=None, resolution: str =
         raise CheckpointError(f"{path}: its 'estimator' entry (recommended inference settings) must be a mapping, "
                               f"got {type(entry).__name__}")
     recommended = dict(entry)
-    if str(checkpoint) in SHIPPED_MODELS:
+    if shipped is not None:
         recommended = {k: v for k, v in recommended.items() if k not in INFERENCE_KEYS}
-        recommended.update(SHIPPED_MODELS[str(checkpoint)].inference)
-    if recommended.get("global_init") and "starts" not in recommended:  # the key of nccflow before "starts"
+        recommended.update(shipped.inference)
+    if recommended.get("global_init") and "starts" not in recommended:  # a checkpoint's name for starts=["global"]
         recommended["starts"] = ["global"]
     kwargs = {k: v for k, v in recommended.items() if k in INFERENCE_KEYS}
-    if resolution == "train" and training_size(data) is not None:
-        kwargs["size"] = training_size(data)
+    size = training_size(data.get("config"))
+    if resolution == "train" and size is not None:
+        kwargs["size"] = size
     model = model_from_checkpoint(data, path)
     from_file = {k: v for k, v in kwargs.items() if k not in options and k in recommended}
     try:  # the file's own recommendation, before the caller's options join it: a bad one is the file's fault
-        checked_options(model.multiple, **from_file)
+        InferenceSettings.from_options(model.multiple, **from_file)
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"{path}: its recommended inference setting is invalid: {e} (recommended: "
                               f"{sorted(from_file)}; pass that option to override it)") from e
+    kwargs.update(PIPELINES[pipeline])
     kwargs.update(options)
     return Estimator(model, device=device, **kwargs, checkpoint={"path": str(path), "step": data.get("step")},
                      recommended=recommended)

@@ -21,10 +21,10 @@ from ..core.io import FLOW_FORMATS, FLOW_SUFFIXES, max_pixels, write_flow, write
 from ..core.outputs import OutputFolder
 from ..core.viz import flow_to_rgb
 from ..data.base import PairDataset
+from .settings import REFINE_BYTES_PER_PIXEL, NetworkBudget
 
 __all__ = ["TwoImages", "infer_dataset", "check_outputs", "inference_memory", "fitting_batch",
-           "MemoryLimitError"]
-
+           "MemoryLimitError", "REFINE_BYTES_PER_PIXEL"]
 
 
 class TwoImages(PairDataset):
@@ -78,54 +78,34 @@ class MemoryLimitError(RuntimeError):
 # at 512x512; interpolated linearly in the parameter count, plus 10 %. It overstates the need: footage-cpu
 # inferred a 4000x4000 pair within a 6 GiB address space, which this estimate refuses.
 BYTES_PER_PIXEL_BASE, BYTES_PER_PIXEL_PER_PARAMETER, MEMORY_MARGIN = 260.0, 9e-5, 1.1
-# Peak bytes per input pixel of the variational refinement (``Estimator(refine=True)``, one pair at a time, host
-# memory), measured the same way by benchmarks/refine_memory.py: 220 B/px at 448x1024 down to 146 B/px at
-# 3000x3000 (benchmarks/refine_memory.txt); the largest, rounded up.
-REFINE_BYTES_PER_PIXEL = 230.0
+# The pair, its flows at the input size and their conversions for writing, per input pixel of every pair.
+BYTES_PER_INPUT_PIXEL = 64
 
 
 def _bytes_per_pixel(estimator) -> float:
-    model = getattr(estimator, "network", None)  # not .model: for bfloat16 that builds a float32 copy
-    try:
-        params = sum(p.numel() for p in model.parameters()) if model is not None else 0
-    except (AttributeError, TypeError):
-        params = 0
+    params = sum(p.numel() for p in estimator.network.parameters())  # not .model: for bfloat16 a float32 copy
     return MEMORY_MARGIN * (BYTES_PER_PIXEL_BASE + BYTES_PER_PIXEL_PER_PARAMETER * params)
 
 
 def inference_memory(estimator, height: int, width: int, batch: int = 1) -> int:
-    """Estimated peak bytes of predicting ``batch`` pairs of ``height`` x ``width`` with ``estimator``: its
-    network input size (after ``size`` / ``max_side``, padded to the network's multiple) times the measured bytes
-    per pixel of its network's size (see ``BYTES_PER_PIXEL_BASE``); the largest of its coarse-to-fine passes
-    counts, once per start that shares its route (those chains pass through the network as one batch), and with
-    ``refine`` the refinement of one pair at the input size (``REFINE_BYTES_PER_PIXEL``; host memory, counted with
-    the rest even on a GPU). Against the measured peak of footage-cpu's default inference (its two chains, the DIS
-    candidate and its homography, the choice and the refinement; ``benchmarks/inference_memory.txt``) it is
-    1.16-1.55 times as much, at 448x1024 to 2160x3840 and for a batch of four."""
-    if hasattr(estimator, "passes"):  # coarse-to-fine: the largest pass counts
-        sizes = [tuple(f.network_size) for f in estimator.passes(height, width)]
-    elif hasattr(estimator, "working_size"):
-        m = int(getattr(estimator, "multiple", 64) or 64)
-        h, w = estimator.working_size(height, width)
-        sizes = [(-(-h // m) * m, -(-w // m) * m)]
-    else:
-        sizes = [(height, width)]
-    # starts that share a route of passes run each pass as one batch (Estimator._chains): the network sees as many
-    # times the pairs as the largest such group has starts
-    chains = 1
-    if getattr(estimator, "batches_chains", False) and hasattr(estimator, "route"):
-        routes = [estimator.route(start, height, width) for start in estimator.starts]
-        chains = max(routes.count(route) for route in routes)
-    pixels = max(int(h) * int(w) for h, w in sizes) * chains
-    # plus the pair, its flows at the input size and their conversions for writing (about 64 B per input pixel)
-    refine = REFINE_BYTES_PER_PIXEL * height * width if getattr(estimator, "refine", False) else 0  # one pair at a time
-    return int((_bytes_per_pixel(estimator) * pixels + 64 * height * width) * batch + refine)
+    """Estimated peak bytes of predicting ``batch`` pairs of ``height`` x ``width`` with ``estimator`` (an
+    :class:`~nccflow.Estimator`): what each stage of its settings estimates
+    (:meth:`~nccflow.inference.settings.InferenceSettings.memory`: the largest network pass's input times the
+    measured bytes per pixel of its network's size, ``BYTES_PER_PIXEL_BASE``, once per start that shares its route;
+    with ``refine`` the refinement of one pair at the input size,
+    :data:`~nccflow.inference.settings.REFINE_BYTES_PER_PIXEL`, host memory counted with the rest even on a GPU),
+    plus the pairs and their flows (``BYTES_PER_INPUT_PIXEL``). Against the measured peak of footage-cpu's default
+    inference (``benchmarks/inference_memory.txt``) it is 1.16-1.55 times as much, at 448x1024 to 2160x3840 and
+    for a batch of four."""
+    budget = NetworkBudget(estimator.multiple, _bytes_per_pixel(estimator), estimator.batches_chains)
+    stages = estimator.inference.memory(height, width, batch, budget)
+    return int(stages + BYTES_PER_INPUT_PIXEL * height * width * batch)
 
 
 def fitting_batch(estimator, height: int, width: int, batch: int, what: str) -> int:
     """The largest batch (at most ``batch``) of ``height`` x ``width`` pairs whose estimated inference memory
     fits the memory available now; :class:`MemoryLimitError` naming ``what`` when not even one pair fits."""
-    free = available_memory(getattr(estimator, "device", torch.device("cpu")))
+    free = available_memory(estimator.device)
     if free is None:
         return batch
     one = inference_memory(estimator, height, width, 1)

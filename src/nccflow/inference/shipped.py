@@ -12,6 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .settings import describe_settings
+
 __all__ = ["ShippedModel", "SHIPPED_MODELS", "DEFAULT_MODEL", "describe_settings"]
 
 _WEIGHTS = Path(__file__).parents[1] / "weights"
@@ -28,8 +30,9 @@ class ShippedModel:
         recipe: the committed script that trained it (repository path).
         data: what it trained on; licence: the terms of that data.
         train_size: (H, W) of its training crops.
-        inference: :class:`nccflow.Estimator` settings it runs with by default, chosen on the evidence in
-            ``evidence`` (repository path of the committed output).
+        inference: :class:`nccflow.Estimator` settings it runs with by default (keyword options of
+            :class:`~nccflow.inference.settings.InferenceSettings`; :func:`describe_settings` says them in the
+            card's words), chosen on the evidence in ``evidence`` (repository path of the committed output).
         parameters: number of network parameters.
         metrics: per-image mean EPE (px) on the real samples with ``inference`` (float32): the row
             ``evidence_row`` of the committed output ``evidence``.
@@ -49,48 +52,6 @@ class ShippedModel:
     evidence: str = ""
     evidence_row: str = ""
     card: str = ""
-
-
-def describe_settings(settings: dict) -> str:
-    """The inference settings in words, as the model cards state them."""
-    starts = settings.get("starts") or ["zero"]
-    starts = [starts] if isinstance(starts, str) else list(starts)
-    coarse = settings.get("coarse_to_fine") or []
-    final = f"a longer side of at most {settings['max_side']} px" if settings.get("max_side") else "the input size"
-    chain = (f"coarse-to-fine passes at {', '.join(str(s) for s in coarse)} px, then at {final}" if coarse
-             else f"one pass at {final}")
-    classical = settings.get("classical") or []
-    classical = [classical] if isinstance(classical, str) else list(classical)
-    names = {"dis": "OpenCV's DIS flow at the input size",
-             "homography": "the dominant homography of DIS's flow (RANSAC)"}
-    if starts == ["zero", "global"]:
-        chain += ", from zero and from the pair's dominant translation (phase correlation)"
-    elif starts == ["global"]:
-        chain += ", started from the pair's dominant translation (phase correlation)"
-    first = coarse[0] if coarse else settings.get("max_side")  # the first pass's longer side, where it is known
-    if settings.get("global_pass") and "global" in starts and (first is None or settings["global_pass"] < first):
-        chain += f", the translation's chain from a first pass at {settings['global_pass']} px"
-    judge = "local census error"
-    if settings.get("colour_weight"):
-        judge += f" plus {float(settings['colour_weight']):g} x the colour difference"
-    if classical:
-        chosen = ["the two chains" if len(starts) == 2 else "the chain", *(names.get(c, c) for c in classical)]
-        chain += f"; {', '.join(chosen[:-1])} and {chosen[-1]} chosen per pixel by {judge}"
-        margins = settings.get("homography_margins") or (0, 0)
-        if "homography" in classical and any(margins):
-            chain += (f", the homography kept at a pixel unless DIS's cost there is below {1 - float(margins[0]):g} "
-                      f"times its own or a chain's below {1 - float(margins[1]):g} times")
-    elif len(starts) == 2:
-        chain += f", the two chosen per pixel by {judge}"
-    parts = [chain]
-    if settings.get("fuse") and (coarse or starts != ["zero"]):
-        parts.append(f"fused per pixel with a single pass by {judge}")
-    if settings.get("refine"):
-        from .refinement import as_variational_config  # not at import: the command line's --help stays torch-free
-
-        levels = as_variational_config(settings.get("refinement")).levels
-        parts.append(f"refined at the input resolution by variational refinement (a {levels}-level pyramid, OpenCV)")
-    return "; ".join(parts)
 
 
 DEFAULT_MODEL = "footage-cpu"

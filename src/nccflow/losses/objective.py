@@ -9,7 +9,6 @@ constant (UFlow: 0.6 after a linear ramp). A weight of 0 skips the computation o
 
 from __future__ import annotations
 
-import inspect
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, replace
 
@@ -89,27 +88,28 @@ class LossConfig:
         return asdict(self)
 
 
-def _accepts(model: nn.Module, name: str) -> bool:
-    """Whether the network's ``forward`` takes keyword ``name``; looks through DistributedDataParallel to the
-    module it wraps."""
-    net = getattr(model, "module", model)
-    return name in inspect.signature(net.forward).parameters
+def _declares(model: nn.Module, ability: str) -> bool:
+    """Whether the network declares ``ability`` (an attribute of :class:`nccflow.models.FlowNetwork`:
+    ``takes_both_ways``, ``takes_groups``), looking through DistributedDataParallel to the module it wraps; a
+    module that declares nothing has none of them."""
+    net = model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
+    return bool(getattr(net, ability, False))
 
 
 def flows_both_ways(model: nn.Module, image1: Tensor, image2: Tensor) -> tuple[list[Tensor], list[Tensor]]:
     """Forward and backward flows of a (B, 3, H, W) pair in one call of the network (through its wrapper, so that
     DistributedDataParallel sees it): (fw levels, bw levels), each a list finest first of (B, 2, h, w).
 
-    A network whose ``forward`` takes ``both_ways`` (:class:`~nccflow.models.PWCFlow`) computes each image's
-    features once for both directions; one that takes ``groups`` gets the stacked pair with ``groups=2``, so that
-    its random choices (level dropout) are drawn for each direction on its own, as in UFlow's two calls; any other
-    network (the registry's contract: two images in) gets the stacked pair."""
+    A network that declares ``takes_both_ways`` (:class:`~nccflow.models.PWCFlow`) computes each image's
+    features once for both directions; one that declares ``takes_groups`` gets the stacked pair with
+    ``groups=2``, so that its random choices (level dropout) are drawn for each direction on its own, as in UFlow's
+    two calls; any other network (the registry's contract: two images in) gets the stacked pair."""
     b = image1.shape[0]
-    if _accepts(model, "both_ways"):
+    if _declares(model, "takes_both_ways"):
         flows = model(image1, image2, both_ways=True)
     else:
         pair = torch.cat([image1, image2]), torch.cat([image2, image1])
-        flows = model(*pair, groups=2) if _accepts(model, "groups") else model(*pair)
+        flows = model(*pair, groups=2) if _declares(model, "takes_groups") else model(*pair)
     return [f[:b] for f in flows], [f[b:] for f in flows]
 
 

@@ -39,9 +39,25 @@ class FlowNetwork(nn.Module):
     """Base class of the networks of :mod:`nccflow.models` (see the module docstring). A subclass defines
     ``forward(image1, image2) -> list[Tensor]`` (nn.Module refuses a call without one).
 
+    A subclass declares what else its ``forward`` can do by these attributes (class or instance), which the
+    objective and the estimator read instead of guessing from the signature:
+
+    Attributes:
+        takes_both_ways: ``forward(image1, image2, both_ways=True)`` returns the forward and the backward flows
+            stacked along the batch, (2B, 2, h, w) per level, the forward ones first, from one feature pass per
+            image (:func:`nccflow.losses.objective.flows_both_ways` uses it).
+        takes_groups: ``forward(..., groups=G)`` is told that the batch stacks G independent calls, so that its
+            random choices (level dropout) are drawn once per call.
+        pools_batch: the flow of one pair depends on the other pairs of its batch (a normalisation pooled over
+            the batch), so calls that must stay independent are not batched together (the estimator's chains).
+
     Args:
         multiple: the output stride: input sides must be divisible by it (``2 ** num_levels`` for a pyramid).
     """
+
+    takes_both_ways: bool = False
+    takes_groups: bool = False
+    pools_batch: bool = False
 
     def __init__(self, multiple: int) -> None:
         super().__init__()

@@ -21,14 +21,37 @@ from ..core.version import __version__
 from .registry import build_model, upgrade_options
 
 __all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "model_from_checkpoint", "check_weights",
-           "plain_data", "FORMAT"]
+           "plain_data", "resolve_checkpoint", "training_size", "FORMAT", "WEIGHTS"]
 
 FORMAT = "nccflow-checkpoint"
 FORMAT_VERSION = 1
+# The weights that ship with the package: ``WEIGHTS/<name>.pt`` is the shipped model ``name``
+# (:data:`nccflow.inference.shipped.SHIPPED_MODELS` describes each).
+WEIGHTS = Path(__file__).parents[1] / "weights"
 
 
 class CheckpointError(ValueError):
     """A file is not an nccflow checkpoint, is corrupt, or comes from an incompatible version."""
+
+
+def resolve_checkpoint(checkpoint: str | os.PathLike) -> Path:
+    """The file of a checkpoint given as a path or as a shipped model's name: a bare name (no folder, no suffix)
+    of a file ``<name>.pt`` in :data:`WEIGHTS` is that file, even where a path of that name exists; anything else
+    is the path itself (checked when it is loaded)."""
+    text = os.fspath(checkpoint)
+    if text and "/" not in text and os.sep not in text and not Path(text).suffix and (WEIGHTS / f"{text}.pt").is_file():
+        return WEIGHTS / f"{text}.pt"
+    return Path(checkpoint)
+
+
+def training_size(config: dict | None) -> tuple[int, int] | None:
+    """The (H, W) a network was trained at when its pairs were resized to one size (``resize_to``), from its
+    training configuration as plain data (a checkpoint's ``config`` entry, :meth:`TrainConfig.to_dict`); None when
+    it trained at the frames' own scale (crops of native frames, as the ``footage`` preset does, are not a size to
+    resize to) or there is no configuration."""
+    geometric = (config or {}).get("augment", {}).get("geometric", {})
+    size = geometric.get("resize_to")
+    return (int(size[0]), int(size[1])) if size else None
 
 
 def save_checkpoint(path: str | os.PathLike, model_name: str, model_options: dict, state_dict: dict,

@@ -168,6 +168,9 @@ class PWCFlow(FlowNetwork):
     draw their level dropout independently, as UFlow's two calls do (what the objective uses).
     """
 
+    takes_both_ways = True
+    takes_groups = True
+
     def __init__(self, num_levels: int = 5, output_level: int = 2, channels: int = 32,
                  decoder_widths=(128, 128, 96, 64, 32), max_displacement: int = 4, level_dropout: float = 0.1,
                  refine: bool = True, refine_widths=(128, 128, 128, 96, 64, 32), flow_head: str = "context",
@@ -183,7 +186,7 @@ class PWCFlow(FlowNetwork):
             raise ValueError(f"level_dropout must be in [0, 1), got {level_dropout}")
         self.num_levels, self.output_level = num_levels, output_level
         self.max_displacement, self.level_dropout = max_displacement, level_dropout
-        self.pool_batch = feature_norm == "batch"
+        self.pools_batch = feature_norm == "batch"
         self.pyramid = FeaturePyramid(num_levels, channels)
         ctx = decoder_widths[-1]
         cv = (2 * max_displacement + 1) ** 2
@@ -239,7 +242,7 @@ class PWCFlow(FlowNetwork):
                 flow_up = 2.0 * F.interpolate(flow, scale_factor=2, mode="bilinear", align_corners=False)
                 context_up = self.context_up[str(level)](context)
                 warped, inputs = backward_warp(f2, flow_up), [context_up, flow_up.to(f1.dtype)]
-            n1, n2 = normalize_features(f1, warped, self.pool_batch)
+            n1, n2 = normalize_features(f1, warped, self.pools_batch)
             cost = F.leaky_relu(cost_volume(n1, n2, self.max_displacement), 0.1)
             delta, context = self.decoders[str(level)](torch.cat([*inputs, cost, f1], 1))
             delta = delta.float()  # accumulate the flow in float32 under mixed precision (bf16 has 8 mantissa bits)

@@ -41,10 +41,10 @@ from ..core.metrics import METRIC_NAMES, MetricAggregator
 from ..core.precision import channels_last, network_input
 from ..data import from_spec
 from ..evaluation.evaluate import evaluate_shard, summarize
-from ..inference.estimator import Estimator, training_size
+from ..inference.estimator import Estimator
 from ..losses import UnsupervisedObjective
 from ..models import build_model, upgrade_options
-from ..models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from ..models.checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint, save_checkpoint, training_size
 from .batches import AugmentedPairs, StepBatches, step_batch
 from .config import ConfigError, OptimConfig, TrainConfig, config_from_dict, dotted_items, resolve_derived
 from .distributed import Distributed
@@ -326,8 +326,6 @@ class Trainer:
         self.objective = UnsupervisedObjective(cfg.loss)
 
     def _load_init(self, path: str) -> None:
-        from ..inference.estimator import resolve_checkpoint
-
         if not resolve_checkpoint(path).is_file():  # e.g. the paper's stage 2 before its stage 1
             raise ConfigError(f"init_from: no checkpoint at {path}; the sintel and kitti presets continue the chairs "
                               "pre-training (`nccflow train --preset chairs` writes runs/chairs/checkpoints/best.pt): "
@@ -454,7 +452,7 @@ class Trainer:
             return None
         d, cfg = self.dist, self.config
         # The size a checkpoint of this run will be evaluated at by `nccflow eval` (one definition for both).
-        estimator = Estimator(self.model, device=d.device, size=training_size({"config": cfg.to_dict()}),
+        estimator = Estimator(self.model, device=d.device, size=training_size(cfg.to_dict()),
                               precision="float32")  # validation figures are float32, the reference
         results = {}
         try:
