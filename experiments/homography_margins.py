@@ -46,11 +46,12 @@ MARGINS_CHAIN = (0.0, 0.1, 0.15, 0.2, 0.25)
 
 
 class CachedCandidates(Estimator):
-    """An estimator whose candidates (the chains, DIS, the homography) are computed once per input batch."""
+    """An estimator whose candidates (the chains, DIS, the homography) are computed once per input batch, in a
+    cache shared by the estimators of every grid point."""
 
-    def __init__(self, *args, **kwargs):
+    def __init__(self, *args, cache: dict, **kwargs):
         super().__init__(*args, **kwargs)
-        self._cache = {}
+        self._cache = cache
 
     def _candidates(self, x1, x2):
         key = hashlib.sha1(x1.numpy().tobytes() + x2.numpy().tobytes()).hexdigest()
@@ -63,7 +64,7 @@ class CachedCandidates(Estimator):
 def main() -> None:
     shipped = load_estimator("footage-cpu", device="cpu", precision="float32")
     settings = {k: v for k, v in shipped.settings.items() if k not in ("precision", "homography_margins")}
-    est = CachedCandidates(shipped.model, device="cpu", precision="float32", **settings)
+    cache: dict = {}
     truth = {g: from_spec(s.format(SAMPLES)) for g, s in SAMPLE_GROUPS.items()}
     truth |= {"synthetic-large": synthetic_large(8), "footage-warped": WarpedFootage(per_clip=2),
               "synthetic-driving": SyntheticDriving(8)}
@@ -79,7 +80,8 @@ def main() -> None:
     first = None
     for d in MARGINS_DIS:
         for n in MARGINS_CHAIN:
-            est.homography_margins = check_margins((d, n), 3)
+            est = CachedCandidates(shipped.model, device="cpu", precision="float32", cache=cache,
+                                   homography_margins=check_margins((d, n), 3), **settings)
             epe = [evaluate(est, ds, progress=False)["image"]["epe"] for ds in truth.values()]
             free = [evaluate(est, ds, progress=False)["label_free"] for ds in clips.values()]
             photo, fb = (float(np.mean([r[k] for r in free])) for k in ("photo", "fb"))

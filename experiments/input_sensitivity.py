@@ -72,9 +72,9 @@ def main() -> None:
                 images = perturbed(item["images"], name)
                 x1, x2 = images[0:1], images[1:2]
                 flow = estimator.predict_batch(x1, x2).flow
-                candidates, offered = estimator._candidates(x1, x2)
-                errors = [epe(c, truth, valid) for c in candidates]
-                if offered is None:
+                offers = estimator._candidates(x1, x2)
+                errors = [epe(o.flow, truth, valid) for o in offers]
+                if "homography" not in [o.name for o in offers]:
                     errors.append(float("nan"))
                 if name == "exact":
                     exact.append(flow)

@@ -19,7 +19,8 @@ from pathlib import Path
 from ..core.io import FLOW_FORMATS
 from ..core.precision import PRECISION_CHOICES
 from ..core.version import __version__
-from ..inference.shipped import DEFAULT_MODEL, SHIPPED_MODELS  # plain data: no torch import for --help
+from ..inference.settings import InferenceSettings  # the stages' flags are plain data: no torch for --help
+from ..inference.shipped import DEFAULT_MODEL, SHIPPED_MODELS
 
 log = logging.getLogger("nccflow")
 EXPORT_FORMATS = ("onnx", "program", "torchscript")
@@ -53,47 +54,6 @@ def _integer(minimum: int, expected: str):
 
 _positive = _integer(1, "a positive integer")
 _non_negative = _integer(0, "a whole number >= 0")
-
-
-def _colour_weight(text: str) -> float:
-    """An argparse type: a colour weight (:func:`nccflow.evaluation.labelfree.check_colour_weight`; imported only
-    when the flag is given, so that ``--help`` stays torch-free), else one line saying what was expected."""
-    from ..evaluation.labelfree import MAX_COLOUR_WEIGHT, check_colour_weight
-
-    try:
-        return check_colour_weight(float(text))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number from 0 to {MAX_COLOUR_WEIGHT:g}, got {text!r}") from None
-
-
-def _homography_margins(text: str) -> tuple[float, float]:
-    """An argparse type: two margins ``D,N`` (:func:`nccflow.evaluation.labelfree.check_margins`; imported only when
-    the flag is given, so that ``--help`` stays torch-free), else one line saying what was expected."""
-    from ..evaluation.labelfree import check_margins
-
-    try:
-        return check_margins([float(t) for t in text.split(",")], 3)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected two numbers in [0, 1) as D,N (e.g. 0.4,0.15; 0,0 for the plain "
-                                         f"lowest cost), got {text!r}") from None
-
-
-def _classical(text: str) -> tuple[str, ...]:
-    """An argparse type: ``none`` or distinct names of :data:`nccflow.inference.classical.CLASSICAL` separated by
-    commas (imported only when the flag is given, so that ``--help`` stays torch-free), else one line saying what
-    was expected."""
-    from ..inference.classical import CLASSICAL
-
-    names = tuple(t.strip() for t in text.split(",") if t.strip())
-    if names == ("none",):
-        return ()
-    if not names or any(n not in CLASSICAL for n in names) or len(set(names)) < len(names):
-        raise argparse.ArgumentTypeError(f"expected 'none' or distinct names from {', '.join(CLASSICAL)} separated "
-                                         f"by commas, got {text!r}")
-    if "homography" in names and "dis" not in names:
-        raise argparse.ArgumentTypeError(f"'homography' is fitted to DIS's flow and needs 'dis' too "
-                                         f"(dis,homography), got {text!r}")
-    return names
 
 
 def _choices_list(allowed: tuple[str, ...]):
@@ -132,10 +92,44 @@ def _alias(p, old: str, dest: str, append: bool = False) -> None:
 
 
 def _dis_aliases(p) -> None:
-    """0.5.0's ``--dis`` / ``--no-dis``: still accepted as ``--classical dis`` / ``--classical none``."""
+    """``--dis`` / ``--no-dis``, earlier spellings of ``--classical dis`` / ``--classical none``."""
     for old, value in (("--dis", ("dis",)), ("--no-dis", ())):
-        p.add_argument(old, dest="classical", action=_Renamed, nargs=0, const=value,
+        p.add_argument(old, dest="classical", action=_Renamed, nargs=0, const=value, default=argparse.SUPPRESS,
                        current=f"--classical {','.join(value) or 'none'}", help=argparse.SUPPRESS)
+
+
+def inference_flags(p) -> None:
+    """The inference flags of every command that infers (``infer``, ``eval``, ``submit``, ``corpus``): one per
+    option of :meth:`nccflow.inference.settings.InferenceSettings.flags`, each absent from the parsed arguments
+    unless given, so that the model's recommendation stands for the others (:func:`inference_options`)."""
+    default = SHIPPED_MODELS[DEFAULT_MODEL].inference
+    for flag in InferenceSettings.flags():
+        text = flag.help
+        if flag.recommended:
+            value = default.get(flag.option, False if flag.parse is None else None)  # an option left out is off
+            text += f" (default: the model's setting; {DEFAULT_MODEL}'s: {_said(value)})"
+        if flag.parse is None and flag.choices is None:
+            p.add_argument(flag.name, dest=flag.option, action=argparse.BooleanOptionalAction,
+                           default=argparse.SUPPRESS, help=text)
+        else:
+            p.add_argument(flag.name, dest=flag.option, type=flag.parse, choices=flag.choices, metavar=flag.metavar,
+                           default=argparse.SUPPRESS, help=text)
+    _dis_aliases(p)
+
+
+def _said(value) -> str:
+    """A recommended setting as its flag takes it: ``on`` / ``off``, ``none``, comma-separated values."""
+    if isinstance(value, bool) or value is None:
+        return {True: "on", False: "off", None: "none"}[value]
+    if isinstance(value, (list, tuple)):
+        return ",".join(f"{v:g}" if isinstance(v, float) else str(v) for v in value) or "none"
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def inference_options(args) -> dict:
+    """The inference options given on the command line, by the keyword of :func:`nccflow.load_estimator` (the
+    estimator's options, ``pipeline``, ``resolution``)."""
+    return {f.option: getattr(args, f.option) for f in InferenceSettings.flags() if hasattr(args, f.option)}
 
 
 def _setup_logging(verbose: bool) -> None:
@@ -154,15 +148,7 @@ def _device(args):
 def _estimator(args):
     from ..inference.estimator import load_estimator
 
-    options = {k: getattr(args, k) for k in ("fuse", "refine") if getattr(args, k, None) is not None}
-    if getattr(args, "classical", None) is not None:
-        options["classical"] = args.classical
-    if getattr(args, "colour_weight", None) is not None:
-        options["colour_weight"] = args.colour_weight
-    if getattr(args, "homography_margins", None) is not None:
-        options["homography_margins"] = args.homography_margins
-    return load_estimator(args.checkpoint, device=_device(args), resolution=getattr(args, "resolution", "train"),
-                          precision=args.precision, **options)
+    return load_estimator(args.checkpoint, device=_device(args), precision=args.precision, **inference_options(args))
 
 
 def _flatten(lists) -> list[str]:
@@ -315,9 +301,7 @@ def cmd_corpus(args) -> int:
                          occlusion=args.occlusion, label_free=not args.no_label_free, stride=args.stride,
                          max_frames=args.max_frames, batch_size=args.batch_size,
                          device=args.device if args.ray else _device(args),  # on Ray: the workers' devices
-                         precision=args.precision, max_side=args.max_side, refine=args.refine, classical=args.classical,
-                         colour_weight=args.colour_weight, homography_margins=args.homography_margins,
-                         verify=args.verify,
+                         precision=args.precision, inference=inference_options(args), verify=args.verify,
                          retry_errors=args.retry_errors, overwrite=args.overwrite, progress=not args.no_progress,
                          ray=args.ray, actors=args.actors)
     rate = f" ({summary.pairs / summary.seconds:.2f} pairs/s)" if summary.pairs else ""
@@ -345,9 +329,8 @@ def cmd_export(args) -> int:
     import importlib.util
 
     from ..core.outputs import OutputFolder
-    from ..inference.estimator import resolve_checkpoint
     from ..inference.export import check_export_size, export_onnx, export_program, export_torchscript, onnx_opsets
-    from ..models.checkpoint import load_checkpoint, model_from_checkpoint
+    from ..models.checkpoint import load_checkpoint, model_from_checkpoint, resolve_checkpoint
 
     size = tuple(args.size)
     if min(size) < 1:
@@ -418,37 +401,10 @@ def build_parser() -> argparse.ArgumentParser:
         if checkpoint and precision:
             p.add_argument("--precision", choices=PRECISION_CHOICES, default="auto",
                            help="auto (default: bfloat16 where the device runs it in hardware, else float32), float32 "
-                                "(the reference) or bfloat16 (2.6x faster for the shipped model on an AMX CPU, EPE "
-                                "within 0.005 px on the Chairs and Sintel samples: docs/performance.md)")
+                                "(the reference) or bfloat16 (its speed and accuracy: docs/performance.md)")
         if overwrite:
             p.add_argument("--overwrite", action="store_true", help=overwrite)
         p.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-    def inference_flags(p):
-        p.add_argument("--fuse", action=argparse.BooleanOptionalAction, default=None,
-                       help="also run one pass from zero at the working size and keep per pixel whichever explains the "
-                            "pair better (measured in docs/real-motion.md: worse on large motion for footage-cpu); "
-                            "no effect on a single pass from zero (default: the model's setting; "
-                            "docs/real-motion.md)")
-        p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
-                       help="refine the flow at the input resolution by variational refinement (OpenCV; sub-pixel "
-                            "detail, about 0.18 s per 448x1024 pair on a 2-core CPU; default: the model's setting, "
-                            "on for footage-cpu; docs/real-motion.md)")
-        p.add_argument("--classical", type=_classical, default=None, metavar="NAMES",
-                       help="classical candidates of the per-pixel choice, comma-separated, or 'none': 'dis' (OpenCV's "
-                            "DIS flow: strong expansion, a camera driving) and 'homography' (the dominant homography "
-                            "of DIS's flow: flat and covered background); default: the model's setting, "
-                            "dis,homography for footage-cpu; docs/real-motion.md")
-        _dis_aliases(p)
-        p.add_argument("--colour-weight", type=_colour_weight, default=None, metavar="W",
-                       help="weight of the colour difference beside census in the per-pixel choice, 0-1000 (0: census "
-                            "alone, the 0.4.0 default; default: the model's setting, 0.03 for footage-cpu; "
-                            "docs/evidence.md)")
-        p.add_argument("--homography-margins", type=_homography_margins, default=None, metavar="D,N",
-                       help="keep the homography at a pixel unless DIS's cost there is below 1 - D times its "
-                            "own or a chain's below 1 - N times ('0,0': the plain lowest cost, the 0.6.0 default; "
-                            "default: the model's setting, 0.4,0.15 for footage-cpu; "
-                            "experiments/homography_margins.txt)")
 
     p = sub.add_parser("train", help="train a model without ground truth")
     p.add_argument("--preset", default="synthetic", help="chairs, sintel, kitti, footage (your own clips: --train-data "
@@ -482,9 +438,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-samples", type=_positive)
     p.add_argument("--write-flow", help="also save every prediction under this folder")
     p.add_argument("--out", default="eval", help="folder for results.json and results.csv")
-    p.add_argument("--resolution", choices=["train", "native"], default="train",
-                   help="run the network at the checkpoint's training size (default; images resized, flow "
-                        "rescaled back, as UFlow evaluates) or at each pair's native size")
     common(p)
     inference_flags(p)
     p.set_defaults(func=cmd_eval, requires=("data",))
@@ -511,8 +464,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="first fine-tune a copy of the model on the clip without ground truth, kept only if it "
                         "explains held-out pairs of the clip better; the checkpoint is not changed")
     p.add_argument("--adapt-steps", type=_positive, metavar="STEPS",
-                   help="adaptation steps (implies --adapt; default: nccflow.inference.adapt.AdaptConfig.steps, "
-                        "under a minute for a 1024x436 pair on a 2-core CPU)")
+                   help="adaptation steps (implies --adapt; default: nccflow.inference.adapt.AdaptConfig.steps; "
+                        "benchmarks/adapt.txt times them)")
     common(p)
     inference_flags(p)
     p.set_defaults(func=cmd_infer)
@@ -530,23 +483,6 @@ def build_parser() -> argparse.ArgumentParser:
                         "half the time")
     p.add_argument("--stride", type=_positive, default=1, help="pair frame t with t + STRIDE")
     p.add_argument("--max-frames", type=_positive, help="read at most this many frames of each clip")
-    p.add_argument("--max-side", type=_positive, help="run the network at a longer side of at most MAX_SIDE (default: "
-                                                      "the model's setting, 384 for footage-cpu); flows are returned "
-                                                      "at the frames' size")
-    p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
-                   help="refine the flow at the frames' size by variational refinement (OpenCV; default: the "
-                        "model's setting, on for footage-cpu; docs/real-motion.md)")
-    p.add_argument("--classical", type=_classical, default=None, metavar="NAMES",
-                   help="classical candidates of the per-pixel choice, comma-separated, or 'none' (dis, homography; "
-                        "default: the model's setting, dis,homography for footage-cpu; docs/real-motion.md)")
-    _dis_aliases(p)
-    p.add_argument("--colour-weight", type=_colour_weight, default=None, metavar="W",
-                   help="weight of the colour difference beside census in the per-pixel choice, 0-1000 (default: the "
-                        "model's setting, 0.03 for footage-cpu; docs/evidence.md)")
-    p.add_argument("--homography-margins", type=_homography_margins, default=None, metavar="D,N",
-                   help="keep the homography at a pixel unless DIS's cost there is below 1 - D times its own or "
-                        "a chain's below 1 - N times ('0,0': the plain lowest cost, the 0.6.0 default; default: the "
-                        "model's setting, 0.4,0.15 for footage-cpu; experiments/homography_margins.txt)")
     p.add_argument("--batch-size", type=_positive, default=4)
     p.add_argument("--verify", action="store_true", help="on resume, check every output's sha256, not only its size")
     p.add_argument("--retry-errors", action="store_true", help="redo clips that failed on an earlier run")
@@ -556,6 +492,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "--ray=ADDRESS)")
     p.add_argument("--actors", type=_positive, help="Ray actors (default: one per GPU, else one per CPU)")
     common(p, overwrite="redo an output folder that holds a corpus run with other settings")
+    inference_flags(p)
     p.set_defaults(func=cmd_corpus)
 
     p = sub.add_parser("demo", help="train on built-in synthetic data and report (a few minutes on a CPU)")

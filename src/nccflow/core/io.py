@@ -34,7 +34,9 @@ __all__ = [
     "FlowFormatError",
     "read_flow",
     "write_flow",
+    "flow_bytes",
     "read_image",
+    "image_bytes",
     "write_image",
     "read_sintel_mask",
 ]
@@ -121,15 +123,12 @@ def _read_flo(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return flow, valid
 
 
-def _write_flo(path: Path, flow: np.ndarray, valid: np.ndarray | None) -> None:
+def _flo_bytes(flow: np.ndarray, valid: np.ndarray | None, name: str) -> bytes:
     out = flow.astype("<f4", copy=True)
     if valid is not None:
         out[~valid] = 1e10  # Middlebury's UNKNOWN_FLOW value
     height, width = flow.shape[:2]
-    with _open_output(path) as f:
-        f.write(np.array([FLO_MAGIC], "<f4").tobytes())
-        f.write(np.array([width, height], "<i4").tobytes())
-        f.write(out.tobytes())
+    return np.array([FLO_MAGIC], "<f4").tobytes() + np.array([width, height], "<i4").tobytes() + out.tobytes()
 
 
 # ----------------------------------------------------------------------------------------- KITTI PNG
@@ -153,23 +152,24 @@ def _read_kitti_png(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return flow, valid
 
 
-def _write_kitti_png(path: Path, flow: np.ndarray, valid: np.ndarray | None) -> None:
+def _kitti_bytes(flow: np.ndarray, valid: np.ndarray | None, name: str) -> bytes:
     height, width = flow.shape[:2]
     if valid is None:
         valid = np.ones((height, width), bool)
     clipped = valid & ((flow < KITTI_MIN) | (flow > KITTI_MAX)).any(-1)
     if clipped.any():
         warnings.warn(
-            f"{path}: {int(clipped.sum())} valid pixel(s) exceed the KITTI PNG range "
+            f"{name}: {int(clipped.sum())} valid pixel(s) exceed the KITTI PNG range "
             f"[{KITTI_MIN}, {KITTI_MAX:.2f}] px and were clipped",
-            stacklevel=3,
+            stacklevel=4,
         )
     raw = np.empty((height, width, 3), np.uint16)
     scaled = np.clip(np.round(flow.astype(np.float64) * KITTI_SCALE + KITTI_OFFSET), 0, 2**16 - 1)
     raw[..., :2] = np.where(valid[..., None], scaled, 0)
     raw[..., 2] = valid.astype(np.uint16)
-    with _open_output(path) as f:
-        png.Writer(width, height, bitdepth=16, greyscale=False).write(f, raw.reshape(height, width * 3))
+    buf = io.BytesIO()
+    png.Writer(width, height, bitdepth=16, greyscale=False).write(buf, raw.reshape(height, width * 3))
+    return buf.getvalue()
 
 
 # ----------------------------------------------------------------------------------------------- PFM
@@ -207,19 +207,19 @@ def _read_pfm(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return flow, valid
 
 
-def _write_pfm(path: Path, flow: np.ndarray, valid: np.ndarray | None) -> None:
+def _pfm_bytes(flow: np.ndarray, valid: np.ndarray | None, name: str) -> bytes:
     height, width = flow.shape[:2]
     out = np.zeros((height, width, 3), "<f4")
     out[..., :2] = flow
     if valid is not None:
         out[~valid, :2] = np.nan
-    with _open_output(path) as f:
-        f.write(b"PF\n%d %d\n-1.0\n" % (width, height))
-        f.write(np.ascontiguousarray(out[::-1]).tobytes())
+    return b"PF\n%d %d\n-1.0\n" % (width, height) + np.ascontiguousarray(out[::-1]).tobytes()
 
 
 _READERS = {".flo": _read_flo, ".png": _read_kitti_png, ".pfm": _read_pfm}
-_WRITERS = {".flo": _write_flo, ".png": _write_kitti_png, ".pfm": _write_pfm}
+# The encoders by extension and by the name of a per-pair format (FLOW_FORMATS' "flo" and "kitti").
+_ENCODERS = {".flo": _flo_bytes, ".png": _kitti_bytes, ".pfm": _pfm_bytes}
+_FORMAT_SUFFIX = {"flo": ".flo", "kitti": ".png", "pfm": ".pfm"}
 
 
 def read_flow(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
@@ -259,46 +259,62 @@ def _writing_into(folder):
         _FOLDER.reset(token)
 
 
-def write_flow(path: str | os.PathLike, flow: np.ndarray, valid: np.ndarray | None = None, *,
-               folder: OutputFolder | None = None) -> None:
-    """Write a flow field, choosing the format by extension (``.flo``, KITTI ``.png``, ``.pfm``).
+def flow_bytes(flow: np.ndarray, fmt: str, valid: np.ndarray | None = None, name: str = "flow") -> bytes:
+    """A flow field encoded as the file :func:`write_flow` writes: ``fmt`` ``"flo"`` (Middlebury), ``"kitti"``
+    (16-bit PNG) or ``"pfm"``.
 
     Args:
-        path: output file; its extension picks the format.
         flow: (H, W, 2) array in pixels, channel 0 = x, 1 = y.
-        valid: optional bool (H, W); invalid pixels, and pixels whose flow is NaN or infinite, are stored
-            as "unknown" (1e10 in .flo, B = 0 in KITTI PNG, NaN in PFM).
+        fmt: the format. valid: optional bool (H, W); invalid pixels, and pixels whose flow is NaN or infinite,
+            are stored as "unknown" (1e10 in .flo, B = 0 in KITTI PNG, NaN in PFM).
+        name: what a message names (the file).
 
     Raises:
-        FlowFormatError: an unknown extension or an empty (0 x W or H x 0) flow.
+        FlowFormatError: an unknown format or an empty (0 x W or H x 0) flow. ValueError: shapes that are not
+        (H, W, 2) and (H, W).
 
     ``.flo`` and ``.pfm`` round-trip exactly (float32); KITTI PNG quantises to 1/64 px and clips to
     [-512, 511.98] px, warning with the number of clipped pixels.
-
-    The file is written atomically (temporary name, fsync, rename; never through a link): through ``folder``
-    (an :class:`~nccflow.core.outputs.OutputFolder`, which records it in its manifest) when given.
     """
-    path = Path(path)
-    writer = _WRITERS.get(path.suffix.lower())
-    if writer is None:
-        raise FlowFormatError(f"{path}: unknown flow extension {path.suffix!r} (expected .flo, .png or .pfm)")
+    encoder = _ENCODERS.get(_FORMAT_SUFFIX.get(fmt, ""))
+    if encoder is None:
+        raise FlowFormatError(f"{name}: unknown flow format {fmt!r} (expected one of {sorted(_FORMAT_SUFFIX)})")
     flow = np.asarray(flow)
     if flow.ndim != 3 or flow.shape[2] != 2:
-        raise ValueError(f"write_flow({path}): flow must have shape (H, W, 2), got {flow.shape}")
+        raise ValueError(f"write_flow({name}): flow must have shape (H, W, 2), got {flow.shape}")
     if flow.shape[0] == 0 or flow.shape[1] == 0:
-        raise FlowFormatError(f"{path}: refusing to write an empty {flow.shape[0]}x{flow.shape[1]} flow "
+        raise FlowFormatError(f"{name}: refusing to write an empty {flow.shape[0]}x{flow.shape[1]} flow "
                               "(no format can hold it)")
     if valid is not None:
         valid = np.asarray(valid, bool)
         if valid.shape != flow.shape[:2]:
-            raise ValueError(f"write_flow({path}): valid must have shape {flow.shape[:2]}, got {valid.shape}")
+            raise ValueError(f"write_flow({name}): valid must have shape {flow.shape[:2]}, got {valid.shape}")
     # A non-finite vector is unknown in every format (KITTI's PNG would otherwise store NaN as a valid -512 px).
     finite = np.isfinite(flow).all(-1)
     if not finite.all():
         valid = finite if valid is None else valid & finite
         flow = np.where(finite[..., None], flow, 0.0)
-    with _writing_into(folder):
-        writer(path, flow.astype(np.float32), valid)
+    return encoder(flow.astype(np.float32), valid, name)
+
+
+def write_flow(path: str | os.PathLike, flow: np.ndarray, valid: np.ndarray | None = None, *,
+               folder: OutputFolder | None = None) -> None:
+    """Write a flow field, choosing the format by extension (``.flo``, KITTI ``.png``, ``.pfm``), encoded by
+    :func:`flow_bytes` (see there for ``flow`` (H, W, 2) px and ``valid`` (H, W) bool).
+
+    Raises:
+        FlowFormatError: an unknown extension or an empty (0 x W or H x 0) flow.
+
+    The file is written atomically (temporary name, fsync, rename; never through a link): through ``folder``
+    (an :class:`~nccflow.core.outputs.OutputFolder`, which records it in its manifest) when given.
+    """
+    path = Path(path)
+    fmt = {suffix: fmt for fmt, suffix in _FORMAT_SUFFIX.items()}.get(path.suffix.lower())
+    if fmt is None:
+        raise FlowFormatError(f"{path}: unknown flow extension {path.suffix!r} (expected .flo, .png or .pfm)")
+    data = flow_bytes(flow, fmt, valid, str(path))
+    with _writing_into(folder), _open_output(path) as f:
+        f.write(data)
 
 
 def _too_large(path: Path, what: str, limit: int) -> FlowFormatError:
@@ -346,22 +362,32 @@ def read_image(path: str | os.PathLike, max_pixels: int | None = None) -> np.nda
     return np.asarray(img.convert("RGB"), dtype=np.uint8).copy()
 
 
-def write_image(path: str | os.PathLike, image: np.ndarray, *, folder: OutputFolder | None = None) -> None:
-    """Write a uint8 (H, W, 3) RGB or (H, W) grey image; the format follows the extension. Written atomically,
-    through ``folder`` when given, as :func:`write_flow`."""
+def image_bytes(image: np.ndarray, fmt: str = "PNG", name: str = "image") -> bytes:
+    """A uint8 (H, W, 3) RGB or (H, W) grey image encoded by Pillow as ``fmt`` (``"PNG"``, ``"JPEG"``, ...), as
+    :func:`write_image` writes it; ``name`` is what a message names. Raises ValueError for another array."""
     image = np.asarray(image)
-    path = Path(path)
     if image.dtype != np.uint8 or image.ndim not in (2, 3):
-        raise ValueError(f"write_image({path}): expected uint8 (H, W[, 3]), got {image.dtype} {image.shape}")
-    fmt = Image.registered_extensions().get(path.suffix.lower())
-    if fmt is None:
-        raise FlowFormatError(f"{path}: unknown image extension {path.suffix!r}")
+        raise ValueError(f"write_image({name}): expected uint8 (H, W[, 3]), got {image.dtype} {image.shape}")
     # Encoded in memory first: Pillow writes a real file's descriptor directly and ignores short writes, so a
     # full disk would leave a truncated image; Python's file object raises on them.
     data = io.BytesIO()
     Image.fromarray(image).save(data, format=fmt)
+    return data.getvalue()
+
+
+def write_image(path: str | os.PathLike, image: np.ndarray, *, folder: OutputFolder | None = None) -> None:
+    """Write a uint8 (H, W, 3) RGB or (H, W) grey image; the format follows the extension (:func:`image_bytes`).
+    Written atomically, through ``folder`` when given, as :func:`write_flow`."""
+    path = Path(path)
+    fmt = Image.registered_extensions().get(path.suffix.lower())
+    image = np.asarray(image)
+    if image.dtype != np.uint8 or image.ndim not in (2, 3):
+        raise ValueError(f"write_image({path}): expected uint8 (H, W[, 3]), got {image.dtype} {image.shape}")
+    if fmt is None:
+        raise FlowFormatError(f"{path}: unknown image extension {path.suffix!r}")
+    data = image_bytes(image, fmt, str(path))
     with _writing_into(folder), _open_output(path) as f:
-        f.write(data.getbuffer())
+        f.write(data)
 
 
 def read_sintel_mask(path: str | os.PathLike) -> np.ndarray:

@@ -191,52 +191,17 @@ def corpus_items(spec: str | os.PathLike) -> list[CorpusItem]:
 
 
 # ------------------------------------------------------------------------------------------ encoding
-def _flo_bytes(flow: np.ndarray) -> bytes:
-    """Middlebury ``.flo`` of an (H, W, 2) float flow in px; non-finite vectors stored as unknown (1e10), as
-    :func:`nccflow.core.io.write_flow` does."""
-    from ..core.io import FLO_MAGIC
-
-    out = flow.astype("<f4", copy=True)
-    out[~np.isfinite(out).all(-1)] = 1e10
-    h, w = flow.shape[:2]
-    return np.array([FLO_MAGIC], "<f4").tobytes() + np.array([w, h], "<i4").tobytes() + out.tobytes()
-
-
-def _kitti_bytes(flow: np.ndarray) -> bytes:
-    """KITTI 16-bit PNG of an (H, W, 2) flow (1/64 px, clipped to [-512, 511.98] px, non-finite invalid)."""
-    import png
-
-    from ..core.io import KITTI_OFFSET, KITTI_SCALE
-
-    h, w = flow.shape[:2]
-    valid = np.isfinite(flow).all(-1)
-    raw = np.empty((h, w, 3), np.uint16)
-    scaled = np.clip(np.round(np.nan_to_num(flow.astype(np.float64)) * KITTI_SCALE + KITTI_OFFSET), 0, 2**16 - 1)
-    raw[..., :2] = np.where(valid[..., None], scaled, 0)
-    raw[..., 2] = valid
-    buf = io.BytesIO()
-    png.Writer(w, h, bitdepth=16, greyscale=False).write(buf, raw.reshape(h, w * 3))
-    return buf.getvalue()
-
-
-def _png_bytes(image: np.ndarray) -> bytes:
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(image).save(buf, format="PNG")
-    return buf.getvalue()
-
-
 def _encode(kind: str, flow: np.ndarray, visible: np.ndarray | None) -> bytes:
-    if kind == "flo":
-        return _flo_bytes(flow)
-    if kind == "kitti":
-        return _kitti_bytes(flow)
+    """One per-pair output as the bytes :mod:`nccflow.core.io` writes for it (the same file ``infer`` writes)."""
+    from ..core.io import flow_bytes, image_bytes
+
+    if kind in ("flo", "kitti"):
+        return flow_bytes(flow, kind)
     if kind == "color":
         from ..core.viz import flow_to_rgb
 
-        return _png_bytes(flow_to_rgb(flow))
-    return _png_bytes((visible > 0.5).astype(np.uint8) * 255)
+        return image_bytes(flow_to_rgb(flow))
+    return image_bytes((visible > 0.5).astype(np.uint8) * 255)
 
 
 # ------------------------------------------------------------------------------------------ items
@@ -314,14 +279,11 @@ class FlowStatistics:
         stride: pair frame t with t + stride.
         max_frames: read at most this many frames of each clip (None: all).
         batch_size: pairs per network call.
-        device, precision, max_side, refine: the estimator's (:class:`nccflow.Estimator`); ``max_side`` and
-            ``refine`` None keep the checkpoint's recommendation.
-        classical: the classical candidates of the estimator's choice (``Estimator(classical=...)``, names of
-            :data:`nccflow.inference.classical.CLASSICAL`; () for none); None keeps the checkpoint's recommendation.
-        colour_weight: the weight of the colour term in the estimator's choice (``Estimator(colour_weight=)``); None
-            keeps the checkpoint's recommendation.
-        homography_margins: the margins by which DIS and a chain must beat the homography in the estimator's choice
-            (``Estimator(homography_margins=)``); None keeps the checkpoint's recommendation.
+        device, precision: the estimator's (:class:`nccflow.Estimator`).
+        inference: the inference options that change the checkpoint's recommendation, by the keywords of
+            :func:`nccflow.load_estimator` (the estimator's options such as ``max_side`` or ``classical``,
+            ``pipeline``, ``resolution``; :meth:`nccflow.inference.settings.InferenceSettings.flags` gives the
+            command line's); None or {} for the recommendation itself. Plain data, so that Ray's actors get them.
         num_threads: torch CPU threads of this process (None: leave as is; Ray sets one per CPU of the actor).
         verify: a marker counts only if every listed file's sha256 matches (reads every output).
         retry_errors: redo clips whose marker records an error.
@@ -331,10 +293,8 @@ class FlowStatistics:
     def __init__(self, out_dir: str | os.PathLike, checkpoint: str | os.PathLike = "footage-cpu",
                  formats: Iterable[str] = (), occlusion: bool = False, label_free: bool = True, stride: int = 1,
                  max_frames: int | None = None, batch_size: int = 4, device=None, precision: str = "float32",
-                 max_side: int | None = None, num_threads: int | None = None, verify: bool = False,
-                 retry_errors: bool = False, estimator=None, refine: bool | None = None,
-                 classical: Iterable[str] | None = None, colour_weight: float | None = None,
-                 homography_margins: Iterable[float] | None = None) -> None:
+                 inference: dict | None = None, num_threads: int | None = None, verify: bool = False,
+                 retry_errors: bool = False, estimator=None) -> None:
         import torch
 
         formats = list(dict.fromkeys(formats))
@@ -349,12 +309,7 @@ class FlowStatistics:
         if estimator is None:
             from .estimator import load_estimator
 
-            options = {"precision": precision} | ({"max_side": max_side} if max_side is not None else {}) | \
-                ({"refine": refine} if refine is not None else {}) | \
-                ({"classical": classical} if classical is not None else {}) | \
-                ({"colour_weight": colour_weight} if colour_weight is not None else {}) | \
-                ({"homography_margins": homography_margins} if homography_margins is not None else {})
-            estimator = load_estimator(checkpoint, device=device, **options)
+            estimator = load_estimator(checkpoint, device=device, precision=precision, **dict(inference or {}))
         self.estimator = estimator
         self.out = Path(out_dir)
         self.kinds = [f for f in FLOW_FORMATS if f in formats] + (["visible"] if occlusion else [])
@@ -370,11 +325,9 @@ class FlowStatistics:
         # The file's name and hash, not its path: the nodes of a cluster install the weights in different places.
         from ..core.version import __version__
 
-        # Every inference setting the estimator records with results (coarse-to-fine passes, fusion, ...), so that
-        # a change of a shipped model's default inference redoes the clips rather than mixing two.
-        inference = getattr(est, "settings", None) or {"precision": est.precision, "mode": est.mode,
-                                                        "max_side": est.max_side,
-                                                        "size": list(est.size) if est.size else None}
+        # Every stage's record of the estimator's settings (as results record them), so that a change of a shipped
+        # model's default inference redoes the clips rather than mixing two.
+        inference = est.settings
         return {"nccflow": __version__, "checkpoint": Path(ckpt).name if ckpt else None, "checkpoint_sha256": sha,
                 "step": est.checkpoint.get("step"), **inference,
                 "formats": [f for f in FLOW_FORMATS if f in formats], "occlusion": occlusion,

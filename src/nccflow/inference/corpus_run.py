@@ -117,10 +117,7 @@ def _prepare(out: Path, settings: dict, overwrite: bool) -> None:
 def run_corpus(spec, out_dir: str | os.PathLike, *, checkpoint: str | os.PathLike = "footage-cpu",
                formats: Iterable[str] = (), occlusion: bool = False, label_free: bool = True, stride: int = 1,
                max_frames: int | None = None, batch_size: int = 4, device=None, precision: str = "float32",
-               max_side: int | None = None, refine: bool | None = None,
-               classical: Iterable[str] | None = None,
-               colour_weight: float | None = None, homography_margins: Iterable[float] | None = None,
-               verify: bool = False,
+               inference: dict | None = None, verify: bool = False,
                retry_errors: bool = False, overwrite: bool = False, progress: bool = True,
                ray: str | bool | None = None, actors: int | None = None, estimator=None,
                fn: type[FlowStatistics] | None = None) -> CorpusSummary:
@@ -149,10 +146,8 @@ def run_corpus(spec, out_dir: str | os.PathLike, *, checkpoint: str | os.PathLik
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     options = dict(formats=list(formats), occlusion=occlusion, label_free=label_free, stride=stride,
-                   max_frames=max_frames, batch_size=batch_size, precision=precision, max_side=max_side,
-                   refine=refine, classical=classical, colour_weight=colour_weight,
-                   homography_margins=homography_margins, verify=verify,
-                   retry_errors=retry_errors)
+                   max_frames=max_frames, batch_size=batch_size, precision=precision,
+                   inference=dict(inference or {}), verify=verify, retry_errors=retry_errors)
     with _Lock(out):
         # On Ray the actors load their own copies on their devices; this one only checks the markers.
         fn = fn or FlowStatistics

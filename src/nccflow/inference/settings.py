@@ -61,7 +61,8 @@ class Flag:
         name: the flag (``--max-side``). option: the keyword option it sets (the argparse ``dest``).
         help: what it does. metavar: its value's name in the help. parse: ``text -> value`` (raising
         :class:`argparse.ArgumentTypeError` with one line), None for a boolean flag (``--x`` / ``--no-x``).
-        choices: the values it takes, where they are fixed.
+        choices: the values it takes, where they are fixed. recommended: whether its default is the model's
+        recommendation (the command line then names the default model's).
     """
 
     name: str
@@ -70,6 +71,7 @@ class Flag:
     metavar: str | None = None
     parse: Callable[[str], object] | None = None
     choices: tuple[str, ...] | None = None
+    recommended: bool = True
 
 
 @dataclass(frozen=True)
@@ -219,16 +221,13 @@ class NetworkPasses:
     keys: ClassVar[tuple[str, ...]] = ("mode", "max_side", "size", "coarse_to_fine", "starts", "global_pass")
     flags: ClassVar[tuple[Flag, ...]] = (
         Flag("--max-side", "max_side", "run the final network pass at a longer side of at most this many px (the "
-             "flow is returned at the input size; default: the model's setting, 384 for footage-cpu)", "PX",
-             _parse_side),
+             "flow is returned at the input size)", "PX", _parse_side),
         Flag("--coarse-to-fine", "coarse_to_fine", "longer sides (px) of coarse passes before the final one, "
-             "coarsest first, comma-separated, or 'none' (default: the model's setting, 192 for footage-cpu)",
-             "SIDES", _parse_sides),
+             "coarsest first, comma-separated, or 'none'", "SIDES", _parse_sides),
         Flag("--starts", "starts", "where the chains of passes start: zero and/or global (the pair's dominant "
-             "translation), comma-separated (default: the model's setting, zero,global for footage-cpu)", "NAMES",
-             _parse_starts),
+             "translation), comma-separated", "NAMES", _parse_starts),
         Flag("--global-pass", "global_pass", "the longer side (px) of one more first pass of the global start's "
-             "chain, or 'none' (default: the model's setting)", "PX", _parse_side_or_none),
+             "chain, or 'none'", "PX", _parse_side_or_none),
     )
 
     @classmethod
@@ -330,8 +329,8 @@ class ClassicalCandidates:
     flags: ClassVar[tuple[Flag, ...]] = (
         Flag("--classical", "classical", "classical candidates of the per-pixel choice, comma-separated, or 'none' "
              "(built in: 'dis', OpenCV's DIS flow, for strong expansion such as a camera driving; 'homography', the "
-             "dominant homography of DIS's flow, for flat and covered background; default: the model's setting, "
-             "dis,homography for footage-cpu; docs/real-motion.md)", "NAMES", _parse_classical),
+             "dominant homography of DIS's flow, for flat and covered background; docs/real-motion.md)", "NAMES",
+             _parse_classical),
     )
 
     @classmethod
@@ -399,12 +398,10 @@ class Choice:
     keys: ClassVar[tuple[str, ...]] = ("colour_weight", "homography_margins")
     flags: ClassVar[tuple[Flag, ...]] = (
         Flag("--colour-weight", "colour_weight", "weight of the colour difference beside census in the per-pixel "
-             "choice, 0-1000 (0: census alone; default: the model's setting, 0.03 for footage-cpu; "
-             "docs/evidence.md)", "W", _parse_colour_weight),
+             "choice, 0-1000 (0: census alone; docs/evidence.md)", "W", _parse_colour_weight),
         Flag("--homography-margins", "homography_margins", "keep the homography at a pixel unless DIS's cost there "
-             "is below 1 - D times its own or a chain's below 1 - N times ('0,0': the plain lowest cost; default: "
-             "the model's setting, 0.4,0.15 for footage-cpu; experiments/homography_margins.txt)", "D,N",
-             _parse_margins),
+             "is below 1 - D times its own or a chain's below 1 - N times ('0,0': the plain lowest cost; "
+             "experiments/homography_margins.txt)", "D,N", _parse_margins),
     )
 
     @classmethod
@@ -484,8 +481,7 @@ class Fusion:
     keys: ClassVar[tuple[str, ...]] = ("fuse",)
     flags: ClassVar[tuple[Flag, ...]] = (
         Flag("--fuse", "fuse", "also run one pass from zero at the working size and keep per pixel whichever "
-             "explains the pair better; no effect on a single pass from zero (default: the model's setting; "
-             "docs/real-motion.md measures it)"),
+             "explains the pair better; no effect on a single pass from zero (docs/real-motion.md measures it)"),
     )
 
     def runs(self, network: NetworkPasses, passes: int) -> bool:
@@ -518,8 +514,7 @@ class Refinement:
     keys: ClassVar[tuple[str, ...]] = ("refine", "refinement")
     flags: ClassVar[tuple[Flag, ...]] = (
         Flag("--refine", "refine", "refine the flow at the input resolution by variational refinement (OpenCV; "
-             "sub-pixel detail; default: the model's setting, on for footage-cpu; docs/real-motion.md, its cost in "
-             "docs/performance.md)"),
+             "sub-pixel detail; docs/real-motion.md, its cost in docs/performance.md)"),
     )
 
     def __post_init__(self) -> None:
@@ -559,10 +554,10 @@ PIPELINES = {"model": {},
 _LOADER_FLAGS = (
     Flag("--pipeline", "pipeline", "what runs: 'model' (the model's recommended inference, default) or 'network' "
          "(its network's plain single pass from zero at the model's working size); the flags below change either",
-         None, None, tuple(PIPELINES)),
+         None, None, tuple(PIPELINES), recommended=False),
     Flag("--resolution", "resolution", "run the network at the checkpoint's training size where it has one "
          "(default 'train'; images resized, flow rescaled back, as UFlow evaluates) or at each pair's native size",
-         None, None, ("train", "native")),
+         None, None, ("train", "native"), recommended=False),
 )
 
 
