@@ -8,8 +8,8 @@ Because every layer's shape and motion are known analytically, the forward and b
 occlusion masks (pixels whose surface is hidden, or leaves the frame, in the other frame) and the validity
 are exact, not estimated.
 
-Rendering is vectorised in PyTorch (one ``affine_grid`` + ``grid_sample`` per frame for all layers), so a
-pair at 384x512 takes a few tens of milliseconds on one CPU core.
+Rendering is vectorised in PyTorch (one ``affine_grid`` + ``grid_sample`` per frame for all layers;
+``benchmarks/data.txt`` times it).
 """
 
 from __future__ import annotations

@@ -43,9 +43,7 @@ class AdaptConfig:
     """Settings of :func:`adapt`.
 
     Attributes:
-        steps: optimisation steps (the default keeps a 1024x436 pair under about a minute on a 2-core CPU with
-            the shipped ``footage-cpu`` model at its full size, 11 s at its default working size; see
-            ``benchmarks/adapt.txt``), >= 1.
+        steps: optimisation steps, >= 1 (``benchmarks/adapt.txt`` times the default).
         lr: Adam learning rate, > 0.
         batch_size: pairs per step (drawn at random from the clip's training pairs, each flipped left-right at
             random), >= 1.
