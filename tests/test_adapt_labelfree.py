@@ -77,7 +77,7 @@ def test_adapt_returns_a_fine_tuned_copy_and_leaves_the_model_alone(tmp_path):
     _, frames = _clip(tmp_path / "clip")
     est = load_estimator("synthetic-cpu", device="cpu")
     before = {k: v.clone() for k, v in est.model.state_dict().items()}
-    # guard=False: this test is about the copy (the guard's choice is tested in test_inference_path.py)
+    # guard=False: this test is about the copy (the guard's choice is tested in test_adapt.py)
     adapted = est.adapt(frames, steps=12, lr=1e-4, guard=False, progress=False)
     assert all(torch.equal(before[k], v) for k, v in est.model.state_dict().items())
     assert adapted.adapted["kept"] and set(adapted.adapted["before"]) == {"census", "photo", "fb", "occluded"}

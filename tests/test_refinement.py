@@ -13,7 +13,7 @@ import nccflow
 from nccflow.core.io import read_image
 from nccflow.inference.refinement import VARIATIONAL, VariationalConfig, refine_flow, refinement_sizes
 
-from .test_inference_path import ConstantFlow, _texture
+from .networks import ConstantFlow, _texture
 
 
 def _shifted(x: torch.Tensor, dx: float, dy: float) -> torch.Tensor:
