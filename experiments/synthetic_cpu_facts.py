@@ -17,10 +17,9 @@ import torch
 from nccflow import load_estimator
 from nccflow.data import SyntheticFlow
 from nccflow.evaluation.evaluate import evaluate, zero_flow_estimator
-from nccflow.inference.estimator import resolve_checkpoint
 from nccflow.losses import UnsupervisedObjective
 from nccflow.models import build_model
-from nccflow.models.checkpoint import load_checkpoint
+from nccflow.models.checkpoint import load_checkpoint, resolve_checkpoint
 from nccflow.training.config import load_config
 
 
