@@ -21,7 +21,7 @@ from ..core.io import FLOW_FORMATS, FLOW_SUFFIXES, max_pixels, write_flow, write
 from ..core.outputs import OutputFolder
 from ..core.viz import flow_to_rgb
 from ..data.base import PairDataset
-from .settings import REFINE_BYTES_PER_PIXEL, NetworkBudget
+from .settings import REFINE_BYTES_PER_PIXEL, InferenceSettings, NetworkBudget
 
 __all__ = ["TwoImages", "infer_dataset", "check_outputs", "inference_memory", "fitting_batch",
            "MemoryLimitError", "REFINE_BYTES_PER_PIXEL"]
@@ -89,7 +89,8 @@ def _bytes_per_pixel(estimator) -> float:
 
 def inference_memory(estimator, height: int, width: int, batch: int = 1) -> int:
     """Estimated peak bytes of predicting ``batch`` pairs of ``height`` x ``width`` with ``estimator`` (an
-    :class:`~nccflow.Estimator`): what each stage of its settings estimates
+    :class:`~nccflow.Estimator`, or any method with a ``predict_batch``, counted as one pass at the input size):
+    what each stage of its settings estimates
     (:meth:`~nccflow.inference.settings.InferenceSettings.memory`: the largest network pass's input times the
     measured bytes per pixel of its network's size, ``BYTES_PER_PIXEL_BASE``, once per start that shares its route;
     with ``refine`` the refinement of one pair at the input size,
@@ -97,15 +98,20 @@ def inference_memory(estimator, height: int, width: int, batch: int = 1) -> int:
     plus the pairs and their flows (``BYTES_PER_INPUT_PIXEL``). Against the measured peak of footage-cpu's default
     inference (``benchmarks/inference_memory.txt``) it is 1.16-1.55 times as much, at 448x1024 to 2160x3840 and
     for a batch of four."""
-    budget = NetworkBudget(estimator.multiple, _bytes_per_pixel(estimator), estimator.batches_chains)
-    stages = estimator.inference.memory(height, width, batch, budget)
+    settings = getattr(estimator, "inference", None)
+    if isinstance(settings, InferenceSettings):
+        budget = NetworkBudget(estimator.multiple, _bytes_per_pixel(estimator), estimator.batches_chains)
+    else:  # a method with a predict_batch only (a baseline): one pass at the input size of a network of no weights
+        settings = InferenceSettings()
+        budget = NetworkBudget(1, MEMORY_MARGIN * BYTES_PER_PIXEL_BASE, False)
+    stages = settings.memory(height, width, batch, budget)
     return int(stages + BYTES_PER_INPUT_PIXEL * height * width * batch)
 
 
 def fitting_batch(estimator, height: int, width: int, batch: int, what: str) -> int:
     """The largest batch (at most ``batch``) of ``height`` x ``width`` pairs whose estimated inference memory
     fits the memory available now; :class:`MemoryLimitError` naming ``what`` when not even one pair fits."""
-    free = available_memory(estimator.device)
+    free = available_memory(getattr(estimator, "device", torch.device("cpu")))  # a baseline may have none
     if free is None:
         return batch
     one = inference_memory(estimator, height, width, 1)

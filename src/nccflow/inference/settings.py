@@ -306,6 +306,8 @@ class NetworkPasses:
         return budget.bytes_per_pixel * pixels * chains * batch
 
     def record(self) -> dict:
+        """Its options as plain data: mode, max_side, size ([H, W] or None), coarse_to_fine and starts as lists,
+        global_pass."""
         return {"mode": self.mode, "max_side": self.max_side, "size": list(self.size) if self.size else None,
                 "coarse_to_fine": list(self.coarse_to_fine), "starts": list(self.starts),
                 "global_pass": self.global_pass}
@@ -355,6 +357,7 @@ class ClassicalCandidates:
 
     @property
     def names(self) -> tuple[str, ...]:
+        """The candidates' names, in the registry's order."""
         return tuple(c.name for c in self.candidates)
 
     def offers(self, image1: Tensor, image2: Tensor) -> list[Offer]:
@@ -375,9 +378,11 @@ class ClassicalCandidates:
         return offers
 
     def memory(self, height: int, width: int, batch: int, budget: NetworkBudget) -> float:
+        """What its candidates estimate beyond the per-pixel allowance (:meth:`Candidate.memory`), bytes."""
         return sum(c.memory(height, width, batch) for c in self.candidates)
 
     def record(self) -> dict:
+        """Its option as plain data: ``classical``, the list of the candidates' names."""
         return {"classical": list(self.names)}
 
 
@@ -463,9 +468,11 @@ class Choice:
         return text
 
     def memory(self, height: int, width: int, batch: int, budget: NetworkBudget) -> float:
+        """None beyond the per-pixel allowance: the costs of K candidates at the judging size are (K, B, 1, h, w)."""
         return 0.0
 
     def record(self) -> dict:
+        """Its options as plain data: ``colour_weight`` and ``homography_margins`` = [m_dis, m_chain]."""
         return {"colour_weight": self.colour_weight,
                 "homography_margins": [self.margin("dis"), self.margin("chain")]}
 
@@ -489,15 +496,18 @@ class Fusion:
         return self.on and (passes > 1 or network.starts != ("zero",))
 
     def describe(self, settings: InferenceSettings) -> str:
+        """The fusion in the model cards' words ("" where it does not run)."""
         network = settings.network
         if self.on and (network.coarse_to_fine or network.starts != ("zero",)):
             return f"fused per pixel with a single pass by {settings.choice.judge()}"
         return ""
 
     def memory(self, height: int, width: int, batch: int, budget: NetworkBudget) -> float:
+        """None beyond the network stage's: its single pass is no larger than the final pass."""
         return 0.0
 
     def record(self) -> dict:
+        """Its option as plain data: ``fuse``."""
         return {"fuse": self.on}
 
 
@@ -529,6 +539,7 @@ class Refinement:
         return refine_flow(image1, image2, flow, self.config) if self.on else flow
 
     def describe(self, settings: InferenceSettings) -> str:
+        """The refinement in the model cards' words ("" when off)."""
         if not self.on:
             return ""
         return (f"refined at the input resolution by variational refinement (a {self.config.levels}-level "
@@ -539,6 +550,7 @@ class Refinement:
         return REFINE_BYTES_PER_PIXEL * height * width if self.on else 0.0
 
     def record(self) -> dict:
+        """Its options as plain data: ``refine`` and ``refinement``, the fields of its config as a dict."""
         return {"refine": self.on, "refinement": dataclasses.asdict(self.config)}
 
 
