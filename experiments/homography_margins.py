@@ -7,7 +7,7 @@ ground truth and on the held-out clips at large strides.
 With the shipped ``footage-cpu`` model and its default inference (float32), the homography of DIS's flow is kept
 at a pixel, on the pairs where it dominates, unless DIS costs less than (1 - D) times its local census error (plus
 the colour term) or a network chain less than (1 - N) times it
-(:func:`nccflow.evaluation.labelfree.preferred_lowest`); (0, 0) is the plain lowest cost, the 0.6.0 default.
+(:func:`nccflow.inference.choice.preferred_lowest`); (0, 0) is the plain lowest cost, the 0.6.0 default.
 The candidates do not depend on the margins, so each pair's are computed once (the estimator's own
 ``_candidates``) and every grid point runs the estimator's own choice and refinement on them.
 
@@ -39,18 +39,19 @@ from paths import SAMPLE_GROUPS, SAMPLES  # noqa: E402
 from nccflow import Estimator, load_estimator  # noqa: E402
 from nccflow.data import from_spec  # noqa: E402
 from nccflow.evaluation.evaluate import evaluate  # noqa: E402
-from nccflow.evaluation.labelfree import check_margins  # noqa: E402
+from nccflow.inference.choice import check_margins  # noqa: E402
 
 MARGINS_DIS = (0.0, 0.2, 0.3, 0.4, 0.5, 0.6)
 MARGINS_CHAIN = (0.0, 0.1, 0.15, 0.2, 0.25)
 
 
 class CachedCandidates(Estimator):
-    """An estimator whose candidates (the chains, DIS, the homography) are computed once per input batch."""
+    """An estimator whose candidates (the chains, DIS, the homography) are computed once per input batch, in a
+    cache shared by the estimators of every grid point."""
 
-    def __init__(self, *args, **kwargs):
+    def __init__(self, *args, cache: dict, **kwargs):
         super().__init__(*args, **kwargs)
-        self._cache = {}
+        self._cache = cache
 
     def _candidates(self, x1, x2):
         key = hashlib.sha1(x1.numpy().tobytes() + x2.numpy().tobytes()).hexdigest()
@@ -63,7 +64,7 @@ class CachedCandidates(Estimator):
 def main() -> None:
     shipped = load_estimator("footage-cpu", device="cpu", precision="float32")
     settings = {k: v for k, v in shipped.settings.items() if k not in ("precision", "homography_margins")}
-    est = CachedCandidates(shipped.model, device="cpu", precision="float32", **settings)
+    cache: dict = {}
     truth = {g: from_spec(s.format(SAMPLES)) for g, s in SAMPLE_GROUPS.items()}
     truth |= {"synthetic-large": synthetic_large(8), "footage-warped": WarpedFootage(per_clip=2),
               "synthetic-driving": SyntheticDriving(8)}
@@ -79,7 +80,8 @@ def main() -> None:
     first = None
     for d in MARGINS_DIS:
         for n in MARGINS_CHAIN:
-            est.homography_margins = check_margins((d, n), 3)
+            est = CachedCandidates(shipped.model, device="cpu", precision="float32", cache=cache,
+                                   homography_margins=check_margins((d, n), 3), **settings)
             epe = [evaluate(est, ds, progress=False)["image"]["epe"] for ds in truth.values()]
             free = [evaluate(est, ds, progress=False)["label_free"] for ds in clips.values()]
             photo, fb = (float(np.mean([r[k] for r in free])) for k in ("photo", "fb"))
