@@ -1,6 +1,7 @@
 """The learning curve of the ``footage-distill-cpu`` campaign: the network alone, measured at a checkpoint.
 
     python experiments/distill_curve.py [--checkpoint PATH] [--label TEXT]   # appends one line to the curve
+    python experiments/distill_curve.py --table                              # the curve as a Markdown table
 
 Runs the network alone (one pass at a longer side of 384 and of 512 px, float32, nothing classical, no refinement) of
 the campaign's latest checkpoint (or ``--checkpoint``; ``footage-cpu`` gives the campaign's starting point) on every
@@ -60,12 +61,30 @@ def training_seconds(run: Path, step: int) -> float:
     return total
 
 
+def table() -> str:
+    """The curve as the Markdown table docs/distillation.md shows: one row per measurement, EPE per group."""
+    records = [json.loads(line) for line in CURVE.read_text().splitlines() if line.strip()]
+    names = list(records[0]["epe"])
+    lines = [f"| method | step | training h | {' | '.join(names)} |", "|---|---|---|" + "---|" * len(names)]
+    for r in records:
+        step = "-" if r["method"] in ("DIS medium",) or r["method"].startswith("DenseRLOF") else str(r["step"])
+        hours = "-" if step == "-" else f"{r['training_hours']:.2f}"
+        name = f"{r['method']} ({r['label']})" if r["label"] and step != "-" else r["method"]
+        cells = " | ".join(f"{r['epe'][n]:.3f}" for n in names)
+        lines.append(f"| {name} | {step} | {hours} | {cells} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", default=None, help="default: the campaign's latest checkpoint")
     parser.add_argument("--baselines", action="store_true", help="also measure DIS medium and DenseRLOF")
     parser.add_argument("--label", default="")
+    parser.add_argument("--table", action="store_true", help="print the curve as a Markdown table and stop")
     args = parser.parse_args()
+    if args.table:
+        print(table())
+        return
     torch.set_num_threads(min(2, torch.get_num_threads()))
     source = args.checkpoint or str(find_latest_checkpoint(RUN))
     step = load_checkpoint(source)["step"] if Path(source).is_file() else 0

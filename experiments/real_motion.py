@@ -506,7 +506,9 @@ def main() -> None:
     args = parser.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
     if args.part != "tables":
-        settings = [*(args.settings or []), *ABLATIONS] if args.ablations else args.settings
+        # the default's own row stays the one its shipped metrics cite (docs/real-motion/samples.json, 2 threads)
+        ablations = [k for k in ABLATIONS if k != DEFAULT_LABEL]
+        settings = [*(args.settings or []), *ablations] if args.ablations else args.settings
         methods = candidates(args.models, settings, args.baselines) if args.part != "adapt" else {}
         for part in PARTS if args.part == "all" else (args.part,):
             table = globals()[f"part_{part}"](methods)

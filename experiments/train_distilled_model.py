@@ -3,6 +3,7 @@ by known motions, beside the paper's objective, from the permissive footage only
 
     python experiments/train_distilled_model.py              # first sitting: teacher pairs, then training
     python experiments/train_distilled_model.py --resume     # every later sitting (exact resume)
+    python experiments/train_distilled_model.py --resume --minutes 120   # a sitting's budget, then a checkpoint
     python experiments/train_distilled_model.py --weights    # write the shipped weights from the latest checkpoint
 
 What it trains on (no ground truth of any benchmark, no frame of a held-out clip):
@@ -93,6 +94,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--resume", action="store_true", help="continue the run from its latest checkpoint")
     parser.add_argument("--max-steps", type=int, default=None, help="stop this sitting after N more steps")
+    parser.add_argument("--minutes", type=float, default=None,
+                        help="stop this sitting after the first step past M minutes of training (checkpoint saved)")
     parser.add_argument("--weights", action="store_true", help="only write the weights from the latest checkpoint")
     parser.add_argument("--out", type=Path, default=RUN)
     args = parser.parse_args()
@@ -104,11 +107,15 @@ def main() -> None:
                                 info={"clips": clip_specs(), "strides": list(STRIDES)})
     print(f"{TEACHER}: {count} teacher pairs", flush=True)
     cfg = load_config("footage", overrides=overrides(args.out))
-    if args.max_steps is not None:
+    if args.max_steps is not None or args.minutes is not None:
+        import time
+
         from nccflow.training.trainer import Trainer
 
+        deadline = None if args.minutes is None else time.monotonic() + 60 * args.minutes
         with Trainer(cfg, resume=args.resume, progress=False) as trainer:
-            trainer.run(max_steps=args.max_steps)
+            result = trainer.run(max_steps=args.max_steps, deadline=deadline)
+        print(f"stopped at step {result.step} of {cfg.optim.steps}", flush=True)
         return
     train(cfg, resume=args.resume, progress=False)
 

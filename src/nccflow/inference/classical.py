@@ -114,7 +114,10 @@ def _rlof_isolated(first: np.ndarray, second: np.ndarray) -> np.ndarray:
 
     global _RLOF_POOL
     if _RLOF_POOL is None:
+        import atexit
+
         _RLOF_POOL = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+        atexit.register(_RLOF_POOL.shutdown)  # before the interpreter tears down what the pool's thread uses
     try:
         return _RLOF_POOL.submit(_rlof_calc, first, second, torch.get_num_threads()).result()
     except BrokenProcessPool as e:
