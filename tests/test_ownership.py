@@ -391,3 +391,42 @@ def test_unclear_inputs_are_one_clear_line(tmp_path, capsys):
     with pytest.raises(FlowFormatError) as e:
         read_image(a, max_pixels=100)
     assert "(3072 px)" in str(e.value) and "0 Mpx)" not in str(e.value) and "100 px" in str(e.value)
+
+
+# ------------------------------------------------------------------------------------------------ --overwrite
+def test_overwrite_keeps_a_users_file_and_an_edited_output_aside(tmp_path, capsys):
+    """--overwrite replaces only what nccflow wrote and is unchanged since: a user's own file at an output's name and
+    an output the user edited after nccflow wrote it are kept as NAME.changed-1 (infer and synth alike)."""
+    _frames(tmp_path / "in", 2)
+    img1, img2 = sorted((tmp_path / "in").iterdir())
+    out = tmp_path / "o"
+    assert main(["infer", str(img1), str(img2), "--out", str(out), "--format", "flo,color", "--no-progress"]) == 0
+    written = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
+    flo = next(out / n for n in written if n.endswith(".flo"))
+    colour = next(out / n for n in written if n.endswith(".png"))
+    colour.write_text("my hand-edited picture")
+    assert main(["infer", str(img1), str(img2), "--out", str(out), "--format", "flo,color", "--overwrite",
+                 "--no-progress"]) == 0
+    assert (out / f"{colour.name}.changed-1").read_text() == "my hand-edited picture"
+    assert colour.read_bytes()[:4] == b"\x89PNG" and not (out / f"{flo.name}.changed-1").exists()
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    (fresh / flo.name).write_text("my own flow file")
+    assert main(["infer", str(img1), str(img2), "--out", str(fresh), "--overwrite", "--no-progress"]) == 0
+    assert (fresh / f"{flo.name}.changed-1").read_text() == "my own flow file"
+    syn = tmp_path / "syn"
+    (syn / "data").mkdir(parents=True)
+    (syn / "data" / "00001_img1.ppm").write_text("real chairs")
+    assert main(["synth", "--out", str(syn), "--num", "1", "--size", "32", "32", "--overwrite", "--no-progress"]) == 0
+    assert (syn / "data" / "00001_img1.ppm.changed-1").read_text() == "real chairs"
+
+
+def test_a_users_file_at_the_manifests_name_is_kept(tmp_path):
+    _frames(tmp_path / "in", 2)
+    img1, img2 = sorted((tmp_path / "in").iterdir())
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / MANIFEST).write_text("not json: my diary\n")
+    assert main(["infer", str(img1), str(img2), "--out", str(out), "--no-progress"]) == 0
+    assert (out / f"{MANIFEST}.changed-1").read_text() == "not json: my diary\n"
+    assert manifest_rows(out)

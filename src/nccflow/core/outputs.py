@@ -451,6 +451,9 @@ class OutputFolder:
             self.lock.acquire()
         try:
             self._fd = os.open(self.root, os.O_RDONLY | _DIRECTORY)
+            if _foreign_manifest(self.root / MANIFEST):  # a user's file at the manifest's name: kept, not replaced
+                kept = keep_aside(self.root / MANIFEST)
+                log.warning("%s: not an nccflow manifest; kept as %s", self.root / MANIFEST, kept.name)
             self.earlier = {rel: e for rel, e in _manifest_entries(self.root).items() if self._is_file(rel)}
             self._remove_temps()
             self._start_manifest()
@@ -562,6 +565,12 @@ class OutputFolder:
         if clash and not self.overwrite:
             raise FileExistsError(f"{clash[0]} exists ({len(clash)} output file(s) would be replaced); pass "
                                   "--overwrite to replace them")
+        # --overwrite replaces what nccflow wrote and is unchanged since; anything else at an output's name (a user's
+        # file, an output edited after nccflow wrote it) is kept as NAME.changed-N, never replaced
+        for path in clash:
+            if not self.owns(path):
+                kept = keep_aside(path)
+                log.warning("%s: not written by nccflow or changed since; kept as %s", path, kept.name)
         for link in links:
             link.unlink()
         for folder in {p.parent for p in paths}:
@@ -575,14 +584,21 @@ class OutputFolder:
     def atomic(self, path: str | os.PathLike, mode: str = "wb", encoding: str = "utf-8") -> Iterator[IO]:
         """:func:`atomic_write` of ``path`` (inside the folder; absolute, or relative to it) through the folder
         descriptor taken on entering, every folder below it opened without following links; the file is
-        recorded in the manifest. An existing file is replaced only with ``overwrite`` or when nccflow wrote
-        it (this command, or an earlier one by the manifest); FileExistsError otherwise, also for one that
-        appeared during the run."""
+        recorded in the manifest. An existing file is replaced only when nccflow wrote it and it is unchanged
+        since (this command, or an earlier one by the manifest's size and sha256); with ``overwrite`` any other
+        file there is kept as ``NAME.changed-N`` (:func:`keep_aside`) and a link there is replaced; without it,
+        FileExistsError, also for one that appeared during the run."""
         rel = self._rel(path)
         shown = self.root / rel
         # claim() is the gate where the user is asked; here only what nccflow wrote (or was allowed to replace)
         # is replaced, never a file that appeared meanwhile or that the manifest does not list.
-        replace = self.overwrite or self.owns(rel)
+        replace = self.owns(rel) or rel in self.written
+        if self.overwrite and not replace and (os.path.lexists(shown)):
+            if shown.is_symlink():
+                replace = True  # a link at an output's name is replaced by the file (its target is untouched)
+            else:
+                kept = keep_aside(shown)
+                log.warning("%s: not written by nccflow or changed since; kept as %s", shown, kept.name)
         meta: dict = {}
         dir_fd = (_walk(self._fd, Path(rel).parent.parts, shown.parent, self.root) if self._fd is not None else
                   _open_folder(shown.parent, self.root))
@@ -753,6 +769,45 @@ class OutputFolder:
         finally:
             shutil.rmtree(staged, ignore_errors=True)
         return moved
+
+
+def keep_aside(path: Path) -> Path:
+    """Rename ``path`` (a file or a link) to the first free ``NAME.changed-N`` beside it and return the new path:
+    how a file nccflow may not replace (it did not write it, or it changed since) is kept when an output must be
+    written at its name. The new name is taken by a hard link, which cannot clobber, then the old one removed; a
+    file system without hard links gets a rename to a name checked free."""
+    for n in range(1, 10_000):
+        target = path.with_name(f"{path.name}.changed-{n}")
+        if target.exists() or target.is_symlink():
+            continue
+        try:
+            os.link(path, target, follow_symlinks=False)
+        except FileExistsError:
+            continue
+        except OSError as e:
+            if not _link_unsupported(e):
+                raise
+            os.rename(path, target)
+            return target
+        os.unlink(path)
+        return target
+    raise FileExistsError(errno.EEXIST, "no free NAME.changed-N name to keep it under", str(path))
+
+
+def _foreign_manifest(path: Path) -> bool:
+    """Whether a file at the manifest's name is not a manifest: a link, or text none of whose lines is a row."""
+    if path.is_symlink():
+        return True
+    if not path.is_file():
+        return False
+    lines = [line for line in path.read_text(encoding="utf-8", errors="replace").splitlines() if line.strip()]
+    for line in lines:
+        try:
+            if isinstance(json.loads(line), dict) and "file" in json.loads(line):
+                return False
+        except ValueError:
+            continue
+    return bool(lines)
 
 
 def _manifest_entries(folder: str | os.PathLike) -> dict[str, dict]:
