@@ -27,6 +27,7 @@ latest checkpoint and ``metrics.jsonl`` are committed (``--commit-files`` lists 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 from pathlib import Path
@@ -37,6 +38,7 @@ from torch.utils.data import Subset
 from train_footage_model import TRAIN_CLIPS
 
 from nccflow.data import from_spec
+from nccflow.data.teacher import TEACHER_MANIFEST
 from nccflow.inference.teacher import write_teacher_pairs
 from nccflow.models.checkpoint import load_checkpoint, save_checkpoint
 from nccflow.training.config import load_config
@@ -103,9 +105,12 @@ def main() -> None:
     if args.weights:
         write_weights(args.out)
         return
-    count = write_teacher_pairs(teacher_pairs(), TEACHER, "rlof", max_side=512,
-                                info={"clips": clip_specs(), "strides": list(STRIDES)})
-    print(f"{TEACHER}: {count} teacher pairs", flush=True)
+    info = {"clips": clip_specs(), "strides": list(STRIDES)}
+    manifest = TEACHER / TEACHER_MANIFEST
+    done = json.loads(manifest.read_text()) if manifest.is_file() else {}
+    if {k: done.get(k) for k in info} != info or len(list(TEACHER.glob("[0-9]*.npz"))) != done.get("pairs"):
+        write_teacher_pairs(teacher_pairs(), TEACHER, "rlof", max_side=512, info=info)  # resumes a partial folder
+    print(f"{TEACHER}: {json.loads(manifest.read_text())['pairs']} teacher pairs", flush=True)
     cfg = load_config("footage", overrides=overrides(args.out))
     if args.max_steps is not None or args.minutes is not None:
         import time
