@@ -1,4 +1,7 @@
-"""Test data written the way other tools write it."""
+"""Test data written the way other tools write it, and real processes driven as a user would."""
+
+import signal
+import time
 
 import numpy as np
 
@@ -18,3 +21,36 @@ def write_moving_bar_video(path, frames: int, step: int = 4, size=(48, 64)) -> N
                 container.mux(packet)
         for packet in stream.encode():
             container.mux(packet)
+
+
+def write_moving_frames(folder, count: int, size=(48, 64), seed: int = 0, step: int = 2):
+    """A folder of ``count`` PNG frames of a random texture moving right by ``step`` px per frame; returns it."""
+    from nccflow.core.io import write_image
+
+    folder.mkdir(parents=True, exist_ok=True)
+    h, w = size
+    base = (np.random.default_rng(seed).random((h, w + step * count, 3)) * 255).astype(np.uint8)
+    for t in range(count):
+        write_image(folder / f"f_{t:03d}.png", np.ascontiguousarray(base[:, step * t:step * t + w]))
+    return folder
+
+
+def terminate_when(proc, ready, timeout=120):
+    """Send SIGTERM to ``proc`` once ``ready()`` holds; its exit code, stdout and stderr (killed if it hangs)."""
+    try:
+        wait_for(ready, proc, timeout=timeout)
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGTERM)
+        code = proc.wait(timeout=120)
+    finally:
+        proc.kill()
+    out, err = proc.communicate()
+    return code, out, err
+
+
+def wait_for(predicate, proc, timeout=120):
+    """Wait until ``predicate()`` holds while ``proc`` runs; fails (with its stderr) if it ended first."""
+    deadline = time.time() + timeout
+    while time.time() < deadline and proc.poll() is None and not predicate():
+        time.sleep(0.01)
+    assert proc.poll() is None, proc.communicate()[1][-3000:]

@@ -18,6 +18,8 @@ from nccflow.cli.main import main
 from nccflow.core.io import read_flow, read_image, write_flow, write_image
 from nccflow.core.outputs import LOCK, MANIFEST, read_manifest
 
+from .helpers import terminate_when, write_moving_frames
+
 SMALL = ["--set", "data.synthetic.size=[64,64]", "--set", "data.train=synthetic:16:0", "--set", "data.val=",
          "--set", "data.workers=0", "--set", "log_every=1", "--set", "tensorboard=false", "--no-progress"]
 NCCFLOW = [sys.executable, "-m", "nccflow"]
@@ -54,13 +56,8 @@ def _stderr_line(result, *needles, code=2):
 
 
 def _frames(folder, count, size=(48, 64), seed=0, step=2):
-    """A folder of ``count`` PNG frames of a textured pattern moving right by ``step`` px per frame."""
-    folder.mkdir(parents=True, exist_ok=True)
-    h, w = size
-    base = (np.random.default_rng(seed).random((h, w + step * count, 3)) * 255).astype(np.uint8)
-    for t in range(count):
-        write_image(folder / f"f_{t:03d}.png", np.ascontiguousarray(base[:, step * t:step * t + w]))
-    return folder
+    """A folder of ``count`` PNG frames of a texture moving right by ``step`` px per frame."""
+    return write_moving_frames(folder, count, size, seed, step)
 
 
 def _video(path, frames):
@@ -278,18 +275,8 @@ def test_sigterm_during_training_saves_a_checkpoint_and_releases_the_lock(tmp_pa
     out = tmp_path / "run"
     proc = subprocess.Popen([*NCCFLOW, "train", "--out", str(out), "--steps", "5000", *SMALL], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.time() + 120
-        while time.time() < deadline and proc.poll() is None:
-            metrics = out / "metrics.jsonl"
-            if metrics.is_file() and metrics.read_text().count("\n") >= 2:
-                break
-            time.sleep(0.05)
-        proc.send_signal(signal.SIGTERM)
-        code = proc.wait(timeout=120)
-    finally:
-        proc.kill()
-    stdout, stderr = proc.communicate()
+    metrics = out / "metrics.jsonl"
+    code, stdout, stderr = terminate_when(proc, lambda: metrics.is_file() and metrics.read_text().count("\n") >= 2)
     assert code == 130, stderr
     assert "interrupted by SIGTERM" in stdout + stderr and "interrupted at step" in stdout
     assert list((out / "checkpoints").glob("step_*.pt")) and not (out / LOCK).exists()

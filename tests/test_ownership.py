@@ -17,8 +17,11 @@ import numpy as np
 import pytest
 
 from nccflow.cli.main import main
-from nccflow.core.io import write_image
 from nccflow.core.outputs import LOCK, MANIFEST, OutputFolder, manifest_rows
+
+from .helpers import terminate_when as _terminate_when
+from .helpers import wait_for as _wait_for
+from .helpers import write_moving_frames
 
 NCCFLOW = [sys.executable, "-m", "nccflow"]
 SMALL = ["--set", "data.synthetic.size=[64,64]", "--set", "data.train=synthetic:16:0", "--set", "data.val=",
@@ -28,12 +31,7 @@ FAST = ["--no-label-free", "--no-refine", "--classical", "none", "--no-progress"
 
 def _frames(folder, count=3, size=(48, 64), seed=0, step=2):
     """A folder of ``count`` PNG frames of a texture moving right by ``step`` px per frame."""
-    folder.mkdir(parents=True, exist_ok=True)
-    h, w = size
-    base = (np.random.default_rng(seed).random((h, w + step * count, 3)) * 255).astype(np.uint8)
-    for t in range(count):
-        write_image(folder / f"f_{t:03d}.png", np.ascontiguousarray(base[:, step * t:step * t + w]))
-    return folder
+    return write_moving_frames(folder, count, size, seed, step)
 
 
 def _video(path, count=3, size=(48, 64), seed=0):
@@ -72,11 +70,6 @@ def _one_line(err: str, *needles) -> str:
     return lines[0]
 
 
-def _wait_for(predicate, proc, timeout=120):
-    deadline = time.time() + timeout
-    while time.time() < deadline and proc.poll() is None and not predicate():
-        time.sleep(0.01)
-    assert proc.poll() is None, proc.communicate()[1][-3000:]
 
 
 # ------------------------------------------------------------------------------------------------ data loss
@@ -262,14 +255,7 @@ def test_sigterm_to_infer_or_corpus_releases_the_lock_and_exits_non_zero(command
     source = big if command == "infer" else big.parent
     proc = subprocess.Popen([*NCCFLOW, command, str(source), "--out", str(out), *extra], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    try:
-        _wait_for(lambda: (out / LOCK).is_file(), proc)
-        time.sleep(0.5)
-        proc.send_signal(signal.SIGTERM)
-        code = proc.wait(timeout=60)
-    finally:
-        proc.kill()
-    _, err = proc.communicate()
+    code, _, err = _terminate_when(proc, lambda: (out / LOCK).is_file())
     assert code == 128 + signal.SIGTERM, err
     _one_line(err, f"nccflow {command}: interrupted (SIGTERM)")
     assert not (out / LOCK).exists() and not list(out.rglob(".*.tmp"))
@@ -319,13 +305,7 @@ def test_the_demo_interrupted_says_so_writes_no_report_and_exits_non_zero(tmp_pa
     out = tmp_path / "demo"
     proc = subprocess.Popen([*NCCFLOW, "demo", "--out", str(out), "--steps", "1200", "--test-pairs", "2",
                              "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        _wait_for(lambda: (out / "run" / "metrics.jsonl").is_file(), proc, timeout=180)
-        proc.send_signal(signal.SIGTERM)
-        code = proc.wait(timeout=120)
-    finally:
-        proc.kill()
-    stdout, err = proc.communicate()
+    code, stdout, err = _terminate_when(proc, lambda: (out / "run" / "metrics.jsonl").is_file(), timeout=180)
     assert code == 128 + signal.SIGTERM, err
     assert "nccflow demo: interrupted (SIGTERM)" in err and "no report was written" in err, err
     assert not (out / "report.md").exists() and "demo report" not in stdout
