@@ -213,3 +213,23 @@ def test_rlof_crash_is_an_error_in_isolation_not_the_end_of_the_process(tmp_path
         rlof_flow(pair[0:1], pair[1:2], isolated=True)
     other = warp_pair(clip[0]["images"][0], np.eye(3))["images"]
     assert torch.equal(rlof_flow(other[0:1], other[1:2], isolated=True), rlof_flow(other[0:1], other[1:2]))
+
+
+def test_distill_loss_ignores_non_finite_targets_where_they_are_not_valid():
+    """A homography's flow through the line at infinity, or a teacher's float16 overflow, is inf or NaN where it is
+    not valid: the loss and its gradient stay finite and equal those of the valid pixels alone (the campaign's NaN at
+    step 648 of sitting 1)."""
+    g = torch.Generator().manual_seed(1)
+    flow = torch.randn(1, 2, 4, 5, generator=g, requires_grad=True)
+    target = torch.randn(1, 2, 4, 5, generator=g)
+    valid = torch.ones(1, 1, 4, 5)
+    valid[..., 0, :2] = 0
+    bad = target.clone()
+    bad[0, 0, 0, 0], bad[0, 1, 0, 1] = float("inf"), float("nan")
+    bad[0, 0, 3, 4] = float("inf")  # not finite where valid says 1: left out too
+    clean = valid.clone()
+    clean[..., 3, 4] = 0
+    loss = distill_loss(flow, bad, valid)
+    loss.backward()
+    assert torch.isfinite(loss) and torch.isfinite(flow.grad).all()
+    assert float(loss) == pytest.approx(float(distill_loss(flow.detach(), target, clean)), rel=1e-6)

@@ -40,8 +40,9 @@ def teacher_flow(image1: Tensor, image2: Tensor, teacher: str = "rlof") -> tuple
         teacher: a name of :data:`TEACHERS`.
 
     Returns:
-        (flow, valid): (B, 2, H, W) float32 px from image1 to image2, and (B, 1, H, W) float 0/1, 1 where
-        |f + b(x + f)|^2 <= 0.01 (|f|^2 + |b(x + f)|^2) + 0.5 and x + f lies inside the frame.
+        (flow, valid): (B, 2, H, W) float32 px from image1 to image2 (finite: 0 where the teacher gave none), and
+        (B, 1, H, W) float 0/1, 1 where both flows are finite, |f + b(x + f)|^2 <= 0.01 (|f|^2 + |b(x + f)|^2) + 0.5
+        and x + f lies inside the frame.
 
     Raises:
         RLOFCrashError: OpenCV's DenseRLOF crashed on the pair (:func:`~nccflow.inference.classical.rlof_flow`).
@@ -51,11 +52,14 @@ def teacher_flow(image1: Tensor, image2: Tensor, teacher: str = "rlof") -> tuple
     check_images(image1, image2, "teacher_flow")
     method = TEACHERS[teacher]
     forward, backward = method(image1, image2), method(image2, image1)
+    # DenseRLOF returns NaN for a whole frame now and then (2 of the campaign's 800 pairs): such pixels are no label
+    finite = torch.isfinite(forward).all(1, keepdim=True) & torch.isfinite(backward).all(1, keepdim=True)
+    forward, backward = torch.where(finite, forward, 0.0), torch.where(finite, backward, 0.0)
     h, w = forward.shape[-2:]
     x = torch.arange(w, dtype=forward.dtype).view(1, w) + forward[:, 0]
     y = torch.arange(h, dtype=forward.dtype).view(h, 1) + forward[:, 1]
     inside = ((x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1))[:, None].to(forward.dtype)
-    return forward, brox_visibility(forward, backward) * inside
+    return forward, brox_visibility(forward, backward) * inside * finite.to(forward.dtype)
 
 
 def _scaled(images: Tensor, max_side: int) -> Tensor:

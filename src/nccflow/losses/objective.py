@@ -270,11 +270,16 @@ def selfsup_term(ctx: LossContext) -> Tensor:
 
 def distill_loss(flow: Tensor, target: Tensor, valid: Tensor, eps: float = 1e-3) -> Tensor:
     """Mean end-point distance between ``flow`` and ``target`` over the ``valid`` pixels:
-    sum_p v(p) sqrt(|f(p) - t(p)|^2 + eps^2) / sum_p v(p) (px; 0 where nothing is valid).
+    sum_p v(p) sqrt(|f(p) - t(p)|^2 + eps^2) / sum_p v(p) (px; 0 where nothing is valid). Pixels whose target is
+    not finite count as not valid, whatever ``valid`` says there.
 
     Args:
         flow, target: (B, 2, H, W) px. valid: (B, 1, H, W) weights in [0, 1].
     """
+    # A target that is not finite (a homography's flow through the line at infinity, a teacher's overflow) is not
+    # valid, and an invalid pixel must not reach the sum: inf x 0 is NaN.
+    valid = torch.where(torch.isfinite(target).all(1, keepdim=True), valid, torch.zeros_like(valid))
+    target = torch.where(valid > 0, target, flow.detach())
     dist = ((flow - target) ** 2).sum(1, keepdim=True).add(eps**2).sqrt()
     return (dist * valid).sum() / valid.sum().clamp_min(1.0)
 
