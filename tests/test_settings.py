@@ -102,7 +102,8 @@ def test_candidates_are_checked_by_name_and_their_requirements():
     with pytest.raises(ValueError, match="a candidate needs a new name"):
         register_candidate(type("Again", (Candidate,), {"name": "dis"}))
     with pytest.raises(ValueError, match="requires"):
-        register_candidate(type("Orphan", (Candidate,), {"name": "orphan", "requires": ("nothing",)}))
+        register_candidate(type("Orphan", (Candidate,), {"name": "orphan", "requires": ("nothing",),
+                                                         "flow": lambda self, a, b, earlier: (a[:, :2], None)}))
     assert "orphan" not in CANDIDATES
     # in the registry's order whatever the order given
     assert InferenceSettings.from_options(classical=["homography", "dis"]).classical.names == ("dis", "homography")
@@ -196,3 +197,16 @@ def test_inference_memory_reads_the_stages():
     assert est.inference.refinement.memory(448, 1024, 2, budget) == 230.0 * 448 * 1024  # one pair at a time
     total = inference_memory(est, 448, 1024, 2)
     assert total > est.inference.refinement.memory(448, 1024, 2, budget) + BYTES_PER_INPUT_PIXEL * 448 * 1024 * 2
+
+
+def test_a_candidate_without_its_flow_is_refused_at_registration():
+    from nccflow.inference.candidates import CANDIDATES, Candidate, register_candidate
+
+    class NoFlow(Candidate):
+        name = "no-flow-here"
+
+    with pytest.raises(ValueError, match="'no-flow-here' does not define flow"):
+        register_candidate(NoFlow)
+    assert "no-flow-here" not in CANDIDATES
+    with pytest.raises(TypeError):
+        NoFlow()

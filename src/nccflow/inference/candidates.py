@@ -9,6 +9,7 @@ recorded settings and :func:`nccflow.inference.settings.describe_settings` then 
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from typing import TYPE_CHECKING, ClassVar
 
 if TYPE_CHECKING:
@@ -17,7 +18,7 @@ if TYPE_CHECKING:
 __all__ = ["Candidate", "CANDIDATES", "register_candidate"]
 
 
-class Candidate:
+class Candidate(ABC):
     """A classical candidate of the per-pixel choice: a flow that needs no network.
 
     A subclass sets the class attributes and defines :meth:`flow`, and is registered by name with
@@ -45,15 +46,15 @@ class Candidate:
         """Whether it can run on an (h, w) frame at all; the choice leaves it out where it cannot."""
         return True
 
+    @abstractmethod
     def flow(self, image1: Tensor, image2: Tensor, earlier: dict[str, Tensor]) -> tuple[Tensor, Tensor | None]:
         """Its flow for (B, 3, H, W) RGB pairs in [0, 1], given the flows of the candidates computed before it
         (``earlier``, by name: those it ``requires`` among them).
 
         Returns:
             (B, 2, H, W) float32 px, and None when it is a candidate on every pair or a (B,) bool tensor of the
-            pairs it is one on.
+            pairs it is one on. A subclass without it cannot be instantiated (an abstract method).
         """
-        raise NotImplementedError
 
     def memory(self, height: int, width: int, batch: int) -> float:
         """Peak bytes beyond the estimator's own per-pixel allowance for ``batch`` pairs (none for DIS and the
@@ -76,9 +77,12 @@ CANDIDATES: dict[str, type[Candidate]] = {}
 
 def register_candidate(cls: type[Candidate]) -> type[Candidate]:
     """Class decorator registering a :class:`Candidate` subclass under its ``name``. Raises ValueError for a
-    name taken or empty, or for a requirement that is not registered before it."""
+    name taken or empty, a class without :meth:`Candidate.flow`, or a requirement that is not registered before
+    it."""
     if not cls.name or cls.name in CANDIDATES or cls.name == "none" or "," in cls.name:
         raise ValueError(f"a candidate needs a new name (not 'none', no commas), got {cls.name!r}")
+    if getattr(cls, "__abstractmethods__", None):
+        raise ValueError(f"candidate {cls.name!r} does not define {', '.join(sorted(cls.__abstractmethods__))}")
     missing = [r for r in cls.requires if r not in CANDIDATES]
     if missing:
         raise ValueError(f"candidate {cls.name!r} requires {missing}, which are not registered")
