@@ -26,7 +26,7 @@ from large_motion import SyntheticDriving, WarpedFootage, synthetic_large  # noq
 from model_card import OpenCVFlow  # noqa: E402
 from paths import SAMPLE_GROUPS, SAMPLES  # noqa: E402
 from real_motion import machine  # noqa: E402
-from train_distilled_model import RUN  # noqa: E402
+from train_distilled_model import CAMPAIGN, LATEST, ROUNDS  # noqa: E402
 
 from nccflow import load_estimator  # noqa: E402
 from nccflow.core.outputs import write_atomic  # noqa: E402
@@ -61,23 +61,38 @@ def training_seconds(run: Path, step: int) -> float:
     return total
 
 
+def campaign_seconds(run: Path, step: int) -> float:
+    """Training seconds up to ``step`` of ``run``, plus those of the round it started from (a round whose
+    ``init_from`` is another round's checkpoint continues that round's training)."""
+    seconds = training_seconds(run, step)
+    init = Path(ROUNDS[run.name].init_from) if run.name in ROUNDS else None
+    if init is not None and init.is_file() and init.parent.parent.parent == CAMPAIGN:
+        seconds += campaign_seconds(init.parent.parent, load_checkpoint(init)["step"])
+    return seconds
+
+
 def table() -> str:
-    """The curve as the Markdown table docs/distillation.md shows: one row per measurement, EPE per group."""
+    """The curve as the Markdown table docs/distillation.md shows: one row per measurement, per-image mean EPE per
+    group, with the per-pair geometric mean in brackets where it was measured."""
     records = [json.loads(line) for line in CURVE.read_text().splitlines() if line.strip()]
     names = list(records[0]["epe"])
     lines = [f"| method | step | training h | {' | '.join(names)} |", "|---|---|---|" + "---|" * len(names)]
     for r in records:
         step = "-" if r["method"] in ("DIS medium",) or r["method"].startswith("DenseRLOF") else str(r["step"])
         hours = "-" if step == "-" else f"{r['training_hours']:.2f}"
+        if step != "-" and r.get("round", "footage-distill") != "footage-distill":
+            step = f"{r['round']} {step}"
         name = f"{r['method']} ({r['label']})" if r["label"] and step != "-" else r["method"]
-        cells = " | ".join(f"{r['epe'][n]:.3f}" for n in names)
+        gm = r.get("epe_geomean", {})
+        cells = " | ".join(f"{r['epe'][n]:.3f}" + (f" ({gm[n]:.3f})" if n in gm else "") for n in names)
         lines.append(f"| {name} | {step} | {hours} | {cells} |")
     return "\n".join(lines)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--checkpoint", default=None, help="default: the campaign's latest checkpoint")
+    parser.add_argument("--round", choices=sorted(ROUNDS), default=LATEST, help=f"the run (default {LATEST})")
+    parser.add_argument("--checkpoint", default=None, help="default: the round's latest checkpoint")
     parser.add_argument("--baselines", action="store_true", help="also measure DIS medium and DenseRLOF")
     parser.add_argument("--label", default="")
     parser.add_argument("--table", action="store_true", help="print the curve as a Markdown table and stop")
@@ -86,7 +101,8 @@ def main() -> None:
         print(table())
         return
     torch.set_num_threads(min(2, torch.get_num_threads()))
-    source = args.checkpoint or str(find_latest_checkpoint(RUN))
+    run = CAMPAIGN / args.round
+    source = args.checkpoint or str(find_latest_checkpoint(run))
     step = load_checkpoint(source)["step"] if Path(source).is_file() else 0
     data = groups()
     methods = {f"network alone, one pass at {s}": load_estimator(source, device="cpu", precision="float32", max_side=s,
@@ -99,10 +115,13 @@ def main() -> None:
                    "DenseRLOF (OpenCV-contrib, default parameters)": OpenCVFlow("dense-rlof"), **methods}
     for name, method in methods.items():
         t0 = time.perf_counter()
-        row = {g: round(evaluate(method, ds, progress=False)["image"]["epe"], 3) for g, ds in data.items()}
+        results = {g: evaluate(method, ds, progress=False)["image"] for g, ds in data.items()}
+        row = {g: round(r["epe"], 3) for g, r in results.items()}
+        geomean = {g: round(r["epe_geomean"], 3) for g, r in results.items()}
         record = {"method": name, "source": Path(source).name if Path(source).is_file() else source, "step": step,
-                  "training_hours": round(training_seconds(RUN, step) / 3600, 3), "label": args.label,
-                  "machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M"), "epe": row,
+                  "round": args.round, "training_hours": round(campaign_seconds(run, step) / 3600, 3),
+                  "label": args.label,
+                  "machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M"), "epe": row, "epe_geomean": geomean,
                   "seconds": round(time.perf_counter() - t0, 1)}
         print(json.dumps(record), flush=True)
         old = CURVE.read_text() if CURVE.is_file() else ""

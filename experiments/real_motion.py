@@ -329,7 +329,7 @@ def _row(result: dict) -> dict:
     if "label_free" in result:
         return {**result["label_free"], "pairs": result["count"]}
     image = result["image"]
-    return {k: image[k] for k in ("epe", "flall", "s0-10", "s10-40", "s40+") if k in image} | {"pairs": result["count"]}
+    return {k: image[k] for k in ("epe", "epe_geomean", "flall", "s0-10", "s10-40", "s40+") if k in image} | {"pairs": result["count"]}
 
 
 def _evaluate_all(methods: dict, datasets: dict) -> dict:

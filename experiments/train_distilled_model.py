@@ -30,6 +30,7 @@ import argparse
 import json
 import logging
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -44,14 +45,34 @@ from nccflow.models.checkpoint import load_checkpoint, save_checkpoint
 from nccflow.training.config import load_config
 from nccflow.training.trainer import find_latest_checkpoint, train
 
-RUN = ROOT / "experiments" / "campaign" / "footage-distill"
+CAMPAIGN = ROOT / "experiments" / "campaign"
+RUN = CAMPAIGN / "footage-distill"
 TEACHER = ROOT / "runs" / "teacher-rlof"
 WEIGHTS = ROOT / "src" / "nccflow" / "weights" / "footage-distill-cpu.pt"
 STRIDES = (1, 2, 4, 8)
 PAIRS_PER_STRIDE = 40  # per clip: 5 clips x 4 strides x 40 = 800 teacher pairs
 WARPED_PER_CLIP = 240
-DISTILL = 0.1
 STEPS = 30_000
+
+
+@dataclass(frozen=True)
+class Round:
+    """One run of the campaign: its folder under ``experiments/campaign``, the weight of the ``distill`` term and the
+    checkpoint (or registry name) its network starts from."""
+
+    name: str
+    distill: float
+    init_from: str
+
+
+# Round 1 pulled the network towards the targets at 0.1, where census pulls 1.2-1.7x harder than distill
+# (experiments/distill_gradients.txt) and the curve stayed flat; round 2 starts from round 1's committed checkpoint
+# with distill at 1, so the targets pull about 6x harder than census.
+ROUNDS = {
+    "footage-distill": Round("footage-distill", 0.1, "footage-cpu"),
+    "footage-distill-w1": Round("footage-distill-w1", 1.0, str(RUN / "checkpoints" / "step_00000658.pt")),
+}
+LATEST = "footage-distill-w1"
 
 
 def clip_specs(root: Path = FOOTAGE / "permissive") -> list[str]:
@@ -72,11 +93,11 @@ def train_spec() -> str:
     return "+".join([f"teacher:{TEACHER}", *warped, "synthetic:800:0"])
 
 
-def overrides(out: Path) -> list[str]:
+def overrides(out: Path, run: Round) -> list[str]:
     return [f"data.train={train_spec()}", "data.val=synthetic:32:3000", "data.flow_targets=true",
-            "data.synthetic.size=[256,448]", "data.workers=1", "init_from=footage-cpu", f"out_dir={out}",
+            "data.synthetic.size=[256,448]", "data.workers=1", f"init_from={run.init_from}", f"out_dir={out}",
             "tensorboard=false", "augment.geometric.crop_size=[192,384]", "augment.geometric.scale_range=[0.75,1.25]",
-            f"loss.distill={DISTILL}", "optim.lr=2e-4", "optim.batch_size=4", f"optim.steps={STEPS}",
+            f"loss.distill={run.distill}", "optim.lr=2e-4", "optim.batch_size=4", f"optim.steps={STEPS}",
             "optim.schedule=exponential", "optim.decay_after=15000", "optim.decay_every=5000",
             "val_every=1000", "checkpoint_every=250", "keep_last=2", "log_every=50"]
 
@@ -99,8 +120,11 @@ def main() -> None:
     parser.add_argument("--minutes", type=float, default=None,
                         help="stop this sitting after the first step past M minutes of training (checkpoint saved)")
     parser.add_argument("--weights", action="store_true", help="only write the weights from the latest checkpoint")
-    parser.add_argument("--out", type=Path, default=RUN)
+    parser.add_argument("--round", choices=sorted(ROUNDS), default=LATEST, help=f"the run (default {LATEST})")
+    parser.add_argument("--out", type=Path, default=None, help="the run folder (default experiments/campaign/ROUND)")
     args = parser.parse_args()
+    run = ROUNDS[args.round]
+    args.out = args.out or CAMPAIGN / run.name
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stdout)
     if args.weights:
         write_weights(args.out)
@@ -111,7 +135,7 @@ def main() -> None:
     if {k: done.get(k) for k in info} != info or len(list(TEACHER.glob("[0-9]*.npz"))) != done.get("pairs"):
         write_teacher_pairs(teacher_pairs(), TEACHER, "rlof", max_side=512, info=info)  # resumes a partial folder
     print(f"{TEACHER}: {json.loads(manifest.read_text())['pairs']} teacher pairs", flush=True)
-    cfg = load_config("footage", overrides=overrides(args.out))
+    cfg = load_config("footage", overrides=overrides(args.out, run))
     if args.max_steps is not None or args.minutes is not None:
         import time
 

@@ -135,3 +135,23 @@ def test_results_json_keeps_px_and_flall_in_one_unit(tmp_path):
     row = next(line for line in format_table(results).splitlines() if line.startswith("| pairs | per-image"))
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells.count("50.000") == 4, row
+
+
+def test_per_pair_geometric_mean_epe():
+    """Zero flow on three pairs whose ground truth is 1, 4 and 16 px everywhere: mean EPE 7, geometric mean 4 (a
+    pair of EPE 0 counts at the 1e-3 px floor, not as log 0)."""
+    from nccflow.evaluation.evaluate import evaluate, geometric_mean_epe, zero_flow_estimator
+
+    class Pairs(torch.utils.data.Dataset):
+        def __len__(self):
+            return 3
+
+        def __getitem__(self, i):
+            flow = torch.zeros(2, 3, 5)
+            flow[0] = 4.0**i
+            return {"images": torch.zeros(2, 3, 3, 5), "flow": flow, "valid": torch.ones(3, 5, dtype=torch.bool)}
+
+    image = evaluate(zero_flow_estimator(), Pairs(), progress=False)["image"]
+    assert image["epe"] == pytest.approx(7.0) and image["epe_geomean"] == pytest.approx(4.0)
+    assert geometric_mean_epe([{"epe": 0.0}, {"epe": 1000.0}]) == pytest.approx(1.0)
+    assert math.isnan(geometric_mean_epe([{"photo": 3.0}]))

@@ -25,7 +25,7 @@ from ..core.outputs import OutputFolder
 from ..data.base import DatasetLayoutError
 from ..models.base import FlowPrediction
 
-__all__ = ["evaluate", "evaluate_shard", "evaluate_label_free", "inference_label",
+__all__ = ["evaluate", "evaluate_shard", "evaluate_label_free", "inference_label", "geometric_mean_epe",
            "summarize", "format_table", "write_results", "write_sintel_submission",
            "write_kitti_submission",
            "zero_flow_estimator"]
@@ -114,10 +114,33 @@ def _has_ground_truth(dataset) -> bool:
     return len(dataset) > 0 and "flow" in dataset[0]
 
 
+# Floor of a pair's EPE inside the geometric mean (px): a pair solved exactly must not send the mean to zero.
+GEOMEAN_FLOOR = 1e-3
+
+
+def geometric_mean_epe(per_sample: list[dict]) -> float:
+    """Per-pair geometric mean of the EPE, exp(mean_i log max(EPE_i, 1e-3)) (px): the figure in which every pair
+    weighs the same in ratio, so one pair with a large error does not decide a comparison as it does a mean.
+
+    Args:
+        per_sample: rows of :func:`evaluate_shard`, each with ``"epe"`` (px). Rows without a finite EPE are skipped.
+
+    Returns:
+        The geometric mean in px, NaN when no row has one.
+    """
+    epes = [r["epe"] for r in per_sample if "epe" in r and math.isfinite(r["epe"])]
+    if not epes:
+        return math.nan
+    return float(math.exp(np.mean([math.log(max(e, GEOMEAN_FLOOR)) for e in epes])))
+
+
 def summarize(agg: MetricAggregator, per_sample: list[dict]) -> dict:
-    """The result dict of :func:`evaluate` from an aggregator and its per-sample rows."""
-    return {"image": agg.compute("image"), "pixel": agg.compute("pixel"), "count": len(per_sample),
-            "per_sample": per_sample}
+    """The result dict of :func:`evaluate` from an aggregator and its per-sample rows; the per-image figures gain
+    ``epe_geomean`` (:func:`geometric_mean_epe`)."""
+    image = agg.compute("image")
+    if image:
+        image["epe_geomean"] = geometric_mean_epe(per_sample)
+    return {"image": image, "pixel": agg.compute("pixel"), "count": len(per_sample), "per_sample": per_sample}
 
 
 def inference_label(settings: dict) -> str:
