@@ -248,17 +248,26 @@ def test_the_count_of_outputs_that_would_be_replaced_is_what_exists(tmp_path, ca
 
 
 @pytest.mark.parametrize("command", ["infer", "corpus"])
-def test_sigterm_to_infer_or_corpus_releases_the_lock_and_exits_non_zero(command, tmp_path):
-    big = _frames(tmp_path / "bigc" / "big", 12, size=(256, 320))
+def test_sigterm_to_infer_or_corpus_releases_the_lock_and_says_how_to_finish(command, tmp_path):
+    big = _frames(tmp_path / "bigc" / "big", 24, size=(256, 320))
     out = tmp_path / "out"
     extra = ["--batch-size", "1"] + (FAST if command == "corpus" else ["--no-progress"])
     source = big if command == "infer" else big.parent
     proc = subprocess.Popen([*NCCFLOW, command, str(source), "--out", str(out), *extra], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    code, _, err = _terminate_when(proc, lambda: (out / LOCK).is_file())
+    def written():  # infer stopped with some flows written, so that the rerun meets them (corpus writes at the end)
+        return (out / LOCK).is_file() and (command == "corpus" or any(p.suffix == ".flo" for p in out.rglob("*")))
+
+    code, _, err = _terminate_when(proc, written)
     assert code == 128 + signal.SIGTERM, err
-    _one_line(err, f"nccflow {command}: interrupted (SIGTERM)")
+    line = _one_line(err, f"nccflow {command}: interrupted (SIGTERM)")
     assert not (out / LOCK).exists() and not list(out.rglob(".*.tmp"))
+    # the line says how to finish, and doing what it says finishes
+    assert "run it again" in line
+    again = ["--overwrite"] if "--overwrite" in line else []
+    rerun = subprocess.run([*NCCFLOW, command, str(source), "--out", str(out), *extra, *again], capture_output=True,
+                           text=True)
+    assert rerun.returncode == 0, (line, rerun.stderr)
 
 
 def test_out_an_existing_file_is_one_line(tmp_path, capsys):

@@ -525,7 +525,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--actors", type=_positive, help="Ray actors (default: one per GPU, else one per CPU)")
     common(p, overwrite="redo an output folder that holds a corpus run with other settings")
     inference_flags(p)
-    p.set_defaults(func=cmd_corpus)
+    p.set_defaults(func=cmd_corpus, finish="run it again to finish: the clips done are kept")
 
     p = sub.add_parser("demo", help="train on built-in synthetic data and report (its length is estimated up front; "
                                     "--minutes or --steps shorten it)")
@@ -634,8 +634,13 @@ def main(argv: list[str] | None = None) -> int:
             return args.func(args)
     except KeyboardInterrupt as e:
         signum = getattr(e, "signum", None) or (received[-1] if received else signal.SIGINT)
+        # how a rerun finishes: a command that resumes says so itself; one that refuses to replace its outputs
+        # needs --overwrite (which keeps aside any file nccflow did not write)
+        again = getattr(args, "finish", None) or (
+            "run it again with --overwrite to finish: it replaces only the files nccflow wrote there"
+            if hasattr(args, "overwrite") else "run it again to finish")
         what = str(e) if str(e) and str(e) != "SIGTERM" else ("stopped before finishing: the files written so far "
-                                                             "are whole, the rest are missing (run it again to finish)")
+                                                             f"are whole, the rest are missing ({again})")
         print(f"nccflow {args.command}: interrupted ({'SIGTERM' if signum == signal.SIGTERM else 'Ctrl-C'}): {what}",
               file=sys.stderr)
         return 128 + signum
