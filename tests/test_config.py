@@ -45,6 +45,12 @@ def test_numbers_from_overrides_yaml_and_typed_flags(tmp_path, monkeypatch):
     ("optim.schedule=cosine", "optim.schedule: expected 'constant' or 'exponential'"),
     ("loss.penalty=authors", "loss: penalty must be one of"),
     ("val_metrics=[]", "val_metrics: expected at least one metric"),
+    ("data.synthetic.size=[64, -64]", "data.synthetic.size: expected two integers (H, W) in [16, 8192]"),
+    ("data.synthetic.size=[100000, 100000]", "data.synthetic.size: expected two integers (H, W) in [16, 8192]"),
+    ("data.synthetic.num_objects=[5, 2]", "data.synthetic.num_objects: expected two integers 0 <= min <= max"),
+    ("data.synthetic.object_size=[0, 0.3]", "data.synthetic.object_size: expected two fractions"),
+    ("data.synthetic.max_motion=-0.1", "data.synthetic.max_motion: expected a number >= 0"),
+    ("data.synthetic.procedural_fraction=2", "data.synthetic.procedural_fraction: expected a probability"),
 ])
 def test_mistakes_are_one_config_error_naming_the_key(override, message):
     with pytest.raises(ConfigError) as err:

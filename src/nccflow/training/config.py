@@ -390,11 +390,26 @@ def _check_model_options(config: TrainConfig) -> dict:
     return checked
 
 
+SYNTHETIC_MAX_SIDE = 8192
+
+
 def _check_synthetic(config: TrainConfig) -> dict:
     """``data.synthetic`` checked against :class:`nccflow.data.SyntheticConfig`, as plain data of its types."""
     from ..data import SyntheticConfig
 
     checked = _merge(SyntheticConfig(), config.data.synthetic, "data.synthetic")
+    size, objects, radii = checked.size, checked.num_objects, checked.object_size
+    # 16 px: the smallest frame the scenes are drawn in; 8192: beyond it one pair no longer fits a machine's memory
+    _require(len(size) == 2 and all(16 <= v <= SYNTHETIC_MAX_SIDE for v in size), "data.synthetic.size",
+             f"two integers (H, W) in [16, {SYNTHETIC_MAX_SIDE}]", list(size))
+    _require(0 <= objects[0] <= objects[1], "data.synthetic.num_objects", "two integers 0 <= min <= max",
+             list(objects))
+    _require(0 < radii[0] <= radii[1] <= 1, "data.synthetic.object_size", "two fractions 0 < min <= max <= 1",
+             list(radii))
+    for key in ("max_motion", "background_motion", "max_rotation", "max_scale", "max_shear", "photometric"):
+        _require(getattr(checked, key) >= 0, f"data.synthetic.{key}", "a number >= 0", getattr(checked, key))
+    _require(0 <= checked.procedural_fraction <= 1, "data.synthetic.procedural_fraction", "a probability in [0, 1]",
+             checked.procedural_fraction)
     return {k: plain_data(getattr(checked, k), strict=False) for k in config.data.synthetic}
 
 
