@@ -3,7 +3,7 @@
     python experiments/distill_curve.py [--checkpoint PATH] [--label TEXT]   # appends one line to the curve
     python experiments/distill_curve.py --table                              # the curve as a Markdown table
 
-Runs the network alone (one pass at a longer side of 384 and of 512 px, float32, nothing classical, no refinement) of
+Runs the network alone (one pass at a longer side of 256, 384 and 512 px, float32, nothing classical, no refinement) of
 the campaign's latest checkpoint (or ``--checkpoint``; ``footage-cpu`` gives the campaign's starting point) on every
 part with ground truth of ``experiments/real_motion.py`` — the real samples (Chairs, Sintel clean / final, KITTI),
 ``synthetic-large``, ``footage-warped`` and ``synthetic-driving`` — and appends per-image mean EPE per group to
@@ -36,7 +36,7 @@ from nccflow.models.checkpoint import load_checkpoint  # noqa: E402
 from nccflow.training.trainer import find_latest_checkpoint  # noqa: E402
 
 CURVE = Path(__file__).with_suffix(".jsonl")
-SIDES = (384, 512)
+SIDES = (256, 384, 512)
 
 
 def groups() -> dict:

@@ -140,8 +140,12 @@ SETTINGS[f"{DEFAULT_LABEL}, refined with 5 fixed-point iterations"] = {**SETTING
 # network-replaced row is ABLATION_ZERO, run by the same options on ZeroFlowNetwork.
 _SHIPPED = SETTINGS[DEFAULT_LABEL]
 ABLATION_ZERO = f"{DEFAULT_LABEL}, network replaced by zero flow"
+# The default again in the ablations' own run (one thread), so that each row it is compared with comes from the same
+# run; the DEFAULT_LABEL row stays the 2-thread run that the shipped metrics cite.
+DEFAULT_IN_ABLATIONS = f"{DEFAULT_LABEL}, in the ablations' run"
 ABLATIONS = {
     DEFAULT_LABEL: _SHIPPED,
+    DEFAULT_IN_ABLATIONS: _SHIPPED,
     ABLATION_ZERO: _SHIPPED,
     f"{DEFAULT_LABEL}, without the homography candidate": {**_SHIPPED, "classical": ("dis",),
                                                             "homography_margins": (0.0, 0.0)},
@@ -295,7 +299,8 @@ VARIANTS = {"192-384 two starts + refine, chosen at the input size": (ChosenAtIn
             f"{DEFAULT_LABEL}, warped at the pass's size": (WarpedAtThePassSize, SETTINGS[DEFAULT_LABEL])}
 ADAPT_PAIRS_PER_GROUP = 1  # the first pair of each group (an adaptation takes minutes on the 2-core CPU)
 RUNS = {"footage-motion-cpu (run)": ROOT / "runs" / "footage-motion-cpu",
-        "footage-distill-cpu (run)": ROOT / "experiments" / "campaign" / "footage-distill"}
+        "footage-distill-cpu (run)": ROOT / "experiments" / "campaign" / "footage-distill",
+        "footage-distill-w1 (run)": ROOT / "experiments" / "campaign" / "footage-distill-w1"}
 
 
 def candidates(models: list[str], settings: list[str] | None = None, baselines: bool = True) -> dict:
@@ -441,6 +446,16 @@ def _overview() -> list[str]:
         mean = "-" if None in values else f"{np.mean(values):.3f}"
         seconds = f"{speed[name]['seconds']:.3f}" if name in speed else "-"
         lines.append(f"| {_cell(name)} | {' | '.join(cells)} | {mean} | {seconds} |")
+    measured = [name for name in parts[0]
+                if all(name in parts[i] and "epe_geomean" in parts[i][name][g] for i, g in groups)]
+    if measured:
+        lines += ["", "Per-pair geometric mean of the EPE (px; `nccflow.evaluation.evaluate.geometric_mean_epe`: every "
+                  "pair weighs the same in ratio) of the methods measured since it was recorded; `mean` is the mean of "
+                  "the groups' geometric means.", "", f"| method | {' | '.join(g for _, g in groups)} | mean |",
+                  "|---|" + "---|" * (len(groups) + 1)]
+        for name in measured:
+            values = [parts[i][name][g]["epe_geomean"] for i, g in groups]
+            lines.append(f"| {_cell(name)} | {' | '.join(f'{v:.3f}' for v in values)} | {np.mean(values):.3f} |")
     return lines + [""]
 
 
