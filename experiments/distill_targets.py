@@ -1,0 +1,81 @@
+"""Do the campaign's target flows explain its frames? A check of the data ``train_distilled_model.py`` trains on.
+
+    python experiments/distill_targets.py        # prints the table; experiments/distill_targets.txt is its output
+
+For a few pairs of each part of the training set (the DenseRLOF teacher pairs, the warped frames of each clip, the
+synthetic scenes), as stored and after the campaign's augmentation (crop, flips, scale), the mean absolute grey
+difference (0-255) between frame 1 and frame 2, and between frame 1 and frame 2 warped back by the target flow
+(:func:`nccflow.core.warping.backward_warp`), over the pixels where the target is valid and lands inside the frame.
+A target in the wrong direction, unscaled by a resize or not negated by a flip leaves the second figure as large as
+the first; a right one leaves what occlusions, blur and noise cause.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from real_motion import machine
+from train_distilled_model import CAMPAIGN, LATEST, ROUNDS, TEACHER, WARPED_PER_CLIP, clip_specs, overrides
+
+from nccflow.core.warping import backward_warp
+from nccflow.data import from_spec
+from nccflow.training.batches import AugmentedPairs
+from nccflow.training.config import load_config
+
+PAIRS_PER_PART = 6
+
+
+def residuals(images: torch.Tensor, flow: torch.Tensor, valid: torch.Tensor) -> tuple[float, float, float]:
+    """(|I1 - I2|, |I1 - warp(I2, flow)|) in grey levels 0-255 and the fraction of pixels compared.
+
+    Args:
+        images: (2, 3, H, W) in [0, 1]; flow: (2, H, W) px; valid: (H, W) or (1, H, W), nonzero where valid.
+    """
+    h, w = images.shape[-2:]
+    ys, xs = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+    x2, y2 = xs + flow[0], ys + flow[1]
+    inside = (x2 >= 0) & (x2 <= w - 1) & (y2 >= 0) & (y2 <= h - 1)
+    ok = (valid.reshape(h, w) > 0) & torch.isfinite(flow).all(0) & inside
+    grey = images.mean(1)  # (2, H, W)
+    warped = backward_warp(images[1:2], torch.nan_to_num(flow)[None])[0].mean(0)
+    before = (grey[0] - grey[1]).abs()[ok].mean().item() * 255
+    after = (grey[0] - warped).abs()[ok].mean().item() * 255
+    return before, after, ok.float().mean().item()
+
+
+def main() -> None:
+    torch.set_num_threads(1)
+    cfg = load_config("footage", overrides=overrides(CAMPAIGN / LATEST, ROUNDS[LATEST]))
+    parts = {"teacher (DenseRLOF)": f"teacher:{TEACHER}"}
+    parts |= {f"warped {spec.split('/')[-1]}": f"warped:{WARPED_PER_CLIP}:{k}:{spec}"
+              for k, spec in enumerate(clip_specs())}
+    parts["synthetic"] = "synthetic:800:0"
+    # the scenes as the trainer draws them (data.synthetic: 256x448, the footage preset's motion range)
+    synthetic = {k: tuple(v) if k == "size" else v for k, v in cfg.data.synthetic.items()}
+    print("mean |grey difference| (0-255) over valid pixels whose target lands in the frame: frame 1 against frame 2 "
+          "-> against frame 2 warped back by the target")
+    print(f"{'part':<32} {'stored':>16} {'augmented':>16} {'|target| px':>12} {'compared':>9}")
+    for name, spec in parts.items():
+        data = from_spec(spec, cfg.data.footage, **synthetic)
+        augmented = AugmentedPairs(data, cfg.augment, targets=True)
+        rows = {"stored": [], "augmented": []}
+        sizes, shares = [], []
+        for i in np.linspace(0, len(data) - 1, PAIRS_PER_PART).astype(int):
+            sample = data[int(i)]
+            valid = sample.get("valid")
+            valid = torch.ones(sample["flow"].shape[-2:]) if valid is None else valid.float()
+            rows["stored"].append(residuals(sample["images"], sample["flow"].float(), valid)[:2])
+            item = augmented[(int(i), 1000 + int(i))]
+            before, after, share = residuals(item["images"], item["flow"], item["valid"])
+            rows["augmented"].append((before, after))
+            finite = torch.isfinite(item["flow"]).all(0) & (item["valid"][0] > 0)
+            sizes.append(item["flow"].norm(dim=0)[finite].mean().item())
+            shares.append(share)
+        cells = [f"{np.mean([b for b, _ in r]):6.1f} -> {np.mean([a for _, a in r]):5.1f}" for r in rows.values()]
+        print(f"{name:<32} {cells[0]:>16} {cells[1]:>16} {np.mean(sizes):12.1f} {np.mean(shares):9.2f}", flush=True)
+    print(f"({PAIRS_PER_PART} pairs per part, spread over it; augmented with the campaign's crop 192x384, flips and "
+          f"scale 0.75-1.25; {machine()})")
+
+
+if __name__ == "__main__":
+    main()
