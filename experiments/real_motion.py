@@ -300,18 +300,20 @@ VARIANTS = {"192-384 two starts + refine, chosen at the input size": (ChosenAtIn
 ADAPT_PAIRS_PER_GROUP = 1  # the first pair of each group (an adaptation takes minutes on the 2-core CPU)
 RUNS = {"footage-motion-cpu (run)": ROOT / "runs" / "footage-motion-cpu",
         "footage-distill-cpu (run)": ROOT / "experiments" / "campaign" / "footage-distill",
-        "footage-distill-w1 (run)": ROOT / "experiments" / "campaign" / "footage-distill-w1"}
+        "footage-distill-w1 (run)": ROOT / "experiments" / "campaign" / "footage-distill-w1",
+        "footage-distill-w1-slow (run)": ROOT / "experiments" / "campaign" / "footage-distill-w1-slow"}
 
 
 def candidates(models: list[str], settings: list[str] | None = None, baselines: bool = True) -> dict:
     """{name: estimator-like}: every model under every setting of ``settings`` (labels of :data:`SETTINGS`, all
     by default; float32, the reference), synthetic-cpu at its old default, then DIS."""
-    found = {}
-    sources = {m: m for m in models}
-    for name, run in RUNS.items():
-        latest = find_latest_checkpoint(run) if run.is_dir() else None
-        if latest is not None and name.split(" ")[0] in models:
-            sources[name] = latest
+    found, sources = {}, {}
+    for name in models:  # a shipped model's name, a checkpoint file, or a run of RUNS (its latest checkpoint)
+        run = RUNS.get(name)
+        latest = find_latest_checkpoint(run) if run is not None and run.is_dir() else None
+        if run is not None and latest is None:
+            raise SystemExit(f"--models {name!r}: no checkpoint in {run}")
+        sources[name] = latest if run is not None else name
     for name, source in sources.items():
         base = load_estimator(source, device="cpu", precision="float32")
         every = {label: (Estimator, options) for label, options in SETTINGS.items()} | VARIANTS
@@ -511,7 +513,8 @@ def write_tables() -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--part", default="all", choices=(*PARTS, "all", "tables"))
-    parser.add_argument("--models", nargs="+", default=["footage-cpu"])
+    parser.add_argument("--models", nargs="+", default=["footage-cpu"],
+                        help=f"shipped models, checkpoint files or runs ({', '.join(map(repr, RUNS))})")
     parser.add_argument("--settings", nargs="+", default=None,
                         help="labels of SETTINGS and VARIANTS to run (default: all)")
     parser.add_argument("--ablations", action="store_true",

@@ -30,6 +30,7 @@ import argparse
 import json
 import logging
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -57,22 +58,27 @@ STEPS = 30_000
 
 @dataclass(frozen=True)
 class Round:
-    """One run of the campaign: its folder under ``experiments/campaign``, the weight of the ``distill`` term and the
-    checkpoint (or registry name) its network starts from."""
+    """One run of the campaign: its folder under ``experiments/campaign``, the weight of the ``distill`` term, the
+    checkpoint (or registry name) its network starts from and Adam's learning rate."""
 
     name: str
     distill: float
     init_from: str
+    lr: float = 2e-4
 
 
 # Round 1 pulled the network towards the targets at 0.1, where census pulls 1.2-1.7x harder than distill
 # (experiments/distill_gradients.txt) and the curve stayed flat; round 2 starts from round 1's committed checkpoint
-# with distill at 1, so the targets pull about 6x harder than census.
+# with distill at 1, so the targets pull about 6x harder than census. Round 2 learned the warped pans by step 1500
+# and lost ground everywhere from 1500 to 2000 (docs/distillation.md); round 3 goes on from its step 2000 at a
+# quarter of the learning rate.
 ROUNDS = {
     "footage-distill": Round("footage-distill", 0.1, "footage-cpu"),
     "footage-distill-w1": Round("footage-distill-w1", 1.0, str(RUN / "checkpoints" / "step_00000658.pt")),
+    "footage-distill-w1-slow": Round("footage-distill-w1-slow", 1.0,
+                                     str(CAMPAIGN / "footage-distill-w1" / "checkpoints" / "step_00002000.pt"), 5e-5),
 }
-LATEST = "footage-distill-w1"
+LATEST = "footage-distill-w1-slow"
 
 
 def clip_specs(root: Path = FOOTAGE / "permissive") -> list[str]:
@@ -97,7 +103,7 @@ def overrides(out: Path, run: Round) -> list[str]:
     return [f"data.train={train_spec()}", "data.val=synthetic:32:3000", "data.flow_targets=true",
             "data.synthetic.size=[256,448]", "data.workers=1", f"init_from={run.init_from}", f"out_dir={out}",
             "tensorboard=false", "augment.geometric.crop_size=[192,384]", "augment.geometric.scale_range=[0.75,1.25]",
-            f"loss.distill={run.distill}", "optim.lr=2e-4", "optim.batch_size=4", f"optim.steps={STEPS}",
+            f"loss.distill={run.distill}", f"optim.lr={run.lr}", "optim.batch_size=4", f"optim.steps={STEPS}",
             "optim.schedule=exponential", "optim.decay_after=15000", "optim.decay_every=5000",
             "val_every=1000", "checkpoint_every=250", "keep_last=2", "log_every=50"]
 
@@ -136,17 +142,10 @@ def main() -> None:
         write_teacher_pairs(teacher_pairs(), TEACHER, "rlof", max_side=512, info=info)  # resumes a partial folder
     print(f"{TEACHER}: {json.loads(manifest.read_text())['pairs']} teacher pairs", flush=True)
     cfg = load_config("footage", overrides=overrides(args.out, run))
-    if args.max_steps is not None or args.minutes is not None:
-        import time
-
-        from nccflow.training.trainer import Trainer
-
-        deadline = None if args.minutes is None else time.monotonic() + 60 * args.minutes
-        with Trainer(cfg, resume=args.resume, progress=False) as trainer:
-            result = trainer.run(max_steps=args.max_steps, deadline=deadline)
-        print(f"stopped at step {result.step} of {cfg.optim.steps}", flush=True)
-        return
-    train(cfg, resume=args.resume, progress=False)
+    deadline = None if args.minutes is None else time.monotonic() + 60 * args.minutes
+    # train() also turns SIGTERM into a checkpoint of the last step (the sitting's way to stop early)
+    result = train(cfg, resume=args.resume, progress=False, max_steps=args.max_steps, deadline=deadline)
+    print(f"stopped at step {result.step} of {cfg.optim.steps}", flush=True)
 
 
 if __name__ == "__main__":

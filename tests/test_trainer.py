@@ -25,8 +25,7 @@ def test_resume_is_exact_with_the_default_preset(tmp_path):
 
     assert config("x").model.options.get("level_dropout", 0.1) == 0.1 and config("x").data.workers == 2
     full = train(config("full"), progress=False)
-    with Trainer(config("split"), progress=False) as trainer:
-        first = trainer.run(max_steps=3)
+    first = train(config("split"), progress=False, max_steps=3)  # a sitting of 3 steps, as a campaign runs one
     assert first.step == 3
     resumed = train(config("split"), resume=True, progress=False)
     assert resumed.step == 6

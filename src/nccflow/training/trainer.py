@@ -654,7 +654,8 @@ class Trainer:
 
 
 def train(config: TrainConfig, resume: bool | str | os.PathLike = False, progress: bool = True,
-          overwrite: str | None = None, requested: Collection[str] | None = None) -> TrainResult:
+          overwrite: str | None = None, requested: Collection[str] | None = None, max_steps: int | None = None,
+          deadline: float | None = None) -> TrainResult:
     """Run (or resume) training as configured; returns a :class:`TrainResult` (see :class:`Trainer`).
 
     Args:
@@ -667,9 +668,10 @@ def train(config: TrainConfig, resume: bool | str | os.PathLike = False, progres
             <nccflow.training.config.ParsedConfig.requested>`); on resume only those are reported as ignored, and
             without ``optim.steps`` among them the run keeps its stored length. None: every difference from the
             stored configuration is reported, and ``config.optim.steps`` is the length.
+        max_steps, deadline: end this sitting early, as :meth:`Trainer.run` does (a checkpoint is saved there).
     """
     with _sigterm_as_interrupt(), Trainer(config, resume, progress, overwrite, requested) as trainer:
-        return trainer.run()
+        return trainer.run(max_steps=max_steps, deadline=deadline)
 
 
 @contextlib.contextmanager
