@@ -16,6 +16,7 @@ from PIL import Image
 
 from nccflow.cli.main import main
 from nccflow.core.io import FlowFormatError, read_flow, read_image, write_flow, write_image
+from nccflow.core.outputs import MANIFEST
 from nccflow.data import FlyingChairs
 from nccflow.evaluation.evaluate import zero_flow_estimator
 from nccflow.inference.estimator import SHIPPED_MODELS
@@ -106,6 +107,25 @@ def test_unreadable_latest_checkpoint_and_stale_temp_files(tmp_path, caplog):
     assert not list(ckpts.glob(".*.tmp"))
     assert load_checkpoint(ckpts / "step_00000005.pt")["step"] == 5
     # A full disk: tests/test_outputs_cases.py::test_full_disk_during_infer_eval_synth_and_train_... (a real ulimit -f).
+
+
+def test_a_users_file_named_like_a_checkpoint_is_left_as_it_is_on_resume(tmp_path, caplog):
+    """A file of the user's at a checkpoint's name, newer than the run's checkpoints: resume skips it and leaves it
+    where it is, unchanged, whether the folder has its manifest or lost it (an older nccflow's run, adopted)."""
+    out = tmp_path / "run"
+    assert _train(out, "--steps", "2") == 0
+    ckpts = out / "checkpoints"
+    notes = ckpts / "step_00000009.pt"
+    notes.write_text("my notes, not a checkpoint")
+    assert _train(out, "--steps", "3", "--resume") == 0
+    assert notes.read_text() == "my notes, not a checkpoint" and not list(ckpts.glob("*.unreadable"))
+    assert "nccflow did not write it" in caplog.text and load_checkpoint(ckpts / "step_00000003.pt")["step"] == 3
+    (out / MANIFEST).unlink()
+    caplog.clear()
+    assert _train(out, "--steps", "4", "--resume") == 0
+    assert notes.read_text() == "my notes, not a checkpoint" and not list(ckpts.glob("*.unreadable"))
+    assert load_checkpoint(ckpts / "step_00000004.pt")["step"] == 4
+    assert str(notes.relative_to(out)) not in (out / MANIFEST).read_text()
 
 
 def test_resume_reports_only_requested_changes_and_a_reached_budget(tmp_path, capsys, caplog):

@@ -13,7 +13,9 @@
   manifest lists, unchanged since nccflow wrote it, is moved or deleted: a file of the user's stays where it
   is, even one with a checkpoint's name. A folder without a manifest (a run of an nccflow before manifests, or
   files of the user's) is never cleared by file names: a new run there is refused with what to do; resuming it
-  (the user says it is their run) adopts nccflow's names into the manifest.
+  (the user says it is their run) adopts the files of nccflow's names and kinds into the manifest (a checkpoint is a
+  zip archive: a user's notes named like one are left alone), and a checkpoint that does not load is set aside
+  as ``*.unreadable`` only when the manifest lists it.
 * :meth:`RunFolder.remove_stale_temps` deletes the temporary files of a checkpoint save that was killed.
 """
 
@@ -22,6 +24,7 @@ from __future__ import annotations
 import logging
 import os
 import time
+import zipfile
 from pathlib import Path
 
 from ..core.outputs import LOCK, MANIFEST, OutputFolder, OutputFolderError, manifest_rows, read_manifest
@@ -33,6 +36,12 @@ OVERWRITE_MODES = ("move", "delete")
 # What a run folder written before manifests existed holds of nccflow's own (moved or deleted with its run).
 _LEGACY = ("checkpoints/step_*.pt", "checkpoints/best.pt", "checkpoints/best-*.pt", "checkpoints/*.pt.unreadable",
            "metrics.jsonl", "config.json", "tensorboard/events.out.tfevents.*")
+
+
+def _looks_ours(path: Path) -> bool:
+    """Whether a file of one of nccflow's names is of the kind nccflow writes there: a checkpoint is a zip archive
+    (``torch.save``'s format); anything else (a user's notes named like a checkpoint) is not adopted."""
+    return zipfile.is_zipfile(path) if path.suffix == ".pt" or path.name.endswith(".pt.unreadable") else True
 
 
 class RunFolderError(OutputFolderError):
@@ -84,8 +93,8 @@ class RunFolder:
         and rotate them. Only on the user's word (``--resume`` of this folder); a new run never adopts them."""
         rows = manifest_rows(self.out)
         has_manifest = self.had_manifest
-        adopted = [p for p in self.foreign_run() if not has_manifest or
-                   ("sha256" not in rows.get(p.relative_to(self.out).as_posix(), {"sha256": ""}))]
+        adopted = [p for p in self.foreign_run() if (not has_manifest or
+                   ("sha256" not in rows.get(p.relative_to(self.out).as_posix(), {"sha256": ""}))) and _looks_ours(p)]
         for p in adopted:
             self.outputs.record(p)
         if adopted:
@@ -96,6 +105,12 @@ class RunFolder:
     def release(self) -> None:
         """Flush the manifest and release the folder's lock (nothing is removed)."""
         self.outputs.release(completed=False)
+
+    def lists(self, path: Path) -> bool:
+        """Whether the folder's manifest has a row for ``path`` (nccflow wrote a file there, whatever it holds now)
+        or this run wrote it."""
+        rel = path.relative_to(self.out).as_posix()
+        return rel in self.outputs.written or rel in manifest_rows(self.out)
 
     def has_manifest(self) -> bool:
         return (self.out / MANIFEST).is_file()

@@ -229,10 +229,15 @@ class Trainer:
                     state = load_checkpoint(path, map_location="cpu")
                 except CheckpointError as e:
                     problems.append(path)
+                    if not self.folder.lists(path):  # a user's file: not ours to rename
+                        log.warning("resume: %s does not load (%s) and nccflow did not write it (the folder's "
+                                    "manifest does not list it); left as it is, trying the previous checkpoint",
+                                    path, e)
+                        continue
                     aside = path.with_name(path.name + ".unreadable")
                     path.rename(aside)
-                    log.warning("resume: %s is unreadable (%s); kept as %s, trying the previous checkpoint",
-                                path, e, aside.name)
+                    log.warning("resume: %s, written by nccflow, no longer loads (%s); kept as %s, trying the "
+                                "previous checkpoint", path, e, aside.name)
                     continue
                 chosen = path
                 break
