@@ -218,8 +218,8 @@ class Trainer:
 
     def _checkpoint_to_resume(self, resume) -> tuple[Path, dict]:
         """The checkpoint to resume and its contents: the given one, or the latest readable one of the run (rank
-        0 decides; an unreadable latest checkpoint is renamed ``*.unreadable``, not deleted, and the previous one
-        is used)."""
+        0 decides; a latest checkpoint that does not load is renamed ``*.unreadable`` when the folder's manifest
+        lists it, left as it is when it does not (a user's file), never deleted, and the previous one is used)."""
         if resume is not True:
             return Path(resume), load_checkpoint(Path(resume), map_location="cpu")
         chosen, problems, state = None, [], None
