@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from pathlib import Path
@@ -63,11 +64,13 @@ def training_seconds(run: Path, step: int) -> float:
 
 def campaign_seconds(run: Path, step: int) -> float:
     """Training seconds up to ``step`` of ``run``, plus those of the round it started from (a round whose
-    ``init_from`` is another round's checkpoint continues that round's training)."""
+    ``init_from`` is another round's checkpoint ``step_N.pt`` continues that round's training up to step N; the
+    step is read from the name, since an earlier round's checkpoint leaves git once the next one is committed)."""
     seconds = training_seconds(run, step)
     init = Path(ROUNDS[run.name].init_from) if run.name in ROUNDS else None
-    if init is not None and init.is_file() and init.parent.parent.parent == CAMPAIGN:
-        seconds += campaign_seconds(init.parent.parent, load_checkpoint(init)["step"])
+    found = re.fullmatch(r"step_(\d+)\.pt", init.name) if init is not None else None
+    if found and init.parent.parent.parent == CAMPAIGN:
+        seconds += campaign_seconds(init.parent.parent, int(found.group(1)))
     return seconds
 
 
