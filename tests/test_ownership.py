@@ -270,6 +270,23 @@ def test_sigterm_to_infer_or_corpus_releases_the_lock_and_says_how_to_finish(com
     assert rerun.returncode == 0, (line, rerun.stderr)
 
 
+@pytest.mark.parametrize("command", ["infer", "corpus"])
+def test_a_refused_checkpoint_leaves_the_output_folder_as_it_was(command, clips, tmp_path, capsys):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    k1 = clips / "k1"
+    source = [str(p) for p in sorted(k1.iterdir())[:2]] if command == "infer" else [str(clips)]
+    new = tmp_path / "new" / "out"
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("mine")
+    for out in (new, mine):
+        assert main([command, *source, "--out", str(out), "--checkpoint", str(bad), "--no-progress"]) == 2
+        _one_line(capsys.readouterr().err, str(bad))
+    assert not (tmp_path / "new").exists()  # the folders it made are gone, the parent too
+    assert sorted(p.name for p in mine.iterdir()) == ["notes.txt"]  # no manifest or lock left in the user's folder
+
+
 def test_out_an_existing_file_is_one_line(tmp_path, capsys):
     img = _frames(tmp_path / "in", 2)
     a, b = sorted(img.iterdir())

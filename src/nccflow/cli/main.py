@@ -291,11 +291,11 @@ def cmd_infer(args) -> int:
 
     dataset = _infer_dataset([Path(p) for p in args.inputs], args.stride)
     formats = _flatten(args.format) or ["flo", "color"]
-    try:  # existing outputs are refused before the model is loaded or adapted
+    estimator = _estimator(args)  # a checkpoint that does not load is refused before the output folder is made
+    try:  # existing outputs are refused before the model is adapted
         check_outputs(dataset, args.out, formats, args.occlusion, args.overwrite)
     except ValueError as e:
         raise UsageError(str(e)) from None
-    estimator = _estimator(args)
     if args.adapt or args.adapt_steps:
         estimator = estimator.adapt(dataset, steps=args.adapt_steps, progress=not args.no_progress)
         a = estimator.adapted

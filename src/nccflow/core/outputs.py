@@ -435,6 +435,8 @@ class OutputFolder:
         self._owned_cache: dict[str, tuple] = {}
         self._fd: int | None = None
         self._journal = None
+        self._created: list[Path] = []  # the folders this command made (the output folder and missing parents)
+        self._new_manifest = False  # whether this command started the folder's manifest
 
     # ---- the session
     def __enter__(self) -> OutputFolder:
@@ -454,6 +456,7 @@ class OutputFolder:
             if _foreign_manifest(self.root / MANIFEST):  # a user's file at the manifest's name: kept, not replaced
                 kept = keep_aside(self.root / MANIFEST)
                 log.warning("%s: not an nccflow manifest; kept as %s", self.root / MANIFEST, kept.name)
+            self._new_manifest = not os.path.lexists(self.root / MANIFEST)
             self.earlier = {rel: e for rel, e in _manifest_entries(self.root).items() if self._is_file(rel)}
             self._remove_temps()
             self._start_manifest()
@@ -472,6 +475,7 @@ class OutputFolder:
         if parent is not None and not parent.is_dir():
             raise OutputFolderError(f"{self.root}: {parent} is a file, not a folder; the output folder (--out) "
                                     "must lie in a folder")
+        self._created = [q for q in (self.root, *self.root.parents) if not q.exists()]  # deepest first
         self.root.mkdir(parents=True, exist_ok=True)
 
     def _start_manifest(self) -> None:
@@ -499,8 +503,11 @@ class OutputFolder:
 
     def release(self, completed: bool = True) -> list[Path]:
         """Remove stale outputs (with ``overwrite``, after a completed command), flush the manifest and
-        release the lock. Returns the stale files removed."""
+        release the lock. A command that fails before writing anything (a checkpoint that does not load, a refused
+        input) leaves the folder as it found it: the empty manifest it started is removed, and so are the folders
+        it made (only while empty: a file someone else put there keeps them). Returns the stale files removed."""
         removed = []
+        abandoned = not completed and not self.written
         try:
             if completed and self.overwrite and self._fd is not None:
                 removed = self.remove_stale()
@@ -514,10 +521,18 @@ class OutputFolder:
                 self._journal = None
         finally:
             if self._fd is not None:
+                if abandoned and self._new_manifest:
+                    with contextlib.suppress(OSError):
+                        if os.stat(MANIFEST, dir_fd=self._fd, follow_symlinks=False).st_size == 0:
+                            os.unlink(MANIFEST, dir_fd=self._fd)
                 os.close(self._fd)
                 self._fd = None
             if self.locking:
                 self.lock.release()
+            if abandoned:
+                for folder in self._created:
+                    with contextlib.suppress(OSError):
+                        folder.rmdir()
         return removed
 
     # ---- paths
