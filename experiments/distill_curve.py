@@ -9,6 +9,11 @@ part with ground truth of ``experiments/real_motion.py`` — the real samples (C
 ``synthetic-large``, ``footage-warped`` and ``synthetic-driving`` — and appends per-image mean EPE per group to
 ``experiments/distill_curve.jsonl`` (rewritten atomically) with the step, the training time so far (from the run's
 ``metrics.jsonl``) and the machine. DIS medium and DenseRLOF on the same pairs are the first line (``--baselines``).
+
+Beside them, ``footage-strided`` (one pair of each held-out clip at strides 4 and 8, clips the campaign never trains
+on, no ground truth): the label-free ``photo`` (mean |grey difference| 0-255 after warping, over the pixels the
+method calls visible) and ``fb`` (forward-backward disagreement, px), averaged over the clips. ``census`` is left
+out: the networks are trained on it.
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from large_motion import SyntheticDriving, WarpedFootage, synthetic_large  # noqa: E402
+from large_motion import SyntheticDriving, WarpedFootage, footage_strided, synthetic_large  # noqa: E402
 from model_card import OpenCVFlow  # noqa: E402
 from paths import SAMPLE_GROUPS, SAMPLES  # noqa: E402
 from real_motion import machine  # noqa: E402
@@ -38,6 +43,7 @@ from nccflow.training.trainer import find_latest_checkpoint  # noqa: E402
 
 CURVE = Path(__file__).with_suffix(".jsonl")
 SIDES = (256, 384, 512)
+LABEL_FREE = ("photo", "fb")
 
 
 def groups() -> dict:
@@ -46,6 +52,12 @@ def groups() -> dict:
     out["footage-warped"] = WarpedFootage(per_clip=2)
     out["synthetic-driving"] = SyntheticDriving(8)
     return out
+
+
+def label_free(method, datasets: dict) -> dict:
+    """{"footage-strided photo": mean over the held-out clip:stride datasets, "footage-strided fb": ...}."""
+    rows = [evaluate(method, ds, progress=False)["label_free"] for ds in datasets.values()]
+    return {f"footage-strided {k}": round(sum(r[k] for r in rows) / len(rows), 3) for k in LABEL_FREE}
 
 
 def training_seconds(run: Path, step: int) -> float:
@@ -76,10 +88,13 @@ def campaign_seconds(run: Path, step: int) -> float:
 
 def table() -> str:
     """The curve as the Markdown table docs/distillation.md shows: one row per measurement, per-image mean EPE per
-    group, with the per-pair geometric mean in brackets where it was measured."""
+    group, with the per-pair geometric mean in brackets where it was measured, then the held-out label-free figures
+    ("-" in the rows measured before they were added)."""
     records = [json.loads(line) for line in CURVE.read_text().splitlines() if line.strip()]
     names = list(records[0]["epe"])
-    lines = [f"| method | step | training h | {' | '.join(names)} |", "|---|---|---|" + "---|" * len(names)]
+    free = [k for k in dict.fromkeys(k for r in records for k in r.get("label_free", {}))]
+    lines = [f"| method | step | training h | {' | '.join(names + free)} |",
+             "|---|---|---|" + "---|" * (len(names) + len(free))]
     for r in records:
         step = "-" if r["method"] in ("DIS medium",) or r["method"].startswith("DenseRLOF") else str(r["step"])
         hours = "-" if step == "-" else f"{r['training_hours']:.2f}"
@@ -87,7 +102,8 @@ def table() -> str:
             step = f"{r['round']} {step}"
         name = f"{r['method']} ({r['label']})" if r["label"] and step != "-" else r["method"]
         gm = r.get("epe_geomean", {})
-        cells = " | ".join(f"{r['epe'][n]:.3f}" + (f" ({gm[n]:.3f})" if n in gm else "") for n in names)
+        cells = " | ".join([f"{r['epe'][n]:.3f}" + (f" ({gm[n]:.3f})" if n in gm else "") for n in names]
+                           + [f"{r['label_free'][k]:.3f}" if k in r.get("label_free", {}) else "-" for k in free])
         lines.append(f"| {name} | {step} | {hours} | {cells} |")
     return "\n".join(lines)
 
@@ -107,7 +123,7 @@ def main() -> None:
     run = CAMPAIGN / args.round
     source = args.checkpoint or str(find_latest_checkpoint(run))
     step = load_checkpoint(source)["step"] if Path(source).is_file() else 0
-    data = groups()
+    data, held_out = groups(), footage_strided(pairs_per_clip=1)
     methods = {f"network alone, one pass at {s}": load_estimator(source, device="cpu", precision="float32", max_side=s,
                                                                  coarse_to_fine=(), starts=("zero",), classical=(),
                                                                  refine=False, colour_weight=0.0,
@@ -125,6 +141,7 @@ def main() -> None:
                   "round": args.round, "training_hours": round(campaign_seconds(run, step) / 3600, 3),
                   "label": args.label,
                   "machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M"), "epe": row, "epe_geomean": geomean,
+                  "label_free": label_free(method, held_out),
                   "seconds": round(time.perf_counter() - t0, 1)}
         print(json.dumps(record), flush=True)
         old = CURVE.read_text() if CURVE.is_file() else ""

@@ -1,6 +1,7 @@
 """Do the campaign's target flows explain its frames? A check of the data ``train_distilled_model.py`` trains on.
 
     python experiments/distill_targets.py        # prints the table; experiments/distill_targets.txt is its output
+    python experiments/distill_targets.py --checkpoint footage-cpu --checkpoint PATH   # also the networks' EPE
 
 For a few pairs of each part of the training set (the DenseRLOF teacher pairs, the warped frames of each clip, the
 synthetic scenes), as stored and after the campaign's augmentation (crop, flips, scale), the mean absolute grey
@@ -8,15 +9,23 @@ difference (0-255) between frame 1 and frame 2, and between frame 1 and frame 2 
 (:func:`nccflow.core.warping.backward_warp`), over the pixels where the target is valid and lands inside the frame.
 A target in the wrong direction, unscaled by a resize or not negated by a flip leaves the second figure as large as
 the first; a right one leaves what occlusions, blur and noise cause.
+
+With ``--checkpoint`` (repeatable; a registry name or a checkpoint file), each network alone (one pass at the crop's
+size, nothing classical, no refinement) on the same augmented crops: its mean EPE against the target over the valid
+pixels, which is the ``distill`` term of that part (:func:`nccflow.losses.objective.distill_loss` up to its
+robust epsilon). The training log holds only the term of whole mixed batches; this says which part it comes from.
 """
 
 from __future__ import annotations
+
+import argparse
 
 import numpy as np
 import torch
 from real_motion import machine
 from train_distilled_model import CAMPAIGN, LATEST, ROUNDS, TEACHER, WARPED_PER_CLIP, clip_specs, overrides
 
+from nccflow import load_estimator
 from nccflow.core.warping import backward_warp
 from nccflow.data import from_spec
 from nccflow.training.batches import AugmentedPairs
@@ -43,9 +52,24 @@ def residuals(images: torch.Tensor, flow: torch.Tensor, valid: torch.Tensor) -> 
     return before, after, ok.float().mean().item()
 
 
+def network_epe(estimator, images: torch.Tensor, flow: torch.Tensor, valid: torch.Tensor) -> float:
+    """Mean EPE (px) of the network's flow of ``images`` (2, 3, H, W) against ``flow`` (2, H, W) over the pixels
+    where ``valid`` (H, W) or (1, H, W) is nonzero and the target is finite."""
+    predicted = estimator.predict_batch(images[0:1], images[1:2]).flow[0]
+    ok = (valid.reshape(flow.shape[-2:]) > 0) & torch.isfinite(flow).all(0)
+    return (predicted - torch.nan_to_num(flow)).norm(dim=0)[ok].mean().item()
+
+
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", action="append", default=[], help="also the EPE of this network alone")
+    args = parser.parse_args()
     torch.set_num_threads(1)
     cfg = load_config("footage", overrides=overrides(CAMPAIGN / LATEST, ROUNDS[LATEST]))
+    crop = max(cfg.augment.geometric.crop_size)
+    networks = {c: load_estimator(c, device="cpu", precision="float32", max_side=crop, coarse_to_fine=(),
+                                  starts=("zero",), classical=(), refine=False, colour_weight=0.0,
+                                  homography_margins=(0.0, 0.0)) for c in args.checkpoint}
     parts = {"teacher (DenseRLOF)": f"teacher:{TEACHER}"}
     parts |= {f"warped {spec.split('/')[-1]}": f"warped:{WARPED_PER_CLIP}:{k}:{spec}"
               for k, spec in enumerate(clip_specs())}
@@ -54,12 +78,13 @@ def main() -> None:
     synthetic = {k: tuple(v) if k == "size" else v for k, v in cfg.data.synthetic.items()}
     print("mean |grey difference| (0-255) over valid pixels whose target lands in the frame: frame 1 against frame 2 "
           "-> against frame 2 warped back by the target")
-    print(f"{'part':<32} {'stored':>16} {'augmented':>16} {'|target| px':>12} {'compared':>9}")
+    heads = "".join(f" {'EPE ' + (c.split('/')[-1] if len(c) > 20 else c):>28}" for c in networks)
+    print(f"{'part':<32} {'stored':>16} {'augmented':>16} {'|target| px':>12} {'compared':>9}{heads}")
     for name, spec in parts.items():
         data = from_spec(spec, cfg.data.footage, **synthetic)
         augmented = AugmentedPairs(data, cfg.augment, targets=True)
         rows = {"stored": [], "augmented": []}
-        sizes, shares = [], []
+        sizes, shares, epes = [], [], {c: [] for c in networks}
         for i in np.linspace(0, len(data) - 1, PAIRS_PER_PART).astype(int):
             sample = data[int(i)]
             valid = sample.get("valid")
@@ -71,8 +96,12 @@ def main() -> None:
             finite = torch.isfinite(item["flow"]).all(0) & (item["valid"][0] > 0)
             sizes.append(item["flow"].norm(dim=0)[finite].mean().item())
             shares.append(share)
+            for c, estimator in networks.items():
+                epes[c].append(network_epe(estimator, item["images"], item["flow"], item["valid"]))
         cells = [f"{np.mean([b for b, _ in r]):6.1f} -> {np.mean([a for _, a in r]):5.1f}" for r in rows.values()]
-        print(f"{name:<32} {cells[0]:>16} {cells[1]:>16} {np.mean(sizes):12.1f} {np.mean(shares):9.2f}", flush=True)
+        tail = "".join(f" {np.mean(e):28.1f}" for e in epes.values())
+        print(f"{name:<32} {cells[0]:>16} {cells[1]:>16} {np.mean(sizes):12.1f} {np.mean(shares):9.2f}{tail}",
+              flush=True)
     print(f"({PAIRS_PER_PART} pairs per part, spread over it; augmented with the campaign's crop 192x384, flips and "
           f"scale 0.75-1.25; {machine()})")
 

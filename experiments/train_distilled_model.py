@@ -42,6 +42,7 @@ from train_footage_model import TRAIN_CLIPS
 from nccflow.data import from_spec
 from nccflow.data.teacher import TEACHER_MANIFEST
 from nccflow.inference.teacher import write_teacher_pairs
+from nccflow.losses.objective import WEIGHTS as PAPER_TERMS
 from nccflow.models.checkpoint import load_checkpoint, save_checkpoint
 from nccflow.training.config import load_config
 from nccflow.training.trainer import find_latest_checkpoint, train
@@ -59,26 +60,36 @@ STEPS = 30_000
 @dataclass(frozen=True)
 class Round:
     """One run of the campaign: its folder under ``experiments/campaign``, the weight of the ``distill`` term, the
-    checkpoint (or registry name) its network starts from and Adam's learning rate."""
+    checkpoint (or registry name) its network starts from, Adam's learning rate and the number of warped pairs made
+    from each training clip, and whether the paper's terms train beside the ``distill`` term."""
 
     name: str
     distill: float
     init_from: str
     lr: float = 2e-4
+    warped_per_clip: int = WARPED_PER_CLIP
+    paper_terms: bool = True  # False: the distill term alone (census, smoothness, geometry, self-supervision at 0)
 
 
 # Round 1 pulled the network towards the targets at 0.1, where census pulls 1.2-1.7x harder than distill
 # (experiments/distill_gradients.txt) and the curve stayed flat; round 2 starts from round 1's committed checkpoint
 # with distill at 1, so the targets pull about 6x harder than census. Round 2 learned the warped pans by step 1500
 # and lost ground everywhere from 1500 to 2000 (docs/distillation.md); round 3 goes on from its step 2000 at a
-# quarter of the learning rate.
+# quarter of the learning rate. Round 4 repeats round 2 (same start, weight and rate) with a third of the warped pairs
+# (80 a clip: 17 % of the pairs instead of 43 %), the one change, to see whether the teacher's real small motion
+# then holds. It moved along the same line; experiments/network_response.txt then showed that the network fits such
+# targets within tens of steps alone, so round 5 asks whether the targets teach real motion at all with the paper's
+# terms off (from footage-cpu, round 2's data and rate).
 ROUNDS = {
     "footage-distill": Round("footage-distill", 0.1, "footage-cpu"),
     "footage-distill-w1": Round("footage-distill-w1", 1.0, str(RUN / "checkpoints" / "step_00000658.pt")),
     "footage-distill-w1-slow": Round("footage-distill-w1-slow", 1.0,
                                      str(CAMPAIGN / "footage-distill-w1" / "checkpoints" / "step_00002000.pt"), 5e-5),
+    "footage-distill-w1-warped80": Round("footage-distill-w1-warped80", 1.0,
+                                         str(RUN / "checkpoints" / "step_00000658.pt"), warped_per_clip=80),
+    "footage-distill-only": Round("footage-distill-only", 1.0, "footage-cpu", paper_terms=False),
 }
-LATEST = "footage-distill-w1-slow"
+LATEST = "footage-distill-only"
 
 
 def clip_specs(root: Path = FOOTAGE / "permissive") -> list[str]:
@@ -94,18 +105,19 @@ def teacher_pairs():
             yield from Subset(clip, picks)
 
 
-def train_spec() -> str:
-    warped = [f"warped:{WARPED_PER_CLIP}:{k}:{spec}" for k, spec in enumerate(clip_specs())]
+def train_spec(warped_per_clip: int = WARPED_PER_CLIP) -> str:
+    warped = [f"warped:{warped_per_clip}:{k}:{spec}" for k, spec in enumerate(clip_specs())]
     return "+".join([f"teacher:{TEACHER}", *warped, "synthetic:800:0"])
 
 
 def overrides(out: Path, run: Round) -> list[str]:
-    return [f"data.train={train_spec()}", "data.val=synthetic:32:3000", "data.flow_targets=true",
+    return [f"data.train={train_spec(run.warped_per_clip)}", "data.val=synthetic:32:3000", "data.flow_targets=true",
             "data.synthetic.size=[256,448]", "data.workers=1", f"init_from={run.init_from}", f"out_dir={out}",
             "tensorboard=false", "augment.geometric.crop_size=[192,384]", "augment.geometric.scale_range=[0.75,1.25]",
             f"loss.distill={run.distill}", f"optim.lr={run.lr}", "optim.batch_size=4", f"optim.steps={STEPS}",
             "optim.schedule=exponential", "optim.decay_after=15000", "optim.decay_every=5000",
-            "val_every=1000", "checkpoint_every=250", "keep_last=2", "log_every=50"]
+            "val_every=1000", "checkpoint_every=250", "keep_last=2", "log_every=50",
+            *([] if run.paper_terms else [f"loss.{name}=0" for name in PAPER_TERMS])]
 
 
 def write_weights(out: Path) -> None:
