@@ -19,6 +19,7 @@ robust epsilon). The training log holds only the term of whole mixed batches; th
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -78,7 +79,10 @@ def main() -> None:
     synthetic = {k: tuple(v) if k == "size" else v for k, v in cfg.data.synthetic.items()}
     print("mean |grey difference| (0-255) over valid pixels whose target lands in the frame: frame 1 against frame 2 "
           "-> against frame 2 warped back by the target")
-    heads = "".join(f" {'EPE ' + (c.split('/')[-1] if len(c) > 20 else c):>28}" for c in networks)
+    labels = [f"EPE {Path(c).parent.parent.name} {int(Path(c).stem.split('_')[-1])}" if Path(c).is_file()
+              else f"EPE {c}" for c in networks]
+    width = max([len(label) for label in labels], default=0)
+    heads = "".join(f" {label:>{width}}" for label in labels)
     print(f"{'part':<32} {'stored':>16} {'augmented':>16} {'|target| px':>12} {'compared':>9}{heads}")
     for name, spec in parts.items():
         data = from_spec(spec, cfg.data.footage, **synthetic)
@@ -99,7 +103,7 @@ def main() -> None:
             for c, estimator in networks.items():
                 epes[c].append(network_epe(estimator, item["images"], item["flow"], item["valid"]))
         cells = [f"{np.mean([b for b, _ in r]):6.1f} -> {np.mean([a for _, a in r]):5.1f}" for r in rows.values()]
-        tail = "".join(f" {np.mean(e):28.1f}" for e in epes.values())
+        tail = "".join(f" {np.mean(e):{width}.1f}" for e in epes.values())
         print(f"{name:<32} {cells[0]:>16} {cells[1]:>16} {np.mean(sizes):12.1f} {np.mean(shares):9.2f}{tail}",
               flush=True)
     print(f"({PAIRS_PER_PART} pairs per part, spread over it; augmented with the campaign's crop 192x384, flips and "

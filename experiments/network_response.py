@@ -2,8 +2,10 @@
 
     python experiments/network_response.py                 # the response table (about a minute)
     python experiments/network_response.py --overfit 200   # also: can it fit four such pairs? (minutes a network)
+    python experiments/network_response.py --teacher-items 60   # only: can it fit four of the campaign's crops?
 
-``experiments/network_response.txt`` is its output.
+``experiments/network_response.txt`` is the output of ``--overfit 80``, ``network_response_teacher.txt`` of
+``--teacher-items 60``.
 
 **Response.** A frame of each held-out permissive clip (udacity-city, sam2-coffee; never trained on), a 192x384
 window of it as frame 1, the same window moved by ``d`` px to the left as frame 2 (the content moves right by
@@ -23,6 +25,11 @@ the exact one), from ``--overfit-from`` (``footage-cpu``, the campaign's start) 
 network of its options (zero flow heads: it starts at zero flow); every
 ``N // 4`` steps the median predicted x flow of each pair. A network that can learn to read motion separates
 the four; one that fits only the batch's mean flow predicts one value for all four.
+
+**Teacher items** (``--teacher-items N``): the same check on four crops of the campaign's own teacher pairs, as the
+trainer draws them (:class:`nccflow.training.batches.AugmentedPairs` with the latest round's augmentation; the
+network sees the photometrically augmented frames): the EPE of each against its DenseRLOF target every ``N // 4``
+steps, from ``--overfit-from``.
 """
 
 from __future__ import annotations
@@ -153,13 +160,53 @@ def overfit(name: str, steps: int) -> None:
             optimiser.step()
 
 
+def teacher_items(name: str, steps: int) -> None:
+    from train_distilled_model import CAMPAIGN, LATEST, ROUNDS, TEACHER, overrides
+
+    from nccflow.training.batches import AugmentedPairs
+    from nccflow.training.config import load_config
+
+    cfg = load_config("footage", overrides=overrides(CAMPAIGN / LATEST, ROUNDS[LATEST]))
+    pairs = AugmentedPairs(from_spec(f"teacher:{TEACHER}"), cfg.augment, targets=True)
+    items = [pairs[(i, 100 + i)] for i in (114, 228, 456, 570)]
+    x, target, valid = (torch.stack([it[k] for it in items]) for k in ("net_images", "flow", "valid"))
+    sizes = " ".join(f"{torch.nan_to_num(target[i]).norm(dim=0)[valid[i, 0] > 0].mean().item():5.1f}"
+                     for i in range(len(items)))
+    print(f"teacher items: four crops of {TEACHER.name} (mean |target| {sizes} px), distill term alone, Adam lr 2e-4, "
+          f"from {name}; EPE (px) per item")
+    torch.manual_seed(0)
+    network = network_alone(name).network
+    network.train()
+    optimiser = torch.optim.Adam(network.parameters(), lr=2e-4)
+    t0 = time.perf_counter()
+    for step in range(steps + 1):
+        forward, _ = flows_both_ways(network, x[:, 0], x[:, 1])
+        flow = upsample_to(forward[0].float(), tuple(x.shape[-2:]))
+        if step % max(1, steps // 4) == 0:
+            epes = " ".join(f"{distill_loss(flow[i:i + 1], target[i:i + 1], valid[i:i + 1]).item():5.1f}"
+                            for i in range(len(items)))
+            print(f"step {step:4d}: {epes}  ({time.perf_counter() - t0:.0f} s)", flush=True)
+        if step == steps:
+            break
+        loss = distill_loss(flow, target, valid)
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--networks", nargs="+", default=list(NETWORKS), help="registry names or checkpoint files")
     parser.add_argument("--overfit", type=int, default=0, metavar="N", help="also N steps of the overfit check")
     parser.add_argument("--overfit-from", default="footage-cpu", help="the trained network of the overfit check")
+    parser.add_argument("--teacher-items", type=int, default=0, metavar="N",
+                        help="only N steps of the teacher-items check")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    if args.teacher_items:
+        teacher_items(args.overfit_from, args.teacher_items)
+        print(f"({machine()})")
+        return
     response(args.networks)
     if args.overfit:
         overfit(args.overfit_from, args.overfit)
