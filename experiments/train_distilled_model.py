@@ -69,6 +69,8 @@ class Round:
     lr: float = 2e-4
     warped_per_clip: int = WARPED_PER_CLIP
     paper_terms: bool = True  # False: the distill term alone (census, smoothness, geometry, self-supervision at 0)
+    distill_levels: str = "output"  # "all": the distill term on every decoded level (LossConfig.distill_levels)
+    max_motion: float | None = None  # the warps' largest translation (px at 512; objects' 2/3 of it); None: 120/80
 
 
 # Round 1 pulled the network towards the targets at 0.1, where census pulls 1.2-1.7x harder than distill
@@ -79,7 +81,12 @@ class Round:
 # (80 a clip: 17 % of the pairs instead of 43 %), the one change, to see whether the teacher's real small motion
 # then holds. It moved along the same line; experiments/network_response.txt then showed that the network fits such
 # targets within tens of steps alone, so round 5 asks whether the targets teach real motion at all with the paper's
-# terms off (from footage-cpu, round 2's data and rate).
+# terms off (from footage-cpu, round 2's data and rate). Neither taught the network to read motion it could not read
+# before: experiments/level_supervision.txt shows that 300 steps on the warps as drawn (up to 120 px) collapse
+# footage-cpu to one flow for every pair, with the term on the output or on every level, while warps of up to 24 px
+# with the term on every level at half the rate keep its reading of 0-10 px and start a response at 20-40 px. Round
+# 6 is that curriculum's first stage in the full mix (teacher pairs, warps up to 24 px, synthetic; paper's terms
+# on), from footage-cpu; the next stage grows the warps from its checkpoint.
 ROUNDS = {
     "footage-distill": Round("footage-distill", 0.1, "footage-cpu"),
     "footage-distill-w1": Round("footage-distill-w1", 1.0, str(RUN / "checkpoints" / "step_00000658.pt")),
@@ -88,8 +95,9 @@ ROUNDS = {
     "footage-distill-w1-warped80": Round("footage-distill-w1-warped80", 1.0,
                                          str(RUN / "checkpoints" / "step_00000658.pt"), warped_per_clip=80),
     "footage-distill-only": Round("footage-distill-only", 1.0, "footage-cpu", paper_terms=False),
+    "footage-levels-m24": Round("footage-levels-m24", 1.0, "footage-cpu", 1e-4, distill_levels="all", max_motion=24),
 }
-LATEST = "footage-distill-only"
+LATEST = "footage-levels-m24"
 
 
 def clip_specs(root: Path = FOOTAGE / "permissive") -> list[str]:
@@ -117,6 +125,9 @@ def overrides(out: Path, run: Round) -> list[str]:
             f"loss.distill={run.distill}", f"optim.lr={run.lr}", "optim.batch_size=4", f"optim.steps={STEPS}",
             "optim.schedule=exponential", "optim.decay_after=15000", "optim.decay_every=5000",
             "val_every=1000", "checkpoint_every=250", "keep_last=2", "log_every=50",
+            f"loss.distill_levels={run.distill_levels}",
+            *([] if run.max_motion is None else [f"data.warped.translation=[0,{run.max_motion:g}]",
+                                                 f"data.warped.object_translation=[0,{2 * run.max_motion / 3:g}]"]),
             *([] if run.paper_terms else [f"loss.{name}=0" for name in PAPER_TERMS])]
 
 

@@ -13,7 +13,7 @@ from nccflow.data import DatasetLayoutError, DatasetSpecError, TeacherPairs, War
 from nccflow.data.warped import random_homography, warp_pair
 from nccflow.inference.classical import rlof_flow
 from nccflow.inference.teacher import teacher_flow, write_teacher_pairs
-from nccflow.losses.objective import LossConfig, UnsupervisedObjective, distill_loss
+from nccflow.losses.objective import LossConfig, UnsupervisedObjective, distill_loss, upsample_to
 from nccflow.models import build_model
 from nccflow.training.batches import AugmentedPairs
 from nccflow.training.config import SMALL_PWC, AugmentConfig
@@ -95,6 +95,29 @@ def test_warped_and_teacher_specs(tennis, tmp_path):
         from_spec(f"teacher:{tmp_path}")
 
 
+def test_training_warps_follow_the_config(tmp_path):
+    """``data.warped`` sets the motions of a training run's ``warped`` parts (the campaign's small-motion stage): at
+    a 2 px translation and nothing else, every pair moves by at most 2 px; as drawn by default, up to 120 px."""
+    from nccflow.training.config import load_config
+    from nccflow.training.trainer import Trainer
+
+    small = ["data.warped.translation=[0,2]", "data.warped.rotation=0", "data.warped.zoom=0",
+             "data.warped.perspective=0", "data.warped.object_probability=0"]
+    base = ["data.train=warped:6:0:synthetic:4:0", "data.val=", "data.workers=0", f"out_dir={tmp_path / 'run'}"]
+    largest = {}
+    for label, extra in (("small", small), ("default", [])):
+        trainer = Trainer(load_config("synthetic", overrides=base + extra), progress=False)
+        try:
+            warped = trainer.train_set.dataset
+            assert isinstance(warped, WarpedFrames)
+            largest[label] = max(float(warped[i]["flow"].norm(dim=0).max()) for i in range(len(warped)))
+        finally:
+            trainer.close()
+    assert largest["small"] <= 2.0 + 1e-4 and largest["default"] > 10.0
+    with pytest.raises(ValueError, match="translation must be"):
+        load_config("synthetic", overrides=base + ["data.warped.translation=[5,2]"])
+
+
 def test_rlof_and_teacher_flow_find_a_known_shift(tennis):
     """DenseRLOF on a real frame moved by (6, -4) px finds the shift; the teacher's confidence keeps most pixels and
     drops those that leave the frame."""
@@ -171,6 +194,33 @@ def test_distill_term_joins_the_objective_only_with_targets_and_weight():
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in net.parameters())
     _, none = objective(net, x1, x2, 0)
     assert float(none["distill"]) == 0.0
+
+
+def test_distill_at_every_level_is_the_mean_over_the_levels_at_the_image_size():
+    """``distill_levels="all"``: the term is distill_loss of each decoded level brought to the image size (in image
+    pixels), averaged over the levels; a level left out or not rescaled to image pixels changes it."""
+    torch.manual_seed(0)
+    net = build_model("pwc", **{**SMALL_PWC, "zero_heads": False})
+    net.eval()  # no level dropout: the two calls below see the same flows
+    x1, x2 = torch.rand(2, 3, 64, 128), torch.rand(2, 3, 64, 128)
+    targets = {"flow": torch.full((2, 2, 64, 128), 5.0), "valid": torch.ones(2, 1, 64, 128)}
+    objective = UnsupervisedObjective(LossConfig(census=0, smooth=0, non_intersection=0, non_blocking=0, selfsup=0,
+                                                 distill=1.0, distill_levels="all"))
+    _, terms = objective(net, x1, x2, 0, targets=targets)
+    with torch.no_grad():
+        levels = net(x1, x2)
+    assert len(levels) == 4  # 1/4 .. 1/32
+    per_level = []
+    for flow in levels:
+        up = upsample_to(flow, (64, 128))  # by doublings, in image pixels
+        per_level.append(float(distill_loss(up, targets["flow"], targets["valid"])))
+    assert len(set(round(v, 3) for v in per_level)) == 4  # the levels differ, so each one counts
+    assert float(terms["distill"]) == pytest.approx(np.mean(per_level), rel=1e-5)
+    output = UnsupervisedObjective(LossConfig(census=0, smooth=0, non_intersection=0, non_blocking=0, selfsup=0,
+                                              distill=1.0))(net, x1, x2, 0, targets=targets)[1]["distill"]
+    assert float(output) == pytest.approx(per_level[0], rel=1e-5)
+    with pytest.raises(ValueError, match="distill_levels must be one of"):
+        LossConfig(distill_levels="coarse")
 
 
 def test_batches_carry_targets_from_parts_that_have_them(tennis):

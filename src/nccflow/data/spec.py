@@ -22,7 +22,7 @@ from .cleaning import CleaningConfig
 from .footage import FrameFolder, Video
 from .synthetic import SyntheticFlow
 from .teacher import TeacherPairs
-from .warped import WarpedFrames
+from .warped import WarpConfig, WarpedFrames
 
 __all__ = ["from_spec", "SPEC_NAMES", "DatasetSpecError"]
 
@@ -35,16 +35,17 @@ SPEC_NAMES = ("chairs", "sintel-clean", "sintel-final", "sintel", "kitti2015", "
               "synthetic", "teacher", "warped")
 
 
-def _one(spec: str, footage: CleaningConfig | None, **synthetic_options) -> Dataset:
+def _one(spec: str, footage: CleaningConfig | None, warp: WarpConfig | None = None, **synthetic_options) -> Dataset:
     try:
-        return _build(spec, footage, **synthetic_options)
+        return _build(spec, footage, warp, **synthetic_options)
     except ValueError as e:
         if type(e) is not ValueError:  # the readers' own errors (layout, format) already name the path
             raise
         raise DatasetSpecError(f"dataset spec {spec!r}: {e}") from e
 
 
-def _build(spec: str, footage: CleaningConfig | None, **synthetic_options) -> Dataset:
+def _build(spec: str, footage: CleaningConfig | None, warp: WarpConfig | None = None,
+           **synthetic_options) -> Dataset:
     name, _, rest = spec.partition(":")
     name = name.strip().lower()
     if name not in SPEC_NAMES:
@@ -63,7 +64,7 @@ def _build(spec: str, footage: CleaningConfig | None, **synthetic_options) -> Da
         if not (length.isdigit() and seed.isdigit() and inner):
             raise DatasetSpecError(f"dataset spec {spec!r}: expected warped:LENGTH:SEED:SPEC with integers and a "
                                    "dataset spec (warped:2000:0:video:clip.mp4)")
-        return WarpedFrames(_one(inner, footage, **synthetic_options), int(length), int(seed))
+        return WarpedFrames(_one(inner, footage, warp, **synthetic_options), int(length), int(seed), warp)
     if not rest:
         raise DatasetSpecError(f"dataset spec {spec!r}: expected {name}:ROOT[:SPLIT]")
     if name == "teacher":
@@ -91,16 +92,18 @@ def _build(spec: str, footage: CleaningConfig | None, **synthetic_options) -> Da
     return Video(root, int(split) if split.isdigit() else 1, cleaning=footage)
 
 
-def from_spec(spec: str, footage: CleaningConfig | None = None, **synthetic_options) -> Dataset:
+def from_spec(spec: str, footage: CleaningConfig | None = None, warp: WarpConfig | None = None,
+              **synthetic_options) -> Dataset:
     """Build a dataset from a spec string (see the module docstring); ``+`` concatenates several.
 
     ``footage`` is how ``frames`` and ``video`` parts are cleaned (scene cuts, letterbox bars, static pairs;
     :mod:`nccflow.data.cleaning`); None gives the default :class:`CleaningConfig` (cuts skipped, bars cropped).
+    ``warp`` is the motions of ``warped`` parts (:class:`WarpConfig`; None: its defaults).
     ``synthetic_options`` (e.g. ``size=(96, 128)``) are passed to :class:`SyntheticFlow` parts.
     """
     footage = footage if footage is not None else CleaningConfig()
     parts = [p for p in spec.split("+") if p.strip()]
     if not parts:
         raise DatasetSpecError("empty dataset spec")
-    datasets = [_one(p.strip(), footage, **synthetic_options) for p in parts]
+    datasets = [_one(p.strip(), footage, warp, **synthetic_options) for p in parts]
     return datasets[0] if len(datasets) == 1 else ConcatDataset(datasets)

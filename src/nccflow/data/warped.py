@@ -51,6 +51,19 @@ class WarpConfig:
     noise: float = 0.01
     brightness: float = 0.05
 
+    def __post_init__(self) -> None:
+        for name in ("translation", "object_translation", "object_size"):
+            lo, hi = getattr(self, name)
+            if not 0 <= lo <= hi:
+                raise ValueError(f"{name} must be (lo, hi) with 0 <= lo <= hi, got {getattr(self, name)}")
+        if not 0 <= self.object_probability <= 1:
+            raise ValueError(f"object_probability must be in [0, 1], got {self.object_probability}")
+        if self.max_side < 8:
+            raise ValueError(f"max_side must be at least 8 px, got {self.max_side}")
+        for name in ("rotation", "zoom", "perspective", "noise", "brightness"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+
     def to_dict(self) -> dict:
         return asdict(self)
 

@@ -29,10 +29,11 @@ from .selfsup import crop_and_resize, selfsup_loss
 from .smoothness import smoothness_loss
 
 __all__ = ["LossConfig", "UnsupervisedObjective", "LossContext", "Term", "TERMS", "register_term", "flows_both_ways",
-           "upsample_to", "WEIGHTS", "distill_loss"]
+           "upsample_to", "WEIGHTS", "distill_loss", "DISTILL_LEVELS"]
 
 # The weights a1..a5 of eq. (3), fields of LossConfig.
 WEIGHTS = ("census", "smooth", "non_intersection", "non_blocking", "selfsup")
+DISTILL_LEVELS = ("output", "all")  # where the distill term reads the network (LossConfig.distill_levels)
 
 
 @dataclass(frozen=True)
@@ -54,6 +55,10 @@ class LossConfig:
         selfsup_crop: pixels cropped on each side for the student; sigma_teacher / sigma_student: UFlow's
             Gaussian consistency constants.
         distill: the weight of the ``distill`` term (not in the paper; module docstring, :func:`distill_loss`).
+        distill_levels: where the ``distill`` term reads the network: ``"output"`` (its finest flow, brought to
+            the image size) or ``"all"`` (every decoded level, each brought to the image size, averaged: PWC-Net's
+            multi-scale supervision, so that the coarse levels, which alone hold large motion, learn to read
+            their cost volumes; ``experiments/level_supervision.txt``).
     """
 
     census: float = 1.0
@@ -72,12 +77,15 @@ class LossConfig:
     occlusion: str = "wang"
     occlusion_after_steps: int = 0
     distill: float = 0.0
+    distill_levels: str = "output"
 
     def __post_init__(self) -> None:
         if self.occlusion not in OCCLUSION_METHODS:
             raise ValueError(f"occlusion must be one of {OCCLUSION_METHODS}, got {self.occlusion!r}")
         if self.penalty not in PENALTIES:
             raise ValueError(f"penalty must be one of {PENALTIES}, got {self.penalty!r}")
+        if self.distill_levels not in DISTILL_LEVELS:
+            raise ValueError(f"distill_levels must be one of {DISTILL_LEVELS}, got {self.distill_levels!r}")
         if self.smooth_order not in (1, 2):
             raise ValueError(f"smooth_order must be 1 or 2, got {self.smooth_order}")
         for name in (*WEIGHTS, "distill"):
@@ -147,6 +155,8 @@ class LossContext:
         net_image1, net_image2: the images the network saw (photometrically augmented).
         flows: ``"fw"`` / ``"bw"`` -> (B, 2, H, W) flow in pixels at the image size.
         flows_low: ``"fw"`` / ``"bw"`` -> the network's finest (1/4) flow (B, 2, H/4, W/4), float32.
+        levels: ``"fw"`` / ``"bw"`` -> every level the network returned, finest first, each (B, 2, h, w) in pixels
+            of its own resolution (``flows_low`` is the first); None where the context was built without them.
         masks: ``"fw"`` / ``"bw"`` -> (B, 1, H, W) visibility (1 = visible and inside the frame) of each direction.
         direction: ``"fw"`` or ``"bw"`` for a per-direction term (see :class:`Term`), None otherwise.
         targets: None, or ``{"flow": (B, 2, H, W) px, "valid": (B, 1, H, W) in [0, 1]}``: a target for the
@@ -165,6 +175,7 @@ class LossContext:
     masks: dict
     direction: str | None = None
     targets: dict | None = None
+    levels: dict | None = None
 
     def along(self, direction: str) -> LossContext:
         """The context of one direction: ``"fw"`` (image1 -> image2) or ``"bw"`` (image2 -> image1)."""
@@ -286,10 +297,18 @@ def distill_loss(flow: Tensor, target: Tensor, valid: Tensor, eps: float = 1e-3)
 
 def distill_term(ctx: LossContext) -> Tensor:
     """The ``distill`` term: :func:`distill_loss` of the forward flow at the image size against the batch's
-    target flow (zero where the batch has no targets)."""
+    target flow (zero where the batch has no targets). With ``distill_levels="all"``, the mean of that loss over
+    every decoded level, each level's flow brought to the image size (:func:`upsample_to`, px of the image)."""
     if ctx.targets is None:
         return ctx.flows["fw"].new_zeros(())
-    return distill_loss(ctx.flows["fw"], ctx.targets["flow"].float(), ctx.targets["valid"].float())
+    target, valid = ctx.targets["flow"].float(), ctx.targets["valid"].float()
+    if ctx.config.distill_levels == "output":
+        return distill_loss(ctx.flows["fw"], target, valid)
+    if ctx.levels is None:
+        raise ValueError("distill_levels='all' needs the context's levels (UnsupervisedObjective.context builds them)")
+    size = tuple(target.shape[-2:])
+    flows = [ctx.flows["fw"], *(upsample_to(f.float(), size) for f in ctx.levels["fw"][1:])]
+    return torch.stack([distill_loss(f, target, valid) for f in flows]).mean()
 
 
 # The terms of eq. (3), in order; their weights are the LossConfig fields a1..a5.
@@ -353,7 +372,8 @@ class UnsupervisedObjective:
         method = cfg.occlusion if step >= cfg.occlusion_after_steps else "none"
         masks = {k: visibility(full[k], full[o], method) * in_frame_mask(full[k]) for k, o in (("fw", "bw"),
                                                                                                 ("bw", "fw"))}
-        return LossContext(cfg, step, model, image1, image2, n1, n2, full, low, masks, targets=targets)
+        return LossContext(cfg, step, model, image1, image2, n1, n2, full, low, masks, targets=targets,
+                           levels={"fw": fw_levels, "bw": bw_levels})
 
     def __call__(self, model: nn.Module, image1: Tensor, image2: Tensor, step: int = 0,
                  net_image1: Tensor | None = None, net_image2: Tensor | None = None, targets: dict | None = None):

@@ -32,6 +32,7 @@ import yaml
 
 from ..data.augment import GeometricConfig, PhotometricConfig
 from ..data.cleaning import CleaningConfig
+from ..data.warped import WarpConfig
 from ..losses.objective import LossConfig
 from ..models.checkpoint import plain_data
 
@@ -62,6 +63,8 @@ class DataConfig:
             part is a validation set of its own, reported and selected on separately.
         synthetic: :class:`nccflow.data.SyntheticConfig` overrides for ``synthetic`` specs (e.g. size).
         footage: how ``video`` and ``frames`` specs are cleaned (scene cuts, letterbox bars, static pairs).
+        warped: the motions of ``warped`` specs (:class:`nccflow.data.WarpConfig`: translation range, rotation,
+            zoom, moving objects), e.g. ``data.warped.translation=[0,24]`` for a first stage of small motion.
         workers: DataLoader workers per process.
         val_max_samples: evaluate only the first N pairs of each validation set; None for the whole set.
         flow_targets: training parts that carry a flow (``teacher`` and ``warped`` specs, ``synthetic`` scenes)
@@ -73,6 +76,7 @@ class DataConfig:
     val: str = "synthetic:64:1000"
     synthetic: dict = field(default_factory=dict)
     footage: CleaningConfig = field(default_factory=CleaningConfig)
+    warped: WarpConfig = field(default_factory=WarpConfig)
     workers: int = 2
     val_max_samples: int | None = 64
     flow_targets: bool = False

@@ -359,7 +359,7 @@ class Trainer:
     def _build_data(self) -> None:
         """Training loader (checked against the crop before any step) and the validation sets."""
         cfg, d = self.config, self.dist
-        train_set = from_spec(cfg.data.train, cfg.data.footage, **self._synthetic_options())
+        train_set = from_spec(cfg.data.train, cfg.data.footage, cfg.data.warped, **self._synthetic_options())
         from ..data import SyntheticFlow
 
         for spec, part in zip(_split_spec(cfg.data.train), _parts(train_set)):
@@ -370,7 +370,7 @@ class Trainer:
                 part.preload()
             self._check_fits(spec, part)
         specs = _split_spec(cfg.data.val) if cfg.data.val else []
-        self.val_sets = [(label, from_spec(spec, cfg.data.footage, **self._synthetic_options()))
+        self.val_sets = [(label, from_spec(spec, cfg.data.footage, cfg.data.warped, **self._synthetic_options()))
                          for label, spec in zip(_labels(specs), specs)]
         labels = {lbl for lbl, _ in self.val_sets}
         for key in self._metric_keys():
