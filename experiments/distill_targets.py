@@ -1,7 +1,10 @@
 """Do the campaign's target flows explain its frames? A check of the data ``train_distilled_model.py`` trains on.
 
-    python experiments/distill_targets.py        # prints the table; experiments/distill_targets.txt is its output
+    python experiments/distill_targets.py        # prints the table, for the latest round's parts and motions
     python experiments/distill_targets.py --checkpoint footage-cpu --checkpoint PATH   # also the networks' EPE
+
+``experiments/distill_targets.txt`` is the output of ``--round footage-distill-only`` with the checkpoints it names
+(rounds 1-5 draw the same parts and motions).
 
 For a few pairs of each part of the training set (the DenseRLOF teacher pairs, the warped frames of each clip, the
 synthetic scenes), as stored and after the campaign's augmentation (crop, flips, scale), the mean absolute grey
@@ -24,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from real_motion import machine
-from train_distilled_model import CAMPAIGN, LATEST, ROUNDS, TEACHER, WARPED_PER_CLIP, clip_specs, overrides
+from train_distilled_model import CAMPAIGN, LATEST, ROUNDS, TEACHER, clip_specs, overrides
 
 from nccflow import load_estimator
 from nccflow.core.warping import backward_warp
@@ -64,15 +67,19 @@ def network_epe(estimator, images: torch.Tensor, flow: torch.Tensor, valid: torc
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", action="append", default=[], help="also the EPE of this network alone")
+    parser.add_argument("--round", choices=sorted(ROUNDS), default=LATEST,
+                        help=f"the round whose parts and augmentation are drawn (default {LATEST}; "
+                             "distill_targets.txt: footage-distill-only)")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    cfg = load_config("footage", overrides=overrides(CAMPAIGN / LATEST, ROUNDS[LATEST]))
+    run = ROUNDS[args.round]
+    cfg = load_config("footage", overrides=overrides(CAMPAIGN / run.name, run))
     crop = max(cfg.augment.geometric.crop_size)
     networks = {c: load_estimator(c, device="cpu", precision="float32", max_side=crop, coarse_to_fine=(),
                                   starts=("zero",), classical=(), refine=False, colour_weight=0.0,
                                   homography_margins=(0.0, 0.0)) for c in args.checkpoint}
     parts = {"teacher (DenseRLOF)": f"teacher:{TEACHER}"}
-    parts |= {f"warped {spec.split('/')[-1]}": f"warped:{WARPED_PER_CLIP}:{k}:{spec}"
+    parts |= {f"warped {spec.split('/')[-1]}": f"warped:{run.warped_per_clip}:{k}:{spec}"
               for k, spec in enumerate(clip_specs())}
     parts["synthetic"] = "synthetic:800:0"
     # the scenes as the trainer draws them (data.synthetic: 256x448, the footage preset's motion range)
@@ -85,7 +92,7 @@ def main() -> None:
     heads = "".join(f" {label:>{width}}" for label in labels)
     print(f"{'part':<32} {'stored':>16} {'augmented':>16} {'|target| px':>12} {'compared':>9}{heads}")
     for name, spec in parts.items():
-        data = from_spec(spec, cfg.data.footage, **synthetic)
+        data = from_spec(spec, cfg.data.footage, cfg.data.warped, **synthetic)  # the round's motions
         augmented = AugmentedPairs(data, cfg.augment, targets=True)
         rows = {"stored": [], "augmented": []}
         sizes, shares, epes = [], [], {c: [] for c in networks}

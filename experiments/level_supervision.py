@@ -54,6 +54,8 @@ def crop(sample: dict, rng: np.random.Generator) -> tuple[torch.Tensor, torch.Te
 
 
 def batches(dataset, steps: int, seed: int):
+    """``steps`` batches of BATCH random crops of random pairs of ``dataset``: images (B, 2, 3, h, w) in [0, 1],
+    flow (B, 2, h, w) px, valid (B, 1, h, w); the same ``seed`` gives the same batches."""
     rng = np.random.default_rng(seed)
     for _ in range(steps):
         items = [crop(dataset[int(i)], rng) for i in rng.integers(0, len(dataset), BATCH)]
@@ -61,12 +63,16 @@ def batches(dataset, steps: int, seed: int):
 
 
 def level_loss(levels: list[torch.Tensor], target: torch.Tensor, valid: torch.Tensor, every: bool) -> torch.Tensor:
+    """The distill term (px) of the network's ``levels`` (finest first, each (B, 2, h, w) px of its level) against
+    ``target`` (B, 2, H, W) px where ``valid`` (B, 1, H, W): on the finest level only, or averaged over every level
+    (each brought to (H, W) in image pixels), as the objective's ``distill_levels`` "output" / "all"."""
     size = tuple(target.shape[-2:])
     used = levels if every else levels[:1]
     return sum(distill_loss(upsample_to(f.float(), size), target, valid) for f in used) / len(used)
 
 
 def train(network, data, every: bool, lr: float) -> None:
+    """Adam at ``lr`` on :func:`level_loss` over the batches ``data``, in place; the network is left in eval mode."""
     torch.manual_seed(0)
     network.train()
     optimiser = torch.optim.Adam(network.parameters(), lr=lr)

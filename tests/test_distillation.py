@@ -219,6 +219,16 @@ def test_distill_at_every_level_is_the_mean_over_the_levels_at_the_image_size():
     output = UnsupervisedObjective(LossConfig(census=0, smooth=0, non_intersection=0, non_blocking=0, selfsup=0,
                                               distill=1.0))(net, x1, x2, 0, targets=targets)[1]["distill"]
     assert float(output) == pytest.approx(per_level[0], rel=1e-5)
+    # the coarse levels' own terms reach the coarsest decoder: its gradient points elsewhere than the output-only
+    # term's (with the levels detached it would be that gradient over 4)
+    grads = []
+    for levels in ("output", "all"):
+        net.zero_grad()
+        cfg = LossConfig(census=0, smooth=0, non_intersection=0, non_blocking=0, selfsup=0, distill=1.0,
+                         distill_levels=levels)
+        UnsupervisedObjective(cfg)(net, x1, x2, 0, targets=targets)[0].backward()
+        grads.append(net.decoders["5"].to_flow[0].weight.grad.clone())
+    assert torch.nn.functional.cosine_similarity(grads[0].flatten(), grads[1].flatten(), dim=0) < 0.99
     with pytest.raises(ValueError, match="distill_levels must be one of"):
         LossConfig(distill_levels="coarse")
 

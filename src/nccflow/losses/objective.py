@@ -58,7 +58,10 @@ class LossConfig:
         distill_levels: where the ``distill`` term reads the network: ``"output"`` (its finest flow, brought to
             the image size) or ``"all"`` (every decoded level, each brought to the image size, averaged: PWC-Net's
             multi-scale supervision, so that the coarse levels, which alone hold large motion, learn to read
-            their cost volumes; ``experiments/level_supervision.txt``).
+            their cost volumes; ``experiments/level_supervision.txt``). The mean keeps the term's scale (px), so
+            the output itself weighs 1/L of ``distill`` (L levels: 4 for the CPU models); PWC-Net's weights
+            (0.32 ... 0.005 on sums over each level's own pixels) weigh the finest level most, about 4:2:1:1:1 per
+            image pixel from the finest.
     """
 
     census: float = 1.0
