@@ -4,7 +4,10 @@
     python experiments/network_response.py --overfit 200   # also: can it fit four such pairs? (minutes a network)
     python experiments/network_response.py --teacher-items 60   # only: can it fit four of the campaign's crops?
 
-``experiments/network_response.txt`` is the output of ``--overfit 80``, ``network_response_teacher.txt`` of
+``experiments/network_response.txt`` is the output of ``--overfit 80`` with ``--networks synthetic-cpu footage-cpu
+campaign/footage-distill-w1-slow/checkpoints/step_00001428.pt`` (round 3's checkpoint, in git history at ad12ce0;
+``docs/distillation.md`` says how to restore it), ``network_response_round6.txt`` of ``--networks footage-cpu
+campaign/footage-levels-m24/checkpoints/step_00002208.pt``, ``network_response_teacher.txt`` of
 ``--teacher-items 60``.
 
 **Response.** A frame of each held-out permissive clip (udacity-city, sam2-coffee; never trained on), a 192x384
@@ -56,8 +59,19 @@ SHIFTS = (-10, -5, 0, 1, 2, 5, 10, 20, 40)
 WINDOW = (192, 384)
 TOP, LEFT = 40, 120  # the window's corner in frame 1 (LEFT >= the largest shift)
 INNER = 20
-NETWORKS = ("synthetic-cpu", "footage-cpu", "campaign/footage-distill-w1-slow/checkpoints/step_00001428.pt")
+NETWORKS = ("synthetic-cpu", "footage-cpu")  # and the campaign's latest checkpoint (latest_campaign_checkpoint)
 OVERFIT_SHIFTS = (3, 8, 14, 20)
+
+
+def latest_campaign_checkpoint() -> list[str]:
+    """The latest checkpoint of the campaign's latest round (``train_distilled_model.LATEST``) as a one-path list,
+    or an empty list while that round has none."""
+    from train_distilled_model import CAMPAIGN, LATEST
+
+    from nccflow.training.trainer import find_latest_checkpoint
+
+    latest = find_latest_checkpoint(CAMPAIGN / LATEST)
+    return [] if latest is None else [str(latest)]
 
 
 def frames() -> list[torch.Tensor]:
@@ -196,7 +210,9 @@ def teacher_items(name: str, steps: int) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--networks", nargs="+", default=list(NETWORKS), help="registry names or checkpoint files")
+    parser.add_argument("--networks", nargs="+", default=None,
+                        help="registry names or checkpoint files (default: synthetic-cpu, footage-cpu and the latest "
+                             "round's latest checkpoint)")
     parser.add_argument("--overfit", type=int, default=0, metavar="N", help="also N steps of the overfit check")
     parser.add_argument("--overfit-from", default="footage-cpu", help="the trained network of the overfit check")
     parser.add_argument("--teacher-items", type=int, default=0, metavar="N",
@@ -207,7 +223,7 @@ def main() -> None:
         teacher_items(args.overfit_from, args.teacher_items)
         print(f"({machine()})")
         return
-    response(args.networks)
+    response(args.networks if args.networks is not None else [*NETWORKS, *latest_campaign_checkpoint()])
     if args.overfit:
         overfit(args.overfit_from, args.overfit)
     print(f"({machine()})")

@@ -86,7 +86,7 @@ class Round:
 # footage-cpu to one flow for every pair, with the term on the output or on every level, while warps of up to 24 px
 # with the term on every level at half the rate keep its reading of 0-10 px and start a response at 20-40 px. Round
 # 6 is that curriculum's first stage in the full mix (teacher pairs, warps up to 24 px, synthetic; paper's terms
-# on), from footage-cpu; the next stage grows the warps from its checkpoint.
+# on), from footage-cpu; round 7 doubles the warps (up to 48 px, objects 32 px) from its last checkpoint (step 2208).
 ROUNDS = {
     "footage-distill": Round("footage-distill", 0.1, "footage-cpu"),
     "footage-distill-w1": Round("footage-distill-w1", 1.0, str(RUN / "checkpoints" / "step_00000658.pt")),
@@ -96,8 +96,11 @@ ROUNDS = {
                                          str(RUN / "checkpoints" / "step_00000658.pt"), warped_per_clip=80),
     "footage-distill-only": Round("footage-distill-only", 1.0, "footage-cpu", paper_terms=False),
     "footage-levels-m24": Round("footage-levels-m24", 1.0, "footage-cpu", 1e-4, distill_levels="all", max_motion=24),
+    "footage-levels-m48": Round("footage-levels-m48", 1.0,
+                                str(CAMPAIGN / "footage-levels-m24" / "checkpoints" / "step_00002208.pt"), 1e-4,
+                                distill_levels="all", max_motion=48),
 }
-LATEST = "footage-levels-m24"
+LATEST = "footage-levels-m48"
 
 
 def clip_specs(root: Path = FOOTAGE / "permissive") -> list[str]:
