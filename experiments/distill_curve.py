@@ -14,6 +14,11 @@ Beside them, ``footage-strided`` (one pair of each held-out clip at strides 4 an
 on, no ground truth): the label-free ``photo`` (mean |grey difference| 0-255 after warping, over the pixels the
 method calls visible) and ``fb`` (forward-backward disagreement, px), averaged over the clips. ``census`` is left
 out: the networks are trained on it.
+
+With ``--hybrid``, the checkpoint's network also runs through the shipped default inference (``footage-cpu``'s
+settings: the network chains, DIS and the homography as candidates, the choice, the refinement;
+``real_motion.DEFAULT_LABEL``), and so does a network that predicts zero flow: what the network adds to the default
+(issue 36's second goal), in the same run.
 """
 
 from __future__ import annotations
@@ -31,10 +36,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from large_motion import SyntheticDriving, WarpedFootage, footage_strided, synthetic_large  # noqa: E402
 from model_card import OpenCVFlow  # noqa: E402
 from paths import SAMPLE_GROUPS, SAMPLES  # noqa: E402
-from real_motion import machine  # noqa: E402
+from real_motion import _SHIPPED, ZeroFlowNetwork, machine  # noqa: E402
 from train_distilled_model import CAMPAIGN, LATEST, ROUNDS  # noqa: E402
 
-from nccflow import load_estimator  # noqa: E402
+from nccflow import Estimator, load_estimator  # noqa: E402
 from nccflow.core.outputs import write_atomic  # noqa: E402
 from nccflow.data import from_spec  # noqa: E402
 from nccflow.evaluation.evaluate import evaluate  # noqa: E402
@@ -43,6 +48,9 @@ from nccflow.training.trainer import find_latest_checkpoint  # noqa: E402
 
 CURVE = Path(__file__).with_suffix(".jsonl")
 SIDES = (256, 384, 512)
+HYBRID = "default inference (footage-cpu's settings)"
+HYBRID_ZERO = f"{HYBRID}, network replaced by zero flow"
+NO_STEP = ("DIS medium", HYBRID_ZERO)  # rows that measure no checkpoint
 LABEL_FREE = ("photo", "fb")
 
 
@@ -96,13 +104,14 @@ def table() -> str:
     lines = [f"| method | step | training h | {' | '.join(names + free)} |",
              "|---|---|---|" + "---|" * (len(names) + len(free))]
     for r in records:
-        step = "-" if r["method"] in ("DIS medium",) or r["method"].startswith("DenseRLOF") else str(r["step"])
+        step = "-" if r["method"] in NO_STEP or r["method"].startswith("DenseRLOF") else str(r["step"])
         hours = "-" if step == "-" else f"{r['training_hours']:.2f}"
-        if step != "-" and r.get("round", "footage-distill") != "footage-distill":
+        if step not in ("-", "0") and r.get("round", "footage-distill") != "footage-distill":  # 0: the start
             step = f"{r['round']} {step}"
         name = f"{r['method']} ({r['label']})" if r["label"] and step != "-" else r["method"]
         gm = r.get("epe_geomean", {})
-        cells = " | ".join([f"{r['epe'][n]:.3f}" + (f" ({gm[n]:.3f})" if n in gm else "") for n in names]
+        cells = " | ".join([f"{r['epe'][n]:.3f}" + (f" ({gm[n]:.3f})" if n in gm else "") if n in r["epe"] else "-"
+                            for n in names]
                            + [f"{r['label_free'][k]:.3f}" if k in r.get("label_free", {}) else "-" for k in free])
         lines.append(f"| {name} | {step} | {hours} | {cells} |")
     return "\n".join(lines)
@@ -113,6 +122,9 @@ def main() -> None:
     parser.add_argument("--round", choices=sorted(ROUNDS), default=LATEST, help=f"the run (default {LATEST})")
     parser.add_argument("--checkpoint", default=None, help="default: the round's latest checkpoint")
     parser.add_argument("--baselines", action="store_true", help="also measure DIS medium and DenseRLOF")
+    parser.add_argument("--hybrid", action="store_true",
+                        help="also the default inference with this network (with --baselines: and with a "
+                             "zero-flow network)")
     parser.add_argument("--label", default="")
     parser.add_argument("--table", action="store_true", help="print the curve as a Markdown table and stop")
     args = parser.parse_args()
@@ -129,6 +141,12 @@ def main() -> None:
                                                                  refine=False, colour_weight=0.0,
                                                                  homography_margins=(0.0, 0.0))
                for s in SIDES}
+    if args.hybrid:
+        network = methods[f"network alone, one pass at {SIDES[0]}"].model
+        methods[HYBRID] = Estimator(network, device="cpu", precision="float32", **_SHIPPED)
+        if args.baselines:  # it measures no checkpoint: a baseline of the default
+            methods[HYBRID_ZERO] = Estimator(ZeroFlowNetwork(network.multiple), device="cpu", precision="float32",
+                                             **_SHIPPED)
     if args.baselines:
         methods = {"DIS medium": OpenCVFlow("dis-medium"),
                    "DenseRLOF (OpenCV-contrib, default parameters)": OpenCVFlow("dense-rlof"), **methods}
@@ -138,7 +156,7 @@ def main() -> None:
         row = {g: round(r["epe"], 3) for g, r in results.items()}
         geomean = {g: round(r["epe_geomean"], 3) for g, r in results.items()}
         record = {"method": name, "source": Path(source).name if Path(source).is_file() else source, "step": step,
-                  "round": args.round, "training_hours": round(campaign_seconds(run, step) / 3600, 3),
+                  "round": args.round, "training_hours": round(campaign_seconds(run, step) / 3600 if Path(source).is_file() else 0.0, 3),
                   "label": args.label,
                   "machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M"), "epe": row, "epe_geomean": geomean,
                   "label_free": label_free(method, held_out),
