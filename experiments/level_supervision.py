@@ -27,7 +27,9 @@ from __future__ import annotations
 
 import argparse
 import copy
+import io
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -37,6 +39,7 @@ from real_motion import machine
 from torch.utils.data import ConcatDataset
 from train_distilled_model import clip_specs
 
+from nccflow.core.outputs import write_atomic
 from nccflow.data import WarpConfig, WarpedFrames, from_spec
 from nccflow.losses.objective import distill_loss, flows_both_ways, upsample_to
 
@@ -148,7 +151,9 @@ def main() -> None:
         train(network, batches(data, args.steps, seed=1), every, args.lr)
         report("levels" if every else "output", network, pairs, images)
         if args.save:
-            torch.save(network.state_dict(), f"{args.save}/{'levels' if every else 'output'}.pt")
+            buffer = io.BytesIO()
+            torch.save(network.state_dict(), buffer)  # then one atomic write: no torn file after a kill
+            write_atomic(Path(args.save) / f"{'levels' if every else 'output'}.pt", buffer.getvalue())
     print(f"({machine()}, {torch.get_num_threads()} threads)")
 
 
