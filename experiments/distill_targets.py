@@ -17,6 +17,12 @@ With ``--checkpoint`` (repeatable; a registry name or a checkpoint file), each n
 size, nothing classical, no refinement) on the same augmented crops: its mean EPE against the target over the valid
 pixels, which is the ``distill`` term of that part (:func:`nccflow.losses.objective.distill_loss` up to its
 robust epsilon). The training log holds only the term of whole mixed batches; this says which part it comes from.
+
+With ``--per-pair`` (and ``--pairs N``, default 6), one row per pair under its part's row: the median and mean of
+the target's length over its valid pixels, each network's EPE and DIS medium's (OpenCV, on the same augmented crop,
+grey): a part's mean can hide that a network improves on its few large motions and loses on its many small ones.
+``distill_targets_round8.txt`` is the output of ``--round footage-levels-m96 --pairs 16 --per-pair --checkpoint
+footage-cpu --checkpoint campaign/footage-levels-m96/checkpoints/step_00002736.pt`` (round 8's last checkpoint).
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 from real_motion import machine
@@ -64,13 +71,28 @@ def network_epe(estimator, images: torch.Tensor, flow: torch.Tensor, valid: torc
     return (predicted - torch.nan_to_num(flow)).norm(dim=0)[ok].mean().item()
 
 
+def dis_epe(images: torch.Tensor, flow: torch.Tensor, valid: torch.Tensor) -> float:
+    """Mean EPE (px) of OpenCV DIS medium on ``images`` (2, 3, H, W) in grey against ``flow`` (2, H, W), over the
+    pixels where ``valid`` (H, W) or (1, H, W) is nonzero and the target is finite."""
+    grey = [(images[k].mean(0).numpy() * 255).round().astype(np.uint8) for k in (0, 1)]
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    predicted = torch.from_numpy(dis.calc(grey[0], grey[1], None)).permute(2, 0, 1)
+    ok = (valid.reshape(flow.shape[-2:]) > 0) & torch.isfinite(flow).all(0)
+    return (predicted - torch.nan_to_num(flow)).norm(dim=0)[ok].mean().item()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", action="append", default=[], help="also the EPE of this network alone")
     parser.add_argument("--round", choices=sorted(ROUNDS), default=LATEST,
                         help=f"the round whose parts and augmentation are drawn (default {LATEST}; "
                              "distill_targets.txt: footage-distill-only)")
+    parser.add_argument("--pairs", type=int, default=PAIRS_PER_PART, help="pairs per part, spread over it")
+    parser.add_argument("--per-pair", action="store_true",
+                        help="also a row per pair: |target| median / mean, each network's EPE and DIS medium's")
     args = parser.parse_args()
+    if args.pairs < 1:
+        parser.error(f"--pairs must be at least 1, got {args.pairs}")
     torch.set_num_threads(1)
     run = ROUNDS[args.round]
     cfg = load_config("footage", overrides=overrides(CAMPAIGN / run.name, run))
@@ -95,8 +117,8 @@ def main() -> None:
         data = from_spec(spec, cfg.data.footage, cfg.data.warped, **synthetic)  # the round's motions
         augmented = AugmentedPairs(data, cfg.augment, targets=True)
         rows = {"stored": [], "augmented": []}
-        sizes, shares, epes = [], [], {c: [] for c in networks}
-        for i in np.linspace(0, len(data) - 1, PAIRS_PER_PART).astype(int):
+        sizes, shares, epes, lines = [], [], {c: [] for c in networks}, []
+        for i in np.linspace(0, len(data) - 1, args.pairs).astype(int):
             sample = data[int(i)]
             valid = sample.get("valid")
             valid = torch.ones(sample["flow"].shape[-2:]) if valid is None else valid.float()
@@ -105,15 +127,20 @@ def main() -> None:
             before, after, share = residuals(item["images"], item["flow"], item["valid"])
             rows["augmented"].append((before, after))
             finite = torch.isfinite(item["flow"]).all(0) & (item["valid"][0] > 0)
-            sizes.append(item["flow"].norm(dim=0)[finite].mean().item())
+            length = item["flow"].norm(dim=0)[finite]
+            sizes.append(length.mean().item())
             shares.append(share)
             for c, estimator in networks.items():
                 epes[c].append(network_epe(estimator, item["images"], item["flow"], item["valid"]))
+            if args.per_pair:
+                cells = "".join(f" {e[-1]:{width}.1f}" for e in epes.values())
+                head = f"  pair {int(i):<5} |target| median {length.median().item():6.1f} mean {length.mean().item():6.1f}"
+                lines.append(f"{head:<89}{cells} DIS medium {dis_epe(item['images'], item['flow'], item['valid']):6.1f}")
         cells = [f"{np.mean([b for b, _ in r]):6.1f} -> {np.mean([a for _, a in r]):5.1f}" for r in rows.values()]
         tail = "".join(f" {np.mean(e):{width}.1f}" for e in epes.values())
         print(f"{name:<32} {cells[0]:>16} {cells[1]:>16} {np.mean(sizes):12.1f} {np.mean(shares):9.2f}{tail}",
-              flush=True)
-    print(f"({PAIRS_PER_PART} pairs per part, spread over it; augmented with the campaign's crop 192x384, flips and "
+              *lines, sep="\n", flush=True)
+    print(f"({args.pairs} pairs per part, spread over it; augmented with the campaign's crop 192x384, flips and "
           f"scale 0.75-1.25; {machine()})")
 
 

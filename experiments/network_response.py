@@ -8,7 +8,9 @@
 campaign/footage-distill-w1-slow/checkpoints/step_00001428.pt`` (round 3's checkpoint, in git history at ad12ce0;
 ``docs/distillation.md`` says how to restore it), ``network_response_round6.txt`` of ``--networks footage-cpu
 campaign/footage-levels-m24/checkpoints/step_00002208.pt`` (round 6, in git history at d574e24),
-``network_response_round7.txt`` of ``--networks campaign/footage-levels-m48/checkpoints/step_00001152.pt`` (round 7),
+``network_response_round7.txt`` of ``--networks campaign/footage-levels-m48/checkpoints/step_00001152.pt`` (round 7,
+in git history at 33c0d8b), ``network_response_round8.txt`` of ``--networks
+campaign/footage-levels-m96/checkpoints/step_00002736.pt`` (round 8),
 ``network_response_teacher.txt`` of ``--teacher-items 60``.
 
 **Response.** A frame of each held-out permissive clip (udacity-city, sam2-coffee; never trained on), a 192x384

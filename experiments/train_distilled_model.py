@@ -86,7 +86,9 @@ class Round:
 # footage-cpu to one flow for every pair, with the term on the output or on every level, while warps of up to 24 px
 # with the term on every level at half the rate keep its reading of 0-10 px and start a response at 20-40 px. Round
 # 6 is that curriculum's first stage in the full mix (teacher pairs, warps up to 24 px, synthetic; paper's terms
-# on), from footage-cpu; round 7 doubles the warps (up to 48 px, objects 32 px) from its last checkpoint (step 2208).
+# on), from footage-cpu; round 7 doubles the warps (up to 48 px, objects 32 px) from its last checkpoint (step 2208),
+# round 8 doubles them again (up to 96 px, objects 64 px) from round 7's last checkpoint (step 1152), and round 9 takes
+# them to the range the campaign first drew (up to 120 px, objects 80 px) from round 8's last (step 2736).
 ROUNDS = {
     "footage-distill": Round("footage-distill", 0.1, "footage-cpu"),
     "footage-distill-w1": Round("footage-distill-w1", 1.0, str(RUN / "checkpoints" / "step_00000658.pt")),
@@ -99,8 +101,14 @@ ROUNDS = {
     "footage-levels-m48": Round("footage-levels-m48", 1.0,
                                 str(CAMPAIGN / "footage-levels-m24" / "checkpoints" / "step_00002208.pt"), 1e-4,
                                 distill_levels="all", max_motion=48),
+    "footage-levels-m96": Round("footage-levels-m96", 1.0,
+                                str(CAMPAIGN / "footage-levels-m48" / "checkpoints" / "step_00001152.pt"), 1e-4,
+                                distill_levels="all", max_motion=96),
+    "footage-levels-m120": Round("footage-levels-m120", 1.0,
+                                 str(CAMPAIGN / "footage-levels-m96" / "checkpoints" / "step_00002736.pt"), 1e-4,
+                                 distill_levels="all", max_motion=120),
 }
-LATEST = "footage-levels-m48"
+LATEST = "footage-levels-m120"
 
 
 def clip_specs(root: Path = FOOTAGE / "permissive") -> list[str]:
