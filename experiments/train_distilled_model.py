@@ -71,6 +71,7 @@ class Round:
     paper_terms: bool = True  # False: the distill term alone (census, smoothness, geometry, self-supervision at 0)
     distill_levels: str = "output"  # "all": the distill term on every decoded level (LossConfig.distill_levels)
     max_motion: float | None = None  # the warps' largest translation (px at 512; objects' 2/3 of it); None: 120/80
+    still: float = 0.0  # the share of warped pairs whose background stays where it is (data.warped.still_probability)
 
 
 # Round 1 pulled the network towards the targets at 0.1, where census pulls 1.2-1.7x harder than distill
@@ -139,6 +140,7 @@ def overrides(out: Path, run: Round) -> list[str]:
             f"loss.distill_levels={run.distill_levels}",
             *([] if run.max_motion is None else [f"data.warped.translation=[0,{run.max_motion:g}]",
                                                  f"data.warped.object_translation=[0,{2 * run.max_motion / 3:g}]"]),
+            *([] if run.still == 0 else [f"data.warped.still_probability={run.still:g}"]),
             *([] if run.paper_terms else [f"loss.{name}=0" for name in PAPER_TERMS])]
 
 

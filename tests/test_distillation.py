@@ -70,6 +70,36 @@ def test_warped_object_occludes_the_background(tennis):
         assert _photo_error(s) < 0.025
 
 
+def test_still_pairs_leave_every_other_draw_as_it_was(tennis):
+    """``still_probability``: that share of pairs keeps its background where it is (zero flow, every background
+    pixel valid; the object still moves), and every other pair is the very pair drawn without it, so that adding
+    still pairs to a round changes nothing else of its data; without them the pairs are those drawn before the
+    option existed."""
+    moving = WarpedFrames(tennis, 24, seed=5)
+    mixed = WarpedFrames(tennis, 24, seed=5, config=WarpConfig(still_probability=0.5))
+    still = 0
+    for i in range(len(mixed)):
+        a, b = moving[i], mixed[i]
+        if torch.equal(a["flow"], b["flow"]):
+            assert torch.equal(a["images"], b["images"]) and torch.equal(a["valid"], b["valid"])
+            continue
+        still += 1
+        speed = b["flow"].norm(dim=0)
+        assert float(speed.median()) == 0.0 and float(a["flow"].norm(dim=0).median()) > 0
+        assert _photo_error(b) < 0.025  # the frames match where nothing moves, up to noise and brightness
+    assert 6 <= still <= 18, still
+    # the draws of rounds already trained (experiments/campaign, resumed exactly) are those 0.8.0 made: these sums
+    # were printed by the code before still_probability existed
+    for i, flow_sum, image_sum, valid in ((0, 7027625.235, 370246.885, 99342), (7, -8498676.18, 301433.089, 80329),
+                                          (13, -1092047.121, 371374.901, 144594)):
+        s = moving[i]
+        assert float(s["flow"].double().sum()) == pytest.approx(flow_sum, rel=1e-6)
+        assert float(s["images"].double().sum()) == pytest.approx(image_sum, rel=1e-6)
+        assert int(s["valid"].sum()) == valid
+    with pytest.raises(ValueError, match="still_probability"):
+        WarpConfig(still_probability=1.5)
+
+
 def test_random_homography_keeps_the_large_motion_split():
     """experiments/large_motion.py's footage-warped split draws its homographies through random_homography with the
     defaults: the same matrix as the split's own definition of 20-200 px, 3 degrees, 5 % zoom."""

@@ -38,6 +38,10 @@ class WarpConfig:
         object_translation: (lo, hi) px of the object's own translation.
         noise: standard deviation of the independent noise added to each frame (images in [0, 1]).
         brightness: the second frame's brightness is scaled by up to 1 +- this (lighting between frames).
+        still_probability: chance that a pair's background does not move at all (the identity instead of the
+            drawn homography; noise, brightness and the object as usual), so that a network also sees still
+            scenes: every drawn homography moves some pixels, by its rotation and zoom, whatever its translation.
+            Drawn from a stream of its own, so that the other draws of a pair do not depend on it.
     """
 
     max_side: int = 512
@@ -50,14 +54,16 @@ class WarpConfig:
     object_translation: tuple[float, float] = (0.0, 80.0)
     noise: float = 0.01
     brightness: float = 0.05
+    still_probability: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("translation", "object_translation", "object_size"):
             lo, hi = getattr(self, name)
             if not 0 <= lo <= hi:
                 raise ValueError(f"{name} must be (lo, hi) with 0 <= lo <= hi, got {getattr(self, name)}")
-        if not 0 <= self.object_probability <= 1:
-            raise ValueError(f"object_probability must be in [0, 1], got {self.object_probability}")
+        for name in ("object_probability", "still_probability"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if self.max_side < 8:
             raise ValueError(f"max_side must be at least 8 px, got {self.max_side}")
         for name in ("rotation", "zoom", "perspective", "noise", "brightness"):
@@ -197,8 +203,9 @@ class WarpedFrames(Dataset):
         rng = np.random.default_rng([self.seed, index])
         frame = _scaled(self.source[index % len(self.source)]["images"][0], cfg.max_side)
         h, w = frame.shape[-2:]
-        sample = warp_pair(frame, random_homography(rng, h, w, cfg.translation, cfg.rotation, cfg.zoom,
-                                                    cfg.perspective))
+        m = random_homography(rng, h, w, cfg.translation, cfg.rotation, cfg.zoom, cfg.perspective)
+        still = np.random.default_rng([self.seed, index, 1]).random() < cfg.still_probability  # a stream of its own
+        sample = warp_pair(frame, np.eye(3) if still else m)
         if rng.random() < cfg.object_probability and len(self.source) > 1:
             other = int(rng.integers(0, len(self.source)))
             texture = _scaled(self.source[other]["images"][0], cfg.max_side)
