@@ -89,7 +89,10 @@ class Round:
 # 6 is that curriculum's first stage in the full mix (teacher pairs, warps up to 24 px, synthetic; paper's terms
 # on), from footage-cpu; round 7 doubles the warps (up to 48 px, objects 32 px) from its last checkpoint (step 2208),
 # round 8 doubles them again (up to 96 px, objects 64 px) from round 7's last checkpoint (step 1152), and round 9 takes
-# them to the range the campaign first drew (up to 120 px, objects 80 px) from round 8's last (step 2736).
+# them to the range the campaign first drew (up to 120 px, objects 80 px) from round 8's last (step 2736). Round 9 read
+# 20-40 px worse than round 8 (network_response_round9.txt), and round 8 invents motion on still teacher pairs
+# (distill_targets_round8.txt): round 10, defined for the next sitting, goes back to round 8's checkpoint and range with
+# a quarter of the warped pairs still (data.warped.still_probability) at half the rate.
 ROUNDS = {
     "footage-distill": Round("footage-distill", 0.1, "footage-cpu"),
     "footage-distill-w1": Round("footage-distill-w1", 1.0, str(RUN / "checkpoints" / "step_00000658.pt")),
@@ -108,8 +111,11 @@ ROUNDS = {
     "footage-levels-m120": Round("footage-levels-m120", 1.0,
                                  str(CAMPAIGN / "footage-levels-m96" / "checkpoints" / "step_00002736.pt"), 1e-4,
                                  distill_levels="all", max_motion=120),
+    "footage-levels-m96-still": Round("footage-levels-m96-still", 1.0,
+                                      str(CAMPAIGN / "footage-levels-m96" / "checkpoints" / "step_00002736.pt"), 5e-5,
+                                      distill_levels="all", max_motion=96, still=0.25),
 }
-LATEST = "footage-levels-m120"
+LATEST = "footage-levels-m96-still"
 
 
 def clip_specs(root: Path = FOOTAGE / "permissive") -> list[str]:
