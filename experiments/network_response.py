@@ -10,7 +10,11 @@ campaign/footage-distill-w1-slow/checkpoints/step_00001428.pt`` (round 3's check
 campaign/footage-levels-m24/checkpoints/step_00002208.pt`` (round 6, in git history at d574e24),
 ``network_response_round7.txt`` of ``--networks campaign/footage-levels-m48/checkpoints/step_00001152.pt`` (round 7,
 in git history at 33c0d8b), ``network_response_round8.txt`` of ``--networks
-campaign/footage-levels-m96/checkpoints/step_00002736.pt`` (round 8),
+campaign/footage-levels-m96/checkpoints/step_00002736.pt`` (round 8), ``network_response_round9.txt`` of ``--networks
+campaign/footage-levels-m120/checkpoints/step_00001970.pt`` (round 9, in git history at 15ccf41),
+``network_response_round10.txt`` of
+``--networks`` round 8's checkpoint, round 10's steps 750 and 2760 (copies taken during the run, not kept) and round 10's
+step 4278 (``campaign/footage-levels-m96-still/checkpoints/step_00004278.pt``),
 ``network_response_teacher.txt`` of ``--teacher-items 60``.
 
 **Response.** A frame of each held-out permissive clip (udacity-city, sam2-coffee; never trained on), a 192x384

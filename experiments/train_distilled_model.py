@@ -91,8 +91,9 @@ class Round:
 # round 8 doubles them again (up to 96 px, objects 64 px) from round 7's last checkpoint (step 1152), and round 9 takes
 # them to the range the campaign first drew (up to 120 px, objects 80 px) from round 8's last (step 2736). Round 9 read
 # 20-40 px worse than round 8 (network_response_round9.txt), and round 8 invents motion on still teacher pairs
-# (distill_targets_round8.txt): round 10, defined for the next sitting, goes back to round 8's checkpoint and range with
-# a quarter of the warped pairs still (data.warped.still_probability) at half the rate.
+# (distill_targets_round8.txt): round 10 goes back to round 8's checkpoint and range with a quarter of the warped pairs
+# still (data.warped.still_probability) at half the rate. It is the best network of the chain on most groups
+# (docs/distillation.md, sitting 6) and still improving: later sittings resume it.
 ROUNDS = {
     "footage-distill": Round("footage-distill", 0.1, "footage-cpu"),
     "footage-distill-w1": Round("footage-distill-w1", 1.0, str(RUN / "checkpoints" / "step_00000658.pt")),
