@@ -24,7 +24,7 @@ grey): a part's mean can hide that a network improves on its few large motions a
 ``distill_targets_round8.txt`` is the output of ``--round footage-levels-m96 --pairs 16 --per-pair --checkpoint
 footage-cpu --checkpoint campaign/footage-levels-m96/checkpoints/step_00002736.pt`` (round 8's last checkpoint); ``distill_targets_round10.txt`` of ``--round footage-levels-m96-still --pairs 16
 --per-pair --checkpoint footage-cpu --checkpoint campaign/footage-levels-m96/checkpoints/step_00002736.pt --checkpoint
-campaign/footage-levels-m96-still/checkpoints/step_00004278.pt`` (round 10's data, a quarter of its warped pairs
+campaign/footage-levels-m96-still/checkpoints/step_00004278.pt`` (in git history at 204ae49; round 10's data, a quarter of its warped pairs
 still, so its warped rows are not round 8's).
 """
 

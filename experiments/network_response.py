@@ -14,7 +14,7 @@ campaign/footage-levels-m96/checkpoints/step_00002736.pt`` (round 8), ``network_
 campaign/footage-levels-m120/checkpoints/step_00001970.pt`` (round 9, in git history at 15ccf41),
 ``network_response_round10.txt`` of
 ``--networks`` round 8's checkpoint, round 10's steps 750 and 2760 (copies taken during the run, not kept) and round 10's
-step 4278 (``campaign/footage-levels-m96-still/checkpoints/step_00004278.pt``),
+step 4278 (``campaign/footage-levels-m96-still/checkpoints/step_00004278.pt``, in git history at 204ae49),
 ``network_response_teacher.txt`` of ``--teacher-items 60``.
 
 **Response.** A frame of each held-out permissive clip (udacity-city, sam2-coffee; never trained on), a 192x384
