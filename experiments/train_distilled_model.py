@@ -72,6 +72,7 @@ class Round:
     distill_levels: str = "output"  # "all": the distill term on every decoded level (LossConfig.distill_levels)
     max_motion: float | None = None  # the warps' largest translation (px at 512; objects' 2/3 of it); None: 120/80
     still: float = 0.0  # the share of warped pairs whose background stays where it is (data.warped.still_probability)
+    power: float = 1.0  # the distill term's per-pixel exponent (LossConfig.distill_power): 1, the end-point error
 
 
 # Round 1 pulled the network towards the targets at 0.1, where census pulls 1.2-1.7x harder than distill
@@ -93,7 +94,10 @@ class Round:
 # 20-40 px worse than round 8 (network_response_round9.txt), and round 8 invents motion on still teacher pairs
 # (distill_targets_round8.txt): round 10 goes back to round 8's checkpoint and range with a quarter of the warped pairs
 # still (data.warped.still_probability) at half the rate. It is the best network of the chain on most groups
-# (docs/distillation.md, sitting 6) and still improving: later sittings resume it.
+# (docs/distillation.md, sitting 6), but from its step 4278 to 5152 it lost small motion again (a still teacher pair
+# 10.9 -> 20.4 px, distill_targets_round11.txt) while the larger errors of the warped pairs, tens of px, set the
+# term's mean. Round 11 goes on from round 10's step 4278 with the one change of PWC-Net's robust penalty (the
+# distance to the power 0.4, at weight 1/0.4 so that a 1 px error pulls as before and a 50 px one ten times less).
 ROUNDS = {
     "footage-distill": Round("footage-distill", 0.1, "footage-cpu"),
     "footage-distill-w1": Round("footage-distill-w1", 1.0, str(RUN / "checkpoints" / "step_00000658.pt")),
@@ -115,8 +119,11 @@ ROUNDS = {
     "footage-levels-m96-still": Round("footage-levels-m96-still", 1.0,
                                       str(CAMPAIGN / "footage-levels-m96" / "checkpoints" / "step_00002736.pt"), 5e-5,
                                       distill_levels="all", max_motion=96, still=0.25),
+    "footage-levels-m96-robust": Round("footage-levels-m96-robust", 2.5,
+                                       str(CAMPAIGN / "footage-levels-m96-still" / "checkpoints" / "step_00004278.pt"),
+                                       5e-5, distill_levels="all", max_motion=96, still=0.25, power=0.4),
 }
-LATEST = "footage-levels-m96-still"
+LATEST = "footage-levels-m96-robust"
 
 
 def clip_specs(root: Path = FOOTAGE / "permissive") -> list[str]:
@@ -144,7 +151,7 @@ def overrides(out: Path, run: Round) -> list[str]:
             f"loss.distill={run.distill}", f"optim.lr={run.lr}", "optim.batch_size=4", f"optim.steps={STEPS}",
             "optim.schedule=exponential", "optim.decay_after=15000", "optim.decay_every=5000",
             "val_every=1000", "checkpoint_every=250", "keep_last=2", "log_every=50",
-            f"loss.distill_levels={run.distill_levels}",
+            f"loss.distill_levels={run.distill_levels}", f"loss.distill_power={run.power:g}",
             *([] if run.max_motion is None else [f"data.warped.translation=[0,{run.max_motion:g}]",
                                                  f"data.warped.object_translation=[0,{2 * run.max_motion / 3:g}]"]),
             *([] if run.still == 0 else [f"data.warped.still_probability={run.still:g}"]),

@@ -2,6 +2,7 @@
 training batches that carry target flows (``data.flow_targets``)."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -16,7 +17,7 @@ from nccflow.inference.teacher import teacher_flow, write_teacher_pairs
 from nccflow.losses.objective import LossConfig, UnsupervisedObjective, distill_loss, upsample_to
 from nccflow.models import build_model
 from nccflow.training.batches import AugmentedPairs
-from nccflow.training.config import SMALL_PWC, AugmentConfig
+from nccflow.training.config import SMALL_PWC, AugmentConfig, load_config
 
 TENNIS = FOOTAGE / "permissive" / "davis-tennis"
 
@@ -202,6 +203,41 @@ def test_distill_loss_against_a_float64_loop():
                 count += float(valid[b, 0, y, x])
     assert float(distill_loss(flow, target, valid)) == pytest.approx(total / count, rel=1e-5)
     assert float(distill_loss(flow, target, torch.zeros_like(valid))) == 0.0
+
+
+def test_distill_power_is_the_robust_penalty_of_each_pixel_distance():
+    """``LossConfig.distill_power`` q: the mean of d^q over the valid pixels (PWC-Net's robust form), whose pull on a
+    pixel falls as its error grows (gradient q d^(q-1)); q = 1 is the end-point error; the preset's override reaches
+    the term."""
+    g = torch.Generator().manual_seed(1)
+    flow, target = 5 * torch.randn(2, 2, 5, 7, generator=g), 5 * torch.randn(2, 2, 5, 7, generator=g)
+    valid = (torch.rand(2, 1, 5, 7, generator=g) > 0.4).float()
+    d = ((flow.double() - target.double()) ** 2).sum(1, keepdim=True).add(1e-6).sqrt()
+    expected = float((d**0.4 * valid.double()).sum() / valid.double().sum())
+    assert float(distill_loss(flow, target, valid, power=0.4)) == pytest.approx(expected, rel=1e-5)
+    assert float(distill_loss(flow, target, valid, power=1.0)) == pytest.approx(float(distill_loss(flow, target, valid)))
+    # one pixel 1 px off and one 50 px off: at q = 0.4 the far one pulls 50^-0.6 as hard, at q = 1 as hard
+    flow = torch.zeros(1, 2, 1, 2, requires_grad=True)
+    target = torch.tensor([[[[1.0, 50.0]], [[0.0, 0.0]]]])
+    for power, ratio in ((0.4, 50**-0.6), (1.0, 1.0)):
+        (grad,) = torch.autograd.grad(distill_loss(flow, target, torch.ones(1, 1, 1, 2), power=power), flow)
+        assert float(grad[0, 0, 0, 1] / grad[0, 0, 0, 0]) == pytest.approx(ratio, rel=1e-3)
+    for bad in (0.0, -1.0, 1.5):
+        with pytest.raises(ValueError, match="distill_power must be in"):
+            LossConfig(distill_power=bad)
+    cfg = load_config("footage", overrides=["loss.distill=2.5", "loss.distill_power=0.4", "loss.distill_levels=all"])
+    assert (cfg.loss.distill_power, cfg.loss.distill) == (0.4, 2.5)
+    torch.manual_seed(0)
+    net = build_model("pwc", **{**SMALL_PWC, "zero_heads": False}).eval()
+    x1, x2 = torch.rand(1, 3, 64, 64), torch.rand(1, 3, 64, 64)
+    targets = {"flow": torch.full((1, 2, 64, 64), 4.0), "valid": torch.ones(1, 1, 64, 64)}
+    objective = UnsupervisedObjective(replace(cfg.loss, selfsup=0))
+    _, terms = objective(net, x1, x2, 0, targets=targets)
+    with torch.no_grad():
+        levels = net(x1, x2)
+    per_level = [float(distill_loss(upsample_to(f, (64, 64)), targets["flow"], targets["valid"], power=0.4))
+                 for f in levels]
+    assert float(terms["distill"]) == pytest.approx(np.mean(per_level), rel=1e-5)
 
 
 def test_distill_term_joins_the_objective_only_with_targets_and_weight():

@@ -62,6 +62,12 @@ class LossConfig:
             the output itself weighs 1/L of ``distill`` (L levels: 4 for the CPU models); PWC-Net's weights
             (0.32 ... 0.005 on sums over each level's own pixels) weigh the finest level most, about 4:2:1:1:1 per
             image pixel from the finest.
+        distill_power: the exponent q of the ``distill`` term's per-pixel penalty d^q (d: end-point distance, px;
+            :func:`distill_loss`). 1 (the default) is the mean end-point distance; q < 1 is PWC-Net's robust
+            fine-tuning loss (q = 0.4 there, on the L1 distance), which weighs a pixel's error less the larger it
+            is, so that a few pixels far off (large motion, a teacher's outliers) do not drown the sub-pixel error
+            of small motion. Its gradient at d is q d^(q-1): at q = 0.4 a weight of 1/q keeps the pull of a 1 px
+            error.
     """
 
     census: float = 1.0
@@ -81,6 +87,7 @@ class LossConfig:
     occlusion_after_steps: int = 0
     distill: float = 0.0
     distill_levels: str = "output"
+    distill_power: float = 1.0
 
     def __post_init__(self) -> None:
         if self.occlusion not in OCCLUSION_METHODS:
@@ -89,6 +96,8 @@ class LossConfig:
             raise ValueError(f"penalty must be one of {PENALTIES}, got {self.penalty!r}")
         if self.distill_levels not in DISTILL_LEVELS:
             raise ValueError(f"distill_levels must be one of {DISTILL_LEVELS}, got {self.distill_levels!r}")
+        if not 0 < self.distill_power <= 1:
+            raise ValueError(f"distill_power must be in (0, 1], got {self.distill_power}")
         if self.smooth_order not in (1, 2):
             raise ValueError(f"smooth_order must be 1 or 2, got {self.smooth_order}")
         for name in (*WEIGHTS, "distill"):
@@ -282,36 +291,41 @@ def selfsup_term(ctx: LossContext) -> Tensor:
     return 0.5 * (forward + backward)
 
 
-def distill_loss(flow: Tensor, target: Tensor, valid: Tensor, eps: float = 1e-3) -> Tensor:
-    """Mean end-point distance between ``flow`` and ``target`` over the ``valid`` pixels:
-    sum_p v(p) sqrt(|f(p) - t(p)|^2 + eps^2) / sum_p v(p) (px; 0 where nothing is valid). Pixels whose target is
-    not finite count as not valid, whatever ``valid`` says there.
+def distill_loss(flow: Tensor, target: Tensor, valid: Tensor, eps: float = 1e-3, power: float = 1.0) -> Tensor:
+    """Mean end-point distance between ``flow`` and ``target`` over the ``valid`` pixels, each raised to ``power``:
+    sum_p v(p) d(p)^q / sum_p v(p) with d(p) = sqrt(|f(p) - t(p)|^2 + eps^2) (px^q; 0 where nothing is valid). At
+    q = 1 it is the mean end-point error; q < 1 is a robust penalty in the form of PWC-Net's fine-tuning loss
+    (:attr:`LossConfig.distill_power`; not in the NccFlow paper). Pixels whose target is not finite count as not
+    valid, whatever ``valid`` says there.
 
     Args:
-        flow, target: (B, 2, H, W) px. valid: (B, 1, H, W) weights in [0, 1].
+        flow, target: (B, 2, H, W) px. valid: (B, 1, H, W) weights in [0, 1]. power: q in (0, 1].
     """
     # A target that is not finite (a homography's flow through the line at infinity, a teacher's overflow) is not
     # valid, and an invalid pixel must not reach the sum: inf x 0 is NaN.
     valid = torch.where(torch.isfinite(target).all(1, keepdim=True), valid, torch.zeros_like(valid))
     target = torch.where(valid > 0, target, flow.detach())
     dist = ((flow - target) ** 2).sum(1, keepdim=True).add(eps**2).sqrt()
+    if power != 1.0:
+        dist = dist.pow(power)
     return (dist * valid).sum() / valid.sum().clamp_min(1.0)
 
 
 def distill_term(ctx: LossContext) -> Tensor:
-    """The ``distill`` term: :func:`distill_loss` of the forward flow at the image size against the batch's
-    target flow (zero where the batch has no targets). With ``distill_levels="all"``, the mean of that loss over
-    every decoded level, each level's flow brought to the image size (:func:`upsample_to`, px of the image)."""
+    """The ``distill`` term: :func:`distill_loss` (at :attr:`LossConfig.distill_power`) of the forward flow at the
+    image size against the batch's target flow (zero where the batch has no targets). With ``distill_levels="all"``,
+    the mean of that loss over every decoded level, each level's flow brought to the image size (:func:`upsample_to`,
+    px of the image)."""
     if ctx.targets is None:
         return ctx.flows["fw"].new_zeros(())
     target, valid = ctx.targets["flow"].float(), ctx.targets["valid"].float()
     if ctx.config.distill_levels == "output":
-        return distill_loss(ctx.flows["fw"], target, valid)
+        return distill_loss(ctx.flows["fw"], target, valid, power=ctx.config.distill_power)
     if ctx.levels is None:
         raise ValueError("distill_levels='all' needs the context's levels (UnsupervisedObjective.context builds them)")
     size = tuple(target.shape[-2:])
     flows = [ctx.flows["fw"], *(upsample_to(f.float(), size) for f in ctx.levels["fw"][1:])]
-    return torch.stack([distill_loss(f, target, valid) for f in flows]).mean()
+    return torch.stack([distill_loss(f, target, valid, power=ctx.config.distill_power) for f in flows]).mean()
 
 
 # The terms of eq. (3), in order; their weights are the LossConfig fields a1..a5.
