@@ -25,7 +25,11 @@ grey): a part's mean can hide that a network improves on its few large motions a
 footage-cpu --checkpoint campaign/footage-levels-m96/checkpoints/step_00002736.pt`` (round 8's last checkpoint); ``distill_targets_round10.txt`` of ``--round footage-levels-m96-still --pairs 16
 --per-pair --checkpoint footage-cpu --checkpoint campaign/footage-levels-m96/checkpoints/step_00002736.pt --checkpoint
 campaign/footage-levels-m96-still/checkpoints/step_00004278.pt`` (in git history at 204ae49; round 10's data, a quarter of its warped pairs
-still, so its warped rows are not round 8's).
+still, so its warped rows are not round 8's); ``distill_targets_round11.txt`` of ``--round footage-levels-m96-robust
+--pairs 16 --per-pair --checkpoint footage-cpu --checkpoint campaign/footage-levels-m96-still/checkpoints/step_00004278.pt
+--checkpoint campaign/footage-levels-m96-still/checkpoints/step_00005152.pt --checkpoint
+campaign/footage-levels-m96-robust/checkpoints/step_00003547.pt`` (round 10's two at 204ae49 and 719932d; round 11's
+data are round 10's, so the rows compare).
 """
 
 from __future__ import annotations

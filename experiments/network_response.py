@@ -15,6 +15,9 @@ campaign/footage-levels-m120/checkpoints/step_00001970.pt`` (round 9, in git his
 ``network_response_round10.txt`` of
 ``--networks`` round 8's checkpoint, round 10's steps 750 and 2760 (copies taken during the run, not kept) and round 10's
 step 4278 (``campaign/footage-levels-m96-still/checkpoints/step_00004278.pt``, in git history at 204ae49),
+``network_response_round11.txt`` of ``--networks`` round 10's steps 4278 and 5152 (in git history at 719932d), round
+11's steps 750 and 2000 (copies taken during the run, not kept) and its step 3547
+(``campaign/footage-levels-m96-robust/checkpoints/step_00003547.pt``),
 ``network_response_teacher.txt`` of ``--teacher-items 60``.
 
 **Response.** A frame of each held-out permissive clip (udacity-city, sam2-coffee; never trained on), a 192x384
@@ -125,7 +128,7 @@ def response(names) -> None:
     images = frames()
     print(f"median predicted x flow (px) on real frames moved right by d px (left for d < 0) ({', '.join(CLIPS)}; {WINDOW[0]}x"
           f"{WINDOW[1]} windows)")
-    print(f"{'method':<62} {'clip':<14} " + " ".join(f"{f'd={d}':>7}" for d in SHIFTS))
+    print(f"{'method':<66} {'clip':<14} " + " ".join(f"{f'd={d}':>7}" for d in SHIFTS))
     dis = OpenCVFlow("dis-medium")
     for label, method in [("DIS medium", dis), *((n, network_alone(n)) for n in names)]:
         for clip, frame in zip(CLIPS, images):
@@ -134,7 +137,7 @@ def response(names) -> None:
                 a, b = moved(frame, d)
                 flow = method.predict_batch(a, b).flow
                 cells.append(f"{median_x(flow):7.1f}")
-            print(f"{label[-62:]:<62} {clip:<14} " + " ".join(cells), flush=True)
+            print(f"{label[-66:]:<66} {clip:<14} " + " ".join(cells), flush=True)
     print("\nthe network's cost volume: x displacement (cells) of the highest mean correlation, at 1/4 and 1/8 "
           "(expected: d/4 and d/8 rounded, within +-4)")
     for name in names:
@@ -142,7 +145,7 @@ def response(names) -> None:
         for clip, frame in zip(CLIPS, images):
             peaks = [f"{cost_peak(network, *moved(frame, d), 2):>3}/{cost_peak(network, *moved(frame, d), 3):<3}"
                      for d in SHIFTS]
-            print(f"{name[-62:]:<62} {clip:<14} " + " ".join(f"{p:>7}" for p in peaks), flush=True)
+            print(f"{name[-66:]:<66} {clip:<14} " + " ".join(f"{p:>7}" for p in peaks), flush=True)
 
 
 def overfit(name: str, steps: int) -> None:
