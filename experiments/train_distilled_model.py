@@ -98,6 +98,8 @@ class Round:
 # 10.9 -> 20.4 px, distill_targets_round11.txt) while the larger errors of the warped pairs, tens of px, set the
 # term's mean. Round 11 goes on from round 10's step 4278 with the one change of PWC-Net's robust penalty (the
 # distance to the power 0.4, at weight 1/0.4 so that a 1 px error pulls as before and a 50 px one ten times less).
+# It won back the small motion and held-out footage and gave up part of round 10's KITTI and warped-pan figures
+# (docs/distillation.md, sitting 7); it was still improving, so later sittings resume it.
 ROUNDS = {
     "footage-distill": Round("footage-distill", 0.1, "footage-cpu"),
     "footage-distill-w1": Round("footage-distill-w1", 1.0, str(RUN / "checkpoints" / "step_00000658.pt")),
