@@ -2,6 +2,7 @@
 
     python experiments/distill_curve.py [--checkpoint PATH] [--label TEXT]   # appends one line to the curve
     python experiments/distill_curve.py --table                              # the curve as a Markdown table
+    python experiments/distill_curve.py --hours                              # training hours per round, in all
 
 Runs the network alone (one pass at a longer side of 256, 384 and 512 px, float32, nothing classical, no refinement) of
 the campaign's latest checkpoint (or ``--checkpoint``; ``footage-cpu`` gives the campaign's starting point) on every
@@ -94,6 +95,18 @@ def campaign_seconds(run: Path, step: int) -> float:
     return seconds
 
 
+def hours() -> str:
+    """Each round's training hours up to its last logged step (its own steps only, :func:`training_seconds`) and the
+    campaign's total: the "h of training in all" of ``docs/distillation.md`` (``campaign_hours.txt``)."""
+    lines, total = [], 0.0
+    for run in sorted(path.parent for path in CAMPAIGN.glob("*/metrics.jsonl")):
+        last = max(json.loads(line).get("step", 0) for line in (run / "metrics.jsonl").read_text().splitlines() if line)
+        seconds = training_seconds(run, last)
+        total += seconds
+        lines.append(f"{run.name:<32} step {last:6d}  {seconds / 3600:6.2f} h")
+    return "\n".join([*lines, f"{'all rounds':<32} {'':11}  {total / 3600:6.2f} h"])
+
+
 def table() -> str:
     """The curve as the Markdown table docs/distillation.md shows: one row per measurement, per-image mean EPE per
     group, with the per-pair geometric mean in brackets where it was measured, then the held-out label-free figures
@@ -127,9 +140,14 @@ def main() -> None:
                              "zero-flow network)")
     parser.add_argument("--label", default="")
     parser.add_argument("--table", action="store_true", help="print the curve as a Markdown table and stop")
+    parser.add_argument("--hours", action="store_true",
+                        help="print each round's training hours (its own steps, from metrics.jsonl) and their sum, and stop")
     args = parser.parse_args()
     if args.table:
         print(table())
+        return
+    if args.hours:
+        print(hours())
         return
     torch.set_num_threads(min(2, torch.get_num_threads()))
     run = CAMPAIGN / args.round
