@@ -238,6 +238,9 @@ def test_distill_power_is_the_robust_penalty_of_each_pixel_distance():
     per_level = [float(distill_loss(upsample_to(f, (64, 64)), targets["flow"], targets["valid"], power=0.4))
                  for f in levels]
     assert float(terms["distill"]) == pytest.approx(np.mean(per_level), rel=1e-5)
+    output = UnsupervisedObjective(replace(cfg.loss, selfsup=0, distill_levels="output"))(net, x1, x2, 0,
+                                                                                           targets=targets)[1]
+    assert float(output["distill"]) == pytest.approx(per_level[0], rel=1e-5)
 
 
 def test_distill_term_joins_the_objective_only_with_targets_and_weight():
