@@ -99,7 +99,10 @@ class Round:
 # term's mean. Round 11 goes on from round 10's step 4278 with the one change of PWC-Net's robust penalty (the
 # distance to the power 0.4, at weight 1/0.4 so that a 1 px error pulls as before and a 50 px one ten times less).
 # It won back the small motion and held-out footage and gave up part of round 10's KITTI and warped-pan figures
-# (docs/distillation.md, sitting 7); it was still improving, so later sittings resume it.
+# (docs/distillation.md, sitting 7). Its synthetic validation stayed at 27-28 px from step 1000 to 4000 while the
+# per-batch distill term swung 1.6-3.1 at a constant rate, the picture of a rate too high to settle: round 12 goes
+# on from round 11's step 4507 with the one change of a quarter of the rate (1.25e-5), the step UFlow's schedule
+# takes late in training, to measure what annealing alone adds.
 ROUNDS = {
     "footage-distill": Round("footage-distill", 0.1, "footage-cpu"),
     "footage-distill-w1": Round("footage-distill-w1", 1.0, str(RUN / "checkpoints" / "step_00000658.pt")),
@@ -124,8 +127,12 @@ ROUNDS = {
     "footage-levels-m96-robust": Round("footage-levels-m96-robust", 2.5,
                                        str(CAMPAIGN / "footage-levels-m96-still" / "checkpoints" / "step_00004278.pt"),
                                        5e-5, distill_levels="all", max_motion=96, still=0.25, power=0.4),
+    "footage-levels-m96-robust-slow": Round("footage-levels-m96-robust-slow", 2.5,
+                                            str(CAMPAIGN / "footage-levels-m96-robust" / "checkpoints"
+                                                / "step_00004507.pt"),
+                                            1.25e-5, distill_levels="all", max_motion=96, still=0.25, power=0.4),
 }
-LATEST = "footage-levels-m96-robust"
+LATEST = "footage-levels-m96-robust-slow"
 
 
 def clip_specs(root: Path = FOOTAGE / "permissive") -> list[str]:

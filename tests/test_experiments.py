@@ -1,5 +1,5 @@
-"""The ablation script's bookkeeping: budgets kept apart on resume, and the verdicts it writes into
-docs/results.md, on hand-made records with known answers."""
+"""The experiment scripts' own logic: the ablation script's bookkeeping (budgets kept apart on resume, the verdicts
+it writes into docs/results.md, on hand-made records with known answers) and the campaign's checkpoint averaging."""
 
 import importlib.util
 import json
@@ -71,3 +71,46 @@ def test_plot_writes_a_png(ablation, tmp_path):
     out = tmp_path / "ablation.png"
     ablation.plot(_records({"baseline": [5.0, 5.1], "nccflow": [4.0, 4.2]}), ZERO, out)
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+AVERAGE = Path(__file__).resolve().parents[1] / "experiments" / "average_checkpoints.py"
+
+
+def test_average_checkpoints_writes_the_mean_network_and_refuses_another(tmp_path):
+    """experiments/average_checkpoints.py, run as the campaign runs it (a real process on real checkpoint files):
+    every weight is the mean of the inputs', the file loads as a network, holds no optimiser state (it is measured,
+    never resumed) and records its members; a checkpoint of another network is refused with one line naming it."""
+    import subprocess
+    import sys
+
+    import torch
+
+    from nccflow.models import build_model
+    from nccflow.models.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
+
+    paths = []
+    for step, seed in ((100, 0), (200, 1), (300, 2)):
+        torch.manual_seed(seed)
+        net = build_model("pwc")
+        paths.append(save_checkpoint(tmp_path / f"step_{step}.pt", "pwc", {}, net.state_dict(), step=step,
+                                     optimizer={"state": {}, "param_groups": []}))
+    out = tmp_path / "mean.pt"
+    done = subprocess.run([sys.executable, str(AVERAGE), str(out), *map(str, paths)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    data = load_checkpoint(out)
+    members = [load_checkpoint(p)["state_dict"] for p in paths]
+    for key, value in data["state_dict"].items():
+        if value.is_floating_point():
+            torch.testing.assert_close(value, sum(m[key] for m in members) / 3, rtol=1e-6, atol=1e-7)
+    some = next(k for k, v in data["state_dict"].items() if v.is_floating_point() and v.numel() > 1)
+    assert not torch.equal(data["state_dict"][some], members[-1][some])  # not the last member passed through
+    assert data["step"] == 300 and "optimizer" not in data
+    assert [m["step"] for m in data["averaged_from"]] == [100, 200, 300]
+    model_from_checkpoint(data, out)
+
+    other = save_checkpoint(tmp_path / "other.pt", "pwc", {"num_levels": 4}, build_model("pwc", num_levels=4)
+                            .state_dict(), step=1)
+    refused = subprocess.run([sys.executable, str(AVERAGE), str(tmp_path / "x.pt"), str(paths[0]), str(other)],
+                             capture_output=True, text=True)
+    assert refused.returncode != 0 and "other.pt" in refused.stderr and "another network" in refused.stderr
+    assert len(refused.stderr.strip().splitlines()) == 1 and not (tmp_path / "x.pt").exists()
