@@ -41,7 +41,7 @@ import cv2
 import numpy as np
 import torch
 from real_motion import machine
-from train_distilled_model import CAMPAIGN, LATEST, ROUNDS, TEACHER, clip_specs, overrides
+from train_distilled_model import CAMPAIGN, LATEST, ROUNDS, clip_specs, overrides
 
 from nccflow import load_estimator
 from nccflow.core.warping import backward_warp
@@ -107,7 +107,7 @@ def main() -> None:
     networks = {c: load_estimator(c, device="cpu", precision="float32", max_side=crop, coarse_to_fine=(),
                                   starts=("zero",), classical=(), refine=False, colour_weight=0.0,
                                   homography_margins=(0.0, 0.0)) for c in args.checkpoint}
-    parts = {"teacher (DenseRLOF)": f"teacher:{TEACHER}"}
+    parts = {"teacher (DenseRLOF)" if run.teacher == "rlof" else "teacher (ensemble)": f"teacher:{run.teacher_folder}"}
     parts |= {f"warped {spec.split('/')[-1]}": f"warped:{run.warped_per_clip}:{k}:{spec}"
               for k, spec in enumerate(clip_specs())}
     parts["synthetic"] = "synthetic:800:0"

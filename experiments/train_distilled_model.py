@@ -11,7 +11,10 @@ What it trains on (no ground truth of any benchmark, no frame of a held-out clip
 1. ``teacher``: pairs of the five training clips of ``footage-cpu`` (``train_footage_model.TRAIN_CLIPS``) at frame
    strides 1, 2, 4 and 8 (small to large real motion), scaled to a longer side of 512 px, labelled by OpenCV-contrib's
    DenseRLOF where its forward and backward flows agree (:func:`nccflow.inference.teacher.teacher_flow`). Written
-   once to ``runs/teacher-rlof`` (deterministic; about 0.7 s a pair on the 2-core machine), never committed.
+   once to ``runs/teacher-rlof`` (deterministic; about 0.7 s a pair on the 2-core machine), never committed. A round
+   whose ``teacher`` is a checkpoint labels the same pairs with that network's whole default inference instead (its
+   passes, DIS and the homography as candidates, the choice, the refinement: the ensemble, with the better network
+   in it), written once to ``runs/teacher-ROUND-STEP``.
 2. ``warped``: frames of the same clips moved by random homographies (up to 120 px at 512 px) with, in 60 % of the
    pairs, a second real region moving on its own (:class:`nccflow.data.WarpedFrames`): exact flow and occlusions
    on real texture, blur and compression.
@@ -39,6 +42,7 @@ from paths import FOOTAGE, ROOT
 from torch.utils.data import Subset
 from train_footage_model import TRAIN_CLIPS
 
+from nccflow import load_estimator
 from nccflow.data import from_spec
 from nccflow.data.teacher import TEACHER_MANIFEST
 from nccflow.inference.teacher import write_teacher_pairs
@@ -73,6 +77,17 @@ class Round:
     max_motion: float | None = None  # the warps' largest translation (px at 512; objects' 2/3 of it); None: 120/80
     still: float = 0.0  # the share of warped pairs whose background stays where it is (data.warped.still_probability)
     power: float = 1.0  # the distill term's per-pixel exponent (LossConfig.distill_power): 1, the end-point error
+    teacher: str = "rlof"  # who labels the teacher pairs: "rlof" (DenseRLOF), or a checkpoint whose network runs
+    # through footage-cpu's default inference (the ensemble teacher)
+
+    @property
+    def teacher_folder(self) -> Path:
+        """Where the round's teacher pairs are cached: ``runs/teacher-rlof``, or ``runs/teacher-ROUND-STEP`` for a
+        checkpoint ``experiments/campaign/ROUND/checkpoints/step_STEP.pt``."""
+        if self.teacher == "rlof":
+            return TEACHER
+        path = Path(self.teacher)
+        return ROOT / "runs" / f"teacher-{path.parent.parent.name}-{int(path.stem.split('_')[-1])}"
 
 
 # Round 1 pulled the network towards the targets at 0.1, where census pulls 1.2-1.7x harder than distill
@@ -102,7 +117,10 @@ class Round:
 # (docs/distillation.md, sitting 7). Its synthetic validation stayed at 27-28 px from step 1000 to 4000 while the
 # per-batch distill term swung 1.6-3.1 at a constant rate, the picture of a rate too high to settle: round 12 goes
 # on from round 11's step 4507 with the one change of a quarter of the rate (1.25e-5), the step UFlow's schedule
-# takes late in training, to measure what annealing alone adds.
+# takes late in training, to measure what annealing alone adds. Round 13 is the issue's iteration: the teacher pairs
+# labelled again by the ensemble with round 11's step 4507 in it (footage-cpu's default inference with that network:
+# through it that network scores best of the campaign on Chairs, KITTI and synthetic-large, docs/distillation.md,
+# sitting 8), round 12's rate, from round 11's step 4507.
 ROUNDS = {
     "footage-distill": Round("footage-distill", 0.1, "footage-cpu"),
     "footage-distill-w1": Round("footage-distill-w1", 1.0, str(RUN / "checkpoints" / "step_00000658.pt")),
@@ -131,6 +149,12 @@ ROUNDS = {
                                             str(CAMPAIGN / "footage-levels-m96-robust" / "checkpoints"
                                                 / "step_00004507.pt"),
                                             1.25e-5, distill_levels="all", max_motion=96, still=0.25, power=0.4),
+    "footage-levels-m96-ensemble": Round("footage-levels-m96-ensemble", 2.5,
+                                         str(CAMPAIGN / "footage-levels-m96-robust" / "checkpoints"
+                                             / "step_00004507.pt"),
+                                         1.25e-5, distill_levels="all", max_motion=96, still=0.25, power=0.4,
+                                         teacher=str(CAMPAIGN / "footage-levels-m96-robust" / "checkpoints"
+                                                     / "step_00004507.pt")),
 }
 LATEST = "footage-levels-m96-robust-slow"
 
@@ -148,13 +172,24 @@ def teacher_pairs():
             yield from Subset(clip, picks)
 
 
-def train_spec(warped_per_clip: int = WARPED_PER_CLIP) -> str:
+def train_spec(warped_per_clip: int = WARPED_PER_CLIP, teacher: Path = TEACHER) -> str:
     warped = [f"warped:{warped_per_clip}:{k}:{spec}" for k, spec in enumerate(clip_specs())]
-    return "+".join([f"teacher:{TEACHER}", *warped, "synthetic:800:0"])
+    return "+".join([f"teacher:{teacher}", *warped, "synthetic:800:0"])
+
+
+def teacher_method(run: Round):
+    """What labels ``run``'s teacher pairs: ``"rlof"``, or the round's teacher checkpoint's network through the
+    shipped default inference (footage-cpu's settings, float32 on the CPU), as a flow function."""
+    if run.teacher == "rlof":
+        return "rlof"
+    network = load_estimator(run.teacher, device="cpu", precision="float32").model
+    estimator = load_estimator("footage-cpu", device="cpu", precision="float32").with_model(network)
+    return lambda image1, image2: estimator.predict_batch(image1, image2).flow
 
 
 def overrides(out: Path, run: Round) -> list[str]:
-    return [f"data.train={train_spec(run.warped_per_clip)}", "data.val=synthetic:32:3000", "data.flow_targets=true",
+    return [f"data.train={train_spec(run.warped_per_clip, run.teacher_folder)}", "data.val=synthetic:32:3000",
+            "data.flow_targets=true",
             "data.synthetic.size=[256,448]", "data.workers=1", f"init_from={run.init_from}", f"out_dir={out}",
             "tensorboard=false", "augment.geometric.crop_size=[192,384]", "augment.geometric.scale_range=[0.75,1.25]",
             f"loss.distill={run.distill}", f"optim.lr={run.lr}", "optim.batch_size=4", f"optim.steps={STEPS}",
@@ -185,6 +220,8 @@ def main() -> None:
     parser.add_argument("--minutes", type=float, default=None,
                         help="stop this sitting after the first step past M minutes of training (checkpoint saved)")
     parser.add_argument("--weights", action="store_true", help="only write the weights from the latest checkpoint")
+    parser.add_argument("--teacher-only", action="store_true",
+                        help="only write (or complete) the round's teacher pairs, then stop")
     parser.add_argument("--round", choices=sorted(ROUNDS), default=LATEST, help=f"the run (default {LATEST})")
     parser.add_argument("--out", type=Path, default=None, help="the run folder (default experiments/campaign/ROUND)")
     args = parser.parse_args()
@@ -195,11 +232,17 @@ def main() -> None:
         write_weights(args.out)
         return
     info = {"clips": clip_specs(), "strides": list(STRIDES)}
-    manifest = TEACHER / TEACHER_MANIFEST
+    folder = run.teacher_folder
+    manifest = folder / TEACHER_MANIFEST
     done = json.loads(manifest.read_text()) if manifest.is_file() else {}
-    if {k: done.get(k) for k in info} != info or len(list(TEACHER.glob("[0-9]*.npz"))) != done.get("pairs"):
-        write_teacher_pairs(teacher_pairs(), TEACHER, "rlof", max_side=512, info=info)  # resumes a partial folder
-    print(f"{TEACHER}: {json.loads(manifest.read_text())['pairs']} teacher pairs", flush=True)
+    if {k: done.get(k) for k in info} != info or len(list(folder.glob("[0-9]*.npz"))) != done.get("pairs"):
+        name = ("rlof" if run.teacher == "rlof" else "footage-cpu's default inference with the network of "
+                f"{Path(run.teacher).resolve().relative_to(ROOT)}")
+        write_teacher_pairs(teacher_pairs(), folder, teacher_method(run), max_side=512, info=info,
+                            name=name)  # resumes a partial folder
+    print(f"{folder}: {json.loads(manifest.read_text())['pairs']} teacher pairs", flush=True)
+    if args.teacher_only:
+        return
     cfg = load_config("footage", overrides=overrides(args.out, run))
     deadline = None if args.minutes is None else time.monotonic() + 60 * args.minutes
     # train() also turns SIGTERM into a checkpoint of the last step (the sitting's way to stop early)

@@ -166,8 +166,39 @@ def test_rlof_and_teacher_flow_find_a_known_shift(tennis):
     assert torch.equal(tflow, flow)
     assert 0.8 < float(valid.mean()) < 1.0
     assert float(valid[0, 0, :, -3:].mean()) < 0.2  # these pixels move out of the frame
-    with pytest.raises(ValueError, match="teacher must be one of"):
+    with pytest.raises(ValueError, match="teacher must be one of rlof, dis or a flow function"):
         teacher_flow(x1, x2, "oracle")
+
+
+def test_a_network_s_default_inference_is_a_teacher(tennis, tmp_path):
+    """The ensemble teacher of the campaign: footage-cpu's whole default inference as a flow function labels a real
+    frame moved by (6, -4) px with that shift, run both ways for the confidence, and names itself in teacher.json;
+    a function without a name is refused, since teacher.json must say who labelled the pairs."""
+    from nccflow import load_estimator
+
+    frame = torch.nn.functional.interpolate(tennis[10]["images"][0:1], size=(240, 427), mode="bilinear",
+                                            antialias=True)[0]
+    m = np.eye(3)
+    m[:2, 2] = [6.0, -4.0]
+    pair = warp_pair(frame, m)
+    estimator = load_estimator("footage-cpu", device="cpu", precision="float32")
+    calls = []
+
+    def default_inference(a, b):
+        calls.append(a.shape)
+        return estimator.predict_batch(a, b).flow
+
+    flow, valid = teacher_flow(pair["images"][0:1], pair["images"][1:2], default_inference)
+    assert len(calls) == 2  # forward and backward
+    inner, kept = flow[0, :, 20:-20, 20:-20], valid[0, 0, 20:-20, 20:-20] > 0.5
+    assert abs(float(inner[0][kept].median()) - 6) < 0.1 and abs(float(inner[1][kept].median()) + 4) < 0.1
+    assert 0.8 < float(valid.mean()) < 1.0 and float(valid[0, 0, :, -3:].mean()) < 0.2
+    sample = {"images": pair["images"]}
+    assert write_teacher_pairs([sample], tmp_path / "t", default_inference, max_side=256, name="footage-cpu") == 1
+    assert json.loads((tmp_path / "t" / "teacher.json").read_text())["teacher"] == "footage-cpu"
+    assert TeacherPairs(tmp_path / "t")[0]["flow"].shape == (2, 144, 256)
+    with pytest.raises(ValueError, match="needs a name"):
+        write_teacher_pairs([sample], tmp_path / "u", default_inference)
 
 
 def test_teacher_folder_round_trip_and_resume(tennis, tmp_path):
