@@ -156,7 +156,7 @@ ROUNDS = {
                                          teacher=str(CAMPAIGN / "footage-levels-m96-robust" / "checkpoints"
                                                      / "step_00004507.pt")),
 }
-LATEST = "footage-levels-m96-robust-slow"
+LATEST = "footage-levels-m96-ensemble"
 
 
 def clip_specs(root: Path = FOOTAGE / "permissive") -> list[str]:
