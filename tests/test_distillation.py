@@ -199,6 +199,8 @@ def test_a_network_s_default_inference_is_a_teacher(tennis, tmp_path):
     assert TeacherPairs(tmp_path / "t")[0]["flow"].shape == (2, 144, 256)
     with pytest.raises(ValueError, match="needs a name"):
         write_teacher_pairs([sample], tmp_path / "u", default_inference)
+    with pytest.raises(ValueError, match=r"forward flow must be a tensor of shape \(1, 2, 240, 427\)"):
+        teacher_flow(pair["images"][0:1], pair["images"][1:2], lambda a, b: default_inference(a, b).permute(0, 2, 3, 1))
 
 
 def test_teacher_folder_round_trip_and_resume(tennis, tmp_path):

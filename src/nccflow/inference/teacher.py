@@ -52,6 +52,7 @@ def teacher_flow(image1: Tensor, image2: Tensor, teacher: str | FlowMethod = "rl
         and x + f lies inside the frame.
 
     Raises:
+        ValueError: an unknown name, or a function whose flow is not (B, 2, H, W) like the images.
         RLOFCrashError: OpenCV's DenseRLOF crashed on the pair (:func:`~nccflow.inference.classical.rlof_flow`).
     """
     if isinstance(teacher, str) and teacher not in TEACHERS:
@@ -59,6 +60,12 @@ def teacher_flow(image1: Tensor, image2: Tensor, teacher: str | FlowMethod = "rl
     check_images(image1, image2, "teacher_flow")
     method = TEACHERS[teacher] if isinstance(teacher, str) else teacher
     forward, backward = method(image1, image2), method(image2, image1)
+    expected = (image1.shape[0], 2, *image1.shape[-2:])
+    for direction, flow in (("forward", forward), ("backward", backward)):
+        if not isinstance(flow, Tensor) or tuple(flow.shape) != expected:
+            got = tuple(flow.shape) if isinstance(flow, Tensor) else type(flow).__name__
+            raise ValueError(f"teacher_flow: the teacher's {direction} flow must be a tensor of shape {expected} "
+                             f"(B, 2, H, W) px, got {got}")
     # DenseRLOF returns NaN for a whole frame now and then (2 of the campaign's 800 pairs): such pixels are no label
     finite = torch.isfinite(forward).all(1, keepdim=True) & torch.isfinite(backward).all(1, keepdim=True)
     forward, backward = torch.where(finite, forward, 0.0), torch.where(finite, backward, 0.0)
