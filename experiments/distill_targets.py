@@ -31,7 +31,7 @@ still, so its warped rows are not round 8's); ``distill_targets_round11.txt`` of
 campaign/footage-levels-m96-robust/checkpoints/step_00003547.pt`` (round 10's two at 204ae49 and 719932d; round 11's
 data are round 10's, so the rows compare); ``distill_targets_round12.txt`` of ``--round footage-levels-m96-robust-slow
 --pairs 16 --per-pair --checkpoint footage-cpu`` and ``--checkpoint`` round 11's step 4507, round 12's step 1263 and
-round 13's step 1263 (at 0656327, 3087a34 and in the tree; on the DenseRLOF teacher's data, as in the files before);
+round 13's step 1263 (at 0656327, 3087a34 and 3de45f2; on the DenseRLOF teacher's data, as in the files before);
 ``distill_targets_ensemble.txt`` of ``--round footage-levels-m96-ensemble --pairs 16`` (the ensemble teacher's
 targets).
 """

@@ -19,7 +19,7 @@ step 4278 (``campaign/footage-levels-m96-still/checkpoints/step_00004278.pt``, i
 11's steps 750 and 2000 (copies taken during the run, not kept) and its step 3547
 (``campaign/footage-levels-m96-robust/checkpoints/step_00003547.pt``),
 ``network_response_round12.txt`` of ``--networks`` round 11's step 4507 (in git history at 0656327), round 12's step
-1263 (at 3087a34) and round 13's step 1263 (``campaign/ROUND/checkpoints/step_N.pt`` each),
+1263 (at 3087a34) and round 13's step 1263 (at 3de45f2; ``campaign/ROUND/checkpoints/step_N.pt`` each),
 ``network_response_teacher.txt`` of ``--teacher-items 60``.
 
 **Response.** A frame of each held-out permissive clip (udacity-city, sam2-coffee; never trained on), a 192x384

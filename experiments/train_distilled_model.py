@@ -119,8 +119,9 @@ class Round:
 # on from round 11's step 4507 with the one change of a quarter of the rate (1.25e-5), the step UFlow's schedule
 # takes late in training, to measure what annealing alone adds. Round 13 is the issue's iteration: the teacher pairs
 # labelled again by the ensemble with round 11's step 4507 in it (footage-cpu's default inference with that network:
-# through it that network scores best of the campaign on Chairs, KITTI and synthetic-large, docs/distillation.md,
-# sitting 8), round 12's rate, from round 11's step 4507.
+# through it that network scores best of the campaign on Chairs and KITTI, docs/distillation.md,
+# sitting 8), round 12's rate, from round 11's step 4507. Sitting 9 took rounds 12 and 13 from step 1263 to 2526: every group at
+# 384 px moved by at most 5 % and the two stayed within 4.3 % of each other (docs/distillation.md, sitting 9).
 ROUNDS = {
     "footage-distill": Round("footage-distill", 0.1, "footage-cpu"),
     "footage-distill-w1": Round("footage-distill-w1", 1.0, str(RUN / "checkpoints" / "step_00000658.pt")),
