@@ -250,6 +250,9 @@ def test_the_count_of_outputs_that_would_be_replaced_is_what_exists(tmp_path, ca
 @pytest.mark.parametrize("command", ["infer", "corpus"])
 def test_sigterm_to_infer_or_corpus_releases_the_lock_and_says_how_to_finish(command, tmp_path):
     big = _frames(tmp_path / "bigc" / "big", 24, size=(256, 320))
+    if command == "corpus":  # three clips, so that the signal lands with work left even on a fast idle machine
+        for seed in (1, 2):
+            _frames(tmp_path / "bigc" / f"big{seed}", 24, size=(256, 320), seed=seed)
     out = tmp_path / "out"
     extra = ["--batch-size", "1"] + (FAST if command == "corpus" else ["--no-progress"])
     source = big if command == "infer" else big.parent
