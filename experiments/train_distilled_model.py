@@ -47,7 +47,9 @@ from nccflow.data import from_spec
 from nccflow.data.teacher import TEACHER_MANIFEST
 from nccflow.inference.teacher import write_teacher_pairs
 from nccflow.losses.objective import WEIGHTS as PAPER_TERMS
+from nccflow.models import build_model
 from nccflow.models.checkpoint import load_checkpoint, save_checkpoint
+from nccflow.models.widening import widen_decoders
 from nccflow.training.config import load_config
 from nccflow.training.trainer import find_latest_checkpoint, train
 
@@ -79,6 +81,14 @@ class Round:
     power: float = 1.0  # the distill term's per-pixel exponent (LossConfig.distill_power): 1, the end-point error
     teacher: str = "rlof"  # who labels the teacher pairs: "rlof" (DenseRLOF), or a checkpoint whose network runs
     # through footage-cpu's default inference (the ensemble teacher)
+    widen: tuple[tuple[int, ...], tuple[int, ...]] | None = None  # (decoder_widths, refine_widths): the network of
+    # init_from widened to them, computing the same flows (nccflow.models.widening), is where the round starts
+
+    @property
+    def start(self) -> str:
+        """The checkpoint (or registry name) training starts from: ``init_from``, or its widened copy
+        ``runs/widened-ROUND.pt`` (written by :func:`write_widened`)."""
+        return str(ROOT / "runs" / f"widened-{self.name}.pt") if self.widen else self.init_from
 
     @property
     def teacher_folder(self) -> Path:
@@ -121,7 +131,10 @@ class Round:
 # labelled again by the ensemble with round 11's step 4507 in it (footage-cpu's default inference with that network:
 # through it that network scores best of the campaign on Chairs and KITTI, docs/distillation.md,
 # sitting 8), round 12's rate, from round 11's step 4507. Sitting 9 took rounds 12 and 13 from step 1263 to 2526: every group at
-# 384 px moved by at most 5 % and the two stayed within 4.3 % of each other (docs/distillation.md, sitting 9).
+# 384 px moved by at most 5 % and the two stayed within 4.3 % of each other (docs/distillation.md, sitting 9), so
+# round 14 asks whether capacity is what holds the network: round 13's step 2526 with its decoders and refinement
+# twice as wide (2.6x the parameters; nccflow.models.widening, which keeps its flows), round 13's recipe otherwise.
+# UFlow's widths would cost 4.5x a step and 20.5 MiB of weights (benchmarks/capacity.txt).
 ROUNDS = {
     "footage-distill": Round("footage-distill", 0.1, "footage-cpu"),
     "footage-distill-w1": Round("footage-distill-w1", 1.0, str(RUN / "checkpoints" / "step_00000658.pt")),
@@ -156,8 +169,15 @@ ROUNDS = {
                                          1.25e-5, distill_levels="all", max_motion=96, still=0.25, power=0.4,
                                          teacher=str(CAMPAIGN / "footage-levels-m96-robust" / "checkpoints"
                                                      / "step_00004507.pt")),
+    "footage-levels-m96-ensemble-x2": Round("footage-levels-m96-ensemble-x2", 2.5,
+                                            str(CAMPAIGN / "footage-levels-m96-ensemble" / "checkpoints"
+                                                / "step_00002526.pt"),
+                                            1.25e-5, distill_levels="all", max_motion=96, still=0.25, power=0.4,
+                                            teacher=str(CAMPAIGN / "footage-levels-m96-robust" / "checkpoints"
+                                                        / "step_00004507.pt"),
+                                            widen=((64, 64, 48, 32, 16), (64, 64, 64, 48, 32, 16))),
 }
-LATEST = "footage-levels-m96-ensemble"
+LATEST = "footage-levels-m96-ensemble-x2"
 
 
 def clip_specs(root: Path = FOOTAGE / "permissive") -> list[str]:
@@ -191,7 +211,7 @@ def teacher_method(run: Round):
 def overrides(out: Path, run: Round) -> list[str]:
     return [f"data.train={train_spec(run.warped_per_clip, run.teacher_folder)}", "data.val=synthetic:32:3000",
             "data.flow_targets=true",
-            "data.synthetic.size=[256,448]", "data.workers=1", f"init_from={run.init_from}", f"out_dir={out}",
+            "data.synthetic.size=[256,448]", "data.workers=1", f"init_from={run.start}", f"out_dir={out}",
             "tensorboard=false", "augment.geometric.crop_size=[192,384]", "augment.geometric.scale_range=[0.75,1.25]",
             f"loss.distill={run.distill}", f"optim.lr={run.lr}", "optim.batch_size=4", f"optim.steps={STEPS}",
             "optim.schedule=exponential", "optim.decay_after=15000", "optim.decay_every=5000",
@@ -200,7 +220,26 @@ def overrides(out: Path, run: Round) -> list[str]:
             *([] if run.max_motion is None else [f"data.warped.translation=[0,{run.max_motion:g}]",
                                                  f"data.warped.object_translation=[0,{2 * run.max_motion / 3:g}]"]),
             *([] if run.still == 0 else [f"data.warped.still_probability={run.still:g}"]),
-            *([] if run.paper_terms else [f"loss.{name}=0" for name in PAPER_TERMS])]
+            *([] if run.paper_terms else [f"loss.{name}=0" for name in PAPER_TERMS]),
+            *([] if run.widen is None else [f"model.options.decoder_widths={list(run.widen[0])}".replace(" ", ""),
+                                            f"model.options.refine_widths={list(run.widen[1])}".replace(" ", "")])]
+
+
+def write_widened(run: Round) -> None:
+    """``run.start``: the network of ``run.init_from`` widened to ``run.widen`` (seed 0, deterministic), written
+    atomically once; its flows equal the trained network's (:func:`nccflow.models.widening.widen_decoders`)."""
+    target = Path(run.start)
+    if target.is_file():
+        return
+    data = load_checkpoint(run.init_from)
+    network = build_model(data["model"]["name"], **data["model"]["options"])
+    network.load_state_dict(data["state_dict"])
+    wider, options = widen_decoders(network, data["model"]["options"], *run.widen)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(target, data["model"]["name"], options, wider.state_dict(), step=0, config=data["config"],
+                    card=f"{Path(run.init_from).relative_to(ROOT)} widened to decoder_widths {list(run.widen[0])}, "
+                         f"refine_widths {list(run.widen[1])} (nccflow.models.widening)")
+    print(f"wrote {target} from {run.init_from}", flush=True)
 
 
 def write_weights(out: Path) -> None:
@@ -244,6 +283,8 @@ def main() -> None:
     print(f"{folder}: {json.loads(manifest.read_text())['pairs']} teacher pairs", flush=True)
     if args.teacher_only:
         return
+    if run.widen is not None and not args.resume:
+        write_widened(run)
     cfg = load_config("footage", overrides=overrides(args.out, run))
     deadline = None if args.minutes is None else time.monotonic() + 60 * args.minutes
     # train() also turns SIGTERM into a checkpoint of the last step (the sitting's way to stop early)

@@ -12,7 +12,8 @@ from .cost_volume import cost_volume, cost_volume_naive
 from .fitting import Fit, fit_to_network
 from .pwc import PWCFlow
 from .registry import MODELS, build_model, register_model, upgrade_options
+from .widening import widen_decoders
 
 __all__ = ["build_model", "register_model", "upgrade_options", "MODELS", "FlowNetwork", "FlowPrediction", "Fit",
 "fit_to_network",
-           "PWCFlow", "cost_volume", "cost_volume_naive"]
+           "PWCFlow", "cost_volume", "cost_volume_naive", "widen_decoders"]
