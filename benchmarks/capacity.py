@@ -2,8 +2,8 @@
 
 For each size it prints the parameters, the weights' size in float32, one training step of the distillation
 campaign's shape (``experiments/train_distilled_model.py``: batch 4 of 192x384 crops, both directions, the footage
-preset's objective with self-supervision on and the ``distill`` term on every level, backward and Adam step,
-float32) and the network pass of the default inference at 448x1024 (its two starts as one batch at the network's
+preset's objective with the ``distill`` term on every level and self-supervision off, as the campaign's steps run
+until 70 % of its 30,000; backward and Adam step; float32) and the network pass of the default inference at 448x1024 (its two starts as one batch at the network's
 size, 192x384, float32, no gradient). Times are medians of ``--repeats`` calls measured in one run, so the ratios
 to the small network are what to read; the machine is shared and noisy.
 
@@ -39,8 +39,7 @@ def training_step(options: dict):
     """One campaign-shaped step (see the module docstring) of a network built with ``options``."""
     torch.manual_seed(0)
     model = build_model("pwc", **options).train()
-    objective = UnsupervisedObjective(LossConfig(occlusion="wang", penalty="released", selfsup=0.3,
-                                                 selfsup_start_step=0, selfsup_crop=16, distill=2.5,
+    objective = UnsupervisedObjective(LossConfig(occlusion="wang", penalty="released", selfsup=0.0, distill=2.5,
                                                  distill_levels="all", distill_power=0.4))
     opt = torch.optim.Adam(model.parameters(), 1e-5)
     x1, x2 = torch.rand(4, 3, 192, 384), torch.rand(4, 3, 192, 384)

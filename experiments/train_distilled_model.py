@@ -134,7 +134,10 @@ class Round:
 # 384 px moved by at most 5 % and the two stayed within 4.3 % of each other (docs/distillation.md, sitting 9), so
 # round 14 asks whether capacity is what holds the network: round 13's step 2526 with its decoders and refinement
 # twice as wide (2.6x the parameters; nccflow.models.widening, which keeps its flows), round 13's recipe otherwise.
-# UFlow's widths would cost 4.5x a step and 20.5 MiB of weights (benchmarks/capacity.txt).
+# UFlow's widths would cost 4.5x a step and 20.5 MiB of weights (benchmarks/capacity.txt). By its step 1000 the
+# weights from new units into trained ones had grown to 1-2 % of the trained ones' (experiments/widening_use.txt):
+# at round 13's rate the new units barely take part, so a flat curve there says nothing about capacity. Round 15 is
+# round 14 at four times the rate (5e-5, rounds 10 and 11's).
 ROUNDS = {
     "footage-distill": Round("footage-distill", 0.1, "footage-cpu"),
     "footage-distill-w1": Round("footage-distill-w1", 1.0, str(RUN / "checkpoints" / "step_00000658.pt")),
@@ -176,8 +179,15 @@ ROUNDS = {
                                             teacher=str(CAMPAIGN / "footage-levels-m96-robust" / "checkpoints"
                                                         / "step_00004507.pt"),
                                             widen=((64, 64, 48, 32, 16), (64, 64, 64, 48, 32, 16))),
+    "footage-levels-m96-ensemble-x2-fast": Round("footage-levels-m96-ensemble-x2-fast", 2.5,
+                                                 str(CAMPAIGN / "footage-levels-m96-ensemble" / "checkpoints"
+                                                     / "step_00002526.pt"),
+                                                 5e-5, distill_levels="all", max_motion=96, still=0.25, power=0.4,
+                                                 teacher=str(CAMPAIGN / "footage-levels-m96-robust" / "checkpoints"
+                                                             / "step_00004507.pt"),
+                                                 widen=((64, 64, 48, 32, 16), (64, 64, 64, 48, 32, 16))),
 }
-LATEST = "footage-levels-m96-ensemble-x2"
+LATEST = "footage-levels-m96-ensemble-x2-fast"
 
 
 def clip_specs(root: Path = FOOTAGE / "permissive") -> list[str]:

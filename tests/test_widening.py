@@ -103,12 +103,18 @@ def test_the_campaigns_use_report_sees_exactly_the_weights_from_new_units_into_t
         sys.path.remove(str(experiments))
     wider, _ = widen_decoders(_trained_like(DENSE), DENSE, *WIDER)
     start = {k: v.clone() for k, v in wider.state_dict().items()}
-    old = DENSE["decoder_widths"]
-    assert all(" rms 0.000;" in line and "moved 0.00 %" in line for line in module.report(start, start, old, WIDER[0]))
+    old, old_refine = DENSE["decoder_widths"], DENSE["refine_widths"]
+    lines = module.report(start, start, old, WIDER[0], old_refine)
+    assert len(lines) == 5 and all(" rms 0.000;" in line and "moved 0.00 %" in line for line in lines)
     trained = {k: v.clone() for k, v in start.items()}
     trained["decoders.3.layers.1.0.weight"][:32, 32:40] = 0.05  # y0's 8 new units into layer 1's trained units
     trained["decoders.4.layers.0.0.weight"][:32, 8:12] = 0.05  # the grown context (8 -> 12) into layer 0
-    lines = dict(line.split(": ", 1) for line in module.report(start, trained, old, WIDER[0]))
+    lines = dict(line.split(": ", 1) for line in module.report(start, trained, old, WIDER[0], old_refine))
     assert " rms 0.000;" in lines["decoder level 5"] and " rms 0.000;" in lines["decoder level 2"]
+    assert " rms 0.000;" in lines["refinement"]
+    trained["refinement.body.2.0.weight"][:32, 32:36] = 0.05  # 4 of layer 1's 8 new units (32 -> 40) into layer 2
+    trained["refinement.body.0.0.weight"][:32, :8] += 0.01  # a trained weight moves
+    lines = dict(line.split(": ", 1) for line in module.report(start, trained, old, WIDER[0], old_refine))
+    assert " rms 0.000;" not in lines["refinement"] and "moved 0.00 %" not in lines["refinement"]
     assert " rms 0.000;" not in lines["decoder level 3"] and " rms 0.000;" not in lines["decoder level 4"]
-    assert all("moved 0.00 %" in line for line in lines.values())
+    assert all("moved 0.00 %" in line for name, line in lines.items() if name != "refinement")
