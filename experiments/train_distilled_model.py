@@ -134,7 +134,7 @@ class Round:
 # 384 px moved by at most 5 % and the two stayed within 4.3 % of each other (docs/distillation.md, sitting 9), so
 # round 14 asks whether capacity is what holds the network: round 13's step 2526 with its decoders and refinement
 # twice as wide (2.6x the parameters; nccflow.models.widening, which keeps its flows), round 13's recipe otherwise.
-# UFlow's widths would cost 4.5x a step and 20.5 MiB of weights (benchmarks/capacity.txt). By its step 1000 the
+# UFlow's decoder widths would cost 4x a step and 20.5 MiB of weights (benchmarks/capacity.txt). By its step 1000 the
 # weights from new units into trained ones had grown to 1-2 % of the trained ones' (experiments/widening_use.txt):
 # at round 13's rate the new units barely take part, so a flat curve there says nothing about capacity. Round 15 is
 # round 14 at four times the rate (5e-5, rounds 10 and 11's).
