@@ -34,7 +34,7 @@ import json
 import logging
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -172,21 +172,12 @@ ROUNDS = {
                                          1.25e-5, distill_levels="all", max_motion=96, still=0.25, power=0.4,
                                          teacher=str(CAMPAIGN / "footage-levels-m96-robust" / "checkpoints"
                                                      / "step_00004507.pt")),
-    "footage-levels-m96-ensemble-x2": Round("footage-levels-m96-ensemble-x2", 2.5,
-                                            str(CAMPAIGN / "footage-levels-m96-ensemble" / "checkpoints"
-                                                / "step_00002526.pt"),
-                                            1.25e-5, distill_levels="all", max_motion=96, still=0.25, power=0.4,
-                                            teacher=str(CAMPAIGN / "footage-levels-m96-robust" / "checkpoints"
-                                                        / "step_00004507.pt"),
-                                            widen=((64, 64, 48, 32, 16), (64, 64, 64, 48, 32, 16))),
-    "footage-levels-m96-ensemble-x2-fast": Round("footage-levels-m96-ensemble-x2-fast", 2.5,
-                                                 str(CAMPAIGN / "footage-levels-m96-ensemble" / "checkpoints"
-                                                     / "step_00002526.pt"),
-                                                 5e-5, distill_levels="all", max_motion=96, still=0.25, power=0.4,
-                                                 teacher=str(CAMPAIGN / "footage-levels-m96-robust" / "checkpoints"
-                                                             / "step_00004507.pt"),
-                                                 widen=((64, 64, 48, 32, 16), (64, 64, 64, 48, 32, 16))),
 }
+# Rounds 14 and 15: round 13's recipe from its step 2526, widened (and round 15 at four times the rate).
+_X2 = replace(ROUNDS["footage-levels-m96-ensemble"], name="footage-levels-m96-ensemble-x2",
+              init_from=str(CAMPAIGN / "footage-levels-m96-ensemble" / "checkpoints" / "step_00002526.pt"),
+              widen=((64, 64, 48, 32, 16), (64, 64, 64, 48, 32, 16)))
+ROUNDS.update({_X2.name: _X2, f"{_X2.name}-fast": replace(_X2, name=f"{_X2.name}-fast", lr=5e-5)})
 LATEST = "footage-levels-m96-ensemble-x2-fast"
 
 
