@@ -134,7 +134,8 @@ def one_thread():
 def estimator():
     import nccflow
 
-    return nccflow.load_estimator("footage-cpu", device="cpu")
+    # float32, as the command-line runs these tests compare it with ("auto" is bfloat16 on AVX-512-BF16 CPUs)
+    return nccflow.load_estimator("footage-cpu", device="cpu", precision="float32")
 
 
 @pytest.fixture(scope="module")

@@ -76,7 +76,9 @@ def test_ddp_two_processes_equal_one_process_on_the_joint_batch(tmp_path):
     # The shared validation of the final weights equals one process evaluating the same weights on all 3 pairs.
     (shared,) = _validation(ddp)
     model = model_from_checkpoint(saved)
-    alone = evaluate(Estimator(model, device="cpu"), from_spec("synthetic:3:9", size=(64, 64)), progress=False)
+    # float32 as the trainer validates ("auto" is bfloat16 on a CPU with AVX-512-BF16)
+    alone = evaluate(Estimator(model, device="cpu", precision="float32"), from_spec("synthetic:3:9", size=(64, 64)),
+                     progress=False)
     assert shared["synthetic"]["epe"] == pytest.approx(alone["image"]["epe"], rel=1e-6)
     assert shared["synthetic"]["flall"] == pytest.approx(alone["image"]["flall"], rel=1e-6)
 
