@@ -41,11 +41,12 @@ def terminate_when(proc, ready, timeout=120):
         wait_for(ready, proc, timeout=timeout)
         time.sleep(0.5)
         proc.send_signal(signal.SIGTERM)
-        code = proc.wait(timeout=120)
+        # communicate, not wait: it reads both pipes while it waits, so output the test has not read yet cannot
+        # fill a pipe and stall the exit it is waiting for
+        out, err = proc.communicate(timeout=120)
     finally:
         proc.kill()
-    out, err = proc.communicate()
-    return code, out, err
+    return proc.returncode, out, err
 
 
 def wait_for(predicate, proc, timeout=120):
