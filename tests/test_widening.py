@@ -118,3 +118,17 @@ def test_the_campaigns_use_report_sees_exactly_the_weights_from_new_units_into_t
     assert " rms 0.000;" not in lines["refinement"] and "moved 0.00 %" not in lines["refinement"]
     assert " rms 0.000;" not in lines["decoder level 3"] and " rms 0.000;" not in lines["decoder level 4"]
     assert all("moved 0.00 %" in line for name, line in lines.items() if name != "refinement")
+
+
+def test_widening_is_seeded_and_leaves_the_callers_random_state_alone():
+    model = _trained_like(DENSE)
+    torch.manual_seed(11)
+    expected = torch.rand(3)
+    torch.manual_seed(11)
+    a, _ = widen_decoders(model, DENSE, *WIDER, seed=5)
+    assert torch.equal(torch.rand(3), expected)
+    b, _ = widen_decoders(model, DENSE, *WIDER, seed=5)
+    c, _ = widen_decoders(model, DENSE, *WIDER, seed=6)
+    key = "decoders.2.layers.0.0.weight"
+    assert torch.equal(a.state_dict()[key], b.state_dict()[key])
+    assert not torch.equal(a.state_dict()[key], c.state_dict()[key])

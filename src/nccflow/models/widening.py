@@ -88,11 +88,12 @@ def widen_decoders(model: PWCFlow, options: dict, decoder_widths, refine_widths,
     for name, old, new in (("decoder_widths", old_dec, decoder_widths), ("refine_widths", old_ref, refine_widths)):
         if len(new) != len(old) or any(n < o for n, o in zip(new, old)):
             raise ValueError(f"widen_decoders: {name} must have {len(old)} entries, each at least {old}; got {new}")
-    torch.manual_seed(seed)
     new_options = {**options, "decoder_widths": decoder_widths}
     if model.refinement is not None:
         new_options["refine_widths"] = refine_widths
-    wider = build_model("pwc", **new_options)
+    with torch.random.fork_rng(devices=[]):  # seeds the new units without touching the caller's random state
+        torch.manual_seed(seed)
+        wider = build_model("pwc", **new_options)
     wider.pyramid.load_state_dict(model.pyramid.state_dict())
     old_ctx, new_ctx = old_dec[-1], decoder_widths[-1]
     for level, old_decoder in model.decoders.items():
